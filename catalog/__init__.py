@@ -1,0 +1,1 @@
+"""The versioned catalog of relightable assets (SQLite + immutable zarr versions)."""

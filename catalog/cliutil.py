@@ -1,0 +1,66 @@
+"""What both command-line tools share: the home folder option, lazy subcommands, error translation.
+
+Library code raises ``paintlight.errors.PaintlightError``; only here does it become one line on
+standard error and exit status 2. Anything else is an internal failure: exit status 1.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from paintlight.errors import PaintlightError
+
+DEFAULT_HOME = "./paintlight-data"
+
+
+def resolve_home(home: str | None) -> Path:
+    """``--home``, else ``$PAINTLIGHT_HOME``, else ``./paintlight-data``."""
+    return Path(home or os.environ.get("PAINTLIGHT_HOME") or DEFAULT_HOME)
+
+
+home_option = click.option(
+    "--home",
+    "home",
+    default=None,
+    metavar="DIR",
+    help="paintlight home (default $PAINTLIGHT_HOME or ./paintlight-data).",
+)
+
+
+class LazyGroup(click.Group):
+    """A click group whose subcommands are imported only when invoked (``--help`` stays instant).
+
+    ``lazy`` maps a command name to ``("module:attribute", "one-line help")``; the help line is
+    what ``--help`` lists, so listing the commands imports none of them.
+    """
+
+    def __init__(self, *args, lazy: dict[str, tuple[str, str]] | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.lazy = dict(lazy or {})
+
+    def format_commands(self, ctx, formatter):
+        rows = [(name, self.lazy[name][1]) for name in sorted(self.lazy)]
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+    def list_commands(self, ctx):
+        return sorted(set(super().list_commands(ctx)) | set(self.lazy))
+
+    def get_command(self, ctx, name):
+        if name in self.lazy:
+            module, attr = self.lazy[name][0].split(":")
+            return getattr(importlib.import_module(module), attr)
+        return super().get_command(ctx, name)
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except PaintlightError as exc:
+            click.echo(f"error: {exc.one_line()}", err=True)
+            sys.exit(2)

@@ -1,0 +1,4 @@
+"""The paintlight pipeline: captures into zarr tiles, Dask over tiles, assets into the catalog.
+
+The only package that imports dask.
+"""

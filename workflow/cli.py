@@ -1,0 +1,25 @@
+"""The ``workflow`` command: synth, ingest, run, evaluate."""
+
+from __future__ import annotations
+
+import click
+
+from catalog.cliutil import LazyGroup
+
+
+@click.group(
+    cls=LazyGroup,
+    lazy={
+        "synth": ("workflow.cmd_synth:synth", "Write a sample collection with known ground truth."),
+        "ingest": ("workflow.cmd_ingest:ingest", "Validate every capture of a collection and tile it into zarr."),
+        "run": ("workflow.cmd_run:run", "Fit every ingested capture that changed and publish assets."),
+        "evaluate": ("workflow.cmd_evaluate:evaluate", "Held-out accuracy, speed and stress sweeps, charted."),
+    },
+)
+@click.version_option(package_name="paintlight")
+def main():
+    """paintlight pipeline: make, ingest and fit multi-light captures of paintings."""
+
+
+if __name__ == "__main__":
+    main()
