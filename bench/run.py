@@ -1,0 +1,46 @@
+"""``make bench``: the kernel and pipeline benchmarks, in one run, written as JSON and charts.
+
+Figures are reported as ratios measured in the same run (our kernel against scipy's per-pixel
+least squares; 2 workers against 1; the pipeline's rate against the kernel's), because the
+machines are shared and noisy.
+
+Usage: ``python -m bench.run -o bench-results [--quick]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("-o", "--out", default="bench-results", help="output folder")
+    parser.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
+    parser.add_argument("--only", choices=["kernel", "pipeline"], help="run one benchmark")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    from bench import kernel, pipeline
+
+    summary = {
+        "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                    "cpus": __import__("os").cpu_count()},
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "quick": args.quick,
+    }
+    if args.only in (None, "kernel"):
+        summary["kernel"] = kernel.run(out, quick=args.quick)
+    if args.only in (None, "pipeline"):
+        summary["pipeline"] = pipeline.run(out, quick=args.quick)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    print(f"bench: results in {out}/ (summary.json, kernel.json, pipeline.json, charts)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,551 @@
+"""The static web bundle: an asset's planes as tiled PNG pyramids plus a manifest and the viewer.
+
+``catalog publish`` writes one folder per asset that any web server, or a file opened from disk,
+can show (``catalog/web/viewer.js`` relights it with WebGL 2). Layout::
+
+    DIR/index.html            the viewer page (copied from catalog/web/)
+    DIR/viewer.js             the viewer (no third-party code, no network access outside DIR)
+    DIR/manifest.json         the bundle description below, for tools and servers
+    DIR/manifest.js           the same object as ``window.PAINTLIGHT_MANIFEST = {...};``
+    DIR/tiles/<level>/<row>_<col>.js
+                              ``paintlightTile("<level>/<row>_<col>", "data:image/png;base64,...");``
+
+Why JavaScript wrappers and not plain PNG or JSON files: a page opened from ``file://`` may load
+scripts from its own folder but Chromium refuses to upload ``file://`` images into WebGL
+(cross-origin) and refuses ``fetch`` of ``file://`` URLs; a ``data:`` image decoded from a script is
+same-origin everywhere. The same files serve over HTTP, so there is one code path.
+
+Planes
+------
+Every per-pixel value the shader needs is a *scalar channel*: a parameter map component
+(``kd[0]``, ``normal[1]``, ``coef[3,2]``, ...) or a residual coefficient. A channel is stored as one
+byte (``bits = 8``) or two (``bits = 16``, high byte then low byte) of a plane, and decoded as
+
+.. math:: t = q / (2^{bits} - 1), \\qquad v = \\mathrm{bias} + \\mathrm{scale} \\cdot T^{-1}(t)
+
+where ``T`` is the identity (``transfer = "linear"``) or the sRGB encoding (``"srgb"``: spends the
+8 bits where a display needs them, on dark diffuse colours). Bytes are packed three to a layer
+(RGB, no alpha: browsers may premultiply alpha and lose the colour bytes); the layers of one tile
+are stacked vertically into one PNG, which the viewer uploads as a ``TEXTURE_2D_ARRAY``.
+
+Residual coefficients keep their stored quantisation exactly (``q * scale + bias`` with the
+asset's own integers), so the browser sees the same numbers ``paintlight.render`` does.
+
+Pyramid
+-------
+Level 0 is the full image; level ``l + 1`` halves level ``l`` (2 x 2 box mean, the last row or
+column repeated for odd sizes; normals renormalised, the lobe flag rounded) until one tile holds
+the whole image. Tiles are ``tile x tile`` pixels (the last row and column of tiles are smaller).
+The viewer loads only the tiles of the level that matches the zoom and that are on screen.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from paintlight.asset import Asset, QuantizedPlanes
+from paintlight.color import linear_to_srgb
+from paintlight.errors import InputError
+
+BUNDLE_FORMAT = "paintlight-bundle"
+BUNDLE_VERSION = 1
+DEFAULT_TILE = 512
+WEB_DIR = Path(__file__).parent / "web"
+#: files copied from catalog/web into every bundle
+VIEWER_FILES = ("index.html", "viewer.js")
+
+PAPER_FAMILY = ("paper", "diffuse", "auto")
+
+
+def model_family(model: str) -> str:
+    """``"paper"`` (paper, diffuse, auto), ``"ptm"`` or ``"hsh"``: which shader evaluates it."""
+    if model in PAPER_FAMILY:
+        return "paper"
+    if model == "ptm":
+        return "ptm"
+    if model in ("hsh2", "hsh3"):
+        return "hsh"
+    raise InputError(f"the web viewer cannot show model {model!r} (paper, diffuse, auto, ptm, hsh2, hsh3)")
+
+
+@dataclass
+class Channel:
+    """One scalar per-pixel value and how it is stored (see the module docstring)."""
+
+    name: str  # "kd[0]", "normal[1]", "coef[3,2]", "res[4]"
+    param: str  # parameter map name, or "res" for residual coefficients
+    index: tuple  # index into the parameter's trailing axes
+    bits: int
+    transfer: str = "linear"
+    scale: float = 1.0
+    bias: float = 0.0
+    kind: str = "mean"  # how the pyramid reduces it: "mean", "normal", "round"
+    bytes: tuple = ()  # byte positions within the tile's byte planes (hi first)
+
+    def __post_init__(self):
+        # the manifest carries float32 values; encode with exactly the numbers the shader decodes with
+        self.scale = _f32(self.scale)
+        self.bias = _f32(self.bias)
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "param": self.param,
+            "index": list(self.index),
+            "bits": self.bits,
+            "transfer": self.transfer,
+            "scale": _f32(self.scale),
+            "bias": _f32(self.bias),
+            "bytes": list(self.bytes),
+        }
+
+
+def _f32(x) -> float:
+    """The shortest decimal that reads back as the same float32 (JS ``Math.fround`` agrees)."""
+    return float(str(np.float32(x)))
+
+
+def _f32list(a) -> list:
+    return [_f32(x) for x in np.asarray(a, dtype=np.float32).ravel()]
+
+
+# ---------------------------------------------------------------------------------------------
+# Channel plan: which values, how many bits, which transfer
+
+
+def _range(v: np.ndarray) -> tuple[float, float]:
+    lo = float(np.min(v)) if v.size else 0.0
+    hi = float(np.max(v)) if v.size else 1.0
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise InputError("parameter map holds non-finite values; the asset cannot be published")
+    if hi - lo < 1e-12:
+        hi = lo + 1.0  # constant plane: any positive scale reproduces it exactly (q = 0)
+    return lo, hi
+
+
+def plan_channels(asset: Asset, precision: str = "standard") -> list[Channel]:
+    """The scalar channels of ``asset`` and their storage.
+
+    ``precision="standard"``: diffuse and specular colours in 8 bits with the sRGB transfer (for
+    sRGB assets) and everything the shading is sensitive to (normals, shininess, PTM/HSH
+    coefficients) in 16 bits; ``"high"``: every parameter in 16 bits. Residual coefficients keep
+    their own quantisation either way.
+    """
+    if precision not in ("standard", "high"):
+        raise InputError(f"precision must be 'standard' or 'high', got {precision!r}")
+    family = model_family(asset.model)
+    H, W = asset.shape
+    chans: list[Channel] = []
+    colour_bits = 16 if precision == "high" else 8
+    colour_transfer = "srgb" if asset.colorspace == "srgb" else "linear"
+
+    def require(name: str) -> np.ndarray:
+        if name not in asset.params:
+            raise InputError(f"asset of model {asset.model!r} has no parameter map {name!r}")
+        a = np.asarray(asset.params[name])
+        if a.shape[:2] != (H, W):
+            raise InputError(f"parameter map {name!r} has shape {a.shape}, expected ({H}, {W}, ...)")
+        return a
+
+    if family == "paper":
+        for pname in ("kd", "ks"):
+            a = require(pname).astype(np.float32)
+            a = a.reshape(H, W, -1)
+            for c in range(a.shape[2]):
+                v = a[..., c]
+                lo, hi = _range(v)
+                if lo >= 0.0:
+                    # colours are non-negative: bias 0 keeps the sRGB transfer meaningful
+                    chans.append(Channel(f"{pname}[{c}]", pname, (c,), colour_bits, colour_transfer, hi, 0.0))
+                else:
+                    chans.append(Channel(f"{pname}[{c}]", pname, (c,), 16, "linear", hi - lo, lo))
+        n = require("normal").astype(np.float32)
+        if n.shape[2:] != (3,):
+            raise InputError(f"parameter map 'normal' must be (H, W, 3), got {n.shape}")
+        # two components suffice: the viewer rebuilds z = sqrt(1 - x^2 - y^2) (normals face the camera)
+        for c in range(2):
+            chans.append(Channel(f"normal[{c}]", "normal", (c,), 16, "linear", 2.0, -1.0, "normal"))
+        s = require("shininess").astype(np.float32)
+        lo, hi = _range(s)
+        chans.append(Channel("shininess", "shininess", (), 16, "linear", hi - lo, lo))
+        require("lobe")
+        chans.append(Channel("lobe", "lobe", (), 8, "linear", 255.0, 0.0, "round"))
+    else:
+        coef = require("coef").astype(np.float32)
+        if coef.ndim != 4:
+            raise InputError(f"parameter map 'coef' must be (H, W, J, C), got {coef.shape}")
+        for j in range(coef.shape[2]):
+            for c in range(coef.shape[3]):
+                lo, hi = _range(coef[..., j, c])
+                chans.append(Channel(f"coef[{j},{c}]", "coef", (j, c), 16, "linear", hi - lo, lo))
+
+    M = asset.n_components
+    if M:
+        if isinstance(asset.coeffs, QuantizedPlanes):
+            q = asset.coeffs
+            bits = 8 if q.q.dtype == np.uint8 else 16
+            full = 2**bits - 1
+            for m in range(M):
+                # t = q / full, so value = q * scale + bias = t * (scale * full) + bias: exact
+                chans.append(
+                    Channel(f"res[{m}]", "res", (m,), bits, "linear",
+                            float(q.scale[m]) * full, float(q.bias[m]))
+                )
+        else:
+            arr = asset.coefficient_array()
+            if arr is None:
+                raise InputError("asset keeps residual components but no coefficients")
+            for m in range(M):
+                lo, hi = _range(arr[..., m])
+                chans.append(Channel(f"res[{m}]", "res", (m,), 16, "linear", hi - lo, lo))
+
+    b = 0
+    for ch in chans:
+        ch.bytes = tuple(range(b, b + ch.bits // 8))
+        b += ch.bits // 8
+    return chans
+
+
+# ---------------------------------------------------------------------------------------------
+# Level maps and their encoding
+
+
+def _reduce2(a: np.ndarray) -> np.ndarray:
+    """2 x 2 box mean over the first two axes; odd sizes repeat the last row / column."""
+    H, W = a.shape[:2]
+    if H % 2:
+        a = np.concatenate([a, a[-1:]], axis=0)
+    if W % 2:
+        a = np.concatenate([a, a[:, -1:]], axis=1)
+    h2, w2 = a.shape[0] // 2, a.shape[1] // 2
+    a = a.reshape(h2, 2, w2, 2, *a.shape[2:])
+    return a.mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+
+
+def _level0_values(asset: Asset, chans: list[Channel]) -> np.ndarray:
+    """Float32 ``(H, W, n_channels)`` of the channel values at full resolution."""
+    H, W = asset.shape
+    out = np.empty((H, W, len(chans)), dtype=np.float32)
+    res = asset.coefficient_array() if asset.n_components else None
+    for i, ch in enumerate(chans):
+        if ch.param == "res":
+            out[..., i] = res[..., ch.index[0]]
+        else:
+            a = np.asarray(asset.params[ch.param], dtype=np.float32)
+            out[..., i] = a[(slice(None), slice(None), *ch.index)]
+    return out
+
+
+def _next_level(values: np.ndarray, chans: list[Channel]) -> np.ndarray:
+    ni = [i for i, c in enumerate(chans) if c.kind == "normal"]
+    if ni:
+        # average the full unit 3-vectors (z rebuilt per fine pixel), then renormalise: the box
+        # mean of unit normals is shorter than 1
+        x, y = values[..., ni[0]], values[..., ni[1]]
+        z = np.sqrt(np.maximum(0.0, 1.0 - x * x - y * y))
+        values = np.concatenate([values, z[..., None]], axis=-1)
+    v = _reduce2(values)
+    if ni:
+        x, y, z = v[..., ni[0]], v[..., ni[1]], v[..., -1]
+        norm = np.maximum(np.sqrt(x * x + y * y + z * z), 1e-12)
+        v[..., ni[0]], v[..., ni[1]] = x / norm, y / norm
+        v = v[..., :-1]
+    for i, c in enumerate(chans):
+        if c.kind == "round":
+            v[..., i] = np.rint(v[..., i])
+    return np.ascontiguousarray(v)
+
+
+def encode_bytes(values: np.ndarray, chans: list[Channel]) -> np.ndarray:
+    """Channel values ``(h, w, n)`` to the byte planes ``(h, w, n_bytes)`` uint8."""
+    h, w = values.shape[:2]
+    n_bytes = sum(c.bits // 8 for c in chans)
+    out = np.zeros((h, w, n_bytes), dtype=np.uint8)
+    for i, ch in enumerate(chans):
+        t = (values[..., i].astype(np.float64) - ch.bias) / ch.scale
+        t = np.clip(t, 0.0, 1.0)
+        if ch.transfer == "srgb":
+            t = linear_to_srgb(t.astype(np.float32)).astype(np.float64)
+        full = 2**ch.bits - 1
+        q = np.rint(t * full).astype(np.uint32)
+        if ch.bits == 8:
+            out[..., ch.bytes[0]] = q
+        else:
+            out[..., ch.bytes[0]] = q >> 8
+            out[..., ch.bytes[1]] = q & 255
+    return out
+
+
+def decode_bytes(planes: np.ndarray, chans: list[Channel]) -> np.ndarray:
+    """The inverse of :func:`encode_bytes` (what the viewer's shader computes), float32."""
+    from paintlight.color import srgb_to_linear
+
+    out = np.empty(planes.shape[:2] + (len(chans),), dtype=np.float32)
+    for i, ch in enumerate(chans):
+        if ch.bits == 8:
+            t = planes[..., ch.bytes[0]].astype(np.float32) / 255.0
+        else:
+            q = planes[..., ch.bytes[0]].astype(np.float32) * 256.0 + planes[..., ch.bytes[1]]
+            t = q / 65535.0
+        if ch.transfer == "srgb":
+            t = srgb_to_linear(t)
+        out[..., i] = np.float32(ch.bias) + np.float32(ch.scale) * t
+    return out
+
+
+def decoded_asset(asset: Asset, precision: str = "standard") -> Asset:
+    """A copy of ``asset`` whose maps are what the browser decodes from the level-0 planes.
+
+    Rendering it with ``paintlight.render`` shows the cost of the bundle's quantisation alone.
+    """
+    chans = plan_channels(asset, precision)
+    vals = decode_bytes(encode_bytes(_level0_values(asset, chans), chans), chans)
+    params = {k: np.array(v, dtype=np.float32) for k, v in asset.params.items()}
+    for i, ch in enumerate(chans):
+        if ch.param == "res":
+            continue
+        params[ch.param][(slice(None), slice(None), *ch.index)] = vals[..., i]
+    if "normal" in params and model_family(asset.model) == "paper":
+        n = params["normal"]
+        n[..., 2] = np.sqrt(np.maximum(0.0, 1.0 - n[..., 0] ** 2 - n[..., 1] ** 2))
+    if "lobe" in params:
+        params["lobe"] = params["lobe"].astype(asset.params["lobe"].dtype)
+    coeffs = asset.coeffs
+    if asset.n_components and not isinstance(asset.coeffs, QuantizedPlanes):
+        ri = [i for i, c in enumerate(chans) if c.param == "res"]
+        coeffs = vals[..., ri]
+    from dataclasses import replace
+
+    return replace(asset, params=params, coeffs=coeffs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+def _png_js(key: str, planes: np.ndarray, n_layers: int, compress_level: int) -> bytes:
+    """One tile: its byte planes as layers stacked vertically in an RGB PNG, wrapped in JS."""
+    from PIL import Image
+
+    h, w, nb = planes.shape
+    padded = np.zeros((h, w, n_layers * 3), dtype=np.uint8)
+    padded[..., :nb] = planes
+    # (h, w, L, 3) -> (L, h, w, 3) -> (L * h, w, 3): layer l occupies rows l*h .. l*h + h - 1
+    stacked = padded.reshape(h, w, n_layers, 3).transpose(2, 0, 1, 3).reshape(n_layers * h, w, 3)
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(stacked), mode="RGB").save(buf, format="PNG", compress_level=compress_level)
+    b64 = base64.b64encode(buf.getvalue()).decode("ascii")
+    return f'paintlightTile("{key}","data:image/png;base64,{b64}");\n'.encode("ascii")
+
+
+def level_shapes(height: int, width: int, tile: int) -> list[tuple[int, int]]:
+    """(h, w) of every pyramid level, level 0 first, until one tile covers the image."""
+    shapes = [(height, width)]
+    while shapes[-1][0] > tile or shapes[-1][1] > tile:
+        h, w = shapes[-1]
+        shapes.append(((h + 1) // 2, (w + 1) // 2))
+    return shapes
+
+
+def interpolation_data(asset: Asset, fade_deg: float | None = None) -> dict:
+    """What the viewer's port of ``paintlight.render.basis_weights`` needs about the captured lights.
+
+    Everything that depends only on the captured lights is computed here, with the same code
+    ``render`` uses (arc axis and node angles; the dome's Delaunay triangulation of the lights in
+    the azimuthal equidistant projection, whose choice among co-circular points must be Qhull's);
+    the browser does only the per-light part.
+    """
+    from paintlight import render
+    from paintlight.geometry import arc_axis
+
+    fade = render.DEFAULT_FADE_DEG if fade_deg is None else float(fade_deg)
+    dirs = np.asarray(asset.light_dirs, dtype=np.float64)
+    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    out = {"method": "linear", "fade_deg": fade, "kind": "arc"}
+    if asset.rig == "dome" and dirs.shape[0] >= 3:
+        from scipy.spatial import Delaunay, QhullError
+
+        try:
+            tri = Delaunay(render._equidistant(dirs))
+        except QhullError:
+            tri = None
+        if tri is not None:
+            out.update(kind="dome", triangles=tri.simplices.astype(int).tolist(),
+                       hull=tri.convex_hull.astype(int).tolist())
+            return out
+    u = arc_axis(dirs)
+    e1 = np.array([u[0], u[1], 0.0])
+    theta_k = np.arctan2(dirs @ e1, dirs[:, 2])
+    nodes, inverse, counts = np.unique(np.round(theta_k, 9), return_inverse=True, return_counts=True)
+    out.update(axis=[float(u[0]), float(u[1])], nodes=[float(x) for x in nodes],
+               inverse=[int(i) for i in inverse], counts=[int(c) for c in counts])
+    return out
+
+
+def build_manifest(asset: Asset, chans: list[Channel], tile: int, *, asset_id: str, version, record=None) -> dict:
+    H, W = asset.shape
+    C = int(np.asarray(asset.params.get("kd", asset.params.get("coef"))).shape[-1])
+    n_bytes = sum(c.bits // 8 for c in chans)
+    levels = []
+    for lvl, (h, w) in enumerate(level_shapes(H, W, tile)):
+        levels.append({"level": lvl, "width": w, "height": h,
+                       "cols": -(-w // tile), "rows": -(-h // tile)})
+    M = asset.n_components
+    K = int(np.asarray(asset.light_dirs).shape[0])
+    mean = asset.residual_mean if asset.residual_mean is not None and M else np.zeros((K, C), np.float32)
+    basis = asset.residual_basis if M else np.zeros((0, K, C), np.float32)
+    meta = dict(asset.metadata or {})
+    man = {
+        "format": BUNDLE_FORMAT,
+        "bundle_version": BUNDLE_VERSION,
+        "id": asset_id,
+        "asset_version": version,
+        "title": str(meta.get("title") or asset_id),
+        "metadata": json.loads(json.dumps(meta, default=str)),
+        "width": W,
+        "height": H,
+        "channels": C,
+        "colorspace": asset.colorspace,
+        "model": asset.model,
+        "family": model_family(asset.model),
+        "light_kind": asset.light_kind,
+        "light_dirs": _f32list(asset.light_dirs),
+        "light_positions_mm": None if asset.light_positions_mm is None else _f32list(asset.light_positions_mm),
+        "rig": asset.rig,
+        "width_mm": asset.width_mm,
+        "height_mm": asset.height_mm,
+        "camera_mm": None if asset.camera_mm is None else _f32list(asset.camera_mm),
+        "n_lights": K,
+        "n_components": M,
+        "residual_mean": _f32list(mean) if M else [],
+        "residual_basis": _f32list(basis) if M else [],
+        "interp": interpolation_data(asset),
+        "planes": [c.to_dict() for c in chans],
+        "n_bytes": n_bytes,
+        "n_layers": max(1, -(-n_bytes // 3)),
+        "tile": tile,
+        "levels": levels,
+        "tile_path": "tiles/{level}/{row}_{col}.js",
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    if model_family(asset.model) == "hsh":
+        man["hsh_order"] = 2 if asset.model == "hsh2" else 3
+    if record:
+        metrics = record.get("metrics") if isinstance(record, dict) else None
+        if metrics:
+            man["metrics"] = json.loads(json.dumps(metrics, default=str))
+    return man
+
+
+def write_bundle(
+    asset: Asset,
+    out_dir,
+    *,
+    asset_id: str,
+    version=None,
+    tile: int = DEFAULT_TILE,
+    precision: str = "standard",
+    record: dict | None = None,
+    compress_level: int = 6,
+) -> dict:
+    """Write the static viewer bundle of ``asset`` into ``out_dir``; return the manifest.
+
+    The bundle is written into a staging folder next to ``out_dir`` and renamed into place, so a
+    reader never sees half a bundle. An existing ``out_dir`` is replaced only if it is empty or a
+    previous bundle (it holds a ``manifest.json`` of this format); anything else is refused.
+
+    Parameters
+    ----------
+    asset : paintlight.asset.Asset
+    out_dir : path
+    asset_id : str
+        The catalog id, shown by the viewer and ``catalog serve``.
+    version : int or None
+        The catalog version the bundle was made from (recorded in the manifest).
+    tile : int
+        Tile edge in pixels (a power of two from 64 to 2048).
+    precision : {"standard", "high"}
+        See :func:`plan_channels`.
+    """
+    if tile < 16 or tile > 4096 or tile & (tile - 1):
+        raise InputError(f"tile must be a power of two between 16 and 4096, got {tile}")
+    out = Path(out_dir)
+    if out.exists():
+        if not out.is_dir():
+            raise InputError("output exists and is not a folder", path=str(out))
+        if any(out.iterdir()) and not _is_bundle(out):
+            raise InputError(
+                "output folder is not empty and is not a paintlight bundle; choose another -o", path=str(out)
+            )
+    chans = plan_channels(asset, precision)
+    man = build_manifest(asset, chans, tile, asset_id=asset_id, version=version, record=record)
+    n_layers = man["n_layers"]
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir()
+    try:
+        values = _level0_values(asset, chans)
+        for lvl, info in enumerate(man["levels"]):
+            if lvl > 0:
+                values = _next_level(values, chans)
+            assert values.shape[:2] == (info["height"], info["width"])
+            d = staging / "tiles" / str(lvl)
+            d.mkdir(parents=True)
+            for r in range(info["rows"]):
+                for c in range(info["cols"]):
+                    block = values[r * tile:(r + 1) * tile, c * tile:(c + 1) * tile]
+                    planes = encode_bytes(block, chans)
+                    (d / f"{r}_{c}.js").write_bytes(_png_js(f"{lvl}/{r}_{c}", planes, n_layers, compress_level))
+        text = json.dumps(man, separators=(",", ":"), allow_nan=False)
+        (staging / "manifest.json").write_text(text + "\n", encoding="utf-8")
+        (staging / "manifest.js").write_text(f"window.PAINTLIGHT_MANIFEST = {text};\n", encoding="utf-8")
+        for name in VIEWER_FILES:
+            shutil.copyfile(WEB_DIR / name, staging / name)
+        old = None
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{os.getpid()}"
+            out.rename(old)
+        staging.rename(out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return man
+
+
+def _is_bundle(d: Path) -> bool:
+    try:
+        m = json.loads((d / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(m, dict) and m.get("format") == BUNDLE_FORMAT
+
+
+def read_manifest(d) -> dict:
+    """The manifest of the bundle in folder ``d`` (InputError if it is not one)."""
+    d = Path(d)
+    try:
+        m = json.loads((d / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"not a paintlight bundle ({exc})", path=str(d)) from None
+    if not isinstance(m, dict) or m.get("format") != BUNDLE_FORMAT:
+        raise InputError("not a paintlight bundle (manifest format)", path=str(d))
+    return m
+
+
+def bundle_size(d) -> int:
+    """Total bytes of the files in bundle folder ``d``."""
+    return sum(p.stat().st_size for p in Path(d).rglob("*") if p.is_file())

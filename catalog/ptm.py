@@ -1,0 +1,151 @@
+r"""Export an asset as an RGB Polynomial Texture Map (PTM 1.2), for RTIViewer, relight and friends.
+
+A PTM (Malzbender, Gelb and Wolters, 2001) stores, per pixel and colour channel, six coefficients
+of a biquadratic in the projected light direction :math:`(l_u, l_v)`:
+
+.. math:: I(l_u, l_v) = a_0 l_u^2 + a_1 l_v^2 + a_2 l_u l_v + a_3 l_u + a_4 l_v + a_5
+
+in 8-bit display units (0..255). Our assets carry a richer model (Phong lobe, residual), so the
+export is a *refit*: the asset is rendered (``paintlight.render.relight``) at the capture's own
+lights, encoded for display like the photographs a PTM fitter would have seen, and the six
+coefficients are fitted by least squares against the nominal light directions (the same
+pseudo-inverse for every pixel).
+
+File layout (``PTM_FORMAT_RGB``, uncompressed; the HP Labs "PTM File Format 1.2" note)
+------------------------------------------------------------------------------------
+ASCII header lines, each ending in ``\n``::
+
+    PTM_1.2
+    PTM_FORMAT_RGB
+    <width>
+    <height>
+    <scale_0> ... <scale_5>      six floats
+    <bias_0> ... <bias_5>        six integers
+
+then binary: three blocks (red, green, blue); each block holds the rows from the *bottom* of the
+image to the top, each row the pixels left to right, each pixel six bytes :math:`q_0..q_5`. A
+reader recovers :math:`a_i = (q_i - \text{bias}_i) \cdot \text{scale}_i`. Scale and bias are per
+coefficient index, shared by the three channels.
+
+``(l_u, l_v)`` are the x (right) and y (up) components of the unit light direction, which is the
+PTM convention with its origin at the bottom-left corner (hence rows bottom to top).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from paintlight.asset import Asset
+from paintlight.color import encode
+from paintlight.errors import InputError
+
+N_COEF = 6
+#: rows rendered per block (bounds the K-light render stack in memory)
+BLOCK_PIXELS = 1 << 15
+
+
+def ptm_basis(L: np.ndarray) -> np.ndarray:
+    """PTM basis ``(K, 6)``: ``[lu^2, lv^2, lu lv, lu, lv, 1]`` of unit directions ``L (K, 3)``."""
+    L = np.asarray(L, dtype=np.float64)
+    lu, lv = L[:, 0], L[:, 1]
+    return np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
+
+
+def fit_ptm(asset: Asset, *, block_pixels: int = BLOCK_PIXELS) -> tuple[np.ndarray, np.ndarray]:
+    """Float PTM coefficients of ``asset``: ``(H, W, 3, 6)`` in 0..255 display units, and the lights.
+
+    Returns
+    -------
+    coef : ndarray float32 (H, W, 3, 6)
+        Per pixel and channel (grey assets repeat their one channel), the least-squares
+        biquadratic through the asset's display values at the capture's lights.
+    dirs : ndarray float64 (K, 3)
+        The nominal unit light directions the fit used.
+    """
+    from paintlight import render
+
+    H, W = asset.shape
+    dirs = np.asarray(asset.light_dirs, dtype=np.float64)
+    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    K = dirs.shape[0]
+    if K < N_COEF:
+        raise InputError(f"a PTM needs at least {N_COEF} lights to fit, the asset has {K}")
+    # An arc rig has lv = c * lu for every light, so the biquadratic is not determined off the
+    # arc: the pseudo-inverse gives the minimum-norm fit, which still reproduces the arc.
+    pinv = np.linalg.pinv(ptm_basis(dirs))  # (6, K)
+    if asset.light_kind == "positions" and asset.light_positions_mm is not None:
+        lights = np.asarray(asset.light_positions_mm, dtype=np.float64)
+    else:
+        lights = dirs
+    coef = np.empty((H, W, 3, N_COEF), dtype=np.float32)
+    rows_per = max(1, block_pixels // max(W, 1))
+    for r0 in range(0, H, rows_per):
+        r1 = min(H, r0 + rows_per)
+        stack = None
+        for k in range(K):
+            img = render.relight(asset, lights[k], rows=slice(r0, r1))  # (h, W, C) linear
+            disp = 255.0 * encode(img, asset.colorspace)
+            if stack is None:
+                stack = np.empty((K,) + disp.shape, dtype=np.float32)
+            stack[k] = disp
+        C = stack.shape[-1]
+        a = np.einsum("ik,khwc->hwci", pinv, stack.astype(np.float64))  # (h, W, C, 6)
+        if C == 1:
+            a = np.repeat(a, 3, axis=2)
+        coef[r0:r1] = a
+    return coef, dirs
+
+
+def quantize_ptm(coef: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bytes, scales and integer biases with ``a = (q - bias) * scale`` per coefficient index.
+
+    ``scale_i = (max_i - min_i) / 254`` leaves half a step of slack at both ends, so rounding the
+    bias to an integer never clips.
+    """
+    flat = coef.reshape(-1, N_COEF).astype(np.float64)
+    lo, hi = flat.min(axis=0), flat.max(axis=0)
+    scale = np.maximum((hi - lo) / 254.0, 1e-6)
+    bias = np.rint(-lo / scale).astype(np.int64)
+    q = np.clip(np.rint(coef / scale + bias), 0, 255).astype(np.uint8)
+    return q, scale.astype(np.float32), bias
+
+
+def write_ptm(path, q: np.ndarray, scale: np.ndarray, bias: np.ndarray) -> None:
+    """Write ``q (H, W, 3, 6)`` uint8 with its scales and biases as a PTM_FORMAT_RGB file."""
+    H, W = q.shape[:2]
+    header = "PTM_1.2\nPTM_FORMAT_RGB\n{w}\n{h}\n{s}\n{b}\n".format(
+        w=W, h=H,
+        s=" ".join(f"{float(x):.6g}" for x in scale),
+        b=" ".join(str(int(x)) for x in bias),
+    )
+    # (H, W, 3, 6) -> (3, H, W, 6), rows bottom to top
+    body = np.ascontiguousarray(q.transpose(2, 0, 1, 3)[:, ::-1])
+    with open(Path(path), "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(body.tobytes())
+
+
+def export_ptm(asset: Asset, path) -> dict:
+    """Refit ``asset`` as an RGB PTM 1.2 and write it to ``path``.
+
+    The scale written to the header is the float32 value printed with 6 significant digits; the
+    bytes are quantised against exactly that printed value, so a reader decodes what was meant.
+
+    Returns
+    -------
+    dict
+        ``width``, ``height`` and ``quantisation_rms``: grey levels between the float biquadratic
+        and the written 8-bit coefficients, at the capture's lights.
+    """
+    coef, dirs = fit_ptm(asset)
+    q, scale, bias = quantize_ptm(coef)
+    scale = np.array([float(f"{float(x):.6g}") for x in scale])
+    q = np.clip(np.rint(coef / scale + bias), 0, 255).astype(np.uint8)
+    write_ptm(path, q, scale, bias)
+    A = ptm_basis(dirs)
+    deq = (q.astype(np.float64) - bias) * scale
+    diff = np.einsum("ki,hwci->hwck", A, deq - coef)
+    return {"width": int(q.shape[1]), "height": int(q.shape[0]),
+            "quantisation_rms": float(np.sqrt(np.mean(diff**2)))}

@@ -1,0 +1,493 @@
+r"""Asset versions on disk: one immutable zarr (v3) group per version.
+
+Layout of ``assets/<id>/v<N>.zarr``
+----------------------------------
+``params/<name>``    per-pixel parameter maps, shape ``(H, W, *trailing)``, chunks ``(T, T, *trailing)``
+                     (one chunk = one spatial tile, so pipeline workers write disjoint chunks).
+                     Storage dtype per :func:`storage_dtype`.
+``coeffs``           residual coefficients ``(H, W, M)``, uint8 or uint16 (``value = q * scale + bias``)
+                     or float32 when unquantised; chunks ``(T, T, M)``. Absent when M = 0.
+``coeff_scale``,     float32 ``(M,)``: the dequantisation of ``coeffs``.
+``coeff_bias``
+``residual_mean``    float32 ``(K, C)``; absent when the asset keeps no residual.
+``residual_basis``   float32 ``(M, K, C)``.
+attrs                ``schema_version``, ``uuid`` (matches the catalog row), ``asset_id``, ``model``,
+                     ``shape``, ``channels``, ``n_lights``, ``n_components``, ``coeff_bits``, ``tile``,
+                     ``params`` ({name: {"trailing": [...], "dtype": ...}}), ``light_dirs``,
+                     ``light_kind``, ``light_positions_mm``, ``rig``, ``width_mm``, ``height_mm``,
+                     ``camera_mm``, ``colorspace``, ``metadata``, ``bytes_per_pixel``, and
+                     ``complete`` (written last).
+
+A version is written under ``assets/.staging/`` (:func:`create_staging`, then workers write tiles
+through :func:`open_staging`), sealed by :func:`finish_staging` (meta, fsync, ``complete``), and only
+then renamed into place by ``catalog.api.Catalog.publish``.
+
+Storage dtypes
+--------------
+``kd``, ``ks`` and ``normal`` are stored as float16: 6 bytes per map instead of 12. Float16 keeps
+11 significant bits, a relative error of at most :math:`2^{-11}` after rounding. For a colour in
+[0, 1] that is under 0.05 of an 8-bit grey level after sRGB encoding. A unit normal moves by about
+:math:`4 \cdot 10^{-4}` rad (renormalised on load), and the Phong lobe :math:`\cos^n\theta`, whose
+slope in :math:`\theta` is at most about :math:`\sqrt{n/e}`, amplifies that most for sharp lobes.
+Measured (tests/test_catalog_store.py, Lambert + Blinn-Phong, n from 5 to 200, ks up to 0.5, 25
+lights): RMS change 0.02 grey levels, worst pixel 0.73 (below one 8-bit step, against fit errors of
+several grey levels). ``shininess`` and every other float map (PTM/HSH coefficients, which can be
+large and are multiplied by large basis values) stay float32; integer and boolean maps (``lobe``)
+keep their dtype.
+
+Bytes per pixel
+---------------
+:func:`bytes_per_pixel` is the *uncompressed* size of the per-pixel arrays at their stored dtypes,
+divided by the pixel count: :math:`\sum_{maps} \text{itemsize} \cdot \prod \text{trailing} +
+M \cdot \text{itemsize(coeffs)}`. Per-painting arrays (residual basis and mean, lights) are excluded:
+they do not grow with the image (a 43-light RGB basis of 13 components is 6.7 kB in total).
+The paper model with 8-bit coefficients and M components: 2*(3+3+3) + 4 + 1 + M = 23 + M bytes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import uuid as uuidlib
+from pathlib import Path
+
+import numpy as np
+
+from paintlight.asset import ASSET_SCHEMA_VERSION, Asset, QuantizedPlanes
+from paintlight.errors import CatalogError
+
+FLOAT16_PARAMS = frozenset({"kd", "ks", "normal"})
+COEFF_DTYPES = {8: np.uint8, 16: np.uint16, 32: np.float32}
+FLOAT16_MAX = float(np.finfo(np.float16).max)
+META_KEYS = (
+    "model", "light_dirs", "light_kind", "light_positions_mm", "rig", "width_mm", "height_mm",
+    "camera_mm", "colorspace", "residual_mean", "residual_basis", "coeff_scale", "coeff_bias", "metadata",
+)
+
+
+def storage_dtype(name: str, dtype=np.float32) -> np.dtype:
+    """The dtype parameter map ``name`` is stored with (see the module docstring)."""
+    dtype = np.dtype(dtype)
+    if dtype.kind in "biu":
+        return dtype
+    if name in FLOAT16_PARAMS:
+        return np.dtype(np.float16)
+    return np.dtype(np.float32)
+
+
+def planned_bytes_per_pixel(
+    param_shapes: dict[str, tuple[int, ...]],
+    n_components: int,
+    coeff_bits: int | None = 8,
+    param_dtypes: dict[str, object] | None = None,
+) -> float:
+    """Bytes per pixel an asset with these maps will take (same definition as :func:`bytes_per_pixel`)."""
+    param_dtypes = param_dtypes or {}
+    total = 0
+    for name, trailing in param_shapes.items():
+        dt = storage_dtype(name, param_dtypes.get(name, np.float32))
+        total += dt.itemsize * int(np.prod(trailing, dtype=np.int64))
+    if n_components:
+        total += np.dtype(COEFF_DTYPES[coeff_bits or 32]).itemsize * int(n_components)
+    return float(total)
+
+
+def _open_group(path: Path, mode: str):
+    import zarr
+    from zarr.storage import LocalStore
+
+    if not (Path(path) / "zarr.json").is_file():
+        raise CatalogError("not an asset version folder (no zarr.json)", path=str(path))
+    store = LocalStore(str(path), read_only=(mode == "r"))
+    try:
+        return zarr.open_group(store=store, mode=mode, zarr_format=3)
+    except Exception as exc:  # zarr raises several unrelated types for a damaged group
+        raise CatalogError(f"unreadable asset version ({type(exc).__name__}: {exc})", path=str(path)) from None
+
+
+def create_staging(
+    staging_root: str | Path,
+    asset_id: str,
+    *,
+    shape: tuple[int, int],
+    model: str,
+    param_shapes: dict[str, tuple[int, ...]],
+    channels: int,
+    n_lights: int,
+    n_components: int = 0,
+    coeff_bits: int | None = 8,
+    tile: int = 256,
+    param_dtypes: dict[str, object] | None = None,
+) -> Path:
+    """Create an empty version group under ``staging_root``; workers then fill it tile by tile.
+
+    Parameters
+    ----------
+    staging_root : path-like
+        ``$PAINTLIGHT_HOME/assets/.staging`` (same filesystem as the final place, so the publishing
+        rename is atomic).
+    asset_id : str
+        Only used to name the folder and recorded in the attrs.
+    shape : (H, W)
+    model : str
+    param_shapes : dict
+        Trailing per-pixel shape of each map, as ``Model.param_shapes(C)`` returns.
+    channels, n_lights, n_components : int
+        C, K and M.
+    coeff_bits : {8, 16, 32, None}
+        8/16: quantised uint planes; 32 or None: float32 coefficients.
+    tile : int
+        T, the chunk edge (the pipeline's tile size).
+    param_dtypes : dict, optional
+        Dtype each map has in memory (integer maps keep theirs); default float32.
+
+    Returns
+    -------
+    Path
+        The staging folder; pass it to :func:`open_staging`, then to ``Catalog.publish``.
+    """
+    H, W = (int(shape[0]), int(shape[1]))
+    if H < 1 or W < 1:
+        raise CatalogError(f"asset shape must be positive, got {shape}")
+    if tile < 1:
+        raise CatalogError(f"tile must be >= 1, got {tile}")
+    if coeff_bits not in COEFF_DTYPES and coeff_bits is not None:
+        raise CatalogError(f"coeff_bits must be 8, 16 or 32, got {coeff_bits}")
+    import zarr
+    from zarr.storage import LocalStore
+
+    staging_root = Path(staging_root)
+    staging_root.mkdir(parents=True, exist_ok=True)
+    token = uuidlib.uuid4().hex
+    path = staging_root / f"{asset_id}-{token}.zarr"
+    param_dtypes = param_dtypes or {}
+    th, tw = min(tile, H), min(tile, W)
+    params_meta = {}
+    group = zarr.create_group(store=LocalStore(str(path)), zarr_format=3)
+    pg = group.require_group("params")
+    for name, trailing in param_shapes.items():
+        trailing = tuple(int(t) for t in trailing)
+        dt = storage_dtype(name, param_dtypes.get(name, np.float32))
+        pg.create_array(name, shape=(H, W, *trailing), dtype=dt, chunks=(th, tw, *trailing), fill_value=0)
+        params_meta[name] = {"trailing": list(trailing), "dtype": dt.name}
+    if n_components:
+        cdt = np.dtype(COEFF_DTYPES[coeff_bits or 32])
+        group.create_array(
+            "coeffs", shape=(H, W, int(n_components)), dtype=cdt, chunks=(th, tw, int(n_components)), fill_value=0
+        )
+    group.attrs.update(
+        {
+            "schema_version": ASSET_SCHEMA_VERSION,
+            "uuid": token,
+            "asset_id": asset_id,
+            "model": model,
+            "shape": [H, W],
+            "channels": int(channels),
+            "n_lights": int(n_lights),
+            "n_components": int(n_components),
+            "coeff_bits": int(coeff_bits or 32),
+            "tile": int(tile),
+            "params": params_meta,
+            "bytes_per_pixel": planned_bytes_per_pixel(param_shapes, n_components, coeff_bits, param_dtypes),
+            "complete": False,
+        }
+    )
+    return path
+
+
+def open_staging(path: str | Path):
+    """The writable zarr group of a staging version (``params/<name>``, ``coeffs``)."""
+    group = _open_group(Path(path), "r+")
+    if group.attrs.get("complete"):
+        raise CatalogError("this version is sealed; it can no longer be written", path=str(path))
+    return group
+
+
+def write_param_tile(group, name: str, rows: slice, cols: slice, values: np.ndarray) -> None:
+    """Write one tile of map ``name``, casting to its storage dtype (refusing float16 overflow)."""
+    arr = group[f"params/{name}"]
+    values = np.asarray(values)
+    if arr.dtype == np.float16 and values.size and np.nanmax(np.abs(values)) > FLOAT16_MAX:
+        raise CatalogError(f"parameter {name!r} exceeds the float16 range ({FLOAT16_MAX:g})")
+    arr[rows, cols] = values.astype(arr.dtype)
+
+
+def _as_f32(value, name: str, shape: tuple | None = None) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float32)
+    if shape is not None and a.shape != shape:
+        raise CatalogError(f"{name} has shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        raise CatalogError(f"{name} holds NaN or infinite values")
+    return a
+
+
+def finish_staging(path: str | Path, meta: dict) -> dict:
+    """Write the non-tile fields, fsync every file, and mark the group complete.
+
+    Parameters
+    ----------
+    path : path-like
+        A staging folder from :func:`create_staging` whose tiles are written.
+    meta : dict
+        Keys of ``META_KEYS``: ``light_dirs`` (K, 3) required; ``residual_mean`` (K, C),
+        ``residual_basis`` (M, K, C), ``coeff_scale`` / ``coeff_bias`` (M,) (required for quantised
+        coefficients when M > 0); the rest as in :class:`paintlight.asset.Asset`.
+
+    Returns
+    -------
+    dict
+        The group attrs as sealed (includes ``uuid`` and ``bytes_per_pixel``).
+    """
+    path = Path(path)
+    unknown = sorted(set(meta) - set(META_KEYS))
+    if unknown:
+        raise CatalogError(f"unknown asset meta keys {unknown}; allowed: {', '.join(META_KEYS)}")
+    group = open_staging(path)
+    attrs = dict(group.attrs)
+    K, C, M = attrs["n_lights"], attrs["channels"], attrs["n_components"]
+    if meta.get("model", attrs["model"]) != attrs["model"]:
+        raise CatalogError(f"meta model {meta['model']!r} differs from the staging model {attrs['model']!r}")
+    light_dirs = _as_f32(meta.get("light_dirs"), "light_dirs", (K, 3))
+    kind = meta.get("light_kind", "directions")
+    if kind not in ("directions", "positions"):
+        raise CatalogError(f"light_kind must be 'directions' or 'positions', got {kind!r}")
+    positions = meta.get("light_positions_mm")
+    if positions is not None:
+        positions = _as_f32(positions, "light_positions_mm", (K, 3)).tolist()
+    camera = meta.get("camera_mm")
+    if camera is not None:
+        camera = _as_f32(camera, "camera_mm", (3,)).tolist()
+    arrays: dict[str, np.ndarray] = {}
+    if meta.get("residual_mean") is not None:
+        arrays["residual_mean"] = _as_f32(meta["residual_mean"], "residual_mean", (K, C))
+    if M:
+        basis = meta.get("residual_basis")
+        if basis is None:
+            raise CatalogError(f"the asset has {M} components but meta has no residual_basis")
+        arrays["residual_basis"] = _as_f32(basis, "residual_basis", (M, K, C))
+        if attrs["coeff_bits"] in (8, 16):
+            for key in ("coeff_scale", "coeff_bias"):
+                if meta.get(key) is None:
+                    raise CatalogError(f"quantised coefficients need meta[{key!r}] of shape ({M},)")
+                arrays[key] = _as_f32(meta[key], key, (M,))
+    elif meta.get("residual_basis") is not None and np.asarray(meta["residual_basis"]).size:
+        raise CatalogError("meta has a residual_basis but the staging version was created with 0 components")
+    # everything validated: only now write (overwrite: a failed earlier attempt may have left some)
+    for name, data in arrays.items():
+        group.create_array(name, data=data, overwrite=True)
+
+    from catalog.records import json_safe
+
+    def _float_or_none(v):
+        return None if v is None else float(v)
+
+    group.attrs.update(
+        {
+            "light_dirs": light_dirs.tolist(),
+            "light_kind": kind,
+            "light_positions_mm": positions,
+            "rig": str(meta.get("rig", "dome")),
+            "width_mm": _float_or_none(meta.get("width_mm")),
+            "height_mm": _float_or_none(meta.get("height_mm")),
+            "camera_mm": camera,
+            "colorspace": str(meta.get("colorspace", "srgb")),
+            "metadata": json_safe(meta.get("metadata") or {}),
+            "bytes_per_pixel": bytes_per_pixel(group),
+        }
+    )
+    fsync_tree(path)
+    # ``complete`` last, then fsync its zarr.json: a reader that sees it sees everything before it
+    group.attrs["complete"] = True
+    _fsync_file(path / "zarr.json")
+    _fsync_dir(path)
+    return dict(group.attrs)
+
+
+def bytes_per_pixel(group) -> float:
+    """Uncompressed bytes per pixel of the per-pixel arrays at their stored dtypes (module docstring)."""
+    total = 0
+    for _, arr in group["params"].arrays():
+        total += arr.dtype.itemsize * int(np.prod(arr.shape[2:], dtype=np.int64))
+    if "coeffs" in group:
+        arr = group["coeffs"]
+        total += arr.dtype.itemsize * int(np.prod(arr.shape[2:], dtype=np.int64))
+    return float(total)
+
+
+def asset_meta(asset: Asset) -> dict:
+    """The ``meta`` dict of an in-memory asset (the non-tile fields)."""
+    meta = {
+        "model": asset.model,
+        "light_dirs": asset.light_dirs,
+        "light_kind": asset.light_kind,
+        "light_positions_mm": asset.light_positions_mm,
+        "rig": asset.rig,
+        "width_mm": asset.width_mm,
+        "height_mm": asset.height_mm,
+        "camera_mm": asset.camera_mm,
+        "colorspace": asset.colorspace,
+        "residual_mean": asset.residual_mean,
+        "residual_basis": asset.residual_basis if asset.n_components else None,
+        "metadata": asset.metadata,
+    }
+    if isinstance(asset.coeffs, QuantizedPlanes):
+        meta["coeff_scale"] = asset.coeffs.scale
+        meta["coeff_bias"] = asset.coeffs.bias
+    return meta
+
+
+def staging_args(asset: Asset, tile: int = 256) -> dict:
+    """Keyword arguments of :func:`create_staging` for an in-memory asset."""
+    H, W = asset.shape
+    M = asset.n_components
+    if isinstance(asset.coeffs, QuantizedPlanes):
+        bits = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16}.get(np.asarray(asset.coeffs.q).dtype)
+        if bits is None:
+            raise CatalogError(f"quantised coefficients must be uint8 or uint16, got {asset.coeffs.q.dtype}")
+    else:
+        bits = 32
+    channels = 1
+    if asset.residual_mean is not None and np.ndim(asset.residual_mean) == 2:
+        channels = int(np.shape(asset.residual_mean)[1])
+    elif "kd" in asset.params and np.ndim(asset.params["kd"]) == 3:
+        channels = int(np.shape(asset.params["kd"])[2])
+    elif asset.params:
+        first = np.asarray(next(iter(asset.params.values())))
+        channels = int(first.shape[-1]) if first.ndim >= 3 else 1
+    return {
+        "shape": (H, W),
+        "model": asset.model,
+        "param_shapes": {k: tuple(np.shape(v)[2:]) for k, v in asset.params.items()},
+        "param_dtypes": {k: np.asarray(v).dtype for k, v in asset.params.items()},
+        "channels": channels,
+        "n_lights": int(np.shape(asset.light_dirs)[0]),
+        "n_components": M,
+        "coeff_bits": bits,
+        "tile": tile,
+    }
+
+
+def write_arrays(group, asset: Asset) -> None:
+    """Write every per-pixel array of an in-memory asset into a staging group (small assets)."""
+    H, W = asset.shape
+    for name, value in asset.params.items():
+        value = np.asarray(value)
+        if value.shape[:2] != (H, W):
+            raise CatalogError(f"parameter {name!r} has shape {value.shape}, expected leading ({H}, {W})")
+        write_param_tile(group, name, slice(0, H), slice(0, W), value)
+    if asset.n_components:
+        if asset.coeffs is None:
+            raise CatalogError(f"the asset has {asset.n_components} components but no coefficients")
+        q = asset.coeffs.q if isinstance(asset.coeffs, QuantizedPlanes) else np.asarray(asset.coeffs, np.float32)
+        if q.shape != (H, W, asset.n_components):
+            raise CatalogError(f"coefficients have shape {q.shape}, expected {(H, W, asset.n_components)}")
+        group["coeffs"][...] = q
+
+
+def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
+    """Read a sealed version group into an in-memory :class:`paintlight.asset.Asset`.
+
+    Float maps come back as float32 (``normal`` renormalised to unit length: it was rounded to
+    float16); quantised coefficients as :class:`~paintlight.asset.QuantizedPlanes`.
+
+    Raises
+    ------
+    CatalogError
+        The folder is missing, not sealed (``complete``), of a newer asset schema, or not the
+        folder the catalog registered (``uuid`` mismatch).
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise CatalogError("asset version data is missing", path=str(path))
+    group = _open_group(path, "r")
+    attrs = dict(group.attrs)
+    if not attrs.get("complete"):
+        raise CatalogError("asset version data is incomplete (never sealed)", path=str(path))
+    if int(attrs.get("schema_version", 0)) > ASSET_SCHEMA_VERSION:
+        raise CatalogError(
+            f"asset schema {attrs.get('schema_version')} is newer than this paintlight ({ASSET_SCHEMA_VERSION})",
+            path=str(path),
+        )
+    if expect_uuid is not None and attrs.get("uuid") != expect_uuid:
+        raise CatalogError(
+            "asset version data does not match the catalog record (uuid differs): not serving it",
+            path=str(path),
+        )
+    params = {}
+    for name, arr in group["params"].arrays():
+        value = arr[...]
+        if value.dtype.kind == "f":
+            value = value.astype(np.float32)
+            if name == "normal" and value.shape[-1] == 3:
+                norm = np.linalg.norm(value, axis=-1, keepdims=True)
+                value = np.where(norm > 0, value / np.where(norm > 0, norm, 1), value).astype(np.float32)
+        params[name] = value
+    params = {k: params[k] for k in attrs["params"] if k in params}  # creation order
+    M = int(attrs["n_components"])
+    coeffs = None
+    basis = None
+    if M:
+        basis = group["residual_basis"][...].astype(np.float32)
+        q = group["coeffs"][...]
+        if q.dtype.kind == "u":
+            coeffs = QuantizedPlanes(q=q, scale=group["coeff_scale"][...], bias=group["coeff_bias"][...])
+        else:
+            coeffs = q.astype(np.float32)
+    mean = group["residual_mean"][...].astype(np.float32) if "residual_mean" in group else None
+
+    def _opt_array(v):
+        return None if v is None else np.asarray(v, dtype=np.float32)
+
+    return Asset(
+        model=attrs["model"],
+        params=params,
+        light_dirs=np.asarray(attrs["light_dirs"], dtype=np.float32),
+        light_kind=attrs.get("light_kind", "directions"),
+        light_positions_mm=_opt_array(attrs.get("light_positions_mm")),
+        rig=attrs.get("rig", "dome"),
+        width_mm=attrs.get("width_mm"),
+        height_mm=attrs.get("height_mm"),
+        camera_mm=_opt_array(attrs.get("camera_mm")),
+        colorspace=attrs.get("colorspace", "srgb"),
+        residual_mean=mean,
+        residual_basis=basis,
+        coeffs=coeffs,
+        metadata=dict(attrs.get("metadata") or {}),
+    )
+
+
+def read_attrs(path: str | Path) -> dict:
+    """The attrs of a version group (read only)."""
+    return dict(_open_group(Path(path), "r").attrs)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(str(path), os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(path: Path) -> None:
+    # directory fsync makes the entries (file names, renames) durable; not all platforms allow it
+    with contextlib.suppress(OSError):
+        fd = os.open(str(path), os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def fsync_tree(path: str | Path) -> None:
+    """fsync every file and folder under ``path`` (files first, then folders bottom-up)."""
+    for root, _dirs, files in os.walk(path, topdown=False):
+        for f in files:
+            _fsync_file(Path(root) / f)
+        _fsync_dir(Path(root))
+
+
+def discard(path: str | Path) -> None:
+    """Remove a staging folder (never called on a published version)."""
+    shutil.rmtree(path, ignore_errors=True)

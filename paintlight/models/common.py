@@ -1,0 +1,75 @@
+"""Input checking shared by every model: the one dtype and shape rule of the kernel."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from paintlight.errors import FitError, InputError
+
+
+def check_lights(L, P: int | None = None) -> np.ndarray:
+    """Unit light directions as float32 ``(K, 3)`` or ``(P, K, 3)`` (normalised here)."""
+    L = np.asarray(L, dtype=np.float32)
+    if L.ndim not in (2, 3) or L.shape[-1] != 3:
+        raise InputError(f"light directions must be (K, 3) or (P, K, 3), got shape {L.shape}")
+    if L.ndim == 3 and P is not None and L.shape[0] != P:
+        raise InputError(f"per-pixel light directions have {L.shape[0]} pixels, the stack has {P}")
+    if not np.all(np.isfinite(L)):
+        raise InputError("light directions contain NaN or inf")
+    n = np.linalg.norm(L, axis=-1, keepdims=True)
+    if np.any(n < 1e-6):
+        k = int(np.argwhere(n[..., 0] < 1e-6)[0][-1])
+        raise InputError(f"light direction {k} has zero length")
+    return (L / n).astype(np.float32)
+
+
+def check_view(V, P: int) -> np.ndarray:
+    """Unit view direction(s): float32 ``(3,)`` or ``(P, 3)``; None -> (0, 0, 1)."""
+    if V is None:
+        return np.array([0.0, 0.0, 1.0], dtype=np.float32)
+    V = np.asarray(V, dtype=np.float32)
+    if not (V.shape == (3,) or V.shape == (P, 3)):
+        raise InputError(f"view direction must be (3,) or ({P}, 3), got shape {V.shape}")
+    if not np.all(np.isfinite(V)):
+        raise InputError("view directions contain NaN or inf")
+    n = np.linalg.norm(V, axis=-1, keepdims=True)
+    if np.any(n < 1e-6):
+        raise InputError("view direction has zero length")
+    return (V / n).astype(np.float32)
+
+
+def check_stack(stack, L, saturated):
+    """Validate ``stack`` (P, K, C), lights and the saturation mask.
+
+    ``saturated=None`` means: samples at or above the clip level 1.0 are saturated.
+    Returns float32 stack, float32 lights, bool mask.
+    """
+    stack = np.asarray(stack)
+    if stack.ndim != 3:
+        raise InputError(f"stack must be (pixels, lights, channels), got shape {stack.shape}")
+    P, K, C = stack.shape
+    if C < 1 or K < 1:
+        raise InputError(f"stack has an empty axis: shape {stack.shape}")
+    stack = stack.astype(np.float32, copy=False)
+    if not np.all(np.isfinite(stack)):
+        bad = np.argwhere(~np.isfinite(stack))[0].tolist()
+        raise InputError(f"stack contains NaN or inf (first at pixel, light, channel = {bad})")
+    L = check_lights(L, P)
+    if L.shape[-2] != K:
+        raise InputError(f"{L.shape[-2]} light directions for a stack of {K} lights")
+    if saturated is None:
+        sat = stack >= 1.0
+    else:
+        sat = np.asarray(saturated, dtype=bool)
+        if sat.shape != stack.shape:
+            raise InputError(f"saturated mask shape {sat.shape} does not match the stack {stack.shape}")
+    return stack, L, sat
+
+
+def require_lights(K: int, n_params: int, model: str) -> None:
+    """Raise FitError when there are fewer lights than per-pixel parameters."""
+    if K < n_params:
+        raise FitError(
+            f"model {model!r} has {n_params} parameters per pixel but the capture has only {K} "
+            f"lights: use at least {n_params} lights or a simpler model"
+        )

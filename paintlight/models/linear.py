@@ -1,0 +1,152 @@
+"""Linear baselines: polynomial texture maps (PTM) and hemispherical harmonics (HSH).
+
+Each is ``I_kc = sum_j coef_jc B_j(L_k)`` with one basis function ``B`` used by both the fit and
+:meth:`evaluate` (one forward model). Fit: per-pixel, per-channel least squares; optionally
+censored at saturated samples (active-set: a saturated sample predicted at or above its recorded
+value is dropped and the system re-solved), off by default, as the classic baselines are plain LS.
+
+PTM (Malzbender, Gelb and Wolters 2001), with ``(lu, lv) = (L_x, L_y)``:
+
+.. math:: B(L) = (l_u^2, l_v^2, l_u l_v, l_u, l_v, 1)
+
+HSH (Gautron, Krivanek, Pattanaik and Bouatouch 2004), ``phi = atan2(L_y, L_x)``,
+``t = cos(theta) = L_z`` clipped to [0, 1], ``w = sqrt(t - t^2)``:
+
+.. math::
+   H_0 = 1/\\sqrt{2\\pi},\\; H_1 = \\sqrt{6/\\pi}\\cos\\phi\\, w,\\; H_2 = \\sqrt{3/(2\\pi)}(2t - 1),\\;
+   H_3 = \\sqrt{6/\\pi}\\sin\\phi\\, w
+
+and for order 3 additionally
+
+.. math::
+   H_4 = \\sqrt{30/\\pi}\\cos 2\\phi\\,(t^2 - t),\\; H_5 = \\sqrt{30/\\pi}\\cos\\phi\\,(2t-1) w,\\;
+   H_6 = \\sqrt{5/(2\\pi)}(1 - 6t + 6t^2),\\; H_7 = \\sqrt{30/\\pi}\\sin\\phi\\,(2t-1) w,\\;
+   H_8 = \\sqrt{30/\\pi}\\sin 2\\phi\\,(t^2 - t)
+
+(the normalisation of the RTI tools, e.g. RTIBuilder / relight, so that coefficients are
+interchangeable with theirs).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from paintlight.models.base import FitResult, Model
+from paintlight.models.common import check_lights, check_stack, require_lights
+
+
+def ptm_basis(L: np.ndarray) -> np.ndarray:
+    """PTM basis ``(..., K, 6)`` float64 for unit directions ``L`` (..., K, 3)."""
+    L = np.asarray(L, dtype=np.float64)
+    u, v = L[..., 0], L[..., 1]
+    return np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=-1)
+
+
+def hsh_basis(L: np.ndarray, order: int) -> np.ndarray:
+    """HSH basis ``(..., K, order**2)`` float64 (order 2 or 3) for unit directions ``L``."""
+    L = np.asarray(L, dtype=np.float64)
+    t = np.clip(L[..., 2], 0.0, 1.0)
+    phi = np.arctan2(L[..., 1], L[..., 0])
+    w = np.sqrt(np.maximum(t - t * t, 0.0))
+    cp, sp = np.cos(phi), np.sin(phi)
+    b = [np.full_like(t, 1.0 / np.sqrt(2 * np.pi)), np.sqrt(6 / np.pi) * cp * w,
+         np.sqrt(3 / (2 * np.pi)) * (2 * t - 1), np.sqrt(6 / np.pi) * sp * w]
+    if order >= 3:
+        b += [np.sqrt(30 / np.pi) * np.cos(2 * phi) * (t * t - t),
+              np.sqrt(30 / np.pi) * cp * (2 * t - 1) * w,
+              np.sqrt(5 / (2 * np.pi)) * (1 - 6 * t + 6 * t * t),
+              np.sqrt(30 / np.pi) * sp * (2 * t - 1) * w,
+              np.sqrt(30 / np.pi) * np.sin(2 * phi) * (t * t - t)]
+    return np.stack(b, axis=-1)
+
+
+class LinearBasisModel(Model):
+    """``I = B(L) @ coef`` per pixel and channel; ``coef`` (P, M, C) float32."""
+
+    n_basis = 0
+
+    def __init__(self, censor: bool = False, ridge: float = 1e-7):
+        self.censor = bool(censor)
+        self.ridge = float(ridge)
+
+    def basis(self, L: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def param_shapes(self, channels: int) -> dict[str, tuple[int, ...]]:
+        return {"coef": (self.n_basis, channels)}
+
+    def evaluate(self, params, L, V=None) -> np.ndarray:
+        coef = np.asarray(params["coef"], dtype=np.float64)
+        L = check_lights(L, coef.shape[0])
+        B = self.basis(L)
+        if B.ndim == 2:
+            out = np.einsum("km,pmc->pkc", B, coef)
+        else:
+            out = np.einsum("pkm,pmc->pkc", B, coef)
+        return out.astype(np.float32)
+
+    def fit(self, stack, L, *, V=None, saturated=None) -> FitResult:
+        stack, L, sat = check_stack(stack, L, saturated)
+        P, K, C = stack.shape
+        M = self.n_basis
+        require_lights(K, M, self.name)
+        B = self.basis(L)  # (K, M) or (P, K, M)
+        Y = stack.astype(np.float64)
+        Bp = np.broadcast_to(B, (P, K, M)) if B.ndim == 2 else B
+        if B.ndim == 2:
+            # one pseudo-inverse for every pixel (rank-deficient lights are handled by pinv)
+            coef = np.einsum("mk,pkc->pmc", np.linalg.pinv(B), Y)
+        else:
+            coef = self._solve(Bp, Y, np.ones((P, K, C)))
+        W = np.ones((P, K, C))
+        if self.censor and sat.any():
+            idx = np.flatnonzero(sat.any(axis=(1, 2)))
+            Bi = Bp[idx]
+            for _ in range(4):
+                pred = np.einsum("pkm,pmc->pkc", Bi, coef[idx])
+                Wi = ~(sat[idx] & (pred >= Y[idx]))
+                coef[idx] = self._solve(Bi, Y[idx], Wi.astype(np.float64))
+            W[idx] = Wi
+        pred = np.einsum("pkm,pmc->pkc", Bp, coef)
+        r = (Y - pred) * W
+        rms = np.sqrt(np.einsum("pkc,pkc->p", r, r) / np.maximum(W.sum(axis=(1, 2)), 1))
+        coef = np.nan_to_num(coef, nan=0.0, posinf=0.0, neginf=0.0)
+        diag = {
+            "fit_rms": np.nan_to_num(rms, nan=0.0, posinf=0.0).astype(np.float32),
+            "converged": np.ones(P, bool),
+            "n_saturated": np.minimum(sat.any(axis=2).sum(axis=1), 32767).astype(np.int16),
+            "n_shadowed": np.zeros(P, np.int16),
+        }
+        return FitResult(params={"coef": coef.astype(np.float32)}, diagnostics=diag)
+
+    def _solve(self, B, Y, W):
+        """Weighted normal equations per pixel and channel, ridge-regularised (never singular)."""
+        G = np.einsum("pkm,pkc,pkn->pcmn", B, W, B)
+        r = np.einsum("pkm,pkc,pkc->pcm", B, W, Y)
+        tr = np.einsum("pcmm->pc", G)
+        G = G + np.eye(B.shape[-1]) * (self.ridge * tr + 1e-12)[..., None, None]
+        x = np.linalg.solve(G, r[..., None])[..., 0]  # (P, C, M)
+        return x.transpose(0, 2, 1)
+
+
+class PTMModel(LinearBasisModel):
+    """Polynomial texture map, 6 coefficients per channel (Malzbender 2001)."""
+
+    name = "ptm"
+    n_basis = 6
+
+    def basis(self, L):
+        return ptm_basis(L)
+
+
+class HSHModel(LinearBasisModel):
+    """Hemispherical harmonics of order 2 (4 coefficients) or 3 (9), per channel."""
+
+    def __init__(self, order: int = 2, **kw):
+        super().__init__(**kw)
+        self.order = int(order)
+        self.n_basis = self.order**2
+        self.name = f"hsh{self.order}"
+
+    def basis(self, L):
+        return hsh_basis(L, self.order)

@@ -1,0 +1,218 @@
+"""The paper's model (Lambert + Phong-type lobe), diffuse-only, and per-pixel automatic choice.
+
+.. math:: I_{kc} = C_{d,c} \\max(N \\cdot L_k, 0) + C_{s,c} \\max(N \\cdot X_k, 0)^n + r_{kc}
+
+Parameters per pixel: ``kd`` (C,) = :math:`C_d`, ``ks`` (C,) = :math:`C_s` (both >= 0), ``normal``
+(3,) unit, ``shininess`` n in ``[n_min, n_max]`` (default [1, 500]), ``lobe`` uint8:
+
+- 0: diffuse only (``ks`` is 0);
+- 1: half-vector lobe ``X = H = normalize(L + V)``, ``(N.H)^n`` (Blinn), the default;
+- 2: the paper's simplified lobe ``X = L``, ``(N.L)^n`` (eq. 2, valid for N close to V).
+
+Storing the lobe shape in ``lobe`` makes :meth:`evaluate` self-describing: whatever options a
+map was fitted with, ``get_model("paper").evaluate`` renders it the same way.
+
+The fit (``paintlight._kernel``): variable projection with closed-form non-negative colours, a
+coarse search over orientation and ``n``, vectorised Levenberg-Marquardt, the paper's two stages
+(naive, then censored at saturated samples), cast shadows excluded. ``rig="auto"`` fits one angle
+(the paper's xi, normal in the arc plane) when every light lies in one plane through the view
+axis, else the two slopes of the normal.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from paintlight import _kernel, geometry
+from paintlight.errors import InputError
+from paintlight.models.base import FitResult, Model
+from paintlight.models.common import check_lights, check_stack, check_view, require_lights
+from paintlight.select import bic, noise_floor_default
+
+LOBE_NONE, LOBE_HALF, LOBE_NL = 0, 1, 2
+_LOBE_CODE = {"half": LOBE_HALF, "nl": LOBE_NL}
+
+
+def lobe_vectors(L: np.ndarray, V: np.ndarray, kind: str) -> np.ndarray:
+    """``X`` of the lobe: ``normalize(L + V)`` for ``"half"``, ``L`` for ``"nl"``.
+
+    ``L`` (K, 3) or (P, K, 3); ``V`` (3,) or (P, 3). Returns the broadcast shape, float32.
+    """
+    if kind == "nl":
+        return L
+    Vb = V if V.ndim == 1 else V[:, None, :]
+    H = L + Vb
+    n = np.linalg.norm(H, axis=-1, keepdims=True)
+    # L = -V (light behind the surface, opposite the camera): no half vector; any unit vector
+    # does, the lobe is clamped to 0 there anyway because N.L < 0 for every admissible N.
+    return np.where(n > 1e-6, H / np.maximum(n, 1e-6), np.float32([0.0, 0.0, 1.0])).astype(np.float32)
+
+
+def render(params: dict, L: np.ndarray, V: np.ndarray | None = None) -> np.ndarray:
+    """The forward model of the paper family (float32 (P, K, C)); see the module docstring."""
+    kd = np.asarray(params["kd"], dtype=np.float32)
+    P = kd.shape[0]
+    ks = np.asarray(params["ks"], dtype=np.float32)
+    N = np.asarray(params["normal"], dtype=np.float32)
+    n = np.asarray(params["shininess"], dtype=np.float32)
+    lobe = np.asarray(params["lobe"]).astype(np.uint8)
+    L = check_lights(L, P)
+    V = check_view(V, P)
+
+    def dot(N, A):
+        return N @ A.T if A.ndim == 2 else np.einsum("pj,pkj->pk", N, A)
+
+    out = kd[:, None, :] * np.maximum(dot(N, L), 0.0)[:, :, None]
+    for code, kind in ((LOBE_HALF, "half"), (LOBE_NL, "nl")):
+        sel = lobe == code
+        if not sel.any():
+            continue
+        idx = np.flatnonzero(sel)
+        Ls = L if L.ndim == 2 else L[idx]
+        Vs = V if V.ndim == 1 else V[idx]
+        h = np.maximum(dot(N[idx], lobe_vectors(Ls, Vs, kind)), 0.0)
+        ni = np.maximum(n[idx], 1e-3)[:, None]
+        s = np.where(h > 0, np.exp(ni * np.log(np.maximum(h, _kernel.TINY))), np.float32(0.0))
+        out[idx] += ks[idx][:, None, :] * s[:, :, None]
+    return out.astype(np.float32)
+
+
+class PaperModel(Model):
+    """Lambert + lobe (``mode="paper"``), Lambert only (``"diffuse"``) or per-pixel BIC (``"auto"``).
+
+    Parameters (``get_model`` options)
+    ----------------------------------
+    lobe : {"half", "nl"}
+        Lobe shape to fit (see the module docstring). Default ``"half"``: on held-out lights it
+        predicted better (measured; see ``tests/test_models_paper.py`` and the kernel report).
+    rig : {"auto", "arc", "dome"}
+        ``"arc"``: one orientation angle in the plane of the lights (the paper); ``"dome"``: two.
+    censor : bool
+        Stage 2 censoring of saturated samples (default True).
+    n_min, n_max : float
+        Bounds of the shininess n (default 1 and 500).
+    max_tilt : float
+        Largest angle of the normal from the z axis, degrees (default 60).
+    shadow_fraction, shadow_floor : float
+        A sample is a cast shadow when its grey value is below ``shadow_fraction`` (0.35) of the
+        first-pass diffuse prediction and darker than it by ``shadow_floor`` (0.02, linear).
+    noise_floor : float
+        Noise standard deviation floor of the BIC (``auto``), linear units (default 2e-3).
+    block : int
+        Pixels per vectorised block (memory / cache trade-off; default 4096).
+    """
+
+    def __init__(self, mode: str = "paper", lobe: str = "half", rig: str = "auto", censor: bool = True,
+                 n_min: float = 1.0, n_max: float = 500.0, max_tilt: float = 60.0,
+                 shadow_fraction: float = 0.35, shadow_floor: float = 0.02,
+                 noise_floor: float = noise_floor_default, block: int = 4096,
+                 iters_naive: int = 12, iters_censored: int = 8):
+        if mode not in ("paper", "diffuse", "auto"):
+            raise InputError(f"unknown mode {mode!r} (paper, diffuse, auto)")
+        if lobe not in _LOBE_CODE:
+            raise InputError(f"lobe must be 'half' or 'nl', got {lobe!r}")
+        if rig not in ("auto", "arc", "dome"):
+            raise InputError(f"rig must be 'auto', 'arc' or 'dome', got {rig!r}")
+        if not (0 < n_min < n_max):
+            raise InputError(f"need 0 < n_min < n_max, got {n_min}, {n_max}")
+        if not (0 < max_tilt < 89):
+            raise InputError(f"max_tilt must be in (0, 89) degrees, got {max_tilt}")
+        self.name = mode
+        self.mode, self.lobe, self.rig, self.censor = mode, lobe, rig, bool(censor)
+        self.n_min, self.n_max, self.max_tilt = float(n_min), float(n_max), float(max_tilt)
+        self.shadow_fraction, self.shadow_floor = float(shadow_fraction), float(shadow_floor)
+        self.noise_floor, self.block = float(noise_floor), max(int(block), 1)
+        self.iters_naive, self.iters_censored = int(iters_naive), int(iters_censored)
+
+    # ---------------------------------------------------------------------------------------
+    def param_shapes(self, channels: int) -> dict[str, tuple[int, ...]]:
+        return {"kd": (channels,), "ks": (channels,), "normal": (3,), "shininess": (), "lobe": ()}
+
+    def evaluate(self, params, L, V=None) -> np.ndarray:
+        return render(params, L, V)
+
+    def n_params(self, C: int, m: int) -> int:
+        return C + m if self.mode == "diffuse" else 2 * C + m + 1
+
+    # ---------------------------------------------------------------------------------------
+    def fit(self, stack, L, *, V=None, saturated=None) -> FitResult:
+        stack, L, sat = check_stack(stack, L, saturated)
+        P, K, C = stack.shape
+        V = check_view(V, P)
+        rig = self.rig if self.rig != "auto" else geometry.rig_kind(L)
+        Lmean = L if L.ndim == 2 else L.mean(axis=0)
+        geo = _kernel.Geometry(rig, geometry.arc_axis(Lmean), self.max_tilt)
+        m = geo.m
+        require_lights(K, self.n_params(C, m), self.name)
+        X = lobe_vectors(L, V, self.lobe)
+
+        kd = np.zeros((P, C), np.float32)
+        ks = np.zeros((P, C), np.float32)
+        normal = np.zeros((P, 3), np.float32)
+        shin = np.full(P, self.n_min, np.float32)
+        lobe = np.zeros(P, np.uint8)
+        rms = np.zeros(P, np.float32)
+        conv = np.zeros(P, bool)
+        n_sh = np.zeros(P, np.int16)
+        n_sat = np.minimum(sat.any(axis=2).sum(axis=1), np.iinfo(np.int16).max).astype(np.int16)
+        kw = dict(lobe=self.lobe, censor=self.censor, n_min=self.n_min, n_max=self.n_max,
+                  shadow_fraction=self.shadow_fraction, shadow_floor=self.shadow_floor,
+                  iters_naive=self.iters_naive, iters_censored=self.iters_censored)
+        for p0 in range(0, P, self.block):
+            sl = slice(p0, min(P, p0 + self.block))
+            Y = np.ascontiguousarray(stack[sl].transpose(0, 2, 1))
+            S = np.ascontiguousarray(sat[sl].transpose(0, 2, 1)) if sat[sl].any() else None
+
+            def comps(A):
+                A = A if A.ndim == 2 else A[sl]
+                return tuple(np.ascontiguousarray(A[..., i]).reshape(-1 if A.ndim == 3 else 1, K)
+                             for i in range(3))
+
+            Lc, Xc = comps(L), comps(X)
+            res = {}
+            if self.mode in ("paper", "auto"):
+                res["lobe"] = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=True,
+                                                n_params=self.n_params(C, m), **kw)
+            if self.mode in ("diffuse", "auto"):
+                res["diffuse"] = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=False,
+                                                   n_params=C + m, **kw)
+            if self.mode == "auto":
+                rl, rd = res["lobe"], res["diffuse"]
+                b_l = bic(rl["cost"], rl["active"], 2 * C + m + 1, self.noise_floor)
+                b_d = bic(rd["cost"], rl["active"], C + m, self.noise_floor)
+                keep = b_l < b_d
+            else:
+                keep = np.full(Y.shape[0], self.mode == "paper")
+            rl = res.get("lobe")
+            rd = res.get("diffuse")
+            pick = rl if rd is None else (rd if rl is None else None)
+            if pick is None:
+                # per-pixel choice between the two fits
+                def choose(key):
+                    a, b = rl[key], rd[key]
+                    return _kernel._select(keep, a, b)
+                alpha, cost, cv, sh, act = (choose(k) for k in ("alpha", "cost", "converged", "shadow", "active"))
+                beta = np.where(keep[:, None], rl["beta"], 0.0)
+                tg = _kernel._select(keep, rl["theta"][:, :m], rd["theta"][:, :m])
+                logn = np.where(keep, rl["theta"][:, m], np.log(self.n_min))
+            else:
+                alpha, cost, cv, sh, act = (pick[k] for k in ("alpha", "cost", "converged", "shadow", "active"))
+                beta = pick["beta"]
+                tg = pick["theta"][:, :m]
+                logn = pick["theta"][:, m] if pick is rl else np.full(Y.shape[0], np.log(self.n_min))
+            a, b = geo.slopes(np.asarray(tg))
+            Nn, _ = _kernel.normals_from_slopes(a, b)
+            kd[sl] = alpha
+            ks[sl] = beta
+            normal[sl] = Nn
+            shin[sl] = np.exp(logn)
+            lobe[sl] = np.where(keep, _LOBE_CODE[self.lobe], LOBE_NONE)
+            rms[sl] = np.sqrt(np.maximum(cost, 0.0) / np.maximum(act, 1))
+            conv[sl] = cv
+            n_sh[sl] = sh.sum(axis=1)
+        params = {"kd": kd, "ks": ks, "normal": normal, "shininess": shin, "lobe": lobe}
+        for v in params.values():
+            np.nan_to_num(v, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        diagnostics = {"fit_rms": np.nan_to_num(rms, nan=0.0, posinf=0.0), "converged": conv,
+                       "n_saturated": n_sat, "n_shadowed": n_sh}
+        return FitResult(params=params, diagnostics=diagnostics)

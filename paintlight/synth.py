@@ -1,0 +1,551 @@
+"""Synthetic multi-light captures of paintings with known ground truth.
+
+Three kinds, each deterministic given its seed:
+
+* :func:`make_oil`: impasto brush strokes, colourful paint, varnish of varying gloss with matte
+  patches; lit from an arc of 43 lights 2.5 degrees apart in the x-z plane, given as positions in
+  millimetres (the paper's rig).
+* :func:`make_watercolour`: washes on textured paper, no specular at all, low relief; lit from a
+  small dome of light positions.
+* :func:`make_dome`: a tempera panel with a gilded region (coloured, strong specular); lit from
+  unit directions on four rings.
+
+The physical model (:func:`render_truth`) is the one every test and benchmark compares against:
+
+.. math::
+
+    I_k(x) = v_k(x) \\left[ k_d(x) \\max(N \\cdot L_k, 0)
+             + k_s(x) \\max(N \\cdot H_k, 0)^{n(x)} [N \\cdot L_k > 0] \\right] + \\epsilon,
+    \\qquad H_k = \\frac{L_k + V}{\\lVert L_k + V \\rVert}
+
+clipped at 1 (the sensor's saturation), where :math:`v_k` is the cast-shadow visibility of the
+height field and :math:`\\epsilon` Gaussian noise. ``truth["kd"]`` and ``truth["ks"]`` include the
+exposure, so ``render_truth(truth, lights)`` reproduces the noiseless, unclipped images exactly.
+
+Coordinates: x right, y up, z toward the camera; the painting lies in z = 0 with its centre at the
+origin; pixel (row, col) is at ``x = ((col + 0.5) / W - 0.5) * width_mm``,
+``y = (0.5 - (row + 0.5) / H) * height_mm`` (as ``paintlight.geometry.pixel_positions_mm``). Pixels
+are square: ``height_mm = width_mm * H / W``. Point lights have no distance fall-off.
+
+Pure numpy/scipy: no files, nothing printed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.interpolate import RectBivariateSpline
+from scipy.ndimage import gaussian_filter
+
+__all__ = [
+    "SynthCapture",
+    "make_oil",
+    "make_watercolour",
+    "make_dome",
+    "make_collection",
+    "render_truth",
+    "arc_positions",
+    "dome_directions",
+    "dome_positions",
+]
+
+
+@dataclass
+class SynthCapture:
+    """One synthetic capture and its ground truth.
+
+    Attributes
+    ----------
+    id : str
+        Folder name in a collection: ``"oil"``, ``"watercolour"``, ``"dome"``.
+    images : ndarray, float32, (K, H, W, 3)
+        Linear intensity in [0, 1], clipped at 1.0 (saturated).
+    lights : ndarray, float64, (K, 3)
+        Unit directions, or positions in mm (``light_kind``).
+    light_kind : str
+        ``"directions"`` or ``"positions"``.
+    width_mm, height_mm : float
+    camera_mm : tuple or None
+        None: camera far away on the z axis (V = (0, 0, 1)).
+    metadata : dict
+        ``title``, ``artist``, ``year``, ``medium``.
+    truth : dict of str to ndarray
+        ``kd`` (H, W, 3), ``ks`` (H, W, 3), ``shininess`` (H, W), ``normal`` (H, W, 3) unit,
+        ``height`` (H, W) mm, ``shadowed`` (K, H, W) bool (cast shadows), ``saturated``
+        (K, H, W, 3) bool, ``pixel_mm`` () and ``exposure`` () scalars.
+    file_format : str
+        How ``workflow synth`` writes it: ``"png8"``, ``"tiff16"``, ``"jpeg"`` or ``"exr"``.
+    """
+
+    id: str
+    images: np.ndarray
+    lights: np.ndarray
+    light_kind: str
+    width_mm: float
+    height_mm: float
+    camera_mm: tuple | None
+    metadata: dict
+    truth: dict[str, np.ndarray] = field(repr=False)
+    file_format: str = "png8"
+
+    @property
+    def n_lights(self) -> int:
+        return int(self.lights.shape[0])
+
+    def light_dirs_nominal(self) -> np.ndarray:
+        """Unit directions ``(K, 3)`` from the painting's centre."""
+        return (self.lights / np.linalg.norm(self.lights, axis=1, keepdims=True)).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------- lights
+
+
+def arc_positions(n_lights: int = 43, spread_deg: float = 52.5, radius_mm: float = 1000.0) -> np.ndarray:
+    """Light positions on an arc in the x-z plane, ``n_lights`` evenly from -spread to +spread.
+
+    The default is the paper's rig: 43 lights 2.5 degrees apart, +-52.5 degrees from the axis.
+    Returns ``(K, 3)`` mm: ``(R sin a, 0, R cos a)``.
+    """
+    a = np.deg2rad(np.linspace(-spread_deg, spread_deg, int(n_lights)))
+    return np.stack([radius_mm * np.sin(a), np.zeros_like(a), radius_mm * np.cos(a)], axis=1)
+
+
+def dome_directions(n_lights: int = 48, spread_deg: float = 75.0, n_rings: int = 4) -> np.ndarray:
+    """Unit directions on ``n_rings`` rings of a dome, from elevation ``90 - spread_deg`` to 75 deg.
+
+    Lights per ring are proportional to the ring's circumference (cos elevation); successive rings
+    are rotated by half a step so that no two rings share an azimuth.
+    """
+    top = max(75.0, 90.0 - spread_deg)
+    elev = np.deg2rad(np.linspace(90.0 - spread_deg, top, n_rings)) if n_rings > 1 else np.deg2rad([90.0 - spread_deg])
+    w = np.cos(elev)
+    raw = w / w.sum() * n_lights
+    counts = np.floor(raw).astype(int)
+    for i in np.argsort(raw - counts)[::-1][: int(n_lights - counts.sum())]:
+        counts[i] += 1
+    dirs = []
+    for i, (e, c) in enumerate(zip(elev, counts, strict=True)):
+        if c == 0:
+            continue
+        az = 2 * np.pi * (np.arange(c) + 0.5 * (i % 2)) / c
+        dirs.append(np.stack([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.full(c, np.sin(e))], axis=1))
+    return np.concatenate(dirs, axis=0)
+
+
+def dome_positions(n_lights=36, spread_deg=65.0, radius_mm=900.0, n_rings=3) -> np.ndarray:
+    """Light positions (mm) on a dome of radius ``radius_mm`` centred on the painting."""
+    return radius_mm * dome_directions(n_lights, spread_deg, n_rings)
+
+
+# --------------------------------------------------------------------------------- random fields
+
+
+def _rng(seed: int, *tag: int) -> np.random.Generator:
+    # One independent stream per component: changing one component's draws never shifts another's.
+    return np.random.default_rng([int(seed), *tag])
+
+
+def _lowfreq(rng, H: int, W: int, cells: int = 6) -> np.ndarray:
+    """Smooth random field in [0, 1] (rank-normalised), features about ``W / cells`` wide.
+
+    Drawn on a coarse grid and interpolated with a bicubic spline, so the picture is the same at
+    any resolution and costs O(H W).
+    """
+    gx = cells + 4
+    gy = max(4, int(round(cells * H / W)) + 4)
+    g = rng.standard_normal((gy, gx))
+    spline = RectBivariateSpline(np.linspace(0, 1, gy), np.linspace(0, 1, gx), g, kx=3, ky=3)
+    # Evaluate on the grid's interior (0.15-0.85): the spline's edges are less random.
+    f = spline((np.arange(H) + 0.5) / H * 0.7 + 0.15, (np.arange(W) + 0.5) / W * 0.7 + 0.15)
+    lo, hi = np.percentile(f, [1, 99])
+    return np.clip((f - lo) / max(hi - lo, 1e-12), 0, 1).astype(np.float32)
+
+
+def _voronoi_labels(rng, H: int, W: int, n_cells: int) -> np.ndarray:
+    """Integer patch labels (H, W) of a Voronoi partition with ``n_cells`` random sites."""
+    from scipy.spatial import cKDTree
+
+    s = max(1, max(H, W) // 512)  # label at reduced resolution for big images, then upsample
+    h, w = -(-H // s), -(-W // s)
+    sites = rng.random((n_cells, 2)) * [h, w]
+    yy, xx = np.mgrid[0:h, 0:w]
+    _, lab = cKDTree(sites).query(np.stack([yy.ravel() + 0.5, xx.ravel() + 0.5], axis=1))
+    lab = lab.reshape(h, w)
+    return np.repeat(np.repeat(lab, s, axis=0), s, axis=1)[:H, :W]
+
+
+def _patches(rng, H, W, n_cells, palette) -> np.ndarray:
+    """Colour patches (H, W, 3): each Voronoi cell painted one palette colour, brightness jittered."""
+    colours = palette[rng.integers(len(palette), size=n_cells)] * rng.uniform(0.8, 1.2, (n_cells, 1))
+    return colours.astype(np.float32)[_voronoi_labels(rng, H, W, n_cells)]
+
+
+def _strokes(rng, H, W, n, *, length, width, amp, palette=None, kd=None, curl=0.3, bristle=0.25):
+    """Add ``n`` brush strokes to a height field (and their paint to ``kd`` if given).
+
+    Each stroke is an elongated bump along a random direction ``theta``: in stroke coordinates
+    (u along, v across, bent by ``curl``),
+
+    .. math:: h = a \\, e^{-(u/l)^4} e^{-(v/w)^2} \\left(1 + b \\cos(2 \\pi v / 0.6 w)\\right)
+              (1.2 - 0.4 u / l)
+
+    a flat-topped ridge with bristle grooves, thicker where the brush landed. Strokes are summed
+    (paint on paint). Only the stroke's bounding box is computed (a loop over strokes, never over
+    pixels). ``length``, ``width`` are fractions of the image width ranges ``(lo, hi)``; ``amp``
+    is in mm.
+    """
+    h = np.zeros((H, W), np.float32)
+    for _ in range(n):
+        cy, cx = rng.random() * H, rng.random() * W
+        th = rng.random() * np.pi
+        l = max(rng.uniform(*length) * W, 2.0)
+        w = max(rng.uniform(*width) * W, 1.0)
+        a = rng.uniform(*amp)
+        bend = rng.uniform(-curl, curl)
+        colour = palette[rng.integers(len(palette))] * rng.uniform(0.8, 1.15) if palette is not None else None
+        R = l * 1.3 + 3 * w
+        r0, r1 = int(max(0, cy - R)), int(min(H, cy + R + 1))
+        c0, c1 = int(max(0, cx - R)), int(min(W, cx + R + 1))
+        if r1 <= r0 or c1 <= c0:
+            continue
+        yy = (np.arange(r0, r1) + 0.5 - cy)[:, None]
+        xx = (np.arange(c0, c1) + 0.5 - cx)[None, :]
+        u = xx * np.cos(th) + yy * np.sin(th)
+        v = -xx * np.sin(th) + yy * np.cos(th) - bend * u * u / l
+        env = np.exp(-((u / l) ** 4)) * np.exp(-((v / w) ** 2))
+        prof = env * (1 + bristle * np.cos(2 * np.pi * v / (0.6 * w))) * np.clip(1.2 - 0.4 * u / l, 0.4, 1.6)
+        h[r0:r1, c0:c1] += (a * prof).astype(np.float32)
+        if kd is not None:
+            alpha = (0.85 * np.clip(env, 0, 1))[..., None]
+            kd[r0:r1, c0:c1] = kd[r0:r1, c0:c1] * (1 - alpha) + np.clip(colour, 0, 1) * alpha
+    return h
+
+
+def _normals(height_mm: np.ndarray, pixel_mm: float) -> np.ndarray:
+    """Unit normals of the height field: ``N = (-dh/dx, -dh/dy, 1) / |.|`` with y up."""
+    dh_drow, dh_dcol = np.gradient(height_mm.astype(np.float64), pixel_mm)
+    # rows go down the image while y goes up: dh/dy = -dh/drow.
+    n = np.stack([-dh_dcol, dh_drow, np.ones_like(dh_dcol)], axis=-1)
+    return (n / np.linalg.norm(n, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def _gild(rng, kd, ks, shin, frac, H, W):
+    """Gold leaf over a fraction ``frac`` of the area: almost no diffuse, strong gold specular."""
+    if frac <= 0:
+        return np.zeros((H, W), bool)
+    f = _lowfreq(rng, H, W, cells=4)
+    mask = f >= np.quantile(f, 1 - frac)
+    gold = np.array([0.95, 0.72, 0.32], np.float32)
+    kd[mask] = 0.03 * gold
+    ks[mask] = 0.85 * gold
+    shin[mask] = 40.0 + 60.0 * _lowfreq(rng, H, W, cells=10)[mask]
+    return mask
+
+
+# ---------------------------------------------------------------------------------------- render
+
+
+def _pixel_xy(H: int, W: int, pixel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    x = ((np.arange(W) + 0.5) / W - 0.5) * (W * pixel_mm)
+    y = (0.5 - (np.arange(H) + 0.5) / H) * (H * pixel_mm)
+    return x[None, :], y[:, None]
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _light_field(light, light_kind, H, W, pixel_mm) -> np.ndarray:
+    """Per-pixel unit light direction ``(H, W, 3)`` (paper eq. 1 for positions)."""
+    light = np.asarray(light, np.float64)
+    if light_kind == "directions":
+        return np.broadcast_to(_unit(light).astype(np.float32), (H, W, 3))
+    x, y = _pixel_xy(H, W, pixel_mm)
+    d = np.stack(np.broadcast_arrays(light[0] - x, light[1] - y, np.full((1, 1), light[2])), axis=-1)
+    return _unit(d).astype(np.float32)
+
+
+def _cast_shadow(height_mm: np.ndarray, pixel_mm: float, L: np.ndarray, n_steps: int = 32) -> np.ndarray:
+    """Cast-shadow mask ``(H, W)`` bool of a height field under one light (per-pixel ``L``).
+
+    Horizon test: march from every pixel toward the light along the light's image-plane
+    direction (taken at the centre). At horizontal distance ``t`` the ray to the light has risen
+    ``t tan(e)``, with ``tan(e) = L_z / |L_xy|`` per pixel; the pixel is shadowed if some sample
+    ``h(x + t d) > h(x) + t tan(e)``. Steps are whole-pixel offsets, so each step is one shifted
+    copy of the height field (vectorised; a loop over at most ``n_steps`` steps). The march stops
+    at the distance ``(max h - min h) / tan(e_min)`` beyond which nothing can occlude.
+    """
+    H, W = height_mm.shape
+    c = L[H // 2, W // 2]
+    m = float(np.hypot(c[0], c[1]))
+    relief = float(height_mm.max() - height_mm.min())
+    if m < 1e-6 or relief <= 0:
+        return np.zeros((H, W), bool)
+    dcol, drow = c[0] / m, -c[1] / m
+    tan_e = L[..., 2] / np.maximum(np.hypot(L[..., 0], L[..., 1]), 1e-9)
+    reach = min(relief / (max(float(tan_e.min()), 1e-3) * pixel_mm), float(max(H, W)))
+    if reach < 0.5:
+        return np.zeros((H, W), bool)
+    offsets = []
+    for s in np.linspace(1.0, max(reach, 1.0), int(min(n_steps, np.ceil(reach)))):
+        o = (int(round(s * drow)), int(round(s * dcol)))
+        if o != (0, 0) and o not in offsets:
+            offsets.append(o)
+    shadow = np.zeros((H, W), bool)
+    eps = 1e-5 * relief
+    for dr, dc in offsets:
+        occ = np.full((H, W), -np.inf, np.float32)
+        rs, rd = (slice(dr, H), slice(0, H - dr)) if dr >= 0 else (slice(0, H + dr), slice(-dr, H))
+        cs, cd = (slice(dc, W), slice(0, W - dc)) if dc >= 0 else (slice(0, W + dc), slice(-dc, W))
+        occ[rd, cd] = height_mm[rs, cs]
+        dist = np.hypot(dr, dc) * pixel_mm
+        shadow |= occ > height_mm + dist * tan_e + eps
+    return shadow
+
+
+def render_truth(truth, lights, V=None, shadows=True, light_kind="directions", camera_mm=None, return_shadow=False):
+    """The physical ground-truth renderer: noiseless, unclipped linear images.
+
+    Parameters
+    ----------
+    truth : dict
+        At least ``kd``, ``ks`` (H, W, 3), ``shininess``, ``height`` (H, W), ``normal``
+        (H, W, 3) and ``pixel_mm`` (scalar).
+    lights : array_like, (K, 3)
+        Unit directions (``light_kind="directions"``) or positions in mm (``"positions"``).
+    V : array_like (3,), optional
+        Distant view direction; default (0, 0, 1). Ignored when ``camera_mm`` is given.
+    shadows : bool
+        Apply cast shadows from the height field.
+    camera_mm : array_like (3,), optional
+        A camera at a finite position: per-pixel view directions.
+    return_shadow : bool
+        Also return the cast-shadow masks.
+
+    Returns
+    -------
+    images : ndarray, float32, (K, H, W, 3)
+    shadowed : ndarray, bool, (K, H, W)
+        Only with ``return_shadow=True``.
+
+    Notes
+    -----
+    :math:`I = v [k_d \\max(N \\cdot L, 0) + k_s \\max(N \\cdot H, 0)^n [N \\cdot L > 0]]` with
+    :math:`H = (L + V)/\\lVert L + V \\rVert` and cast-shadow visibility :math:`v`.
+    """
+    kd, ks = truth["kd"], truth["ks"]
+    N, n = truth["normal"], truth["shininess"]
+    hgt, px = truth["height"], float(truth["pixel_mm"])
+    H, W = hgt.shape
+    lights = np.asarray(lights, np.float64).reshape(-1, 3)
+    if camera_mm is not None:
+        x, y = _pixel_xy(H, W, px)
+        cam = np.asarray(camera_mm, np.float64)
+        Vf = _unit(np.stack(np.broadcast_arrays(cam[0] - x, cam[1] - y, np.full((1, 1), cam[2])), axis=-1))
+    else:
+        Vf = _unit(np.asarray((0, 0, 1) if V is None else V, np.float64))
+    Vf = np.asarray(Vf, np.float32)
+    out = np.empty((len(lights), H, W, 3), np.float32)
+    shad = np.zeros((len(lights), H, W), bool)
+    for k, light in enumerate(lights):
+        L = _light_field(light, light_kind, H, W, px)
+        ndl = np.einsum("hwc,hwc->hw", N, L)
+        Hv = _unit(L + Vf)
+        ndh = np.maximum(np.einsum("hwc,hwc->hw", N, Hv), 0.0)
+        lobe = np.where(ndl > 0, ndh ** n, 0.0).astype(np.float32)
+        img = kd * np.maximum(ndl, 0)[..., None] + ks * lobe[..., None]
+        if shadows:
+            shad[k] = _cast_shadow(hgt, px, L)
+            img[shad[k]] = 0.0
+        out[k] = img
+    return (out, shad) if return_shadow else out
+
+
+def _finish(cid, seed, clean, shad, truth, lights, light_kind, width_mm, height_mm, *,
+            saturate_fraction, exposure, noise, metadata, file_format) -> SynthCapture:
+    """Calibrate the exposure, add noise, clip, and fold the exposure into the truth."""
+    # Exposure: the level that saturates ``saturate_fraction`` of the samples (highlights), or
+    # for a no-highlight capture, puts the brightest sample at 0.92 (nothing saturates).
+    flat = clean.reshape(-1)
+    step = max(1, flat.size // 2_000_000)
+    sample = flat[::step]
+    if saturate_fraction > 0:
+        level = float(np.quantile(sample, 1.0 - saturate_fraction))
+        base = 1.0 / max(level, 1e-6)
+    else:
+        base = 0.92 / max(float(sample.max()), 1e-6)
+    gain = base * float(exposure)
+    images = clean * np.float32(gain)
+    if noise > 0:
+        images += _rng(seed, 99).normal(0.0, noise, images.shape).astype(np.float32)
+    np.clip(images, 0.0, 1.0, out=images)
+    truth = dict(truth)
+    truth["kd"] = (truth["kd"] * gain).astype(np.float32)
+    truth["ks"] = (truth["ks"] * gain).astype(np.float32)
+    truth["shadowed"] = shad
+    truth["saturated"] = images >= 1.0
+    truth["exposure"] = np.float64(gain)
+    return SynthCapture(
+        id=cid,
+        images=images,
+        lights=np.asarray(lights, np.float64),
+        light_kind=light_kind,
+        width_mm=float(width_mm),
+        height_mm=float(height_mm),
+        camera_mm=None,
+        metadata=metadata,
+        truth=truth,
+        file_format=file_format,
+    )
+
+
+_OIL_PALETTE = np.array(
+    [
+        [0.05, 0.08, 0.38],  # ultramarine
+        [0.62, 0.08, 0.04],  # vermilion
+        [0.55, 0.36, 0.09],  # yellow ochre
+        [0.05, 0.30, 0.20],  # viridian
+        [0.82, 0.80, 0.74],  # lead white
+        [0.18, 0.09, 0.04],  # burnt umber
+        [0.78, 0.62, 0.30],  # naples yellow
+        [0.60, 0.22, 0.30],  # rose madder
+    ],
+    np.float32,
+)
+
+
+def _check_size(width, height):
+    if int(width) < 4 or int(height) < 4:
+        raise ValueError(f"synthetic captures need at least 4 x 4 pixels, got {width} x {height}")
+    return int(width), int(height)
+
+
+def make_oil(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, exposure=1.0, n_lights=43,
+             spread_deg=52.5, metallic=0.0) -> SynthCapture:
+    """An oil painting with impasto, lit from the paper's arc (positions in mm).
+
+    The painting is 400 mm wide (height from the aspect ratio); the 43 lights lie on an arc of
+    radius 1000 mm in the x-z plane, 2.5 degrees apart (``spread_deg`` = 52.5 either side).
+    Colourful Voronoi patches overpainted by 300 strokes; varnish gloss (``ks``) varies smoothly
+    with matte patches (``ks = 0``) over about 30 % of the area; shininess 20-200. The exposure
+    is set so that about 2 % of the samples (the highlights) saturate, times ``exposure``.
+
+    Parameters
+    ----------
+    width, height : int
+        Pixels.
+    seed : int
+    noise : float
+        Standard deviation of the Gaussian noise, linear units.
+    relief : float
+        Scales the height field (1.0: strokes 0.7-1.4 mm, piling up to ~3 mm; more relief, more cast shadow).
+    exposure : float
+        Multiplies the calibrated exposure (> 1 saturates more).
+    n_lights, spread_deg : int, float
+        The arc: number of lights, and the largest angle from the view axis.
+    metallic : float
+        Fraction of the area covered with gold leaf (coloured specular, no diffuse).
+    """
+    W, H = _check_size(width, height)
+    width_mm = 400.0
+    px = width_mm / W
+    kd = _patches(_rng(seed, 1), H, W, 24, _OIL_PALETTE) * (
+        0.75 + 0.5 * _lowfreq(_rng(seed, 2), H, W, 5)
+    )[..., None]
+    kd = kd.astype(np.float32)
+    amp = (0.5 * 0.0035 * width_mm, 1.0 * 0.0035 * width_mm)  # 0.7-1.4 mm per stroke
+    hgt = _strokes(_rng(seed, 3), H, W, 300, length=(0.03, 0.09), width=(0.006, 0.015), amp=amp,
+                   palette=_OIL_PALETTE, kd=kd)
+    # Paint piles up, but a thick layer levels out: soft ceiling at 3 mm, then the relief knob.
+    hgt = (relief * 3.0 * np.tanh(hgt / 3.0)).astype(np.float32)
+    hgt += (relief * 0.02 * 0.0025 * width_mm) * gaussian_filter(_rng(seed, 4).standard_normal((H, W)), 0.8).astype(np.float32)
+    gloss = _lowfreq(_rng(seed, 5), H, W, 6)
+    ksg = np.where(gloss < 0.3, 0.0, 0.05 + 0.25 * (gloss - 0.3) / 0.7).astype(np.float32)
+    ks = np.repeat(ksg[..., None], 3, axis=-1)
+    shin = (20.0 + 180.0 * _lowfreq(_rng(seed, 6), H, W, 4)).astype(np.float32)
+    _gild(_rng(seed, 7), kd, ks, shin, metallic, H, W)
+    truth = {"kd": np.clip(kd, 0, 1), "ks": ks, "shininess": shin, "normal": _normals(hgt, px),
+             "height": hgt, "pixel_mm": np.float64(px)}
+    lights = arc_positions(n_lights, spread_deg, 1000.0)
+    clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
+    meta = {"title": "Synthetic oil study with impasto", "artist": "paintlight.synth", "year": 2026, "medium": "oil"}
+    return _finish("oil", seed, clean, shad, truth, lights, "positions", width_mm, H * px,
+                   saturate_fraction=0.02, exposure=exposure, noise=noise, metadata=meta, file_format="png8")
+
+
+def make_watercolour(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, exposure=1.0, n_lights=36,
+                     spread_deg=65.0, metallic=0.0) -> SynthCapture:
+    """A watercolour: transparent washes on cold-pressed paper; no specular (``ks = 0``).
+
+    The paper is 300 mm wide; the relief is the paper's tooth (fine texture) and cockling (slow
+    waves), a few tenths of a millimetre. Colour is subtractive: ``kd = paper * exp(-sum c_i d_i)``
+    over five washes with soft edges. Lights: positions on a 900 mm dome (three rings).
+    Nothing saturates at the default exposure. Knobs as :func:`make_oil`.
+    """
+    W, H = _check_size(width, height)
+    width_mm = 300.0
+    px = width_mm / W
+    paper = np.array([0.86, 0.84, 0.78], np.float32)
+    absorb = np.zeros((H, W, 3), np.float32)
+    pig = np.array([[0.2, 0.9, 1.6], [1.5, 0.6, 0.2], [0.3, 1.2, 0.3], [0.2, 0.5, 1.0], [0.9, 1.2, 1.5]], np.float32)
+    for i, c in enumerate(pig):
+        f = _lowfreq(_rng(seed, 10 + i), H, W, 4)
+        d = np.clip((f - 0.55) / 0.2, 0, 1)
+        absorb += (0.6 * d * (0.5 + 0.5 * f))[..., None] * c
+    kd = (paper * np.exp(-absorb)).astype(np.float32)
+    tooth = gaussian_filter(_rng(seed, 20).standard_normal((H, W)), 1.0)
+    tooth /= max(float(tooth.std()), 1e-12)
+    # Tooth: slopes about 0.1 whatever the pixel size; cockling: 0.4 mm waves across the sheet.
+    hgt = relief * (0.1 * px * tooth + 0.4 * _lowfreq(_rng(seed, 21), H, W, 3))
+    hgt = hgt.astype(np.float32)
+    ks = np.zeros((H, W, 3), np.float32)
+    shin = np.ones((H, W), np.float32)
+    _gild(_rng(seed, 22), kd, ks, shin, metallic, H, W)
+    truth = {"kd": kd, "ks": ks, "shininess": shin, "normal": _normals(hgt, px), "height": hgt,
+             "pixel_mm": np.float64(px)}
+    lights = dome_positions(n_lights, spread_deg, 900.0, n_rings=3)
+    clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
+    meta = {"title": "Synthetic watercolour washes", "artist": "paintlight.synth", "year": 2026,
+            "medium": "watercolour"}
+    sat = 0.0 if metallic <= 0 else 0.01
+    return _finish("watercolour", seed, clean, shad, truth, lights, "positions", width_mm, H * px,
+                   saturate_fraction=sat, exposure=exposure, noise=noise, metadata=meta, file_format="jpeg")
+
+
+def make_dome(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, exposure=1.0, n_lights=48,
+              spread_deg=75.0, metallic=0.15) -> SynthCapture:
+    """A tempera panel with gold leaf, lit from a dome: unit directions on four rings.
+
+    The panel is 500 mm wide. Egg tempera is laid in short hatching strokes of low relief with a
+    satin sheen (``ks`` 0.03-0.1, shininess 10-40); ``metallic`` (default 15 %) of the area is
+    gilded (``kd`` ~ 0, gold ``ks`` 0.85, shininess 40-100). Lights: 48 directions on rings at
+    elevations 15, 35, 55 and 75 degrees. About 1.5 % of samples saturate.
+    """
+    W, H = _check_size(width, height)
+    width_mm = 500.0
+    px = width_mm / W
+    kd = _patches(_rng(seed, 30), H, W, 16, _OIL_PALETTE) * (
+        0.8 + 0.4 * _lowfreq(_rng(seed, 31), H, W, 5)
+    )[..., None]
+    kd = kd.astype(np.float32)
+    amp = (0.3 * relief * 0.002 * width_mm, 0.6 * relief * 0.002 * width_mm)
+    hgt = _strokes(_rng(seed, 32), H, W, 700, length=(0.015, 0.04), width=(0.004, 0.008), amp=amp,
+                   palette=_OIL_PALETTE, kd=kd, curl=0.1, bristle=0.1)
+    ksg = (0.03 + 0.07 * _lowfreq(_rng(seed, 33), H, W, 5)).astype(np.float32)
+    ks = np.repeat(ksg[..., None], 3, axis=-1)
+    shin = (10.0 + 30.0 * _lowfreq(_rng(seed, 34), H, W, 4)).astype(np.float32)
+    _gild(_rng(seed, 35), kd, ks, shin, metallic, H, W)
+    truth = {"kd": np.clip(kd, 0, 1), "ks": ks, "shininess": shin, "normal": _normals(hgt, px),
+             "height": hgt, "pixel_mm": np.float64(px)}
+    lights = dome_directions(n_lights, spread_deg, 4)
+    clean, shad = render_truth(truth, lights, light_kind="directions", return_shadow=True)
+    meta = {"title": "Synthetic gilded tempera panel", "artist": "paintlight.synth", "year": 2026,
+            "medium": "tempera"}
+    return _finish("dome", seed, clean, shad, truth, lights, "directions", width_mm, H * px,
+                   saturate_fraction=0.015, exposure=exposure, noise=noise, metadata=meta, file_format="tiff16")
+
+
+def make_collection(width=384, height=288, seed=0) -> list[SynthCapture]:
+    """The sample collection: ``[make_oil, make_watercolour, make_dome]`` at one size and seed."""
+    return [make_oil(width, height, seed), make_watercolour(width, height, seed), make_dome(width, height, seed)]

@@ -1,0 +1,374 @@
+"""``workflow run``: tiles, the serial oracle, Dask (local, faulty, existing cluster), resume, progress.
+
+Every test makes its own home in ``tmp_path``; captures are tiny synthetic ones (``paintlight.synth``)
+written straight into capture stores (``bench.pipeline.store_from_synth``), with tile 32 on sizes
+that 32 does not divide, so every run has ragged edge tiles.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bench.pipeline import store_from_synth
+from catalog.api import Catalog
+from paintlight import metrics
+from paintlight.render import relight
+from paintlight.synth import make_dome, make_oil
+from workflow.cli import main as workflow_main
+from workflow.pipeline import DaskExecutor, SerialExecutor, Settings, run_home
+from workflow.progress import LogProgress, NullProgress
+from workflow.tiles import reduction_tree, tile_grid
+
+BIN = Path(sys.executable).parent
+TILE = 32
+SETTINGS = Settings(model="auto", components=4)
+
+
+# ------------------------------------------------------------------------------------------ fixtures
+
+
+@pytest.fixture(scope="module")
+def oil():
+    return make_oil(100, 70, seed=3)
+
+
+@pytest.fixture(scope="module")
+def dome():
+    return make_dome(45, 38, seed=4)
+
+
+def make_home(path: Path, *caps) -> Path:
+    for cap in caps:
+        store_from_synth(path, cap, TILE)
+    return path
+
+
+def load(home: Path, asset_id: str = "oil", version=None):
+    with Catalog(home) as cat:
+        return cat.load_asset(asset_id, version), cat.get(asset_id, version)
+
+
+def assert_same_asset(a, b, atol=1e-6):
+    """Two assets equal: every parameter map, the basis, the mean, and the coefficient planes."""
+    assert a.model == b.model and a.shape == b.shape
+    assert set(a.params) == set(b.params)
+    for k in a.params:
+        np.testing.assert_allclose(a.params[k].astype(np.float64), b.params[k].astype(np.float64), atol=atol,
+                                   err_msg=k)
+    np.testing.assert_allclose(a.residual_mean, b.residual_mean, atol=atol)
+    assert a.n_components == b.n_components
+    if a.n_components:
+        np.testing.assert_allclose(a.residual_basis, b.residual_basis, atol=atol)
+        np.testing.assert_allclose(a.coefficient_array(), b.coefficient_array(), atol=atol)
+
+
+@pytest.fixture(scope="module")
+def serial_reference(tmp_path_factory, oil, dome):
+    """The serial oracle: oil + dome fitted in this process, no Dask."""
+    home = make_home(tmp_path_factory.mktemp("serial-home"), oil, dome)
+    results = run_home(home, SETTINGS, SerialExecutor(), NullProgress())
+    return home, results
+
+
+# ------------------------------------------------------------------------------------------ tiles
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 200), st.integers(1, 200), st.integers(3, 64))
+def test_tile_grid_covers_every_pixel_once(h, w, t):
+    cover = np.zeros((h, w), np.int32)
+    tiles = tile_grid(h, w, t)
+    for tile in tiles:
+        assert 1 <= tile.shape[0] <= t and 1 <= tile.shape[1] <= t
+        cover[tile.slices] += 1
+    assert (cover == 1).all()
+    assert len(tiles) == -(-h // t) * -(-w // t)
+    assert [x.index for x in tiles] == list(range(len(tiles)))
+    # only the last row and column of tiles are cut short: tile i is chunk (row, col) of a T grid
+    assert all(x.r0 == x.row * t and x.c0 == x.col * t for x in tiles)
+
+
+@given(st.integers(1, 200))
+def test_reduction_tree_merges_every_part_exactly_once(n):
+    slots = [frozenset([i]) for i in range(n)]
+    for level in reduction_tree(n):
+        used = [i for pair in level for i in pair]
+        assert len(used) == len(set(used))  # a level's merges are independent (parallel)
+        for a, b in level:
+            assert not slots[a] & slots[b]
+            slots[a] = slots[a] | slots[b]
+    assert slots[0] == frozenset(range(n))
+
+
+# ------------------------------------------------------------------------------------------ the serial oracle
+
+
+def test_serial_run_publishes_an_asset_that_reproduces_the_capture(serial_reference, oil):
+    home, results = serial_reference
+    assert [r.id for r in results] == ["dome", "oil"]
+    assert all(r.status == "published" and r.version == 1 for r in results)
+    r = next(r for r in results if r.id == "oil")
+    assert r.tiles == 12 and r.tiles_fitted == 12 and r.components == 4
+    asset, rec = load(home)
+    assert asset.shape == (70, 100) and asset.n_components == 4
+    assert rec.capture_revision and rec.settings["components"] == 4
+    assert rec.provenance["inputs"] and rec.provenance["executor"] == "serial"
+
+    # the recorded fit RMS is the stored asset's error at the captured lights (the sample is the
+    # whole image at this size): render every captured light from the asset and measure it
+    obs = np.moveaxis(oil.images, 0, 2)  # (H, W, K, 3) linear
+    from paintlight.color import decode, encode, to_uint8
+
+    obs8 = decode(to_uint8(encode(obs, "srgb")) / 255.0, "srgb")  # what the 8-bit store holds
+    pred = np.stack([relight(asset, oil.lights[k]) for k in range(oil.n_lights)], axis=2)
+    rms = metrics.rms_grey(pred, obs8, "srgb")
+    assert rec.metrics.fit_rms == pytest.approx(rms, abs=0.02)
+    assert rms < 3.0  # a fitted painting, not noise
+    # the residual components help: model-only RMS is larger
+    assert rec.metrics.extra["model_rms"] > rec.metrics.fit_rms
+
+    # parameters are where they belong (a tile written to the wrong place would be far off):
+    # diffuse colour against the ground truth, on pixels without shadow or saturation
+    clean = ~(oil.truth["shadowed"].any(axis=0) | oil.truth["saturated"].any(axis=(0, 3)))
+    err = np.abs(asset.params["kd"] - oil.truth["kd"])[clean]
+    assert np.median(err) < 0.02
+
+
+def test_dask_local_cluster_equals_serial(serial_reference, oil, dome, tmp_path):
+    from distributed import Client, LocalCluster
+
+    home = make_home(tmp_path / "home", oil, dome)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        results = run_home(home, SETTINGS, DaskExecutor(client), NullProgress())
+    assert [r.status for r in results] == ["published", "published"]
+    for cid in ("oil", "dome"):
+        a, ra = load(home, cid)
+        b, rb = load(serial_reference[0], cid)
+        assert_same_asset(a, b)
+        assert ra.metrics.fit_rms == pytest.approx(rb.metrics.fit_rms, abs=1e-6)
+        assert ra.provenance["executor"] == "dask" and ra.provenance["workers"] == 2
+
+
+def test_worker_killed_mid_run_still_gives_the_clean_asset(serial_reference, oil, tmp_path):
+    from distributed import Client, LocalCluster
+
+    home = make_home(tmp_path / "home", oil)
+    killed = []
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        pids = sorted(client.run(os.getpid).values())
+
+        def progress(stage, done, total):
+            if stage.endswith("fit") and done == 2 and not killed:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append((done, total))
+
+        results = run_home(home, SETTINGS, DaskExecutor(client), progress)
+    assert killed and killed[0][0] < killed[0][1]  # killed while tiles were left
+    with pytest.raises(ProcessLookupError):
+        os.kill(pids[0], 0)
+    assert results[0].status == "published"
+    a, ra = load(home)
+    b, rb = load(serial_reference[0])
+    assert_same_asset(a, b)
+    with Catalog(home) as cat:
+        assert cat.versions("oil") == [1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_port(port: int, timeout: float = 30.0) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise TimeoutError(f"nothing listening on port {port}")
+
+
+def test_existing_cluster_from_another_working_directory(serial_reference, oil, tmp_path):
+    port = _free_port()
+    wd = tmp_path / "workers-cwd"
+    client_cwd = tmp_path / "client-cwd"
+    wd.mkdir()
+    client_cwd.mkdir()
+    make_home(client_cwd / "h", oil)
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    procs = []
+    try:
+        procs.append(subprocess.Popen(
+            [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            cwd=wd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        _wait_port(port)
+        for _ in range(2):
+            procs.append(subprocess.Popen(
+                [str(BIN / "dask"), "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-dashboard",
+                 "--host", "127.0.0.1"],
+                cwd=wd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        # a relative --home: the command must hand the workers absolute paths
+        out = subprocess.run(
+            [str(BIN / "workflow"), "run", "--scheduler", f"tcp://127.0.0.1:{port}", "--home", "h",
+             "--components", "4", "--json"],
+            cwd=client_cwd, env=env, capture_output=True, text=True, timeout=240,
+        )
+        assert out.returncode == 0, out.stderr
+        summary = json.loads(out.stdout)
+        assert summary["published"] == 1
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    a, ra = load(client_cwd / "h")
+    b, _ = load(serial_reference[0])
+    assert_same_asset(a, b)
+    assert ra.provenance["executor"] == "dask" and ra.provenance["scheduler"] == f"tcp://127.0.0.1:{port}"
+    assert not list(wd.iterdir())  # the workers wrote nothing into their own working directory
+
+
+# ------------------------------------------------------------------------------------------ incremental, resumable
+
+
+def run_cli(home: Path, *args) -> dict:
+    res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--serial", "--json", *args])
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)
+
+
+def test_rerun_does_nothing_and_new_settings_make_a_new_version(oil, tmp_path):
+    home = make_home(tmp_path / "home", oil)
+    first = run_cli(home, "--components", "2")
+    assert first["published"] == 1 and first["captures"][0]["version"] == 1
+    res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--serial", "--components", "2"])
+    assert res.exit_code == 0
+    assert "up to date" in res.stderr and "nothing to do" in res.stderr
+    again = run_cli(home, "--components", "2")
+    assert again["published"] == 0 and again["up_to_date"] == 1
+    changed = run_cli(home, "--components", "3")
+    assert changed["published"] == 1 and changed["captures"][0]["version"] == 2
+    with Catalog(home) as cat:
+        assert cat.versions("oil") == [1, 2]
+        assert cat.get("oil", 2).components == 3
+    assert not (home / "work" / "oil").exists()  # the work area is removed after publishing
+
+
+def test_kill_9_of_workflow_then_rerun_reuses_tiles_and_publishes_once(tmp_path):
+    cap = make_oil(128, 100, seed=5)  # 7 x 4 = 28 tiles of 16 (ragged bottom row)
+    home = make_home(tmp_path / "home", cap)
+    ref = make_home(tmp_path / "ref", cap)
+    args = ["run", "--serial", "--tile", "16", "--components", "3", "--silent", "--json"]
+    proc = subprocess.Popen([str(BIN / "workflow"), *args, "--home", str(home)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    done_at_kill = 0
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 120:
+            done_at_kill = len(list(home.glob("work/oil/*/tiles/*.done")))
+            if done_at_kill >= 3 or proc.poll() is not None:
+                break
+            time.sleep(0.005)
+        assert proc.poll() is None, "the run finished before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    with Catalog(home) as cat:
+        assert cat.ids() == []  # nothing half-published is visible
+    markers = len(list(home.glob("work/oil/*/tiles/*.done")))
+    assert 3 <= markers < 28
+
+    out = subprocess.run([str(BIN / "workflow"), *args, "--home", str(home)], capture_output=True, text=True,
+                         timeout=240)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)["captures"][0]
+    assert r["status"] == "published" and r["version"] == 1
+    assert r["tiles"] == 28 and r["tiles_reused"] == markers and r["tiles_fitted"] == 28 - markers
+    with Catalog(home) as cat:
+        assert cat.versions("oil") == [1]
+        assert list(cat.staging_dir.iterdir()) == []
+    # and the resumed asset is the asset of an uninterrupted run
+    out = subprocess.run([str(BIN / "workflow"), *args, "--home", str(ref)], capture_output=True, text=True,
+                         timeout=240)
+    assert out.returncode == 0, out.stderr
+    assert_same_asset(load(home)[0], load(ref)[0])
+
+
+# ------------------------------------------------------------------------------------------ progress and errors
+
+
+def test_plain_progress_lines_and_silent(oil, tmp_path):
+    home = make_home(tmp_path / "home", oil)
+    res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--serial", "--components", "1"])
+    assert res.exit_code == 0, res.output
+    err = res.stderr.splitlines()
+    assert "oil: fit: 0/12" in err
+    assert any(line.startswith("oil: fit: 12/12 done in") for line in err)
+    assert any(line.startswith("oil: project: 12/12 done in") for line in err)
+    # the summary table on stdout: one row per capture, with the numbers
+    rows = [line.split() for line in res.stdout.splitlines()]
+    assert rows[0][:2] == ["capture", "status"]
+    row = rows[1]
+    assert row[0] == "oil" and row[1] == "published" and row[2] == "7,000"
+    with Catalog(home) as cat:
+        rec = cat.get("oil")
+    assert float(row[4]) == pytest.approx(rec.metrics.fit_rms, abs=0.006)
+    assert float(row[5]) == pytest.approx(rec.metrics.bytes_per_pixel, abs=0.06)
+    assert row[7] == "1"
+
+    res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--serial", "--silent",
+                                             "--components", "2"])
+    assert res.exit_code == 0, res.output
+    assert res.stderr == ""
+    assert "published" in res.stdout
+
+
+def test_log_progress_reports_rate_and_eta():
+    import io
+
+    buf = io.StringIO()
+    p = LogProgress(buf, every=1e9)
+    for i in range(0, 101):
+        p("x: fit", i, 100)
+    lines = buf.getvalue().splitlines()
+    assert lines[0] == "x: fit: 0/100"
+    assert len(lines) == 12  # start, every 10 %, the end
+    assert "s left" in lines[1] and lines[-1].startswith("x: fit: 100/100 done in")
+
+
+def test_bad_usage_exits_2_with_one_line(tmp_path, oil):
+    res = CliRunner().invoke(workflow_main, ["run", "--home", str(tmp_path / "empty"), "--serial"])
+    assert res.exit_code == 2
+    assert "no ingested captures" in res.stderr and "workflow ingest" in res.stderr
+    home = make_home(tmp_path / "home", oil)
+    res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--components", "2",
+                                             "--target-rms", "3"])
+    assert res.exit_code == 2 and "not both" in res.stderr
+    import dask
+
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--scheduler",
+                                                 f"tcp://127.0.0.1:{_free_port()}"])
+    assert res.exit_code == 2 and "cannot reach the Dask scheduler" in res.stderr

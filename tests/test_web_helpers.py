@@ -1,0 +1,168 @@
+"""Hand-built assets for the web viewer and PTM tests, and the bundle's encoding checked in numpy.
+
+The assets have known maps (smooth fields plus per-pixel texture), so a render of the bundle's
+decoded planes can be compared with ``paintlight.render`` directly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from catalog import bundle
+from paintlight.asset import Asset, QuantizedPlanes
+from paintlight.color import encode
+
+
+def dome_dirs(rings=((15, 6), (35, 10), (55, 14), (72, 12))) -> np.ndarray:
+    out = [[0.0, 0.0, 1.0]]
+    for j, (polar, n) in enumerate(rings):
+        for i in range(n):
+            a = 2 * np.pi * (i + 0.5 * j) / n
+            t = np.deg2rad(polar)
+            out.append([np.sin(t) * np.cos(a), np.sin(t) * np.sin(a), np.cos(t)])
+    return np.asarray(out, dtype=np.float32)
+
+
+def arc_dirs(n=43, step_deg=2.5, axis=(1.0, 0.0)) -> np.ndarray:
+    ang = np.deg2rad((np.arange(n) - (n - 1) / 2) * step_deg * 1.4)
+    u = np.asarray(axis, float) / np.linalg.norm(axis)
+    return np.stack([np.sin(ang) * u[0], np.sin(ang) * u[1], np.cos(ang)], axis=1).astype(np.float32)
+
+
+def make_asset(
+    H=48,
+    W=64,
+    *,
+    model="paper",
+    rig="dome",
+    C=3,
+    M=4,
+    coeff_bits=8,
+    colorspace="srgb",
+    light_kind="directions",
+    camera=False,
+    seed=0,
+) -> Asset:
+    """A synthetic asset with every feature the viewer must reproduce."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    u, v = xx / max(W - 1, 1), yy / max(H - 1, 1)
+    dirs = dome_dirs() if rig == "dome" else arc_dirs()
+    K = dirs.shape[0]
+    params: dict[str, np.ndarray] = {}
+    if model in ("paper", "diffuse", "auto"):
+        base = np.stack([0.15 + 0.6 * u, 0.1 + 0.5 * v, 0.4 - 0.3 * u * v], axis=-1)[..., :C]
+        kd = np.clip(base + 0.08 * rng.standard_normal((H, W, C)), 0.005, 0.95).astype(np.float32)
+        if C == 1:
+            kd = kd[..., :1]
+        ks = np.clip(0.25 + 0.2 * rng.standard_normal((H, W, C)), 0, 0.8).astype(np.float32)
+        tilt = np.deg2rad(25) * np.sqrt(rng.random((H, W)))
+        az = 2 * np.pi * rng.random((H, W))
+        if rig == "arc":
+            az = np.where(rng.random((H, W)) < 0.5, 0.0, np.pi)
+        normal = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
+        shin = (5 + 120 * rng.random((H, W))).astype(np.float32)
+        lobe = rng.integers(0, 3, (H, W)).astype(np.uint8)
+        if model == "diffuse":
+            ks[:] = 0
+            lobe[:] = 0
+        params = {"kd": kd, "ks": ks * (lobe > 0)[..., None], "normal": normal.astype(np.float32),
+                  "shininess": shin, "lobe": lobe}
+    else:
+        J = {"ptm": 6, "hsh2": 4, "hsh3": 9}[model]
+        coef = 0.05 * rng.standard_normal((H, W, J, C)).astype(np.float32)
+        coef[..., -1 if model == "ptm" else 0, :] += 0.5 if model == "ptm" else 1.2
+        params = {"coef": coef}
+    mean = (0.01 * rng.standard_normal((K, C))).astype(np.float32)
+    basis = (0.05 * rng.standard_normal((M, K, C))).astype(np.float32)
+    coeffs = None
+    if M:
+        c = rng.standard_normal((H, W, M)).astype(np.float32) * (0.6 ** np.arange(M))
+        if coeff_bits:
+            full = 2**coeff_bits - 1
+            lo, hi = c.min(axis=(0, 1)), c.max(axis=(0, 1))
+            scale = ((hi - lo) / full).astype(np.float32)
+            q = np.rint((c - lo) / scale).astype(np.uint8 if coeff_bits == 8 else np.uint16)
+            coeffs = QuantizedPlanes(q=q, scale=scale, bias=lo.astype(np.float32))
+        else:
+            coeffs = c
+    positions = None
+    width_mm = height_mm = None
+    if light_kind == "positions":
+        positions = (dirs * 600.0).astype(np.float32)
+        width_mm, height_mm = 400.0, 300.0
+    elif camera:
+        width_mm, height_mm = 400.0, 300.0
+    return Asset(
+        model=model, params=params, light_dirs=dirs, light_kind=light_kind,
+        light_positions_mm=positions, rig=rig, width_mm=width_mm, height_mm=height_mm,
+        camera_mm=np.array([10.0, -5.0, 900.0], np.float32) if camera else None,
+        colorspace=colorspace, residual_mean=mean if M else np.zeros((0, C), np.float32),
+        residual_basis=basis if M else np.zeros((0, K, C), np.float32), coeffs=coeffs,
+        metadata={"title": f"Test {model} {rig}", "artist": "Nobody", "year": 2026},
+    )
+
+
+def grey_rms(a_u8: np.ndarray, b_u8: np.ndarray) -> float:
+    d = a_u8.astype(np.float64) - b_u8.astype(np.float64)
+    return float(np.sqrt(np.mean(d * d)))
+
+
+# ----------------------------------------------------------------------------- encoding tests
+
+
+@pytest.mark.parametrize("transfer,bits", [("linear", 8), ("linear", 16), ("srgb", 8), ("srgb", 16)])
+def test_channel_roundtrip_is_within_half_a_step(transfer, bits):
+    rng = np.random.default_rng(1)
+    v = rng.random((40, 30, 1)).astype(np.float32) * 0.8 + 0.1
+    ch = bundle.Channel("x", "x", (), bits, transfer, 0.9, 0.0 if transfer == "srgb" else 0.1)
+    ch.bytes = tuple(range(bits // 8))
+    back = bundle.decode_bytes(bundle.encode_bytes(v, [ch]), [ch])
+    full = 2**bits - 1
+    if transfer == "linear":
+        step = ch.scale / full
+        assert np.max(np.abs(back - v)) <= 0.5 * step * 1.001
+    else:
+        # half a step in the sRGB-encoded domain
+        t = encode(v / ch.scale, "srgb")
+        tb = encode(back / ch.scale, "srgb")
+        assert np.max(np.abs(tb - t)) <= 0.5 / full + 1e-6
+    # and not exact: the quantisation is real (a test that cannot fail would be useless)
+    assert np.max(np.abs(back - v)) > 0
+
+
+def test_residual_coefficients_are_stored_losslessly():
+    a = make_asset(M=5, coeff_bits=16)
+    chans = bundle.plan_channels(a)
+    res = [c for c in chans if c.param == "res"]
+    assert [c.bits for c in res] == [16] * 5
+    vals = bundle._level0_values(a, chans)
+    back = bundle.decode_bytes(bundle.encode_bytes(vals, chans), chans)
+    idx = [chans.index(c) for c in res]
+    np.testing.assert_allclose(back[..., idx], a.coefficient_array(), rtol=0, atol=2e-6)
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(rig="arc", light_kind="positions"), dict(model="ptm"),
+                                dict(model="hsh3"), dict(colorspace="linear", C=1)])
+def test_bundle_quantisation_costs_under_half_a_grey_level(kw):
+    """Rendering the decoded level-0 planes with paintlight.render vs the original asset."""
+    render = pytest.importorskip("paintlight.render")
+    a = make_asset(**kw)
+    d = bundle.decoded_asset(a)
+    worst = 0.0
+    for light in ([0.3, 0.2, 0.93], [-0.5, 0.1, 0.86], [0.0, 0.0, 1.0]):
+        L = np.asarray(light) * (600 if a.light_kind == "positions" else 1)
+        worst = max(worst, grey_rms(render.render_display(a, L), render.render_display(d, L)))
+    assert worst < 0.5, worst
+
+
+def test_pyramid_levels_halve_until_one_tile():
+    assert bundle.level_shapes(1000, 3000, 512) == [(1000, 3000), (500, 1500), (250, 750), (125, 375)]
+    assert bundle.level_shapes(100, 50, 512) == [(100, 50)]
+    v = np.arange(5 * 3, dtype=np.float32).reshape(5, 3, 1)
+    r = bundle._reduce2(v)
+    assert r.shape == (3, 2, 1)
+    # odd sizes: the last row / column is repeated, so its mean is itself
+    assert r[2, 1, 0] == v[4, 2, 0]
+    assert r[0, 0, 0] == np.mean(v[:2, :2, 0])

@@ -1,0 +1,1148 @@
+"""The batch pipeline behind ``workflow run``: tiles -> kernel -> PCA reduction -> projection -> catalog.
+
+The pipeline is data plus pure stage functions (STYLE.md, item 4): a :class:`TileJob` holds,
+by value and by absolute path, everything a tile needs; :func:`fit_tile`, :func:`merge_partials`
+and :func:`project_tile` are plain module-level functions of it. Two executors run those same
+functions: :class:`SerialExecutor` (a loop: the oracle) and :class:`DaskExecutor`
+(``distributed`` futures, a fixed merge tree on the cluster). Both merge the per-tile partial
+states in the same fixed pairwise order (:func:`workflow.tiles.reduction_tree`), so the two agree
+to float rounding of the BLAS calls (bit for bit in practice).
+
+Stages, per capture
+-------------------
+1. **fit** (per tile): read the raw tile from the capture zarr; scale by the capture's saturation
+   level, linearise (``paintlight.color.decode``); flag saturated samples (raw >= saturation);
+   per-pixel light (and view) directions from light positions (paper eq. 1); ``model.fit``; round
+   the parameters to the catalog's storage dtypes and compute the residual against *those* (what the
+   renderer will see); write parameters and residual (``float16`` by default) into the run's work
+   zarr; persist the tile's partial state (PCA sums, pixel sample, counts) as ``.npz`` and then a
+   ``.done`` marker. Returns a :class:`TilePartial`.
+2. **reduce**: merge the partials pairwise (:class:`paintlight.residual.PCAState` and
+   :class:`paintlight.residual.PixelSample` merge exactly, in any order).
+3. **finalize** (client, small): residual basis; number of components (``--components K`` or the
+   smallest count meeting ``--target-rms`` on the pixel sample); quantisation scale and bias from
+   the sample's coefficients, so no extra pass over the painting is needed.
+4. **project** (per tile): residual tile -> coefficients -> 8/16-bit planes, and the parameter tile,
+   written into the catalog's staging version (one tile = one zarr chunk: workers never share one).
+5. **publish**: ``Catalog.publish`` seals the version and makes it visible in one transaction.
+
+Incremental and resumable
+-------------------------
+A capture is skipped when the catalog already has a version with its (capture revision, settings
+hash). Otherwise the run works in ``$PAINTLIGHT_HOME/work/<id>/<run-key>/`` with
+``run-key = hash(capture revision, settings hash, tile size, package version)``. A tile whose
+``.done`` marker exists is not fitted again: its partial state is read back from its ``.npz``
+(markers are written last, and every file is written under a temporary name then renamed, so a
+killed run never leaves a marker for a half-written tile). A lock file (``flock``, released by the
+kernel when a process dies, even by ``kill -9``) keeps two runs out of one work area. Staging
+versions made by a dead run are discarded (their paths are recorded in ``run.json``); the work area
+is removed after a successful publish.
+
+Metrics
+-------
+``fit_rms`` is the RMS in grey levels (docs/architecture.md, "Metrics") of the *asset as stored*
+(model + residual mean + kept components, dequantised) against the photographs, at the captured
+lights, measured on a uniform sample of up to ``sample_size`` pixels (the whole image when it is
+smaller; the standard error of the estimate is about ``rms / sqrt(2 N K C)``). ``model_rms`` is
+the same for the reflectance model alone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import io
+import json
+import os
+import shutil
+import time
+import uuid
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from paintlight.errors import InputError
+from workflow.tiles import Tile, reduction_tree, tile_grid
+
+#: bump when the work-area layout or the stage semantics change (part of the run key)
+PIPELINE_SCHEMA = 1
+#: work-area subfolder of ``$PAINTLIGHT_HOME``
+WORK_DIR = "work"
+MODELS = ("auto", "paper", "diffuse", "ptm", "hsh2", "hsh3")
+
+
+# ------------------------------------------------------------------------------------------ settings
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What a run fits with. Everything but ``tile`` is part of the settings hash.
+
+    Attributes
+    ----------
+    model : str
+        ``--model``: one of :data:`MODELS`.
+    components : int or None
+        ``--components K``: keep exactly K residual components (capped at what the basis has).
+    target_rms : float or None
+        ``--target-rms X``: the fewest components whose asset RMS (grey levels, training lights,
+        on the pixel sample) is at most X. If neither is given, ``paintlight.residual.DEFAULT_TARGET_RMS``.
+    max_components : int
+        Cap for the target rule.
+    coeff_bits : {8, 16}
+        Coefficient plane precision.
+    residual_dtype : {"float16", "float32"}
+        Precision of the residual tiles kept in the work area between the two passes. The PCA sums
+        are taken over exactly these stored values, so both passes see the same residual.
+    sample_size : int
+        Pixels in the uniform sample used for the component choice, quantisation range and metrics.
+    tile : int or None
+        Tile edge in pixels; ``None`` uses the capture's own chunk size. Not in the settings hash:
+        the asset does not depend on it (beyond float rounding in the PCA sums).
+    """
+
+    model: str = "auto"
+    components: int | None = None
+    target_rms: float | None = None
+    max_components: int = 16
+    coeff_bits: int = 8
+    residual_dtype: str = "float16"
+    sample_size: int = 20000
+    tile: int | None = None
+
+    def __post_init__(self):
+        if self.model not in MODELS:
+            raise InputError(f"unknown model {self.model!r}; choose one of {', '.join(MODELS)}")
+        if self.components is not None and self.target_rms is not None:
+            raise InputError("give --components or --target-rms, not both")
+        if self.components is not None and not (isinstance(self.components, int) and self.components >= 0):
+            raise InputError(f"--components must be a whole number >= 0, got {self.components!r}")
+        if self.target_rms is not None and not (np.isfinite(self.target_rms) and self.target_rms >= 0):
+            raise InputError(f"--target-rms must be a number of grey levels >= 0, got {self.target_rms!r}")
+        if self.coeff_bits not in (8, 16):
+            raise InputError(f"coefficient bits must be 8 or 16, got {self.coeff_bits!r}")
+        if self.residual_dtype not in ("float16", "float32"):
+            raise InputError(f"residual dtype must be float16 or float32, got {self.residual_dtype!r}")
+        if self.tile is not None and not (isinstance(self.tile, int) and 8 <= self.tile <= 8192):
+            raise InputError(f"--tile must be a whole number of pixels in 8..8192, got {self.tile!r}")
+        if not (isinstance(self.sample_size, int) and self.sample_size >= 1):
+            raise InputError(f"sample size must be >= 1, got {self.sample_size!r}")
+
+    def effective_target(self) -> float | None:
+        if self.components is not None:
+            return None
+        if self.target_rms is not None:
+            return float(self.target_rms)
+        from paintlight.residual import DEFAULT_TARGET_RMS
+
+        return float(DEFAULT_TARGET_RMS)
+
+    def record(self) -> dict:
+        """The settings as stored in the catalog record (and hashed)."""
+        return {
+            "model": self.model,
+            "components": self.components,
+            "target_rms": self.effective_target(),
+            "max_components": self.max_components,
+            "coeff_bits": self.coeff_bits,
+            "residual_dtype": self.residual_dtype,
+            "sample_size": self.sample_size,
+            "pipeline_schema": PIPELINE_SCHEMA,
+        }
+
+    def hash(self) -> str:
+        from catalog.api import settings_hash
+
+        return settings_hash(self.record())
+
+
+# ------------------------------------------------------------------------------------ the capture
+
+
+@dataclass(frozen=True)
+class CaptureInfo:
+    """What the stages need to know about one ingested capture: plain values and an absolute path."""
+
+    id: str
+    url: str
+    revision: str
+    height: int
+    width: int
+    n_lights: int
+    channels: int
+    dtype: str
+    saturation: float
+    colorspace: str
+    light_kind: str
+    lights: tuple
+    width_mm: float | None
+    height_mm: float | None
+    camera_mm: tuple | None
+    tile: int
+    inputs: dict = field(default_factory=dict, compare=False)
+    metadata: dict = field(default_factory=dict, compare=False)
+
+    @classmethod
+    def open(cls, path: str | Path) -> CaptureInfo:
+        """Read a capture store's attrs (``workflow.capture.open_capture``: complete stores only)."""
+        from workflow.capture import open_capture
+
+        path = Path(path).resolve()
+        a = open_capture(path).attrs
+        cam = a.get("camera_mm")
+        return cls(
+            id=str(a["id"]),
+            url=str(path),
+            revision=str(a["revision"]),
+            height=int(a["height"]),
+            width=int(a["width"]),
+            n_lights=len(a["lights"]),
+            channels=int(a["channels"]),
+            dtype=str(a["dtype"]),
+            saturation=float(a["saturation"]),
+            colorspace=str(a["colorspace"]),
+            light_kind=str(a["light_kind"]),
+            lights=tuple(tuple(float(v) for v in row) for row in a["lights"]),
+            width_mm=None if a.get("width_mm") is None else float(a["width_mm"]),
+            height_mm=None if a.get("height_mm") is None else float(a["height_mm"]),
+            camera_mm=None if cam is None else tuple(float(v) for v in cam),
+            tile=int(a["tile"]),
+            inputs=dict(a.get("inputs") or {}),
+            metadata=dict(a.get("metadata") or {}),
+        )
+
+    @property
+    def n_pixels(self) -> int:
+        return self.height * self.width
+
+    def nominal_dirs(self) -> np.ndarray:
+        """Unit light directions (K, 3) from the painting's centre (what the asset is indexed by)."""
+        from paintlight.geometry import light_directions
+
+        return light_directions(np.asarray(self.lights), self.light_kind)
+
+
+# ------------------------------------------------------------------------------------ the plan
+
+
+@dataclass(frozen=True)
+class TileJob:
+    """Everything a tile stage needs, by value and by absolute path (picklable, no open handles).
+
+    Workers may run in any working directory on any machine that sees these paths: nothing here is
+    relative.
+    """
+
+    capture: CaptureInfo
+    settings: Settings
+    tile_size: int
+    work_url: str
+    param_shapes: dict
+    param_dtypes: dict
+    sample_stride: int
+
+    @property
+    def work_zarr(self) -> str:
+        return os.path.join(self.work_url, "work.zarr")
+
+    @property
+    def tiles_dir(self) -> str:
+        return os.path.join(self.work_url, "tiles")
+
+
+@dataclass(frozen=True)
+class Projection:
+    """What the projection pass needs beyond the job: the basis, k, the plane mapping, the staging path."""
+
+    basis: object  # paintlight.residual.ResidualBasis truncated to k components
+    k: int
+    bits: int
+    scale: np.ndarray | None
+    bias: np.ndarray | None
+    staging_url: str
+
+
+@dataclass(frozen=True)
+class CapturePlan:
+    """One capture's run, as data: the job, its tiles, its keys."""
+
+    job: TileJob
+    tiles: tuple[Tile, ...]
+    run_key: str
+    settings_hash: str
+
+    @property
+    def capture(self) -> CaptureInfo:
+        return self.job.capture
+
+
+def run_key(capture: CaptureInfo, settings: Settings, tile_size: int) -> str:
+    """``hash(capture revision, settings hash, tile size, package version, pipeline schema)``."""
+    import paintlight
+
+    text = json.dumps(
+        [capture.revision, settings.hash(), int(tile_size), paintlight.__version__, PIPELINE_SCHEMA]
+    )
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def sample_stride(n_pixels: int, sample_size: int) -> int:
+    """Offer only every s-th pixel (global index) to the sample: about 4 x ``sample_size`` candidates.
+
+    The sample is then a uniform random subset of a systematic subset of the painting, and each
+    tile carries a few hundred rows instead of up to ``sample_size`` of them.
+    """
+    return max(1, int(n_pixels) // (4 * int(sample_size)))
+
+
+# ------------------------------------------------------------------------------------ stage results
+
+
+@dataclass(frozen=True, eq=False)
+class TilePartial:
+    """A fit-stage result: PCA sums, pixel sample and counts of one tile or of merged tiles."""
+
+    pca: object  # paintlight.residual.PCAState
+    sample: object  # paintlight.residual.PixelSample
+    n_tiles: int = 1
+    n_fitted: int = 0
+    n_reused: int = 0
+    n_pixels: int = 0
+    n_converged: int = 0
+    n_saturated: int = 0
+    n_shadowed: int = 0
+    kernel_seconds: float = 0.0
+    tile_seconds: float = 0.0
+
+
+_COUNTS = ("n_tiles", "n_fitted", "n_reused", "n_pixels", "n_converged", "n_saturated", "n_shadowed")
+_SECONDS = ("kernel_seconds", "tile_seconds")
+
+
+def merge_partials(a: TilePartial, b: TilePartial) -> TilePartial:
+    """Merge two partials (the reduction's one operation: exact, order-independent up to rounding)."""
+    kw = {k: getattr(a, k) + getattr(b, k) for k in _COUNTS + _SECONDS}
+    return TilePartial(pca=a.pca.merge(b.pca), sample=a.sample.merge(b.sample), **kw)
+
+
+@dataclass(frozen=True)
+class ProjectPartial:
+    """A project-stage result: counts, summed."""
+
+    n_tiles: int = 1
+    n_pixels: int = 0
+    seconds: float = 0.0
+
+
+def merge_project(a: ProjectPartial, b: ProjectPartial) -> ProjectPartial:
+    return ProjectPartial(a.n_tiles + b.n_tiles, a.n_pixels + b.n_pixels, a.seconds + b.seconds)
+
+
+# ------------------------------------------------------------------------------------ tile helpers
+
+
+def _atomic_write(path: str, data: bytes) -> None:
+    # temporary name + rename: a reader (or a resumed run) sees the whole file or none of it
+    tmp = f"{path}.{uuid.uuid4().hex[:8]}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]:
+    """Linear stack ``(P, K, C)`` float32 (1.0 = clip level) and saturated mask ``(P, K, C)`` of a tile.
+
+    Notes
+    -----
+    ``values = min(raw / saturation, 1)`` then ``decode(values, colorspace)``; a sample is
+    saturated where ``raw >= saturation`` (the sensor clipped: censored in the fit).
+    """
+    import zarr
+
+    from paintlight.color import decode
+
+    images = zarr.open_group(store=capture.url, mode="r")["images"]
+    rows, cols = tile.slices
+    raw = images[rows, cols]
+    h, w = tile.shape
+    raw = raw.reshape(h * w, capture.n_lights, capture.channels)
+    saturated = raw >= capture.saturation
+    values = np.clip(raw.astype(np.float32) / np.float32(capture.saturation), 0.0, 1.0)
+    return decode(values, capture.colorspace).astype(np.float32, copy=False), saturated
+
+
+def tile_geometry(capture: CaptureInfo, tile: Tile):
+    """Light directions ``(K, 3)`` or ``(P, K, 3)`` and view directions (None, ``(3,)`` or ``(P, 3)``)."""
+    from paintlight import geometry
+
+    lights = np.asarray(capture.lights, dtype=np.float64)
+    need_xy = capture.light_kind == "positions" or (
+        capture.camera_mm is not None and capture.width_mm is not None and capture.height_mm is not None
+    )
+    xy = None
+    if need_xy:
+        if capture.width_mm is None or capture.height_mm is None:
+            raise InputError("lights given as positions need width_mm and height_mm", path=capture.url)
+        rows, cols = tile.slices
+        xy = geometry.pixel_positions_mm(
+            range(rows.start, rows.stop), range(cols.start, cols.stop),
+            capture.height, capture.width, capture.width_mm, capture.height_mm,
+        )
+    L = geometry.light_directions(lights, capture.light_kind, xy if capture.light_kind == "positions" else None)
+    V = None
+    if capture.camera_mm is not None:
+        V = geometry.view_directions(np.asarray(capture.camera_mm), xy)
+    return L, V
+
+
+def as_stored(name: str, values: np.ndarray) -> np.ndarray:
+    """A parameter map rounded to the catalog's storage dtype (``catalog.store.storage_dtype``)."""
+    from catalog.store import storage_dtype
+
+    values = np.asarray(values)
+    return values.astype(storage_dtype(name, values.dtype), copy=False)
+
+
+def as_loaded(params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Parameters as ``catalog.store.load_asset`` gives them back: floats as float32, normals unit.
+
+    Residuals are computed against these, so the stored residual is relative to the parameters the
+    renderer actually uses.
+    """
+    out = {}
+    for name, v in params.items():
+        if v.dtype.kind == "f":
+            v = v.astype(np.float32)
+            if name == "normal" and v.shape[-1] == 3:
+                n = np.linalg.norm(v, axis=-1, keepdims=True)
+                v = np.where(n > 0, v / np.where(n > 0, n, 1), v).astype(np.float32)
+        out[name] = v
+    return out
+
+
+def get_model(name: str, capture: CaptureInfo):
+    """The model for a capture (``paintlight.models.get_model``).
+
+    The paper family is told the capture's rig (arc or dome, from the nominal light directions):
+    left to itself it would decide per tile, from that tile's mean per-pixel directions, and two
+    tiles of one painting could be fitted with different orientation models.
+    """
+    from paintlight.geometry import rig_kind
+    from paintlight.models import get_model as _get
+
+    if name in ("paper", "diffuse", "auto"):
+        return _get(name, rig=rig_kind(capture.nominal_dirs()))
+    return _get(name)
+
+
+def _marker_paths(job: TileJob, tile: Tile) -> tuple[str, str]:
+    base = os.path.join(job.tiles_dir, tile.key)
+    return base + ".npz", base + ".done"
+
+
+def _save_partial(job: TileJob, tile: Tile, part: TilePartial) -> None:
+    npz, done = _marker_paths(job, tile)
+    s = part.sample
+    arrays = {
+        "pca_n": np.int64(part.pca.n),
+        "pca_shift": part.pca.shift if part.pca.shift is not None else np.zeros(0),
+        "pca_s1": part.pca.s1,
+        "pca_s2": part.pca.s2,
+        "sample_capacity": np.int64(s.capacity),
+        "sample_seed": np.int64(s.seed),
+        "sample_index": s.index,
+        "sample_keys": s.keys,
+        "counts": np.array([getattr(part, k) for k in _COUNTS], dtype=np.int64),
+        "seconds": np.array([getattr(part, k) for k in _SECONDS], dtype=np.float64),
+    }
+    for name, a in s.arrays.items():
+        arrays[f"sample_arr_{name}"] = a
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    _atomic_write(npz, buf.getvalue())
+    # the marker last: it says "params, residual and partial state of this tile are all on disk"
+    _atomic_write(done, json.dumps({"tile": tile.key, "pixels": tile.n_pixels}).encode())
+
+
+def _load_partial(job: TileJob, tile: Tile) -> TilePartial | None:
+    from paintlight.residual import PCAState, PixelSample
+
+    npz, done = _marker_paths(job, tile)
+    if not (os.path.exists(done) and os.path.exists(npz)):
+        return None
+    with np.load(npz) as z:
+        shift = z["pca_shift"]
+        pca = PCAState(int(z["pca_n"]), shift if shift.size else None, z["pca_s1"], z["pca_s2"])
+        arrays = {k[len("sample_arr_"):]: z[k] for k in z.files if k.startswith("sample_arr_")}
+        sample = PixelSample(int(z["sample_capacity"]), int(z["sample_seed"]), z["sample_index"], z["sample_keys"],
+                             arrays)
+        counts = dict(zip(_COUNTS, (int(v) for v in z["counts"]), strict=True))
+        seconds = dict(zip(_SECONDS, (float(v) for v in z["seconds"]), strict=True))
+    counts.update(n_fitted=0, n_reused=1)
+    return TilePartial(pca=pca, sample=sample, **counts, **seconds)
+
+
+# ------------------------------------------------------------------------------------ stage functions
+
+
+def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
+    """Stage 1 for one tile (pure function of its inputs; idempotent; silent).
+
+    Returns the stored partial if the tile's ``.done`` marker exists (a resumed run, or a task
+    that Dask re-runs after losing a worker), otherwise fits the tile and writes its outputs.
+
+    Notes
+    -----
+    Residual: ``r = I - f(theta_stored)`` (``paintlight.fit.residuals``; 0 where censored),
+    stored at ``job.settings.residual_dtype``; the PCA sums ``n, sum(x - a), sum (x - a)(x - a)^T``
+    are over the stored values, ``x = r.reshape(P, K * C)``.
+    """
+    reused = _load_partial(job, tile)
+    if reused is not None:
+        return reused
+    import zarr
+
+    from paintlight.fit import residuals
+    from paintlight.residual import PCAState, PixelSample
+
+    t0 = time.perf_counter()
+    cap = job.capture
+    h, w = tile.shape
+    K, C = cap.n_lights, cap.channels
+    stack, saturated = read_tile(cap, tile)
+    L, V = tile_geometry(cap, tile)
+    model = get_model(job.settings.model, cap)
+    tk = time.perf_counter()
+    fit = model.fit(stack, L, V=V, saturated=saturated)
+    kernel_seconds = time.perf_counter() - tk
+    stored = {name: as_stored(name, v) for name, v in fit.params.items()}
+    params = as_loaded(stored)
+    res = residuals(model, params, stack, L, V, saturated)
+    res_stored = res.astype(job.settings.residual_dtype)
+
+    work = zarr.open_group(store=job.work_zarr, mode="r+")
+    rows, cols = tile.slices
+    for name, v in stored.items():
+        work[f"params/{name}"][rows, cols] = v.reshape(h, w, *v.shape[1:])
+    work["residual"][rows, cols] = res_stored.reshape(h, w, K, C)
+
+    X = res_stored.reshape(h * w, K * C).astype(np.float32)
+    pca = PCAState.empty(K * C).update(X)
+    # global pixel indices of the tile, row-major over the whole image
+    gi = ((tile.r0 + np.arange(h))[:, None] * cap.width + (tile.c0 + np.arange(w))[None, :]).ravel()
+    pick = np.nonzero(gi % job.sample_stride == 0)[0]
+    sample = PixelSample.empty(job.settings.sample_size, seed=0).update(
+        gi[pick], observed=stack[pick], residual=X[pick].reshape(-1, K, C)
+    )
+    d = fit.diagnostics
+    part = TilePartial(
+        pca=pca,
+        sample=sample,
+        n_tiles=1,
+        n_fitted=1,
+        n_reused=0,
+        n_pixels=h * w,
+        n_converged=int(np.count_nonzero(d["converged"])) if "converged" in d else h * w,
+        n_saturated=int(np.count_nonzero(saturated)),
+        n_shadowed=int(np.sum(d["n_shadowed"], dtype=np.int64)) if "n_shadowed" in d else 0,
+        kernel_seconds=kernel_seconds,
+        tile_seconds=time.perf_counter() - t0,
+    )
+    _save_partial(job, tile, part)
+    return part
+
+
+def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
+    """Stage 4 for one tile: residual -> coefficient planes, and the parameters, into the staging version.
+
+    Notes
+    -----
+    ``c = (x - mu) U_k^T`` (``paintlight.residual.project``), then ``q = clip(rint((c - bias) /
+    scale), 0, 2^b - 1)`` (``paintlight.quantize.quantize``). Idempotent: re-running a tile
+    rewrites the same chunks with the same bytes.
+    """
+    import zarr
+
+    from catalog.store import open_staging, write_param_tile
+    from paintlight.quantize import quantize
+    from paintlight.residual import project
+
+    t0 = time.perf_counter()
+    h, w = tile.shape
+    rows, cols = tile.slices
+    work = zarr.open_group(store=job.work_zarr, mode="r")
+    staging = open_staging(proj.staging_url)
+    for name in job.param_shapes:
+        write_param_tile(staging, name, rows, cols, work[f"params/{name}"][rows, cols])
+    if proj.k:
+        X = work["residual"][rows, cols].reshape(h * w, -1).astype(np.float32)
+        coeffs = project(X, proj.basis, proj.k).reshape(h, w, proj.k)
+        if proj.bits in (8, 16):
+            q = quantize(coeffs, proj.bits, proj.scale, proj.bias).q
+        else:
+            q = coeffs
+        staging["coeffs"][rows, cols] = q
+    return ProjectPartial(1, h * w, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------------------ executors
+
+
+class SerialExecutor:
+    """Runs the stages in this process, tile after tile: the oracle the Dask run must match."""
+
+    name = "serial"
+    n_workers = 1
+
+    def map(self, stage: str, fn, const, items, progress):
+        out = []
+        total = len(items)
+        progress(stage, 0, total)
+        for i, item in enumerate(items):
+            out.append(fn(*const, item))
+            progress(stage, i + 1, total)
+        return out
+
+    def wait(self, stage: str, handles, progress):
+        pass
+
+    def tree_reduce(self, fn, handles):
+        slots = list(handles)
+        for level in reduction_tree(len(slots)):
+            for a, b in level:
+                slots[a] = fn(slots[a], slots[b])
+        return slots[0]
+
+    def result(self, handle):
+        return handle
+
+    def release(self, handles) -> None:
+        pass
+
+    def describe(self) -> dict:
+        return {"executor": "serial", "workers": 1}
+
+
+class DaskExecutor:
+    """Runs the stages as ``distributed`` futures on a cluster (local or remote).
+
+    Each tile is one task (the unit of retry): a task lost with its worker is re-run by the
+    scheduler, and the tile functions are idempotent (``.done`` markers), so a re-run costs a file
+    read. ``retries`` re-runs a task that raised (e.g. a transient I/O error on shared storage).
+    Merges run on the cluster in the same fixed tree as :class:`SerialExecutor`.
+    """
+
+    name = "dask"
+
+    def __init__(self, client, retries: int = 2):
+        self.client = client
+        self.retries = retries
+        self._token = uuid.uuid4().hex[:8]
+
+    @property
+    def n_workers(self) -> int:
+        return len(self.client.scheduler_info(n_workers=-1)["workers"])
+
+    def map(self, stage: str, fn, const, items, progress):
+        progress(stage, 0, len(items))
+        name = fn.__name__.replace("_", "-")
+        return [
+            self.client.submit(fn, *const, item, key=f"{name}-{self._token}-{i}", retries=self.retries, pure=False)
+            for i, item in enumerate(items)
+        ]
+
+    def wait(self, stage: str, handles, progress):
+        from distributed import as_completed
+
+        total = len(handles)
+        for done, fut in enumerate(as_completed(handles), start=1):
+            if fut.status == "error":
+                fut.result()  # raises the task's exception here
+            progress(stage, done, total)
+
+    def tree_reduce(self, fn, handles):
+        slots = list(handles)
+        name = fn.__name__.replace("_", "-")
+        for li, level in enumerate(reduction_tree(len(slots))):
+            for a, b in level:
+                slots[a] = self.client.submit(
+                    fn, slots[a], slots[b], key=f"{name}-{self._token}-{li}-{a}", retries=self.retries, pure=False
+                )
+        return slots[0]
+
+    def result(self, handle):
+        return handle.result()
+
+    def release(self, handles) -> None:
+        for h in handles:
+            with contextlib.suppress(Exception):
+                h.release()
+
+    def describe(self) -> dict:
+        import dask
+        import distributed
+
+        return {
+            "executor": "dask",
+            "workers": self.n_workers,
+            "scheduler": self.client.scheduler.address,
+            "dask": dask.__version__,
+            "distributed": distributed.__version__,
+        }
+
+
+# ------------------------------------------------------------------------------------ the work area
+
+
+class RunLock:
+    """An exclusive, non-blocking ``flock`` on ``<work>/lock``; the kernel drops it when the holder dies."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._fd: int | None = None
+
+    def acquire(self) -> bool:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            return False
+        self._fd = fd
+        return True
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+def _is_locked(path: Path) -> bool:
+    lock = RunLock(path)
+    if lock.acquire():
+        lock.release()
+        return False
+    return True
+
+
+def _read_run_json(work: Path) -> dict:
+    try:
+        return json.loads((work / "run.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_run_json(work: Path, data: dict) -> None:
+    _atomic_write(str(work / "run.json"), json.dumps(data, indent=1).encode())
+
+
+def _discard_stagings(catalog, paths) -> None:
+    from catalog.store import discard
+
+    root = catalog.staging_dir.resolve()
+    for p in paths:
+        p = Path(p)
+        # only our own unpublished folders under the catalog's staging root
+        if p.exists() and p.resolve().parent == root:
+            discard(p)
+
+
+def clean_dead_runs(home: Path, capture_id: str, keep: str, catalog) -> list[str]:
+    """Remove work areas of this capture's other, dead runs (and their staging folders).
+
+    A run is dead when nobody holds its lock. Returns the run keys removed.
+    """
+    base = home / WORK_DIR / capture_id
+    removed = []
+    if not base.is_dir():
+        return removed
+    for d in sorted(base.iterdir()):
+        if d.name == keep or not d.is_dir() or _is_locked(d / "lock"):
+            continue
+        _discard_stagings(catalog, _read_run_json(d).get("stagings", []))
+        shutil.rmtree(d, ignore_errors=True)
+        removed.append(d.name)
+    return removed
+
+
+def _probe_params(capture: CaptureInfo, settings: Settings) -> tuple[dict, dict]:
+    """Parameter shapes and dtypes the model produces, from a fit of a 2 x 2 corner of the capture."""
+    h, w = min(2, capture.height), min(2, capture.width)
+    corner = Tile(0, 0, 0, 0, h, 0, w)
+    stack, sat = read_tile(capture, corner)
+    L, V = tile_geometry(capture, corner)
+    fit = get_model(settings.model, capture).fit(stack, L, V=V, saturated=sat)
+    shapes = {k: tuple(int(s) for s in np.shape(v)[1:]) for k, v in fit.params.items()}
+    dtypes = {k: np.asarray(v).dtype.str for k, v in fit.params.items()}
+    return shapes, dtypes
+
+
+def prepare_work(plan_args: dict, work: Path) -> None:
+    """Create the work zarr (parameter and residual arrays, chunk = tile) unless a resumed run has it."""
+    import zarr
+
+    if (work / "work.zarr" / "zarr.json").exists() and (work / "run.json").exists():
+        return
+    cap, T = plan_args["capture"], plan_args["tile_size"]
+    H, W, K, C = cap.height, cap.width, cap.n_lights, cap.channels
+    th, tw = min(T, H), min(T, W)
+    (work / "tiles").mkdir(parents=True, exist_ok=True)
+    g = zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
+    pg = g.require_group("params")
+    for name, trailing in plan_args["param_shapes"].items():
+        dt = as_stored(name, np.zeros(0, dtype=np.dtype(plan_args["param_dtypes"][name]))).dtype
+        pg.create_array(name, shape=(H, W, *trailing), dtype=dt, chunks=(th, tw, *trailing), fill_value=0)
+    g.create_array(
+        "residual",
+        shape=(H, W, K, C),
+        dtype=plan_args["settings"].residual_dtype,
+        chunks=(th, tw, K, C),
+        fill_value=0,
+        # residuals are noise-like floats: heavy compression buys little and costs CPU per tile
+        compressors=None,
+    )
+
+
+def make_plan(capture: CaptureInfo, settings: Settings, home: Path) -> CapturePlan:
+    """The run of one capture as data (also creates nothing)."""
+    T = int(settings.tile or capture.tile)
+    key = run_key(capture, settings, T)
+    work = (home / WORK_DIR / capture.id / key).resolve()
+    shapes, dtypes = _probe_params(capture, settings)
+    job = TileJob(
+        capture=capture,
+        settings=settings,
+        tile_size=T,
+        work_url=str(work),
+        param_shapes=shapes,
+        param_dtypes=dtypes,
+        sample_stride=sample_stride(capture.n_pixels, settings.sample_size),
+    )
+    return CapturePlan(job=job, tiles=tuple(tile_grid(capture.height, capture.width, T)), run_key=key,
+                       settings_hash=settings.hash())
+
+
+# ------------------------------------------------------------------------------------ finalize
+
+
+@dataclass(frozen=True)
+class Finalized:
+    """Stage 3's result: the kept basis, the plane mapping and the sample metrics."""
+
+    basis: object
+    k: int
+    scale: np.ndarray | None
+    bias: np.ndarray | None
+    fit_rms: float
+    model_rms: float
+    curve: list
+
+
+def _grey_rms(pred: np.ndarray, obs: np.ndarray, colorspace: str) -> float:
+    from paintlight.color import encode
+
+    if pred.size == 0:
+        return float("nan")
+    d = 255.0 * (encode(np.clip(pred, 0.0, 1.0), colorspace) - encode(np.clip(obs, 0.0, 1.0), colorspace))
+    return float(np.sqrt(np.mean(np.square(d, dtype=np.float64))))
+
+
+def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings) -> Finalized:
+    """Stage 3: basis, component count, quantisation range, and the asset's RMS on the pixel sample."""
+    from paintlight.quantize import quantize, scale_bias_from_sample
+    from paintlight.residual import choose_components, project, reconstruct, reconstruction_curve
+
+    F = capture.n_lights * capture.channels
+    cap = settings.components if settings.components is not None else settings.max_components
+    basis = total.pca.finalize(max_components=min(int(cap), F))
+    obs = np.asarray(total.sample.arrays["observed"], dtype=np.float32)
+    res = np.asarray(total.sample.arrays["residual"], dtype=np.float32)
+    if settings.components is not None:
+        k = min(settings.components, basis.n_components)
+        curve = reconstruction_curve(basis, obs, res, capture.colorspace, k)
+    else:
+        k, curve = choose_components(
+            basis, settings.effective_target(), obs, res, colorspace=capture.colorspace,
+            max_components=min(settings.max_components, basis.n_components), return_curve=True,
+        )
+    basis = basis.truncate(k)
+    R = res.reshape(len(res), F)
+    scale = bias = None
+    coeffs = project(R, basis, k)
+    if k:
+        scale, bias = scale_bias_from_sample(coeffs, settings.coeff_bits)
+        coeffs = quantize(coeffs, settings.coeff_bits, scale, bias).dequantize()
+    # the asset as stored: model + residual mean + k dequantised components
+    model_pred = obs - res
+    pred = model_pred + reconstruct(coeffs, basis).reshape(obs.shape)
+    return Finalized(
+        basis=basis,
+        k=int(k),
+        scale=scale,
+        bias=bias,
+        fit_rms=_grey_rms(pred, obs, capture.colorspace),
+        model_rms=_grey_rms(model_pred, obs, capture.colorspace),
+        curve=[float(v) for v in np.asarray(curve)],
+    )
+
+
+# ------------------------------------------------------------------------------------ one capture
+
+
+@dataclass
+class CaptureResult:
+    """What happened to one capture (a row of the summary table; ``--json``)."""
+
+    id: str
+    status: str  # "published" | "up to date" | "busy"
+    version: int | None = None
+    pixels: int = 0
+    seconds: float = 0.0
+    fit_rms: float | None = None
+    model_rms: float | None = None
+    bytes_per_pixel: float | None = None
+    components: int | None = None
+    tiles: int = 0
+    tiles_fitted: int = 0
+    tiles_reused: int = 0
+    kernel_seconds: float = 0.0
+    run_key: str | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _provenance(capture: CaptureInfo, plan: CapturePlan, executor) -> dict:
+    import platform
+
+    import zarr
+
+    import paintlight
+
+    return {
+        "inputs": dict(capture.inputs),
+        "package_version": paintlight.__version__,
+        "numpy": np.__version__,
+        "zarr": zarr.__version__,
+        "python": platform.python_version(),
+        "run_key": plan.run_key,
+        "tile": plan.job.tile_size,
+        "capture_store": capture.url,
+        **executor.describe(),
+    }
+
+
+def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None) -> CaptureResult:
+    """Run one capture's plan to a published version (or find it already published).
+
+    Parameters
+    ----------
+    plan : CapturePlan
+    executor : SerialExecutor or DaskExecutor
+    catalog : catalog.api.Catalog
+    progress : callable ``(stage, done, total)``
+    on_stage : callable ``(name)``, optional
+        Called as each stage starts (tests use it to interrupt a run at a known point).
+    """
+    cap = plan.capture
+    job = plan.job
+    t0 = time.perf_counter()
+    existing = catalog.find_version(cap.id, cap.revision, plan.settings_hash)
+    if existing is not None:
+        return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels, run_key=plan.run_key)
+    home = Path(catalog.home)
+    work = Path(job.work_url)
+    lock = RunLock(work / "lock")
+    if not lock.acquire():
+        return CaptureResult(cap.id, "busy", pixels=cap.n_pixels, run_key=plan.run_key)
+    try:
+        clean_dead_runs(home, cap.id, plan.run_key, catalog)
+        meta = _read_run_json(work)
+        # staging folders of a dead attempt of this same run are never reused: the project stage
+        # is cheap and rewriting it avoids trusting chunks a killed process may have half-written
+        _discard_stagings(catalog, meta.get("stagings", []))
+        prepare_work(
+            {"capture": cap, "settings": job.settings, "tile_size": job.tile_size,
+             "param_shapes": job.param_shapes, "param_dtypes": job.param_dtypes},
+            work,
+        )
+        meta = {"capture": cap.id, "revision": cap.revision, "settings": job.settings.record(),
+                "tile": job.tile_size, "stagings": []}
+        _write_run_json(work, meta)
+
+        # 1-2: fit every tile, reduce the partial states on the cluster
+        stage = f"{cap.id}: fit"
+        if on_stage:
+            on_stage("fit")
+        handles = executor.map(stage, fit_tile, (job,), list(plan.tiles), progress)
+        total_h = executor.tree_reduce(merge_partials, handles)
+        executor.wait(stage, handles, progress)
+        total: TilePartial = executor.result(total_h)
+        executor.release(handles)
+
+        # 3: basis, components, plane mapping
+        if on_stage:
+            on_stage("finalize")
+        fin = finalize(total, cap, job.settings)
+        K, C = cap.n_lights, cap.channels
+        staging = catalog.create_staging(
+            cap.id, shape=(cap.height, cap.width), model=job.settings.model,
+            param_shapes=job.param_shapes, channels=C, n_lights=K, n_components=fin.k,
+            coeff_bits=job.settings.coeff_bits, tile=job.tile_size,
+            param_dtypes={k: np.dtype(v) for k, v in job.param_dtypes.items()},
+        )
+        meta["stagings"].append(str(Path(staging).resolve()))
+        _write_run_json(work, meta)
+
+        # 4: project
+        stage = f"{cap.id}: project"
+        if on_stage:
+            on_stage("project")
+        proj = Projection(basis=fin.basis, k=fin.k, bits=job.settings.coeff_bits, scale=fin.scale,
+                          bias=fin.bias, staging_url=str(Path(staging).resolve()))
+        handles = executor.map(stage, project_tile, (job, proj), list(plan.tiles), progress)
+        ptotal_h = executor.tree_reduce(merge_project, handles)
+        executor.wait(stage, handles, progress)
+        executor.result(ptotal_h)
+        executor.release(handles)
+
+        # 5: publish
+        if on_stage:
+            on_stage("publish")
+        seconds = time.perf_counter() - t0
+        res_mean, res_basis = fin.basis.for_asset(K, C, fin.k)
+        light_dirs = cap.nominal_dirs()
+        from paintlight.geometry import rig_kind
+
+        asset_meta = {
+            "model": job.settings.model,
+            "light_dirs": light_dirs,
+            "light_kind": cap.light_kind,
+            "light_positions_mm": np.asarray(cap.lights) if cap.light_kind == "positions" else None,
+            "rig": rig_kind(light_dirs),
+            "width_mm": cap.width_mm,
+            "height_mm": cap.height_mm,
+            "camera_mm": None if cap.camera_mm is None else np.asarray(cap.camera_mm),
+            "colorspace": cap.colorspace,
+            "residual_mean": res_mean,
+            "residual_basis": res_basis if fin.k else None,
+            "coeff_scale": fin.scale,
+            "coeff_bias": fin.bias,
+            "metadata": cap.metadata,
+        }
+        record = {
+            "settings": job.settings.record(),
+            "settings_hash": plan.settings_hash,
+            "capture_revision": cap.revision,
+            "inputs": dict(cap.inputs),
+            "metadata": cap.metadata,
+            "metrics": {
+                "fit_rms": fin.fit_rms,
+                "model_rms": fin.model_rms,
+                "fit_seconds": seconds,
+                "kernel_seconds": total.kernel_seconds,
+                "pixels": cap.n_pixels,
+                "converged_fraction": total.n_converged / max(total.n_pixels, 1),
+                "saturated_fraction": total.n_saturated / max(total.n_pixels * K * C, 1),
+                "rms_by_components": fin.curve,
+                "tiles": total.n_tiles,
+                "tiles_fitted": total.n_fitted,
+                "tiles_reused": total.n_reused,
+                "sample_pixels": len(total.sample),
+            },
+            "provenance": _provenance(cap, plan, executor),
+        }
+        version = catalog.publish(cap.id, staging, asset_meta, record)
+        bpp = catalog.get(cap.id, version).metrics.bytes_per_pixel
+        lock.release()
+        shutil.rmtree(work, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            work.parent.rmdir()
+        return CaptureResult(
+            cap.id, "published", version=version, pixels=cap.n_pixels, seconds=seconds, fit_rms=fin.fit_rms,
+            model_rms=fin.model_rms, bytes_per_pixel=bpp, components=fin.k, tiles=total.n_tiles,
+            tiles_fitted=total.n_fitted, tiles_reused=total.n_reused, kernel_seconds=total.kernel_seconds,
+            run_key=plan.run_key,
+        )
+    finally:
+        lock.release()
+
+
+# ------------------------------------------------------------------------------------ a whole home
+
+
+def find_captures(home: Path, ids=None) -> list[CaptureInfo]:
+    """The complete ingested captures of a home (optionally only ``ids``), sorted by id."""
+    from workflow.capture import capture_store_path, list_captures
+
+    known = list_captures(home)
+    if ids:
+        missing = sorted(set(ids) - set(known))
+        if missing:
+            raise InputError(f"no ingested capture {', '.join(missing)} (ingested: {', '.join(known) or 'none'})",
+                             path=str(home))
+        known = [k for k in known if k in set(ids)]
+    return [CaptureInfo.open(capture_store_path(home, k)) for k in known]
+
+
+def pending(home: Path, settings: Settings, catalog, captures=None) -> tuple[list, list]:
+    """Split a home's captures into (to fit, already published as ``(capture, version)``)."""
+    captures = find_captures(home) if captures is None else captures
+    todo, done = [], []
+    h = settings.hash()
+    for cap in captures:
+        v = catalog.find_version(cap.id, cap.revision, h)
+        (done.append((cap, v)) if v is not None else todo.append(cap))
+    return todo, done
+
+
+def run_home(home, settings: Settings, executor, progress, *, captures=None, note=None,
+             on_stage=None) -> list[CaptureResult]:
+    """Fit and publish every capture of ``home`` that changed; the library entry point of ``workflow run``.
+
+    Parameters
+    ----------
+    home : path-like
+        ``$PAINTLIGHT_HOME`` (made absolute here, so workers never depend on the caller's cwd).
+    settings : Settings
+    executor : SerialExecutor or DaskExecutor
+    progress : callable ``(stage, done, total)``
+    captures : list of CaptureInfo, optional
+        Default: every complete capture in ``home/captures``.
+    note : callable ``(str)``, optional
+        Receives one line per skipped or published capture.
+    """
+    from catalog.api import Catalog
+
+    home = Path(home).resolve()
+    note = note or (lambda s: None)
+    results = []
+    with Catalog(home) as catalog:
+        todo, done = pending(home, settings, catalog, captures)
+        for cap, v in done:
+            # a run killed after publishing but before cleaning up leaves its work area behind
+            clean_dead_runs(home, cap.id, "", catalog)
+            note(f"{cap.id}: up to date (version {v} has this capture revision and these settings)")
+            results.append(CaptureResult(cap.id, "up to date", version=v, pixels=cap.n_pixels))
+        for cap in todo:
+            plan = make_plan(cap, settings, home)
+            r = run_capture(plan, executor, catalog, progress, on_stage=on_stage)
+            if r.status == "busy":
+                note(f"{cap.id}: skipped, another run holds {Path(plan.job.work_url) / 'lock'}")
+            elif r.status == "published":
+                extra = f", {r.tiles_reused} of {r.tiles} tiles reused from an interrupted run" if r.tiles_reused else ""
+                note(f"{cap.id}: published version {r.version} ({r.components} components, "
+                     f"fit RMS {r.fit_rms:.2f} grey levels{extra})")
+            results.append(r)
+    order = {c.id: i for i, c in enumerate(sorted(todo + [c for c, _ in done], key=lambda c: c.id))}
+    return sorted(results, key=lambda r: order.get(r.id, 0))
+
+
+def with_tile(settings: Settings, tile: int | None) -> Settings:
+    return replace(settings, tile=tile)
