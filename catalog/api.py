@@ -44,6 +44,23 @@ FROM asset_versions v
 JOIN paintings p ON p.id = v.painting_id
 LEFT JOIN capture_revisions c ON c.painting_id = v.painting_id AND c.revision = v.capture_revision
 """
+_UPSERT_PAINTING = """
+INSERT INTO paintings (id, title, artist, year, medium, width_mm, height_mm, metadata_json, created, updated)
+VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+ON CONFLICT(id) DO UPDATE SET title = excluded.title, artist = excluded.artist, year = excluded.year,
+    medium = excluded.medium, width_mm = excluded.width_mm, height_mm = excluded.height_mm,
+    metadata_json = excluded.metadata_json, updated = excluded.updated
+"""
+_INSERT_REVISION = """
+INSERT OR IGNORE INTO capture_revisions (painting_id, revision, inputs_json, created) VALUES (?, ?, ?, ?)
+"""
+# the metric columns are in METRIC_COLUMNS order
+_INSERT_VERSION = """
+INSERT INTO asset_versions (painting_id, version, created, model, components, settings_json, settings_hash,
+    capture_revision, fit_rms, heldout_rms, heldout_psnr, heldout_ssim, bytes_per_pixel, fit_seconds,
+    metrics_json, provenance_json, metadata_json, record_schema, path, data_uuid)
+VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+"""
 _LATEST = "v.version = (SELECT MAX(w.version) FROM asset_versions w WHERE w.painting_id = v.painting_id)"
 
 
@@ -119,7 +136,9 @@ class Catalog:
         self.home = Path(home)
         self.db_path = self.home / db.DB_NAME
         if not create and not self.db_path.exists():
-            raise CatalogError("no catalog here (no catalog.sqlite): run `workflow run` first", path=str(self.home))
+            raise CatalogError(
+                "no catalog here (no catalog.sqlite): run `workflow run` first", path=str(self.home)
+            )
         if self.home.exists() and not self.home.is_dir():
             raise CatalogError("the catalog home is not a folder", path=str(self.home))
         self.assets_dir = self.home / "assets"
@@ -128,7 +147,9 @@ class Catalog:
         try:
             self.staging_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise CatalogError(f"cannot create the catalog folders ({exc.strerror})", path=str(self.home)) from None
+            raise CatalogError(
+                f"cannot create the catalog folders ({exc.strerror})", path=str(self.home)
+            ) from None
         self.conn = db.connect(self.db_path)
 
     # ------------------------------------------------------------------ plumbing
@@ -151,7 +172,9 @@ class Catalog:
         if asset_id is None:
             rows = self._rows("SELECT painting_id, name, version FROM tags")
         else:
-            rows = self._rows("SELECT painting_id, name, version FROM tags WHERE painting_id = ?", (asset_id,))
+            rows = self._rows(
+                "SELECT painting_id, name, version FROM tags WHERE painting_id = ?", (asset_id,)
+            )
         out: dict[tuple[str, int], list[str]] = {}
         for r in rows:
             out.setdefault((r["painting_id"], r["version"]), []).append(r["name"])
@@ -187,7 +210,9 @@ class Catalog:
     def versions(self, asset_id: str) -> list[int]:
         """The version numbers of an asset, ascending (empty if unknown)."""
         check_id(asset_id)
-        rows = self._rows("SELECT version FROM asset_versions WHERE painting_id = ? ORDER BY version", (asset_id,))
+        rows = self._rows(
+            "SELECT version FROM asset_versions WHERE painting_id = ? ORDER BY version", (asset_id,)
+        )
         return [r[0] for r in rows]
 
     def resolve_version(self, asset_id: str, spec=None) -> int:
@@ -217,7 +242,9 @@ class Catalog:
                     "SELECT version FROM tags WHERE painting_id = ? AND name = ?", (asset_id, spec)
                 )
                 if not rows:
-                    tags = sorted(r[0] for r in self._rows("SELECT name FROM tags WHERE painting_id = ?", (asset_id,)))
+                    tags = sorted(
+                        r[0] for r in self._rows("SELECT name FROM tags WHERE painting_id = ?", (asset_id,))
+                    )
                     raise CatalogError(
                         f"asset {asset_id!r} has no version or tag {spec!r} "
                         f"(versions 1-{versions[-1]}" + (f"; tags: {', '.join(tags)})" if tags else ")")
@@ -277,7 +304,14 @@ class Catalog:
         row = self._rows(
             "SELECT path, data_uuid FROM asset_versions WHERE painting_id = ? AND version = ?", (asset_id, n)
         )[0]
-        return store.load_asset(self.home / row["path"], expect_uuid=row["data_uuid"])
+        expected = f"assets/{asset_id}/v{n}.zarr"
+        if row["path"] != expected:
+            # the layout is fixed; a row pointing elsewhere (e.g. edited to "../..") is not followed
+            raise CatalogError(
+                f"corrupt catalog row: {asset_id} v{n} points at {row['path']!r}, not {expected!r}",
+                path=str(self.db_path),
+            )
+        return store.load_asset(self.home / expected, expect_uuid=row["data_uuid"])
 
     def diff(self, asset_id: str, v1, v2) -> dict:
         """What changed from version ``v1`` to ``v2``: settings, metrics, inputs, model.
@@ -312,8 +346,14 @@ class Catalog:
             "removed": sorted(set(ia) - set(ib)),
             "changed": sorted(k for k in set(ia) & set(ib) if ia[k] != ib[k]),
         }
-        return {"id": asset_id, "from": a.version, "to": b.version, "changes": changes,
-                "metrics": metrics, "inputs": inputs}
+        return {
+            "id": asset_id,
+            "from": a.version,
+            "to": b.version,
+            "changes": changes,
+            "metrics": metrics,
+            "inputs": inputs,
+        }
 
     # ------------------------------------------------------------------ writing
     def create_staging(self, asset_id: str, **kwargs) -> Path:
@@ -332,7 +372,8 @@ class Catalog:
             rows = self._rows("SELECT version FROM tags WHERE painting_id = ? AND name = ?", (asset_id, name))
             if rows and rows[0][0] != n and not force:
                 raise CatalogError(
-                    f"tag {name!r} of {asset_id!r} already names version {rows[0][0]} (use --force to move it)"
+                    f"tag {name!r} of {asset_id!r} already names version {rows[0][0]} "
+                    "(use --force to move it)"
                 )
             if not rows:
                 self.conn.execute(
@@ -349,8 +390,8 @@ class Catalog:
     def _normalise_record(self, record: dict, attrs: dict) -> dict:
         record = dict(record or {})
         unknown = sorted(
-            set(record) - {"settings", "settings_hash", "capture_revision", "metrics", "provenance", "metadata",
-                           "inputs"}
+            set(record)
+            - {"settings", "settings_hash", "capture_revision", "metrics", "provenance", "metadata", "inputs"}
         )
         if unknown:
             raise CatalogError(f"unknown record keys {unknown}")
@@ -411,7 +452,9 @@ class Catalog:
         except OSError:
             inside = False
         if not inside or not staging.is_dir():
-            raise CatalogError("publish needs a folder made by create_staging in this catalog", path=str(staging))
+            raise CatalogError(
+                "publish needs a folder made by create_staging in this catalog", path=str(staging)
+            )
         attrs = store.read_attrs(staging)
         if attrs.get("asset_id") != asset_id:
             raise CatalogError(f"staging folder belongs to asset {attrs.get('asset_id')!r}, not {asset_id!r}")
@@ -419,61 +462,73 @@ class Catalog:
             attrs = store.finish_staging(staging, meta)
         rec = self._normalise_record(record, attrs)
         md = rec["metadata"]
-        now = utc_now()
         asset_dir = self.assets_dir / asset_id
         asset_dir.mkdir(exist_ok=True)
-        renamed: Path | None = None
-        try:
-            with db.write_transaction(self.conn, self.db_path):
-                row = self.conn.execute(
-                    "SELECT MAX(version) FROM asset_versions WHERE painting_id = ?", (asset_id,)
-                ).fetchone()
-                n = (row[0] or 0) + 1
-                target = asset_dir / f"v{n}.zarr"
-                if target.exists():
-                    # left by a publisher that crashed between its rename and its commit: it was
-                    # never visible; keep it for inspection, out of the way
-                    self.orphan_dir.mkdir(exist_ok=True)
-                    os.rename(target, self.orphan_dir / f"{asset_id}-v{n}-{uuidlib.uuid4().hex[:8]}.zarr")
+        renamed: list[Path] = []
+
+        def put_back():
+            # not committed: move the data back (still under the lock) so the caller can retry
+            if renamed and renamed[0].exists() and not staging.exists():
+                os.rename(renamed[0], staging)
+
+        with db.write_transaction(self.conn, self.db_path, on_abort=put_back):
+            row = self.conn.execute(
+                "SELECT MAX(version) FROM asset_versions WHERE painting_id = ?", (asset_id,)
+            ).fetchone()
+            n = (row[0] or 0) + 1
+            now = utc_now()  # under the lock: creation times sort in version order
+            target = asset_dir / f"v{n}.zarr"
+            if target.exists():
+                # left by a publisher that crashed between its rename and its commit: it was
+                # never visible; keep it for inspection, out of the way
+                self.orphan_dir.mkdir(exist_ok=True)
+                os.rename(target, self.orphan_dir / f"{asset_id}-v{n}-{uuidlib.uuid4().hex[:8]}.zarr")
+            self.conn.execute(
+                _UPSERT_PAINTING,
+                (
+                    asset_id,
+                    md.get("title"),
+                    md.get("artist"),
+                    _year(md.get("year")),
+                    md.get("medium"),
+                    _real(md.get("width_mm", attrs.get("width_mm"))),
+                    _real(md.get("height_mm", attrs.get("height_mm"))),
+                    canonical_json(md),
+                    now,
+                    now,
+                ),
+            )
+            if rec["capture_revision"] is not None:
                 self.conn.execute(
-                    "INSERT INTO paintings (id, title, artist, year, medium, width_mm, height_mm, metadata_json,"
-                    " created, updated) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT(id) DO UPDATE SET"
-                    " title = excluded.title, artist = excluded.artist, year = excluded.year,"
-                    " medium = excluded.medium, width_mm = excluded.width_mm, height_mm = excluded.height_mm,"
-                    " metadata_json = excluded.metadata_json, updated = excluded.updated",
-                    (asset_id, md.get("title"), md.get("artist"), _year(md.get("year")), md.get("medium"),
-                     _real(md.get("width_mm", attrs.get("width_mm"))),
-                     _real(md.get("height_mm", attrs.get("height_mm"))), canonical_json(md), now, now),
+                    _INSERT_REVISION,
+                    (asset_id, rec["capture_revision"], canonical_json(rec["inputs"]), now),
                 )
-                if rec["capture_revision"] is not None:
-                    self.conn.execute(
-                        "INSERT OR IGNORE INTO capture_revisions (painting_id, revision, inputs_json, created)"
-                        " VALUES (?, ?, ?, ?)",
-                        (asset_id, rec["capture_revision"], canonical_json(rec["inputs"]), now),
-                    )
-                m = rec["metrics"]
-                self.conn.execute(
-                    "INSERT INTO asset_versions (painting_id, version, created, model, components, settings_json,"
-                    " settings_hash, capture_revision, fit_rms, heldout_rms, heldout_psnr, heldout_ssim,"
-                    " bytes_per_pixel, fit_seconds, metrics_json, provenance_json, metadata_json, record_schema,"
-                    " path, data_uuid) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (asset_id, n, now, attrs["model"], int(attrs["n_components"]), canonical_json(rec["settings"]),
-                     rec["settings_hash"], rec["capture_revision"],
-                     *(_real(m.get(k)) for k in METRIC_COLUMNS),
-                     canonical_json(m), canonical_json(rec["provenance"]), canonical_json(md),
-                     RECORD_SCHEMA_VERSION,
-                     f"assets/{asset_id}/v{n}.zarr", attrs["uuid"]),
-                )
-                os.rename(staging, target)
-                renamed = target
-                store._fsync_dir(asset_dir)
-                store._fsync_dir(self.staging_dir)
-                self._before_commit(asset_id, n, target)
-        except BaseException:
-            if renamed is not None and renamed.exists() and not staging.exists():
-                # not committed: put the data back so the caller can retry or discard it
-                os.rename(renamed, staging)
-            raise
+            m = rec["metrics"]
+            self.conn.execute(
+                _INSERT_VERSION,
+                (
+                    asset_id,
+                    n,
+                    now,
+                    attrs["model"],
+                    int(attrs["n_components"]),
+                    canonical_json(rec["settings"]),
+                    rec["settings_hash"],
+                    rec["capture_revision"],
+                    *(_real(m.get(k)) for k in METRIC_COLUMNS),
+                    canonical_json(m),
+                    canonical_json(rec["provenance"]),
+                    canonical_json(md),
+                    RECORD_SCHEMA_VERSION,
+                    f"assets/{asset_id}/v{n}.zarr",
+                    attrs["uuid"],
+                ),
+            )
+            os.rename(staging, target)
+            renamed.append(target)
+            store._fsync_dir(asset_dir)
+            store._fsync_dir(self.staging_dir)
+            self._before_commit(asset_id, n, target)
         return n
 
     def write_asset(self, asset_id: str, asset: Asset, record: dict, *, tile: int = 256) -> int:

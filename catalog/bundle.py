@@ -342,7 +342,8 @@ def _png_js(key: str, planes: np.ndarray, n_layers: int, compress_level: int) ->
     # (h, w, L, 3) -> (L, h, w, 3) -> (L * h, w, 3): layer l occupies rows l*h .. l*h + h - 1
     stacked = padded.reshape(h, w, n_layers, 3).transpose(2, 0, 1, 3).reshape(n_layers * h, w, 3)
     buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(stacked), mode="RGB").save(buf, format="PNG", compress_level=compress_level)
+    img = Image.fromarray(np.ascontiguousarray(stacked), mode="RGB")
+    img.save(buf, format="PNG", compress_level=compress_level)
     b64 = base64.b64encode(buf.getvalue()).decode("ascii")
     return f'paintlightTile("{key}","data:image/png;base64,{b64}");\n'.encode("ascii")
 
@@ -391,7 +392,10 @@ def interpolation_data(asset: Asset, fade_deg: float | None = None) -> dict:
     return out
 
 
-def build_manifest(asset: Asset, chans: list[Channel], tile: int, *, asset_id: str, version, record=None) -> dict:
+def build_manifest(
+    asset: Asset, chans: list[Channel], tile: int, *, asset_id: str, version, record=None
+) -> dict:
+    """The bundle's ``manifest.json`` object (see the module docstring and ``viewer.js``)."""
     H, W = asset.shape
     C = int(np.asarray(asset.params.get("kd", asset.params.get("coef"))).shape[-1])
     n_bytes = sum(c.bits // 8 for c in chans)
@@ -419,7 +423,9 @@ def build_manifest(asset: Asset, chans: list[Channel], tile: int, *, asset_id: s
         "family": model_family(asset.model),
         "light_kind": asset.light_kind,
         "light_dirs": _f32list(asset.light_dirs),
-        "light_positions_mm": None if asset.light_positions_mm is None else _f32list(asset.light_positions_mm),
+        "light_positions_mm": (
+            None if asset.light_positions_mm is None else _f32list(asset.light_positions_mm)
+        ),
         "rig": asset.rig,
         "width_mm": asset.width_mm,
         "height_mm": asset.height_mm,
@@ -507,7 +513,8 @@ def write_bundle(
                 for c in range(info["cols"]):
                     block = values[r * tile:(r + 1) * tile, c * tile:(c + 1) * tile]
                     planes = encode_bytes(block, chans)
-                    (d / f"{r}_{c}.js").write_bytes(_png_js(f"{lvl}/{r}_{c}", planes, n_layers, compress_level))
+                    js = _png_js(f"{lvl}/{r}_{c}", planes, n_layers, compress_level)
+                    (d / f"{r}_{c}.js").write_bytes(js)
         text = json.dumps(man, separators=(",", ":"), allow_nan=False)
         (staging / "manifest.json").write_text(text + "\n", encoding="utf-8")
         (staging / "manifest.js").write_text(f"window.PAINTLIGHT_MANIFEST = {text};\n", encoding="utf-8")

@@ -50,6 +50,12 @@ def _fmt(value, digits=3) -> str:
         return "-"
     if isinstance(value, float):
         return f"{value:.{digits}f}"
+    if isinstance(value, list | tuple) and len(value) > 6:
+        # long series (e.g. rms_by_components) stay readable in a table; --json has them whole
+        head = ", ".join(_fmt(v, digits) for v in value[:3])
+        return f"[{head}, ... {len(value)} values]"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_fmt(v, digits) for v in value) + "]"
     return str(value)
 
 
@@ -64,8 +70,18 @@ def _echo_json(obj) -> None:
     click.echo(json.dumps(obj, indent=2, sort_keys=False))
 
 
-TABLE_COLUMNS = ["id", "version", "model", "components", "fit_rms", "heldout_rms", "bytes_per_pixel",
-                 "medium", "title", "tags"]
+TABLE_COLUMNS = [
+    "id",
+    "version",
+    "model",
+    "components",
+    "fit_rms",
+    "heldout_rms",
+    "bytes_per_pixel",
+    "medium",
+    "title",
+    "tags",
+]
 
 
 @click.command("list")
@@ -86,13 +102,17 @@ def list_cmd(as_json, home):
     if not records:
         click.echo("the catalog is empty")
         return
-    _table([{**r.summary(), "versions": counts[r.id]} for r in records],
-           ["id", "version", "versions", *TABLE_COLUMNS[2:]])
+    _table(
+        [{**r.summary(), "versions": counts[r.id]} for r in records],
+        ["id", "version", "versions", *TABLE_COLUMNS[2:]],
+    )
 
 
 @click.command("show")
 @click.argument("asset_id")
-@click.option("--version", "version", default=None, metavar="V", help="Version number, vN, or tag (default latest).")
+@click.option(
+    "--version", "version", default=None, metavar="V", help="Version number, vN, or tag (default latest)."
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the version record as JSON.")
 @home_option
 def show(asset_id, version, as_json, home):
@@ -110,7 +130,10 @@ def show(asset_id, version, as_json, home):
     if as_json:
         _echo_json(d)
         return
-    click.echo(f"{rec.id} v{rec.version}  created {rec.created}" + (f"  tags: {', '.join(d['tags'])}" if d["tags"] else ""))
+    click.echo(
+        f"{rec.id} v{rec.version}  created {rec.created}"
+        + (f"  tags: {', '.join(d['tags'])}" if d["tags"] else "")
+    )
     click.echo(f"  model {rec.model}, {rec.components} residual components, data {rec.path}")
     for section in ("metadata", "metrics", "settings"):
         click.echo(f"  {section}:")
@@ -137,8 +160,10 @@ def history(asset_id, as_json, home):
     if as_json:
         _echo_json([r.to_dict() for r in records])
         return
-    _table([r.summary() for r in records],
-           ["version", "created", "model", "components", "fit_rms", "heldout_rms", "bytes_per_pixel", "tags"])
+    _table(
+        [r.summary() for r in records],
+        ["version", "created", "model", "components", "fit_rms", "heldout_rms", "bytes_per_pixel", "tags"],
+    )
 
 
 @click.command("diff")
@@ -168,8 +193,14 @@ def diff(asset_id, v1, v2, as_json, home):
 
 
 @click.command("query")
-@click.option("--where", "conditions", multiple=True, nargs=3, metavar="FIELD OP VALUE",
-              help="Filter, e.g. --where medium = oil --where fit_rms '<' 4 (repeat: all must hold).")
+@click.option(
+    "--where",
+    "conditions",
+    multiple=True,
+    nargs=3,
+    metavar="FIELD OP VALUE",
+    help="Filter, e.g. --where medium = oil --where fit_rms '<' 4 (repeat: all must hold).",
+)
 @click.option("--all-versions", is_flag=True, help="Search every version, not only each asset's latest.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON list of version records.")
 @click.option("--csv", "as_csv", is_flag=True, help="Print CSV (header + one row per match).")
@@ -292,11 +323,21 @@ def _renderer():
 
 @click.command("render")
 @click.argument("asset_id")
-@click.option("--light", required=True, metavar="X,Y,Z",
-              help="Light in the capture's convention: a direction, or a position in mm.")
+@click.option(
+    "--light",
+    required=True,
+    metavar="X,Y,Z",
+    help="Light in the capture's convention: a direction, or a position in mm.",
+)
 @click.option("--version", "version", default=None, metavar="V", help="Version number, vN, or tag.")
-@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="OUT.png (8-bit, encoded for the capture's colour space) or OUT.exr (linear float).")
+@click.option(
+    "-o",
+    "--output",
+    "output",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="OUT.png (8-bit, encoded for the capture's colour space) or OUT.exr (linear float).",
+)
 @home_option
 def render(asset_id, light, version, output, home):
     """Relight an asset at any light and write PNG or EXR (same pixels as paintlight.render)."""
@@ -314,9 +355,15 @@ def render(asset_id, light, version, output, home):
         else:
             from catalog.exr import image_channels, write_exr
 
-            write_exr(tmp, image_channels(rmod.relight(asset, L)),
-                      {"paintlight_asset": asset_id, "paintlight_version": str(n),
-                       "paintlight_light": ",".join(f"{x:g}" for x in L)})
+            write_exr(
+                tmp,
+                image_channels(rmod.relight(asset, L)),
+                {
+                    "paintlight_asset": asset_id,
+                    "paintlight_version": str(n),
+                    "paintlight_light": ",".join(f"{x:g}" for x in L),
+                },
+            )
     click.echo(f"{output}: {asset_id} v{n} lit from {','.join(f'{x:g}' for x in L)}")
 
 
@@ -328,7 +375,10 @@ def _preview_images(asset) -> dict[str, tuple[np.ndarray, str]]:
     for name, value in asset.params.items():
         v = np.asarray(value, dtype=np.float32)
         if name in ("kd", "ks") and v.ndim == 3:
-            out[name] = (to_uint8(encode(np.clip(v, 0, 1), asset.colorspace)), f"colour encoded {asset.colorspace}")
+            out[name] = (
+                to_uint8(encode(np.clip(v, 0, 1), asset.colorspace)),
+                f"colour encoded {asset.colorspace}",
+            )
         elif name == "normal" and v.ndim == 3 and v.shape[2] == 3:
             out[name] = (to_uint8((v + 1.0) / 2.0), "(n + 1) / 2 per axis (x->R, y->G, z->B)")
         elif name == "shininess" and v.ndim == 2:
@@ -361,11 +411,22 @@ def _head_on_light(asset) -> np.ndarray:
 
 @click.command("export")
 @click.argument("asset_id")
-@click.option("--format", "fmt", required=True, type=click.Choice(["exr", "png", "ptm"]),
-              help="exr: one file of named float channels; png: a folder of 8-bit previews; ptm: a PTM file.")
+@click.option(
+    "--format",
+    "fmt",
+    required=True,
+    type=click.Choice(["exr", "png", "ptm"]),
+    help="exr: one file of named float channels; png: a folder of 8-bit previews; ptm: a PTM file.",
+)
 @click.option("--version", "version", default=None, metavar="V", help="Version number, vN, or tag.")
-@click.option("-o", "--output", "output", required=True, type=click.Path(path_type=Path),
-              help="OUT.exr, OUT.ptm, or a new (or empty) folder for png.")
+@click.option(
+    "-o",
+    "--output",
+    "output",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="OUT.exr, OUT.ptm, or a new (or empty) folder for png.",
+)
 @home_option
 def export(asset_id, fmt, version, output, home):
     """Export parameter maps (exr: named float channels; png: 8-bit previews) or a PTM file.
@@ -383,9 +444,16 @@ def export(asset_id, fmt, version, output, home):
         from catalog.exr import param_channels, write_exr
 
         with _atomic_file(output) as tmp:
-            write_exr(tmp, param_channels(asset.params),
-                      {"paintlight_model": asset.model, "paintlight_colorspace": asset.colorspace,
-                       "paintlight_asset": asset_id, "paintlight_version": str(n)})
+            write_exr(
+                tmp,
+                param_channels(asset.params),
+                {
+                    "paintlight_model": asset.model,
+                    "paintlight_colorspace": asset.colorspace,
+                    "paintlight_asset": asset_id,
+                    "paintlight_version": str(n),
+                },
+            )
     elif fmt == "png":
         with _atomic_dir(output) as tmp:
             index = {"id": asset_id, "version": n, "model": asset.model, "files": {}}
@@ -407,5 +475,11 @@ def export(asset_id, fmt, version, output, home):
         except ImportError as exc:
             raise CatalogError(f"PTM export is not available in this installation ({exc})") from None
         with _atomic_file(output) as tmp:
-            export_ptm(asset, tmp)
+            info = export_ptm(asset, tmp)
+        if isinstance(info, dict) and "quantisation_rms" in info:
+            click.echo(
+                f"{output}: {asset_id} v{n} exported as ptm "
+                f"(8-bit quantisation costs {info['quantisation_rms']:.3g} RMS)"
+            )
+            return
     click.echo(f"{output}: {asset_id} v{n} exported as {fmt}")

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import sqlite3
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from paintlight.errors import CatalogError
@@ -196,27 +196,38 @@ def connect(path: str | Path) -> sqlite3.Connection:
 
 
 @contextlib.contextmanager
-def write_transaction(conn: sqlite3.Connection, path: str | Path = "catalog.sqlite") -> Iterator[None]:
+def write_transaction(
+    conn: sqlite3.Connection, path: str | Path = "catalog.sqlite", on_abort: Callable[[], None] | None = None
+) -> Iterator[None]:
     """``BEGIN IMMEDIATE`` ... ``COMMIT``; ``ROLLBACK`` on any exception.
 
     Taking the write lock at ``BEGIN`` (not at the first write) is what makes "read the latest
-    version number, insert the next" race-free between processes.
+    version number, insert the next" race-free between processes. ``on_abort`` runs before the
+    ``ROLLBACK``, while the lock is still held (``publish`` moves its data back there, so no other
+    writer can see it half way).
     """
     try:
         conn.execute("BEGIN IMMEDIATE")
     except sqlite3.Error as exc:
         raise _translate(exc, Path(path)) from None
+
+    def abort():
+        try:
+            if on_abort is not None:
+                on_abort()
+        finally:
+            with contextlib.suppress(sqlite3.Error):
+                conn.execute("ROLLBACK")
+
     try:
         yield
     except BaseException:
-        with contextlib.suppress(sqlite3.Error):
-            conn.execute("ROLLBACK")
+        abort()
         raise
     try:
         conn.execute("COMMIT")
     except sqlite3.Error as exc:
-        with contextlib.suppress(sqlite3.Error):
-            conn.execute("ROLLBACK")
+        abort()
         raise _translate(exc, Path(path)) from None
 
 
@@ -258,7 +269,9 @@ def schema_version(conn: sqlite3.Connection, path: str | Path = "catalog.sqlite"
         ) from None
 
 
-def migrate(conn: sqlite3.Connection, path: str | Path = "catalog.sqlite", target: int = SCHEMA_VERSION) -> int:
+def migrate(
+    conn: sqlite3.Connection, path: str | Path = "catalog.sqlite", target: int = SCHEMA_VERSION
+) -> int:
     """Apply the migrations from the database's schema version up to ``target``; returns it.
 
     Each step runs in its own write transaction and re-reads the version inside it, so several
@@ -286,9 +299,7 @@ def migrate(conn: sqlite3.Connection, path: str | Path = "catalog.sqlite", targe
                 )
                 conn.execute("INSERT INTO catalog_meta (key, value) VALUES ('schema_version', '1')")
             else:
-                conn.execute(
-                    "UPDATE catalog_meta SET value = ? WHERE key = 'schema_version'", (str(step),)
-                )
+                conn.execute("UPDATE catalog_meta SET value = ? WHERE key = 'schema_version'", (str(step),))
             current = step
     return current
 

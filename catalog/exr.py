@@ -75,7 +75,9 @@ def temp_sibling(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{uuidlib.uuid4().hex[:12]}{path.suffix}")
 
 
-def write_exr(path: str | Path, channels: dict[str, np.ndarray], attributes: dict[str, str] | None = None) -> Path:
+def write_exr(
+    path: str | Path, channels: dict[str, np.ndarray], attributes: dict[str, str] | None = None
+) -> Path:
     """Write float32 channels (all the same ``(H, W)``) to ``path`` atomically, ZIP-compressed.
 
     The file appears complete or not at all: it is written under a temporary name and renamed.

@@ -42,8 +42,9 @@ from paintlight.color import encode
 from paintlight.errors import InputError
 
 N_COEF = 6
-#: rows rendered per block (bounds the K-light render stack in memory)
-BLOCK_PIXELS = 1 << 15
+#: pixels rendered per block: the K-light stack of a block is K * BLOCK_PIXELS * C float32
+#: (43 lights: 135 MB); larger blocks mean fewer per-light set-ups in paintlight.render
+BLOCK_PIXELS = 1 << 18
 
 
 def ptm_basis(L: np.ndarray) -> np.ndarray:

@@ -224,6 +224,19 @@ class VersionRecord:
 
 
 SUMMARY_FIELDS = (
-    "id", "version", "created", "model", "components", "title", "artist", "year", "medium",
-    "fit_rms", "heldout_rms", "heldout_psnr", "bytes_per_pixel", "fit_seconds", "tags",
+    "id",
+    "version",
+    "created",
+    "model",
+    "components",
+    "title",
+    "artist",
+    "year",
+    "medium",
+    "fit_rms",
+    "heldout_rms",
+    "heldout_psnr",
+    "bytes_per_pixel",
+    "fit_seconds",
+    "tags",
 )

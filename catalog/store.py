@@ -61,8 +61,20 @@ FLOAT16_PARAMS = frozenset({"kd", "ks", "normal"})
 COEFF_DTYPES = {8: np.uint8, 16: np.uint16, 32: np.float32}
 FLOAT16_MAX = float(np.finfo(np.float16).max)
 META_KEYS = (
-    "model", "light_dirs", "light_kind", "light_positions_mm", "rig", "width_mm", "height_mm",
-    "camera_mm", "colorspace", "residual_mean", "residual_basis", "coeff_scale", "coeff_bias", "metadata",
+    "model",
+    "light_dirs",
+    "light_kind",
+    "light_positions_mm",
+    "rig",
+    "width_mm",
+    "height_mm",
+    "camera_mm",
+    "colorspace",
+    "residual_mean",
+    "residual_basis",
+    "coeff_scale",
+    "coeff_bias",
+    "metadata",
 )
 
 
@@ -103,7 +115,9 @@ def _open_group(path: Path, mode: str):
     try:
         return zarr.open_group(store=store, mode=mode, zarr_format=3)
     except Exception as exc:  # zarr raises several unrelated types for a damaged group
-        raise CatalogError(f"unreadable asset version ({type(exc).__name__}: {exc})", path=str(path)) from None
+        raise CatalogError(
+            f"unreadable asset version ({type(exc).__name__}: {exc})", path=str(path)
+        ) from None
 
 
 def create_staging(
@@ -174,9 +188,13 @@ def create_staging(
     if n_components:
         cdt = np.dtype(COEFF_DTYPES[coeff_bits or 32])
         group.create_array(
-            "coeffs", shape=(H, W, int(n_components)), dtype=cdt, chunks=(th, tw, int(n_components)), fill_value=0
+            "coeffs",
+            shape=(H, W, int(n_components)),
+            dtype=cdt,
+            chunks=(th, tw, int(n_components)),
+            fill_value=0,
         )
-    group.attrs.update(
+    group.update_attributes(
         {
             "schema_version": ASSET_SCHEMA_VERSION,
             "uuid": token,
@@ -282,7 +300,7 @@ def finish_staging(path: str | Path, meta: dict) -> dict:
     def _float_or_none(v):
         return None if v is None else float(v)
 
-    group.attrs.update(
+    group.update_attributes(
         {
             "light_dirs": light_dirs.tolist(),
             "light_kind": kind,
@@ -298,7 +316,7 @@ def finish_staging(path: str | Path, meta: dict) -> dict:
     )
     fsync_tree(path)
     # ``complete`` last, then fsync its zarr.json: a reader that sees it sees everything before it
-    group.attrs["complete"] = True
+    group.update_attributes({"complete": True})
     _fsync_file(path / "zarr.json")
     _fsync_dir(path)
     return dict(group.attrs)
@@ -379,7 +397,11 @@ def write_arrays(group, asset: Asset) -> None:
     if asset.n_components:
         if asset.coeffs is None:
             raise CatalogError(f"the asset has {asset.n_components} components but no coefficients")
-        q = asset.coeffs.q if isinstance(asset.coeffs, QuantizedPlanes) else np.asarray(asset.coeffs, np.float32)
+        q = (
+            asset.coeffs.q
+            if isinstance(asset.coeffs, QuantizedPlanes)
+            else np.asarray(asset.coeffs, np.float32)
+        )
         if q.shape != (H, W, asset.n_components):
             raise CatalogError(f"coefficients have shape {q.shape}, expected {(H, W, asset.n_components)}")
         group["coeffs"][...] = q
@@ -406,7 +428,8 @@ def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
         raise CatalogError("asset version data is incomplete (never sealed)", path=str(path))
     if int(attrs.get("schema_version", 0)) > ASSET_SCHEMA_VERSION:
         raise CatalogError(
-            f"asset schema {attrs.get('schema_version')} is newer than this paintlight ({ASSET_SCHEMA_VERSION})",
+            f"asset schema {attrs.get('schema_version')} is newer than this paintlight "
+            f"({ASSET_SCHEMA_VERSION})",
             path=str(path),
         )
     if expect_uuid is not None and attrs.get("uuid") != expect_uuid:

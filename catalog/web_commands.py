@@ -77,7 +77,8 @@ def publish(asset_id, version, output, tile, precision, home):
         asset = cat.load_asset(asset_id, n)
         record = cat.get(asset_id, n).to_dict()
     out = output if output is not None else home_path / PUBLISHED / asset_id
-    man = write_bundle(asset, out, asset_id=asset_id, version=n, tile=tile, precision=precision, record=record)
+    man = write_bundle(asset, out, asset_id=asset_id, version=n, tile=tile, precision=precision,
+                       record=record)
     n_tiles = sum(lv["rows"] * lv["cols"] for lv in man["levels"])
     size = bundle_size(out)
     click.echo(
@@ -127,7 +128,8 @@ def index_page(bundles: list[dict]) -> bytes:
                 model=html.escape(str(m.get("model"))),
             )
         )
-    body = "\n".join(rows) or '<tr><td colspan="6">no bundles yet: run <code>catalog publish ID</code></td></tr>'
+    empty = '<tr><td colspan="6">no bundles yet: run <code>catalog publish ID</code></td></tr>'
+    body = "\n".join(rows) or empty
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><link rel="icon" href="data:,">
 <title>paintlight: published assets</title>
@@ -165,7 +167,8 @@ def resolve_request(root: Path, raw_path: str):
         return ("index", None)
     root_real = os.path.realpath(root)
     bundle = os.path.join(root_real, parts[0])
-    if os.path.islink(bundle) or not os.path.isdir(bundle) or not os.path.isfile(os.path.join(bundle, "manifest.json")):
+    if (os.path.islink(bundle) or not os.path.isdir(bundle)
+            or not os.path.isfile(os.path.join(bundle, "manifest.json"))):
         return None
     if len(parts) == 1 and not trailing:
         return ("redirect", "/" + parts[0] + "/")
@@ -194,7 +197,7 @@ class BundleHandler(BaseHTTPRequestHandler):
 
     def log_message(self, fmt, *args):
         if getattr(self.server, "verbose", False):
-            sys.stderr.write("%s - %s\n" % (self.address_string(), fmt % args))
+            sys.stderr.write(f"{self.address_string()} - {fmt % args}\n")
 
     def _send(self, status, body: bytes, ctype: str, head: bool, extra=None):
         self.send_response(status)
@@ -216,7 +219,8 @@ class BundleHandler(BaseHTTPRequestHandler):
         if target is None:
             self._send(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain; charset=utf-8", head)
         elif target[0] == "index":
-            self._send(HTTPStatus.OK, index_page(list_bundles(self.server.root)), "text/html; charset=utf-8", head)
+            page = index_page(list_bundles(self.server.root))
+            self._send(HTTPStatus.OK, page, "text/html; charset=utf-8", head)
         elif target[0] == "redirect":
             self._send(HTTPStatus.MOVED_PERMANENTLY, b"", "text/plain", head, {"Location": target[1]})
         else:

@@ -331,7 +331,9 @@ MAX_LOGN_STEP = 0.7
 # the fit of one block
 # --------------------------------------------------------------------------------------------
 
-N_GRID = (1.5, 3.0, 6.0, 12.0, 25.0, 50.0, 100.0, 200.0, 400.0)
+#: coarse grid of the shininess, as doubling chains so that s(2n) = s(n)^2 (one exp per chain):
+#: 1.5 ... 384, then a half-octave chain 2.1 ... 17 where broad lobes and the diffuse term trade off
+N_GRID = tuple(1.5 * 2.0**i for i in range(9)) + tuple(1.5 * 2.0 ** (i + 0.5) for i in range(4))
 #: candidate normals between the photometric-stereo normal N0 (0) and the lobe-peak normal (1)
 SEGMENT = (0.0, 0.25, 0.5, 0.75, 1.0)
 
@@ -352,13 +354,14 @@ def initial_normals(blk: Block, geo: Geometry, sat_any):
     """Robust photometric stereo on grey values (middle ranks, unsaturated) -> N0 (P, 3)."""
     g = blk.Y.mean(axis=1)  # (P, K)
     P, K = g.shape
-    rank = np.argsort(np.argsort(g, axis=1, kind="stable"), axis=1, kind="stable")
-    lo, hi = int(np.floor(0.15 * K)), int(np.ceil(0.8 * K))
-    use = (rank >= lo) & (rank < hi)
+    # middle ranks without a full sort: the 15% and 80% order statistics by partition
+    lo, hi = int(np.floor(0.15 * K)), max(int(np.ceil(0.8 * K)) - 1, 0)
+    part = np.partition(g, (lo, hi), axis=1)
+    use = (g >= part[:, lo : lo + 1]) & (g <= part[:, hi : hi + 1])
     if sat_any is not None:
         use &= ~sat_any
     w = use.astype(np.float64)
-    Lx, Ly, Lz = (np.broadcast_to(a, (P, K)).astype(np.float64) for a in blk.Lc)
+    Lx, Ly, Lz = (a.astype(np.float64) for a in blk.Lc)
     if geo.m == 1:
         comps = [Lx * geo.axis[0] + Ly * geo.axis[1], Lz]
     else:
@@ -366,10 +369,13 @@ def initial_normals(blk: Block, geo: Geometry, sat_any):
     k = len(comps)
     Mx = np.empty((P, k, k))
     rhs = np.empty((P, k))
+    shared = comps[0].shape[0] == 1
+    wg = w * g
     for i in range(k):
-        rhs[:, i] = np.einsum("pk,pk->p", w * comps[i], g)
+        rhs[:, i] = wg @ comps[i][0] if shared else np.einsum("pk,pk->p", wg, comps[i])
         for j in range(i, k):
-            Mx[:, i, j] = Mx[:, j, i] = np.einsum("pk,pk->p", w * comps[i], comps[j])
+            cij = comps[i] * comps[j]
+            Mx[:, i, j] = Mx[:, j, i] = w @ cij[0] if shared else np.einsum("pk,pk->p", w, cij)
     bvec = _solve_small(Mx, rhs)
     if geo.m == 1:
         N = np.stack([bvec[:, 0] * geo.axis[0], bvec[:, 0] * geo.axis[1], bvec[:, 1]], axis=-1)
@@ -436,18 +442,23 @@ def grid_search(blk, geo, cand_normals, use_lobe, n_grid):
     for N in cand_normals:
         tg = geo.theta_geo_from_normals(N)
         grid = n_grid if use_lobe else (None,)
+        prev = None
         for n in grid:
             if use_lobe:
                 theta = np.concatenate([tg, np.full((P, 1), np.log(n))], axis=1)
             else:
                 theta = tg
-            F = features(theta, geo, blk, use_lobe, deriv=False)
-            d = F[:, 0, :]
+            if n is not None and prev is not None and abs(n - 2.0 * prev) < 1e-9 * n:
+                s = s * s  # the chain doubles n: s(2n) = s(n)^2
+            else:
+                F = features(theta, geo, blk, use_lobe, deriv=False)
+                d = F[:, 0, :]
+                s = F[:, 1, :] if use_lobe else None
+            prev = n
             Wd = W[:, 0, :] * d
             Sdd = np.einsum("pk,pk->p", Wd, d).astype(np.float64)[:, None]
             Rd = np.einsum("pck,pk->pc", WY, d).astype(np.float64)
             if use_lobe:
-                s = F[:, 1, :]
                 Ws = W[:, 0, :] * s
                 Sds = np.einsum("pk,pk->p", Ws, d).astype(np.float64)[:, None]
                 Sss = np.einsum("pk,pk->p", Ws, s).astype(np.float64)[:, None]
@@ -522,7 +533,7 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
 
 
 def fit_block(Y, SAT, Lc, Xc, geo: Geometry, *, use_lobe, lobe, censor, n_min, n_max,
-              shadow_fraction, shadow_floor, iters_naive, iters_censored, n_params):
+              shadow_fraction, shadow_floor, iters_naive, iters_censored, n_params, engine="numpy"):
     """Fit one block. Y (P, C, K) float32; SAT (P, C, K) bool or None; Lc/Xc 3-tuples (P|1, K).
 
     Returns a dict with ``theta`` (P, M) float64, ``alpha``, ``beta`` (P, C) float64, ``cost``,
@@ -539,7 +550,7 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, *, use_lobe, lobe, censor, n_min, n
     WSH = (~sh).astype(np.float32)[:, None, :]
     blk = Block(Y, SAT, WSH, Lc, Xc)
     logn_lo, logn_hi = np.log(n_min), np.log(n_max)
-    n_grid = tuple(n for n in N_GRID if n_min <= n <= n_max) or (float(np.sqrt(n_min * n_max)),)
+    n_grid = tuple(n for n in N_GRID if n_min <= n <= n_max) or (float(np.clip(6.0, n_min, n_max)),)
 
     cands = [N0]
     if use_lobe:
@@ -548,6 +559,19 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, *, use_lobe, lobe, censor, n_min, n
         # brightest sample sits short of the lobe's peak because of the diffuse cosine
         cands = [(1.0 - f) * N0 + f * Np for f in SEGMENT]
         cands = [c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-12) for c in cands]
+    if engine == "numba":
+        from paintlight import _kernel_numba as nb
+
+        SATn = np.zeros((P, C, K), bool) if SAT is None else SAT
+        has_sat = np.zeros(P, bool) if sat_any is None else sat_any.any(axis=1)
+        cand = np.ascontiguousarray(np.stack(cands, axis=1), dtype=np.float64)
+        theta, alpha, beta, cost, conv, active = nb.fit_pixels(
+            Y, SATn, has_sat, np.ascontiguousarray(WSH[:, 0, :]), *Lc, *Xc, cand, geo.m,
+            float(geo.axis[0]), float(geo.axis[1]), bool(use_lobe), bool(censor),
+            np.asarray(n_grid, np.float64), geo.max_slope, float(logn_lo), float(logn_hi),
+            int(iters_naive), int(iters_censored), 1e-6, MAX_SLOPE_STEP, MAX_LOGN_STEP)
+        return {"theta": theta, "alpha": alpha, "beta": beta, "cost": cost, "converged": conv,
+                "shadow": sh, "active": active}
     # stage 1: naive (saturated samples as data)
     theta = grid_search(blk, geo, cands, use_lobe, n_grid)
     theta = _clip_theta(theta, geo, use_lobe, logn_lo, logn_hi)

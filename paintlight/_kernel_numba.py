@@ -23,12 +23,14 @@ if os.environ.get("PAINTLIGHT_NUMBA", "1") != "0":
         from numba import njit, prange
 
         AVAILABLE = True
+        # fast-math without the no-NaN / no-inf assumptions (the finiteness guards must stay)
+        _FM = {"reassoc", "contract", "arcp", "nsz", "afn"}
     except ImportError:  # pragma: no cover - depends on the environment
         AVAILABLE = False
 
 if AVAILABLE:
 
-    @njit(cache=True, inline="always")
+    @njit(cache=True, inline="always", fastmath=_FM)
     def _normal(th0, th1, m, ux, uy):
         if m == 1:
             a = th0 * ux
@@ -39,7 +41,7 @@ if AVAILABLE:
         inv = 1.0 / np.sqrt(1.0 + a * a + b * b)
         return a * inv, b * inv, inv, inv
 
-    @njit(cache=True)
+    @njit(cache=True, fastmath=_FM)
     def _features(th, m, ux, uy, use_lobe, deriv, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds):
         """d, s and (deriv) Dd[j], Ds[j] (j < m geo, Ds[m] = ds/dlog n) into the buffers."""
         K = d.shape[0]
@@ -88,7 +90,7 @@ if AVAILABLE:
                             Ds[j, k] = 0.0
                     Ds[m, k] = n * lh * sv if h > 0.0 else 0.0
 
-    @njit(cache=True, inline="always")
+    @njit(cache=True, inline="always", fastmath=_FM)
     def _nnls2(Sdd, Sds, Sss, Rd, Rs):
         det = Sdd * Sss - Sds * Sds
         if det > 1e-9 * max(Sdd * Sss, 1e-300):
@@ -104,7 +106,7 @@ if AVAILABLE:
             return ad, 0.0
         return 0.0, bs
 
-    @njit(cache=True)
+    @njit(cache=True, fastmath=_FM)
     def _colours(y, sat, wsh, W, d, s, use_lobe, censor_on, inner, alpha, beta):
         """Colours and censored cost; W (C, K) is the active set in and out. Returns cost."""
         C, K = y.shape
@@ -145,7 +147,7 @@ if AVAILABLE:
                     cost += w * r * r
         return cost
 
-    @njit(cache=True)
+    @njit(cache=True, fastmath=_FM)
     def _solve(S, b, M):
         """Gaussian elimination with partial pivoting on an M x M (M <= 3) system, in place."""
         for i in range(M):
@@ -170,7 +172,7 @@ if AVAILABLE:
                 acc -= S[i, c] * b[c]
             b[i] = acc / S[i, i]
 
-    @njit(cache=True)
+    @njit(cache=True, fastmath=_FM)
     def _step(y, W, d, s, Dd, Ds, alpha, beta, m, M, use_lobe, lam, max_slope_step, max_logn_step, out):
         C, K = y.shape
         nb = 2 if use_lobe else 1
@@ -262,20 +264,23 @@ if AVAILABLE:
         for j in range(M):
             out[j] = rhs[j] / scale
 
-    @njit(cache=True)
+    @njit(cache=True, fastmath=_FM)
     def _clip(th, m, use_lobe, max_slope, lo, hi):
         for j in range(m):
             th[j] = min(max(th[j], -max_slope), max_slope)
         if use_lobe:
             th[m] = min(max(th[m], lo), hi)
 
-    @njit(cache=True)
+    @njit(cache=True, fastmath=_FM)
     def _lm(th, y, sat, wsh, W, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, censor_on, iters,
             max_slope, lo, hi, alpha, beta, d, s, Dd, Ds, tol, mss, mls):
-        """LM from ``th`` (in place). W, alpha, beta in/out. Returns (cost, converged)."""
+        """LM from ``th`` (in place). W, alpha, beta in/out. Returns (cost, converged).
+
+        The trial point's features are computed with their derivatives, so an accepted trial
+        needs no second evaluation (the numpy engine does the same)."""
         C, K = y.shape
         M = th.shape[0]
-        _features(th, m, ux, uy, use_lobe, False, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds)
+        _features(th, m, ux, uy, use_lobe, True, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds)
         for c in range(C):
             for k in range(K):
                 W[c, k] = wsh[k]
@@ -287,8 +292,11 @@ if AVAILABLE:
         an = np.zeros(C)
         bn = np.zeros(C)
         Wn = np.zeros((C, K))
+        dn = np.zeros(K)
+        sn = np.zeros(K)
+        Ddn = np.zeros(Dd.shape)
+        Dsn = np.zeros(Ds.shape)
         for _ in range(iters):
-            _features(th, m, ux, uy, use_lobe, True, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds)
             _step(y, W, d, s, Dd, Ds, alpha, beta, m, M, use_lobe, lam, mss, mls, step)
             moved = 0.0
             for j in range(M):
@@ -296,11 +304,11 @@ if AVAILABLE:
             _clip(thn, m, use_lobe, max_slope, lo, hi)
             for j in range(M):
                 moved = max(moved, abs(thn[j] - th[j]))
-            _features(thn, m, ux, uy, use_lobe, False, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds)
+            _features(thn, m, ux, uy, use_lobe, True, Lx, Ly, Lz, Xx, Xy, Xz, dn, sn, Ddn, Dsn)
             for c in range(C):
                 for k in range(K):
                     Wn[c, k] = W[c, k]
-            cn = _colours(y, sat, wsh, Wn, d, s, use_lobe, censor_on, 3, an, bn)
+            cn = _colours(y, sat, wsh, Wn, dn, sn, use_lobe, censor_on, 3, an, bn)
             acc = cn < cost
             small = abs(cost - cn) <= tol * cost + 1e-14 or moved < 1e-7
             if acc:
@@ -312,6 +320,13 @@ if AVAILABLE:
                     beta[c] = bn[c]
                     for k in range(K):
                         W[c, k] = Wn[c, k]
+                for k in range(K):
+                    d[k] = dn[k]
+                    s[k] = sn[k]
+                    for j in range(Dd.shape[0]):
+                        Dd[j, k] = Ddn[j, k]
+                    for j in range(Ds.shape[0]):
+                        Ds[j, k] = Dsn[j, k]
                 cost = cn
             else:
                 lam = min(lam * 8.0, 1e8)
@@ -320,7 +335,7 @@ if AVAILABLE:
                 break
         return cost, conv
 
-    @njit(cache=True, parallel=True)
+    @njit(cache=True, parallel=True, fastmath=_FM)
     def fit_pixels(Y, SAT, has_sat, WSH, Lx, Ly, Lz, Xx, Xy, Xz, cands, m, ux, uy, use_lobe, censor,
                    n_grid, max_slope, lo, hi, iters_naive, iters_censored, tol, mss, mls):
         P, C, K = Y.shape
@@ -373,11 +388,16 @@ if AVAILABLE:
                     else:
                         th[0] = sa
                         th[1] = sb
+                    # n_grid is made of doubling chains: s(2n) = s(n)^2, one exp per chain
                     for gi in range(n_ng):
                         if use_lobe:
                             th[m] = np.log(n_grid[gi])
-                        _features(th, m, ux, uy, use_lobe, False, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q],
-                                  d, s, Dd, Ds)
+                        if use_lobe and gi > 0 and abs(n_grid[gi] - 2.0 * n_grid[gi - 1]) < 1e-9 * n_grid[gi]:
+                            for k in range(K):
+                                s[k] = s[k] * s[k]
+                        else:
+                            _features(th, m, ux, uy, use_lobe, False, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q],
+                                      Xz[q], d, s, Dd, Ds)
                         Sdd = 0.0
                         Sds = 0.0
                         Sss = 0.0

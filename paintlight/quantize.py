@@ -214,18 +214,31 @@ def dequantize(planes: QuantizedPlanes) -> np.ndarray:
     return planes.dequantize()
 
 
-def compact_params(params: dict[str, np.ndarray], dtype=np.float16) -> dict[str, np.ndarray]:
-    """Parameter maps at storage precision: floating maps as ``dtype``, integer maps unchanged.
+#: parameter maps that cost nothing at float16 (measured on the synthetic oil, paper model,
+#: render against float32, grey levels RMS): kd 0.014, shininess 0.001. Not ``normal`` (0.16:
+#: sharp lobes amplify the orientation error), ``ks`` (degenerate fits reach 1e6, beyond float16)
+#: or PTM/HSH ``coef`` (0.17).
+HALF_PRECISION_MAPS = ("kd", "shininess")
 
-    float16 keeps 11 significant bits: about 5e-4 relative, far below one grey level for colours
-    and shininess (the measured render cost is in ``tests/test_quantize.py``).
+
+def compact_params(
+    params: dict[str, np.ndarray], names=HALF_PRECISION_MAPS, dtype=np.float16
+) -> dict[str, np.ndarray]:
+    """Parameter maps at storage precision: the floating maps in ``names`` as ``dtype``, others unchanged.
+
+    float16 keeps 11 significant bits (5e-4 relative): below a tenth of a grey level for colours
+    and shininess (:data:`HALF_PRECISION_MAPS`; measured costs there and in
+    ``tests/test_quantize.py``). A map with values beyond the small type's range stays as it is.
     """
     out = {}
     limit = float(np.finfo(dtype).max)
     for name, a in params.items():
         a = np.asarray(a)
-        # A map with values beyond the small type's range (a degenerate fit's huge ks) stays as is.
-        fits = np.issubdtype(a.dtype, np.floating) and (a.size == 0 or float(np.max(np.abs(a))) < limit)
+        fits = (
+            name in names
+            and np.issubdtype(a.dtype, np.floating)
+            and (a.size == 0 or float(np.max(np.abs(a))) < limit)
+        )
         out[name] = a.astype(dtype) if fits else a
     return out
 

@@ -118,7 +118,11 @@ def dome_directions(n_lights: int = 48, spread_deg: float = 75.0, n_rings: int =
     are rotated by half a step so that no two rings share an azimuth.
     """
     top = max(75.0, 90.0 - spread_deg)
-    elev = np.deg2rad(np.linspace(90.0 - spread_deg, top, n_rings)) if n_rings > 1 else np.deg2rad([90.0 - spread_deg])
+    elev = (
+        np.deg2rad(np.linspace(90.0 - spread_deg, top, n_rings))
+        if n_rings > 1
+        else np.deg2rad([90.0 - spread_deg])
+    )
     w = np.cos(elev)
     raw = w / w.sum() * n_lights
     counts = np.floor(raw).astype(int)
@@ -304,7 +308,9 @@ def _cast_shadow(height_mm: np.ndarray, pixel_mm: float, L: np.ndarray, n_steps:
     return shadow
 
 
-def render_truth(truth, lights, V=None, shadows=True, light_kind="directions", camera_mm=None, return_shadow=False):
+def render_truth(
+    truth, lights, V=None, shadows=True, light_kind="directions", camera_mm=None, return_shadow=False
+):
     """The physical ground-truth renderer: noiseless, unclipped linear images.
 
     Parameters
@@ -353,7 +359,7 @@ def render_truth(truth, lights, V=None, shadows=True, light_kind="directions", c
         ndl = np.einsum("hwc,hwc->hw", N, L)
         Hv = _unit(L + Vf)
         ndh = np.maximum(np.einsum("hwc,hwc->hw", N, Hv), 0.0)
-        lobe = np.where(ndl > 0, ndh ** n, 0.0).astype(np.float32)
+        lobe = np.where(ndl > 0, ndh**n, 0.0).astype(np.float32)
         img = kd * np.maximum(ndl, 0)[..., None] + ks * lobe[..., None]
         if shadows:
             shad[k] = _cast_shadow(hgt, px, L)
@@ -362,8 +368,23 @@ def render_truth(truth, lights, V=None, shadows=True, light_kind="directions", c
     return (out, shad) if return_shadow else out
 
 
-def _finish(cid, seed, clean, shad, truth, lights, light_kind, width_mm, height_mm, *,
-            saturate_fraction, exposure, noise, metadata, file_format) -> SynthCapture:
+def _finish(
+    cid,
+    seed,
+    clean,
+    shad,
+    truth,
+    lights,
+    light_kind,
+    width_mm,
+    height_mm,
+    *,
+    saturate_fraction,
+    exposure,
+    noise,
+    metadata,
+    file_format,
+) -> SynthCapture:
     """Calibrate the exposure, add noise, clip, and fold the exposure into the truth."""
     # Exposure: the level that saturates ``saturate_fraction`` of the samples (highlights), or
     # for a no-highlight capture, puts the brightest sample at 0.92 (nothing saturates).
@@ -421,8 +442,18 @@ def _check_size(width, height):
     return int(width), int(height)
 
 
-def make_oil(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, exposure=1.0, n_lights=43,
-             spread_deg=52.5, metallic=0.0) -> SynthCapture:
+def make_oil(
+    width=384,
+    height=288,
+    seed=0,
+    *,
+    noise=0.003,
+    relief=1.0,
+    exposure=1.0,
+    n_lights=43,
+    spread_deg=52.5,
+    metallic=0.0,
+) -> SynthCapture:
     """An oil painting with impasto, lit from the paper's arc (positions in mm).
 
     The painting is 400 mm wide (height from the aspect ratio); the 43 lights lie on an arc of
@@ -450,32 +481,79 @@ def make_oil(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, exposure
     W, H = _check_size(width, height)
     width_mm = 400.0
     px = width_mm / W
-    kd = _patches(_rng(seed, 1), H, W, 24, _OIL_PALETTE) * (
-        0.75 + 0.5 * _lowfreq(_rng(seed, 2), H, W, 5)
-    )[..., None]
+    kd = (
+        _patches(_rng(seed, 1), H, W, 24, _OIL_PALETTE)
+        * (0.75 + 0.5 * _lowfreq(_rng(seed, 2), H, W, 5))[..., None]
+    )
     kd = kd.astype(np.float32)
     amp = (0.5 * 0.0035 * width_mm, 1.0 * 0.0035 * width_mm)  # 0.7-1.4 mm per stroke
-    hgt = _strokes(_rng(seed, 3), H, W, 300, length=(0.03, 0.09), width=(0.006, 0.015), amp=amp,
-                   palette=_OIL_PALETTE, kd=kd)
+    hgt = _strokes(
+        _rng(seed, 3),
+        H,
+        W,
+        300,
+        length=(0.03, 0.09),
+        width=(0.006, 0.015),
+        amp=amp,
+        palette=_OIL_PALETTE,
+        kd=kd,
+    )
     # Paint piles up, but a thick layer levels out: soft ceiling at 3 mm, then the relief knob.
     hgt = (relief * 3.0 * np.tanh(hgt / 3.0)).astype(np.float32)
-    hgt += (relief * 0.02 * 0.0025 * width_mm) * gaussian_filter(_rng(seed, 4).standard_normal((H, W)), 0.8).astype(np.float32)
+    hgt += (relief * 0.02 * 0.0025 * width_mm) * gaussian_filter(
+        _rng(seed, 4).standard_normal((H, W)), 0.8
+    ).astype(np.float32)
     gloss = _lowfreq(_rng(seed, 5), H, W, 6)
     ksg = np.where(gloss < 0.3, 0.0, 0.05 + 0.25 * (gloss - 0.3) / 0.7).astype(np.float32)
     ks = np.repeat(ksg[..., None], 3, axis=-1)
     shin = (20.0 + 180.0 * _lowfreq(_rng(seed, 6), H, W, 4)).astype(np.float32)
     _gild(_rng(seed, 7), kd, ks, shin, metallic, H, W)
-    truth = {"kd": np.clip(kd, 0, 1), "ks": ks, "shininess": shin, "normal": _normals(hgt, px),
-             "height": hgt, "pixel_mm": np.float64(px)}
+    truth = {
+        "kd": np.clip(kd, 0, 1),
+        "ks": ks,
+        "shininess": shin,
+        "normal": _normals(hgt, px),
+        "height": hgt,
+        "pixel_mm": np.float64(px),
+    }
     lights = arc_positions(n_lights, spread_deg, 1000.0)
     clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
-    meta = {"title": "Synthetic oil study with impasto", "artist": "paintlight.synth", "year": 2026, "medium": "oil"}
-    return _finish("oil", seed, clean, shad, truth, lights, "positions", width_mm, H * px,
-                   saturate_fraction=0.02, exposure=exposure, noise=noise, metadata=meta, file_format="png8")
+    meta = {
+        "title": "Synthetic oil study with impasto",
+        "artist": "paintlight.synth",
+        "year": 2026,
+        "medium": "oil",
+    }
+    return _finish(
+        "oil",
+        seed,
+        clean,
+        shad,
+        truth,
+        lights,
+        "positions",
+        width_mm,
+        H * px,
+        saturate_fraction=0.02,
+        exposure=exposure,
+        noise=noise,
+        metadata=meta,
+        file_format="png8",
+    )
 
 
-def make_watercolour(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, exposure=1.0, n_lights=36,
-                     spread_deg=65.0, metallic=0.0) -> SynthCapture:
+def make_watercolour(
+    width=384,
+    height=288,
+    seed=0,
+    *,
+    noise=0.003,
+    relief=1.0,
+    exposure=1.0,
+    n_lights=36,
+    spread_deg=65.0,
+    metallic=0.0,
+) -> SynthCapture:
     """A watercolour: transparent washes on cold-pressed paper; no specular (``ks = 0``).
 
     The paper is 300 mm wide; the relief is the paper's tooth (fine texture) and cockling (slow
@@ -488,7 +566,9 @@ def make_watercolour(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, 
     px = width_mm / W
     paper = np.array([0.86, 0.84, 0.78], np.float32)
     absorb = np.zeros((H, W, 3), np.float32)
-    pig = np.array([[0.2, 0.9, 1.6], [1.5, 0.6, 0.2], [0.3, 1.2, 0.3], [0.2, 0.5, 1.0], [0.9, 1.2, 1.5]], np.float32)
+    pig = np.array(
+        [[0.2, 0.9, 1.6], [1.5, 0.6, 0.2], [0.3, 1.2, 0.3], [0.2, 0.5, 1.0], [0.9, 1.2, 1.5]], np.float32
+    )
     for i, c in enumerate(pig):
         f = _lowfreq(_rng(seed, 10 + i), H, W, 4)
         d = np.clip((f - 0.55) / 0.2, 0, 1)
@@ -502,19 +582,53 @@ def make_watercolour(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, 
     ks = np.zeros((H, W, 3), np.float32)
     shin = np.ones((H, W), np.float32)
     _gild(_rng(seed, 22), kd, ks, shin, metallic, H, W)
-    truth = {"kd": kd, "ks": ks, "shininess": shin, "normal": _normals(hgt, px), "height": hgt,
-             "pixel_mm": np.float64(px)}
+    truth = {
+        "kd": kd,
+        "ks": ks,
+        "shininess": shin,
+        "normal": _normals(hgt, px),
+        "height": hgt,
+        "pixel_mm": np.float64(px),
+    }
     lights = dome_positions(n_lights, spread_deg, 900.0, n_rings=3)
     clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
-    meta = {"title": "Synthetic watercolour washes", "artist": "paintlight.synth", "year": 2026,
-            "medium": "watercolour"}
+    meta = {
+        "title": "Synthetic watercolour washes",
+        "artist": "paintlight.synth",
+        "year": 2026,
+        "medium": "watercolour",
+    }
     sat = 0.0 if metallic <= 0 else 0.01
-    return _finish("watercolour", seed, clean, shad, truth, lights, "positions", width_mm, H * px,
-                   saturate_fraction=sat, exposure=exposure, noise=noise, metadata=meta, file_format="jpeg")
+    return _finish(
+        "watercolour",
+        seed,
+        clean,
+        shad,
+        truth,
+        lights,
+        "positions",
+        width_mm,
+        H * px,
+        saturate_fraction=sat,
+        exposure=exposure,
+        noise=noise,
+        metadata=meta,
+        file_format="jpeg",
+    )
 
 
-def make_dome(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, exposure=1.0, n_lights=48,
-              spread_deg=75.0, metallic=0.15) -> SynthCapture:
+def make_dome(
+    width=384,
+    height=288,
+    seed=0,
+    *,
+    noise=0.003,
+    relief=1.0,
+    exposure=1.0,
+    n_lights=48,
+    spread_deg=75.0,
+    metallic=0.15,
+) -> SynthCapture:
     """A tempera panel with gold leaf, lit from a dome: unit directions on four rings.
 
     The panel is 500 mm wide. Egg tempera is laid in short hatching strokes of low relief with a
@@ -525,27 +639,67 @@ def make_dome(width=384, height=288, seed=0, *, noise=0.003, relief=1.0, exposur
     W, H = _check_size(width, height)
     width_mm = 500.0
     px = width_mm / W
-    kd = _patches(_rng(seed, 30), H, W, 16, _OIL_PALETTE) * (
-        0.8 + 0.4 * _lowfreq(_rng(seed, 31), H, W, 5)
-    )[..., None]
+    kd = (
+        _patches(_rng(seed, 30), H, W, 16, _OIL_PALETTE)
+        * (0.8 + 0.4 * _lowfreq(_rng(seed, 31), H, W, 5))[..., None]
+    )
     kd = kd.astype(np.float32)
     amp = (0.3 * relief * 0.002 * width_mm, 0.6 * relief * 0.002 * width_mm)
-    hgt = _strokes(_rng(seed, 32), H, W, 700, length=(0.015, 0.04), width=(0.004, 0.008), amp=amp,
-                   palette=_OIL_PALETTE, kd=kd, curl=0.1, bristle=0.1)
+    hgt = _strokes(
+        _rng(seed, 32),
+        H,
+        W,
+        700,
+        length=(0.015, 0.04),
+        width=(0.004, 0.008),
+        amp=amp,
+        palette=_OIL_PALETTE,
+        kd=kd,
+        curl=0.1,
+        bristle=0.1,
+    )
     ksg = (0.03 + 0.07 * _lowfreq(_rng(seed, 33), H, W, 5)).astype(np.float32)
     ks = np.repeat(ksg[..., None], 3, axis=-1)
     shin = (10.0 + 30.0 * _lowfreq(_rng(seed, 34), H, W, 4)).astype(np.float32)
     _gild(_rng(seed, 35), kd, ks, shin, metallic, H, W)
-    truth = {"kd": np.clip(kd, 0, 1), "ks": ks, "shininess": shin, "normal": _normals(hgt, px),
-             "height": hgt, "pixel_mm": np.float64(px)}
+    truth = {
+        "kd": np.clip(kd, 0, 1),
+        "ks": ks,
+        "shininess": shin,
+        "normal": _normals(hgt, px),
+        "height": hgt,
+        "pixel_mm": np.float64(px),
+    }
     lights = dome_directions(n_lights, spread_deg, 4)
     clean, shad = render_truth(truth, lights, light_kind="directions", return_shadow=True)
-    meta = {"title": "Synthetic gilded tempera panel", "artist": "paintlight.synth", "year": 2026,
-            "medium": "tempera"}
-    return _finish("dome", seed, clean, shad, truth, lights, "directions", width_mm, H * px,
-                   saturate_fraction=0.015, exposure=exposure, noise=noise, metadata=meta, file_format="tiff16")
+    meta = {
+        "title": "Synthetic gilded tempera panel",
+        "artist": "paintlight.synth",
+        "year": 2026,
+        "medium": "tempera",
+    }
+    return _finish(
+        "dome",
+        seed,
+        clean,
+        shad,
+        truth,
+        lights,
+        "directions",
+        width_mm,
+        H * px,
+        saturate_fraction=0.015,
+        exposure=exposure,
+        noise=noise,
+        metadata=meta,
+        file_format="tiff16",
+    )
 
 
 def make_collection(width=384, height=288, seed=0) -> list[SynthCapture]:
     """The sample collection: ``[make_oil, make_watercolour, make_dome]`` at one size and seed."""
-    return [make_oil(width, height, seed), make_watercolour(width, height, seed), make_dome(width, height, seed)]
+    return [
+        make_oil(width, height, seed),
+        make_watercolour(width, height, seed),
+        make_dome(width, height, seed),
+    ]

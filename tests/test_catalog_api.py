@@ -24,7 +24,9 @@ def cat(tmp_path):
 
 def test_versions_count_up_and_old_ones_stay_readable(cat):
     for seed in range(3):
-        assert cat.write_asset("oil", make_asset(seed=seed), record(seed=seed, fit_rms=5.0 - seed)) == seed + 1
+        assert (
+            cat.write_asset("oil", make_asset(seed=seed), record(seed=seed, fit_rms=5.0 - seed)) == seed + 1
+        )
     assert cat.write_asset("tempera", make_asset(seed=9), record(seed=9)) == 1
     assert cat.versions("oil") == [1, 2, 3]
     for seed in range(3):
@@ -33,7 +35,12 @@ def test_versions_count_up_and_old_ones_stay_readable(cat):
     assert [r.metrics.fit_rms for r in cat.history("oil")] == [5.0, 4.0, 3.0]
     assert [(r.id, r.version) for r in cat.list()] == [("oil", 3), ("tempera", 1)]
     assert cat.resolve_version("oil", None) == cat.resolve_version("oil", "latest") == 3
-    assert cat.resolve_version("oil", "v2") == cat.resolve_version("oil", "2") == cat.resolve_version("oil", 2) == 2
+    assert (
+        cat.resolve_version("oil", "v2")
+        == cat.resolve_version("oil", "2")
+        == cat.resolve_version("oil", 2)
+        == 2
+    )
     rec = cat.get("oil", 2)
     assert rec.inputs == {"img01.png": f"{1:064x}"} and rec.capture_revision == "rev1"
     assert rec.provenance["package_version"] == "0.1.0"
@@ -63,7 +70,9 @@ def test_tags(cat):
     with pytest.raises(CatalogError, match="already names version 1"):
         cat.tag("oil", 3, "spring")
     assert cat.resolve_version("oil", "spring") == 1
-    np.testing.assert_array_equal(cat.load_asset("oil", "spring").params["lobe"], make_asset(seed=0).params["lobe"])
+    np.testing.assert_array_equal(
+        cat.load_asset("oil", "spring").params["lobe"], make_asset(seed=0).params["lobe"]
+    )
     assert cat.tag("oil", 3, "spring", force=True) == 3
     assert cat.get("oil", "spring").tags == ("spring",)
     with pytest.raises(CatalogError, match="no version or tag 'autumn'.*tags: spring"):
@@ -74,8 +83,24 @@ def test_tags(cat):
         cat.resolve_version("nope", None)
 
 
-@pytest.mark.parametrize("bad", ["../evil", "a/b", "/abs", "a\x00b", ".hidden", "", "x" * 129, "..",
-                                 "oil'; DROP TABLE asset_versions; --", "a b", "a\\b", None, 3])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "../evil",
+        "a/b",
+        "/abs",
+        "a\x00b",
+        ".hidden",
+        "",
+        "x" * 129,
+        "..",
+        "oil'; DROP TABLE asset_versions; --",
+        "a b",
+        "a\\b",
+        None,
+        3,
+    ],
+)
 def test_hostile_asset_ids_are_rejected(tmp_path, bad):
     cat = Catalog(tmp_path / "home")
     with pytest.raises(CatalogError, match="invalid asset id"):
@@ -90,7 +115,9 @@ def test_hostile_asset_ids_are_rejected(tmp_path, bad):
     assert sorted(p.name for p in (tmp_path / "home" / "assets").iterdir()) == [".staging"]
 
 
-@pytest.mark.parametrize("bad", ["../t", "v3", "3", "latest", "V12", "x'; DROP TABLE tags; --", "", "-x", "a/b"])
+@pytest.mark.parametrize(
+    "bad", ["../t", "v3", "3", "latest", "V12", "x'; DROP TABLE tags; --", "", "-x", "a/b"]
+)
 def test_hostile_tag_names_are_rejected(cat, bad):
     cat.write_asset("oil", make_asset(), record())
     with pytest.raises(CatalogError, match="invalid tag name"):
@@ -103,7 +130,7 @@ def test_hostile_tag_names_are_rejected(cat, bad):
 def test_version_specs_that_look_like_sql_are_plain_values(cat):
     cat.write_asset("oil", make_asset(), record())
     cat.tag("oil", 1, "spring")
-    for spec in ("spring' OR '1'='1", "1; DROP TABLE tags", "x\" OR 1=1 --"):
+    for spec in ("spring' OR '1'='1", "1; DROP TABLE tags", 'x" OR 1=1 --'):
         with pytest.raises(CatalogError, match="has no version or tag"):
             cat.resolve_version("oil", spec)
     assert cat.conn.execute("SELECT COUNT(*) FROM tags").fetchone()[0] == 1
@@ -136,7 +163,11 @@ def test_query_filters_on_metadata_and_metrics(cat):
     assert ids(("medium", "like", "%col%")) == [("water", 1)]
     assert ids(("medium", "!=", "oil")) == [("tempera", 1), ("water", 1)]
     assert ids(("version", "=", "2")) == [("oil", 2)]
-    assert ids(("model", "=", "paper"), ("components", "=", "2")) == [("oil", 2), ("tempera", 1), ("water", 1)]
+    assert ids(("model", "=", "paper"), ("components", "=", "2")) == [
+        ("oil", 2),
+        ("tempera", 1),
+        ("water", 1),
+    ]
     assert ids(("bytes_per_pixel", "=", "25")) == [("oil", 2), ("tempera", 1), ("water", 1)]
     assert ids(("heldout_rms", "<", "4")) == [("oil", 2), ("water", 1)]  # fit + 1 in record()
     assert ids(("heldout_rms", "<", "3.5")) == [("water", 1)]
@@ -149,8 +180,9 @@ def test_query_filters_on_metadata_and_metrics(cat):
     assert ids(("artist", "like", "O'K%")) == [("water", 1)]
 
 
-@pytest.mark.parametrize("value", ["oil' OR '1'='1", "oil'; DROP TABLE asset_versions; --",
-                                   "x') OR 1=1 --", "%' OR 1=1 --"])
+@pytest.mark.parametrize(
+    "value", ["oil' OR '1'='1", "oil'; DROP TABLE asset_versions; --", "x') OR 1=1 --", "%' OR 1=1 --"]
+)
 def test_query_injection_attempts_are_values(cat, value):
     _collection(cat)
     assert cat.query([("medium", "=", value)]) == []
@@ -165,7 +197,9 @@ def test_query_whitelist_errors_name_the_problem(cat):
         cat.query([("p.medium", "=", "oil")])
     with pytest.raises(CatalogError, match="unknown field 'medium; DROP TABLE tags'"):
         cat.query([("medium; DROP TABLE tags", "=", "oil")])
-    with pytest.raises(CatalogError, match="unknown operator '= 1 OR 1=1 --'.*operators: = != < <= > >= like"):
+    with pytest.raises(
+        CatalogError, match="unknown operator '= 1 OR 1=1 --'.*operators: = != < <= > >= like"
+    ):
         cat.query([("medium", "= 1 OR 1=1 --", "oil")])
     with pytest.raises(CatalogError, match="'1; DROP TABLE tags' is not a number"):
         cat.query([("fit_rms", "<", "1; DROP TABLE tags")])
@@ -180,8 +214,13 @@ def test_query_whitelist_errors_name_the_problem(cat):
 def test_crash_between_rename_and_commit_leaves_no_visible_version(tmp_path):
     cat = Catalog(tmp_path)
     cat.write_asset("oil", make_asset(seed=1), record(seed=1))
-    proc = subprocess.run([sys.executable, "-m", "tests.test_catalog_support", "crash", str(tmp_path), "2"],
-                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "tests.test_catalog_support", "crash", str(tmp_path), "2"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 3, proc.stderr
     orphan = tmp_path / "assets" / "oil" / "v2.zarr"
     assert orphan.is_dir()  # the crashed publisher did rename its data into place...
@@ -212,3 +251,29 @@ def test_a_failed_commit_puts_the_data_back(tmp_path):
     assert list((tmp_path / "assets" / ".staging").iterdir()) == []  # write_asset discarded it
     del cat._before_commit
     assert cat.write_asset("oil", a, record()) == 1
+
+
+def test_a_tampered_row_path_is_not_followed(tmp_path):
+    cat = Catalog(tmp_path / "home")
+    cat.write_asset("oil", make_asset(), record())
+    # bypass the immutability trigger as an attacker with write access to the file would
+    cat.conn.execute("DROP TRIGGER asset_versions_no_update")
+    cat.conn.execute("UPDATE asset_versions SET path = '../../outside/v1.zarr'")
+    with pytest.raises(CatalogError, match="corrupt catalog row"):
+        cat.load_asset("oil")
+
+
+def test_records_round_trip_through_json(cat):
+    import json
+
+    from catalog.records import RECORD_SCHEMA_VERSION, VersionRecord
+
+    cat.write_asset("oil", make_asset(), record(metrics={"fit_rms": 2.5, "fit_seconds": 3.0, "tiles": 4}))
+    cat.tag("oil", 1, "first")
+    rec = cat.get("oil")
+    d = json.loads(json.dumps(rec.to_dict()))
+    assert VersionRecord.from_dict(d) == rec
+    assert d["schema_version"] == RECORD_SCHEMA_VERSION and d["tags"] == ["first"]
+    assert d["metrics"] == {"fit_rms": 2.5, "bytes_per_pixel": 25.0, "fit_seconds": 3.0, "tiles": 4}
+    with pytest.raises(AttributeError):
+        rec.version = 2  # frozen

@@ -18,8 +18,13 @@ READERS = 2
 
 
 def _start(*args):
-    return subprocess.Popen([sys.executable, "-m", "tests.test_catalog_support", *map(str, args)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "tests.test_catalog_support", *map(str, args)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def test_concurrent_publishers_and_readers(tmp_path):
@@ -43,6 +48,8 @@ def test_concurrent_publishers_and_readers(tmp_path):
     shared = sorted(v for i in got for v, _ in got[i]["shared"])
     assert shared == list(range(1, WRITERS * ROUNDS + 1))
     assert cat.versions("shared") == shared
+    created = [r.created for r in cat.history("shared")]
+    assert created == sorted(created)  # numbers are handed out in time order
     for i in range(WRITERS):
         own = [v for v, _ in got[i][f"own-{i}"]]
         assert own == list(range(1, ROUNDS + 1)) and cat.versions(f"own-{i}") == own

@@ -32,16 +32,21 @@ def _write_v1_catalog(home):
     (home / "assets" / "oil").mkdir()
     os.rename(staging, home / "assets" / "oil" / "v1.zarr")
     md = json.dumps(asset.metadata)
-    conn.execute("INSERT INTO paintings VALUES ('oil', 'Test', 'Nobody', 1650, 'oil', 90, 60, ?, "
-                 "'2026-03-01T10:00:00.000000Z', '2026-03-01T10:00:00.000000Z')", (md,))
-    conn.execute("INSERT INTO capture_revisions VALUES ('oil', 'rev1', '{\"a.png\": \"ff\"}', "
-                 "'2026-03-01T10:00:00.000000Z')")
+    conn.execute(
+        "INSERT INTO paintings VALUES ('oil', 'Test', 'Nobody', 1650, 'oil', 90, 60, ?, "
+        "'2026-03-01T10:00:00.000000Z', '2026-03-01T10:00:00.000000Z')",
+        (md,),
+    )
+    conn.execute(
+        "INSERT INTO capture_revisions VALUES ('oil', 'rev1', '{\"a.png\": \"ff\"}', "
+        "'2026-03-01T10:00:00.000000Z')"
+    )
     conn.execute(
         "INSERT INTO asset_versions (painting_id, version, created, model, components, settings_json, "
         "settings_hash, capture_revision, fit_rms, heldout_rms, heldout_psnr, bytes_per_pixel, fit_seconds, "
         "metrics_json, provenance_json, metadata_json, record_schema, path, data_uuid) VALUES "
         "('oil', 1, '2026-03-01T10:00:00.000000Z', 'paper', 2, '{\"model\":\"paper\"}', 'h1', 'rev1', "
-        "4.5, 5.5, 33.0, ?, 12.0, '{\"fit_rms\":4.5}', '{\"package_version\":\"0.0.9\"}', ?, 1, "
+        '4.5, 5.5, 33.0, ?, 12.0, \'{"fit_rms":4.5}\', \'{"package_version":"0.0.9"}\', ?, 1, '
         "'assets/oil/v1.zarr', ?)",
         (attrs["bytes_per_pixel"], md, attrs["uuid"]),
     )

@@ -67,8 +67,12 @@ def test_uint16_and_float_coefficients_and_no_residual(tmp_path):
     b = cat.load_asset("plain")
     assert b.coeffs is None and b.residual_basis is None and b.residual_mean is None and b.n_components == 0
     assert cat.get("plain").metrics.bytes_per_pixel == 23.0
-    assert store.planned_bytes_per_pixel({"kd": (3,), "ks": (3,), "normal": (3,), "shininess": (), "lobe": ()},
-                                         13, 8, {"lobe": np.uint8}) == 36.0
+    assert (
+        store.planned_bytes_per_pixel(
+            {"kd": (3,), "ks": (3,), "normal": (3,), "shininess": (), "lobe": ()}, 13, 8, {"lobe": np.uint8}
+        )
+        == 36.0
+    )
 
 
 def test_tiles_written_by_workers_reassemble_exactly(tmp_path):
@@ -77,9 +81,16 @@ def test_tiles_written_by_workers_reassemble_exactly(tmp_path):
     full = make_asset(H=H, W=W, K=K, C=C, M=M, seed=5)
     cat = Catalog(tmp_path)
     staging = cat.create_staging(
-        "tiled", shape=(H, W), model="paper",
+        "tiled",
+        shape=(H, W),
+        model="paper",
         param_shapes={"kd": (C,), "ks": (C,), "normal": (3,), "shininess": (), "lobe": ()},
-        param_dtypes={"lobe": np.uint8}, channels=C, n_lights=K, n_components=M, coeff_bits=8, tile=T,
+        param_dtypes={"lobe": np.uint8},
+        channels=C,
+        n_lights=K,
+        n_components=M,
+        coeff_bits=8,
+        tile=T,
     )
     g = store.open_staging(staging)
     assert g["params/kd"].chunks == (T, T, C) and g["coeffs"].chunks == (T, T, M)
@@ -141,8 +152,9 @@ def test_staging_checks(tmp_path):
     with pytest.raises(CatalogError, match="made by create_staging"):
         cat.publish("oil", tmp_path / "elsewhere.zarr", meta, record())
     with pytest.raises(CatalogError, match="float16 range"):
-        store.write_param_tile(store.open_staging(staging), "kd", slice(0, 1), slice(0, 1),
-                               np.full((1, 1, 3), 1e6))
+        store.write_param_tile(
+            store.open_staging(staging), "kd", slice(0, 1), slice(0, 1), np.full((1, 1, 3), 1e6)
+        )
     assert cat.publish("oil", staging, meta, record()) == 1
     # a sealed group refuses further writes, and data that is not the registered folder is refused
     with pytest.raises(CatalogError, match="sealed"):

@@ -34,10 +34,14 @@ def make_asset(H=6, W=9, K=5, C=3, M=2, seed=0, model="paper", bits=8, metadata=
     rng = np.random.default_rng(seed)
     params = {
         "kd": rng.uniform(0.05, 0.9, (H, W, C)).astype(np.float32),
-        "ks": (rng.uniform(0, 0.5, (H, W, C)) if model != "diffuse" else np.zeros((H, W, C))).astype(np.float32),
+        "ks": (rng.uniform(0, 0.5, (H, W, C)) if model != "diffuse" else np.zeros((H, W, C))).astype(
+            np.float32
+        ),
         "normal": unit_normals(rng, H, W),
         "shininess": rng.uniform(5, 200, (H, W)).astype(np.float32),
-        "lobe": (rng.random((H, W)) < 0.5).astype(np.uint8) if model != "diffuse" else np.zeros((H, W), np.uint8),
+        "lobe": (rng.random((H, W)) < 0.5).astype(np.uint8)
+        if model != "diffuse"
+        else np.zeros((H, W), np.uint8),
     }
     coeffs = None
     basis = None
@@ -70,7 +74,12 @@ def record(seed=0, fit_rms=3.0, **extra) -> dict:
     rec = {
         "settings": {"model": "paper", "components": 2, "seed": seed},
         "capture_revision": f"rev{seed}",
-        "metrics": {"fit_rms": fit_rms, "fit_seconds": 1.5, "heldout_rms": fit_rms + 1.0, "heldout_psnr": 35.0},
+        "metrics": {
+            "fit_rms": fit_rms,
+            "fit_seconds": 1.5,
+            "heldout_rms": fit_rms + 1.0,
+            "heldout_psnr": 35.0,
+        },
         "provenance": {"inputs": {"img01.png": f"{seed:064x}"}},
     }
     rec.update(extra)
@@ -89,8 +98,9 @@ def _writer(home: str, ident: int, rounds: int, out: str) -> None:
     for r in range(rounds):
         for asset_id in ("shared", f"own-{ident}"):
             seed = ident * 1000 + r
-            v = cat.write_asset(asset_id, make_asset(H=8, W=8, K=4, M=1, seed=seed),
-                                record(seed=seed, fit_rms=float(seed)))
+            v = cat.write_asset(
+                asset_id, make_asset(H=8, W=8, K=4, M=1, seed=seed), record(seed=seed, fit_rms=float(seed))
+            )
             got[asset_id].append([v, seed])
     cat.close()
     Path(out).write_text(json.dumps(got))

@@ -27,7 +27,7 @@ def result():
 
 def _row(result, capture, method):
     rows = [r for r in result["results"] if r["capture"] == capture and r["method"] == method]
-    assert len(rows) == 1, f"expected one {method} row on {capture}: {[r['method'] for r in result['results']]}"
+    assert len(rows) == 1, f"expected one {method} row on {capture}"
     assert rows[0]["error"] is None, rows[0]["error"]
     return rows[0]
 

@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from paintlight.errors import InputError
-from workflow.imageio import DEFAULT_MAX_PIXELS, check_size, max_pixels_limit, read_header, read_image, write_image
+from workflow.imageio import (
+    DEFAULT_MAX_PIXELS,
+    check_size,
+    max_pixels_limit,
+    read_header,
+    read_image,
+    write_image,
+)
 
 
 def _ramp16(h=48, w=64, c=3):
@@ -77,7 +84,12 @@ def _forged_png(width, height):
     """A valid-looking PNG header claiming a huge image, with a tiny body."""
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))  # noqa: E731
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 10)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(b"\0" * 10))
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_decompression_bomb_refused_from_header(tmp_path):

@@ -34,7 +34,7 @@ from workflow.tiles import reduction_tree, tile_grid
 
 BIN = Path(sys.executable).parent
 TILE = 32
-SETTINGS = Settings(model="auto", components=4)
+SETTINGS = Settings(model="paper", components=4)
 
 
 # ------------------------------------------------------------------------------------------ fixtures
@@ -222,12 +222,12 @@ def test_existing_cluster_from_another_working_directory(serial_reference, oil, 
         for _ in range(2):
             procs.append(subprocess.Popen(
                 [str(BIN / "dask"), "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-dashboard",
-                 "--host", "127.0.0.1"],
+                 "--no-nanny", "--host", "127.0.0.1"],
                 cwd=wd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         # a relative --home: the command must hand the workers absolute paths
         out = subprocess.run(
             [str(BIN / "workflow"), "run", "--scheduler", f"tcp://127.0.0.1:{port}", "--home", "h",
-             "--components", "4", "--json"],
+             "--model", "paper", "--components", "4", "--json"],
             cwd=client_cwd, env=env, capture_output=True, text=True, timeout=240,
         )
         assert out.returncode == 0, out.stderr
@@ -276,10 +276,10 @@ def test_rerun_does_nothing_and_new_settings_make_a_new_version(oil, tmp_path):
 
 
 def test_kill_9_of_workflow_then_rerun_reuses_tiles_and_publishes_once(tmp_path):
-    cap = make_oil(128, 100, seed=5)  # 7 x 4 = 28 tiles of 16 (ragged bottom row)
+    cap = make_oil(96, 84, seed=5)  # 6 x 6 = 36 tiles of 16 (ragged bottom row)
     home = make_home(tmp_path / "home", cap)
     ref = make_home(tmp_path / "ref", cap)
-    args = ["run", "--serial", "--tile", "16", "--components", "3", "--silent", "--json"]
+    args = ["run", "--serial", "--tile", "16", "--model", "paper", "--components", "3", "--silent", "--json"]
     proc = subprocess.Popen([str(BIN / "workflow"), *args, "--home", str(home)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     done_at_kill = 0
@@ -298,14 +298,14 @@ def test_kill_9_of_workflow_then_rerun_reuses_tiles_and_publishes_once(tmp_path)
     with Catalog(home) as cat:
         assert cat.ids() == []  # nothing half-published is visible
     markers = len(list(home.glob("work/oil/*/tiles/*.done")))
-    assert 3 <= markers < 28
+    assert 3 <= markers < 36
 
     out = subprocess.run([str(BIN / "workflow"), *args, "--home", str(home)], capture_output=True, text=True,
                          timeout=240)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)["captures"][0]
     assert r["status"] == "published" and r["version"] == 1
-    assert r["tiles"] == 28 and r["tiles_reused"] == markers and r["tiles_fitted"] == 28 - markers
+    assert r["tiles"] == 36 and r["tiles_reused"] == markers and r["tiles_fitted"] == 36 - markers
     with Catalog(home) as cat:
         assert cat.versions("oil") == [1]
         assert list(cat.staging_dir.iterdir()) == []
@@ -339,10 +339,10 @@ def test_plain_progress_lines_and_silent(oil, tmp_path):
     assert row[7] == "1"
 
     res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--serial", "--silent",
-                                             "--components", "2"])
+                                             "--components", "1"])
     assert res.exit_code == 0, res.output
-    assert res.stderr == ""
-    assert "published" in res.stdout
+    assert res.stderr == ""  # not even the "up to date" note
+    assert "up to date" in res.stdout
 
 
 def test_log_progress_reports_rate_and_eta():

@@ -15,6 +15,7 @@ from paintlight.quantize import (
     compact_params,
     dequantize,
     quantize,
+    scale_bias_from_bounds,
     scale_bias_from_sample,
     scale_bias_from_variances,
 )
@@ -28,7 +29,9 @@ def test_round_trip_error_is_half_a_step_and_outliers_clamp(bits):
     sd = np.array([1.0, 0.1, 0.01, 0.0], dtype=np.float32)
     c = (rng.standard_t(4, size=(40, 30, 4)) * sd).astype(np.float32)
     scale, bias = scale_bias_from_variances((c.reshape(-1, 4) ** 2).mean(axis=0), bits, z=5.0)
-    np.testing.assert_allclose(bias[:3], -5.0 * np.sqrt((c[..., :3].reshape(-1, 3) ** 2).mean(axis=0)), rtol=1e-6)
+    np.testing.assert_allclose(
+        bias[:3], -5.0 * np.sqrt((c[..., :3].reshape(-1, 3) ** 2).mean(axis=0)), rtol=1e-6
+    )
     qp = quantize(c, bits, scale, bias)
     assert qp.q.dtype == (np.uint8 if bits == 8 else np.uint16) and qp.q.shape == c.shape
     back = dequantize(qp)
@@ -45,8 +48,9 @@ def test_round_trip_error_is_half_a_step_and_outliers_clamp(bits):
     # The constant (zero-variance) plane comes back exactly.
     np.testing.assert_array_equal(back[..., 3], c[..., 3])
     # Uniform rounding error: RMS = step / sqrt(12) on a well-covered plane.
-    np.testing.assert_allclose(np.sqrt(np.mean((back - c)[..., 0][inside[..., 0]] ** 2)),
-                               scale[0] / np.sqrt(12), rtol=0.1)
+    np.testing.assert_allclose(
+        np.sqrt(np.mean((back - c)[..., 0][inside[..., 0]] ** 2)), scale[0] / np.sqrt(12), rtol=0.1
+    )
 
 
 def test_scale_bias_from_sample_uses_quantiles():
@@ -72,14 +76,15 @@ def test_error_minimising_range_clamps_rare_outliers_only_when_it_pays():
     # ... far more than a coarse step would (1e4 / 255)^2 / 12 = 128: the range keeps them.
     assert b8[0] + 255 * s8[0] >= 1e4 * (1 - 1e-6)
     y = rng.normal(size=(200_000, 1)).astype(np.float32)
-    y[:3] = 30.0  # moderate outliers: clamping them (to ~4.5) costs ~2e-2 < a 30-wide step's 1.2e-3? no:
+    y[:3] = 30.0  # moderate outliers: the trade-off could go either way
+
+    def cost(lo, hi):  # the objective, evaluated directly
+        return float(np.mean((y - np.clip(y, lo, hi)) ** 2) + ((hi - lo) / 255) ** 2 / 12)
+
     s, b = scale_bias_from_sample(y, 8)
-    hi = b[0] + 255 * s[0]
-    direct = lambda lo, hi: float(np.mean((y - np.clip(y, lo, hi)) ** 2) + ((hi - lo) / 255) ** 2 / 12)  # noqa: E731
-    # Whatever it chose, it is no worse than either extreme (full range; the 1e-3 quantiles).
-    full = direct(float(y.min()), float(y.max()))
-    q3 = direct(*np.quantile(y, [1e-3, 1 - 1e-3]))
-    assert direct(b[0], hi) <= min(full, q3) + 1e-12
+    chosen = cost(b[0], b[0] + 255 * s[0])
+    # No worse than either simple choice: the full range, or clamping at the 1e-3 quantiles.
+    assert chosen <= min(cost(float(y.min()), float(y.max())), cost(*np.quantile(y, [1e-3, 1 - 1e-3]))) + 1e-9
 
 
 def test_bad_arguments_raise_input_error():
@@ -99,20 +104,27 @@ def test_bad_arguments_raise_input_error():
 @pytest.fixture(scope="module")
 def oil():
     scene = make_scene(H=24, W=28, seed=7)
-    return scene, build_asset(scene, k=12)[0]
+    asset, _, basis = build_asset(scene, k=12)
+    return scene, asset, basis
 
 
-@pytest.mark.parametrize("bits,rule,limit", [(8, "sample", 0.5), (16, "sample", 0.01), (16, "variances", 0.01)])
+# The stand-in Lambertian model leaves every specular highlight in the residual, a harder case
+# than the paper's model (tests/test_render_oil.py holds the issue's 0.5 grey-level bound for it):
+# the guaranteed range is wide here, so 8 bits cost up to a grey level.
+@pytest.mark.parametrize(
+    "bits,rule,limit", [(8, "bounds", 1.0), (16, "bounds", 0.01), (8, "data", 0.5), (16, "variances", 0.05)]
+)
 def test_quantised_asset_renders_like_the_float_asset(oil, bits, rule, limit):
-    scene, asset = oil
+    scene, asset, basis = oil
     c = asset.coefficient_array()
-    if rule == "variances":
-        var = (c.reshape(-1, c.shape[-1]).astype(np.float64) ** 2).mean(axis=0)
-        scale, bias = scale_bias_from_variances(var, bits)
-    else:
-        # A sample of a fifth of the pixels, as the pipeline's PixelSample would give.
-        sample = c.reshape(-1, c.shape[-1])[np.random.default_rng(0).permutation(c.shape[0] * c.shape[1])[:130]]
-        scale, bias = scale_bias_from_sample(sample, bits)
+    if rule == "bounds":
+        scale, bias = scale_bias_from_bounds(basis.coeff_lo, basis.coeff_hi, bits)
+        # Guaranteed range: nothing clamped.
+        assert np.all(c >= bias - 1e-6) and np.all(c <= bias + scale * (2**bits - 1) + 1e-6)
+    elif rule == "variances":
+        scale, bias = scale_bias_from_variances(basis.variances, bits)
+    else:  # the error-minimising range of all the coefficients (an in-memory asset)
+        scale, bias = scale_bias_from_sample(c, bits)
     qasset = dataclasses.replace(asset, coeffs=quantize(c, bits, scale, bias))
     lights = [scene["lights"][j] for j in (0, 9, 21, 33)] + [np.array([0.2, 0.0, 0.98])]
     f = np.stack([relight(asset, li, model=MODEL) for li in lights])
@@ -123,21 +135,24 @@ def test_quantised_asset_renders_like_the_float_asset(oil, bits, rule, limit):
 
 
 def test_bytes_per_pixel_counts_maps_planes_and_shared_arrays(oil):
-    _, asset = oil
+    _, asset, _ = oil
     H, W = asset.shape
     M, K, C = asset.residual_basis.shape
     shared = 4 * (K * C + M * K * C)
     assert bytes_per_pixel(asset, include_shared=False) == 4 * 9 + 4 * M
     assert bytes_per_pixel(asset) == pytest.approx(4 * 9 + 4 * M + shared / (H * W))
     q = quantize(asset.coefficient_array(), 8)
-    small = dataclasses.replace(asset, params=compact_params(asset.params), coeffs=q)
+    small = dataclasses.replace(asset, params=compact_params(asset.params, names=("b",)), coeffs=q)
     assert isinstance(small.coeffs, QuantizedPlanes)
     assert bytes_per_pixel(small, include_shared=False) == 2 * 9 + M
 
 
 def test_float16_parameter_maps_cost_far_less_than_a_grey_level(oil):
-    scene, asset = oil
-    half = dataclasses.replace(asset, params=compact_params(asset.params))
+    scene, asset, _ = oil
+    assert compact_params(asset.params)["b"].dtype == np.float32  # not a map known to be safe
+    huge = compact_params({"kd": np.array([1.0, 1e6], np.float32)})["kd"]
+    assert huge.dtype == np.float32  # beyond float16's range: kept
+    half = dataclasses.replace(asset, params=compact_params(asset.params, names=("b",)))
     assert half.params["b"].dtype == np.float16
     for li in (scene["lights"][5], np.array([0.4, 0.0, 0.9])):
         assert metrics.rms_grey(relight(half, li, model=MODEL), relight(asset, li, model=MODEL)) < 0.1

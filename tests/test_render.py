@@ -7,6 +7,8 @@ synthetic oil), and the model is a small linear Lambertian stand-in implementing
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -15,7 +17,7 @@ from paintlight.asset import Asset
 from paintlight.color import encode, to_uint8
 from paintlight.errors import InputError
 from paintlight.models.base import FitResult, Model
-from paintlight.quantize import quantize, scale_bias_from_variances
+from paintlight.quantize import quantize, scale_bias_from_bounds
 from paintlight.render import basis_weights, component_curve, relight, render_display
 from paintlight.residual import compress
 
@@ -108,7 +110,10 @@ def make_scene(H=18, W=22, seed=0, kind="directions", noise=0.002, rig="arc"):
 
 
 def build_asset(scene, idx=None, k=None, bits=None, model=MODEL):
-    """Fit ``model`` on lights ``idx``, compress the residual with k components, as the pipeline does."""
+    """Fit ``model`` on lights ``idx``, compress the residual with k components, as the pipeline does.
+
+    Returns ``(asset, params, basis)``; ``bits`` quantises the coefficients with the bounds rule.
+    """
     K = scene["stack"].shape[1]
     idx = np.arange(K) if idx is None else np.asarray(idx)
     stack = scene["stack"][:, idx]
@@ -127,8 +132,7 @@ def build_asset(scene, idx=None, k=None, bits=None, model=MODEL):
     mean, comps = basis.for_asset(len(idx), stack.shape[2])
     coeffs = coeffs.reshape(H, W, -1)
     if bits is not None:
-        scale, bias = scale_bias_from_variances(basis.variances, bits)
-        coeffs = quantize(coeffs, bits, scale, bias)
+        coeffs = quantize(coeffs, bits, *scale_bias_from_bounds(basis.coeff_lo, basis.coeff_hi, bits))
     asset = Asset(
         model=model.name,
         params={n: v.reshape((H, W) + v.shape[1:]) for n, v in params.items()},
@@ -143,7 +147,7 @@ def build_asset(scene, idx=None, k=None, bits=None, model=MODEL):
         residual_basis=comps,
         coeffs=coeffs,
     )
-    return asset, params
+    return asset, params, basis
 
 
 # ----------------------------------------------------------------------------- weights
@@ -161,7 +165,9 @@ def test_arc_weights_one_hot_at_captured_lights_and_linear_between():
     # Inside the range the weights are a partition of unity, for both methods.
     inside = arc_dirs(np.random.default_rng(0).uniform(-52.5, 52.5, 50))
     for method in ("linear", "cubic"):
-        np.testing.assert_allclose(basis_weights(inside, dirs, "arc", method=method).sum(axis=1), 1.0, atol=1e-12)
+        np.testing.assert_allclose(
+            basis_weights(inside, dirs, "arc", method=method).sum(axis=1), 1.0, atol=1e-12
+        )
     assert basis_weights(inside, dirs, "arc").min() >= 0.0
 
 
@@ -199,8 +205,12 @@ def test_dome_weights_barycentric_inside_faded_outside():
 
     np.testing.assert_allclose(W @ _equidistant(dirs), _equidistant(inside), atol=1e-9)
     # Below the lowest ring: faded by the angle to the hull; below the horizon by more: nothing.
-    low = basis_weights(np.array([[np.cos(np.deg2rad(15)), 0, np.sin(np.deg2rad(15))], [1.0, 0, -0.5]]),
-                        dirs, "dome", fade_deg=10.0)
+    low = basis_weights(
+        np.array([[np.cos(np.deg2rad(15)), 0, np.sin(np.deg2rad(15))], [1.0, 0, -0.5]]),
+        dirs,
+        "dome",
+        fade_deg=10.0,
+    )
     assert 0.0 < low[0].sum() < 1.0 and low[1].sum() == 0.0
     # Continuous across the hull boundary.
     a = basis_weights(np.array([np.cos(np.deg2rad(20.001)), 0, np.sin(np.deg2rad(20.001))]), dirs, "dome")
@@ -221,12 +231,12 @@ def test_weights_reject_bad_input():
 # ----------------------------------------------------------------------------- rendering
 
 
-@pytest.mark.parametrize("kind", ["directions", "positions"])
-def test_render_at_a_captured_light_reproduces_the_photograph(kind):
-    scene = make_scene(kind=kind)
-    asset, params = build_asset(scene)  # all K*C components, float coefficients
+@pytest.mark.parametrize("kind,rig", [("directions", "arc"), ("positions", "arc"), ("directions", "dome")])
+def test_render_at_a_captured_light_reproduces_the_photograph(kind, rig):
+    scene = make_scene(kind=kind, rig=rig)
+    asset, params, _ = build_asset(scene)  # all K*C components, float coefficients
     H, W = scene["H"], scene["W"]
-    for k in (0, 17, 42):
+    for k in (0, 17, len(scene["lights"]) - 1):
         img = relight(asset, scene["lights"][k], model=MODEL, chunk_pixels=100)
         assert img.shape == (H, W, 3) and img.dtype == np.float32
         np.testing.assert_allclose(img.reshape(-1, 3), scene["stack"][:, k], atol=2e-5)
@@ -242,7 +252,7 @@ def test_render_at_a_captured_light_reproduces_the_photograph(kind):
 
 def test_any_light_is_finite_clipped_and_windows_match():
     scene = make_scene(seed=3)
-    asset, _ = build_asset(scene, k=8)
+    asset, *_ = build_asset(scene, k=8)
     rng = np.random.default_rng(2)
     for light in [*rng.normal(size=(5, 3)), [0.5, 0.3, 0.81], [0, 0, 1e-3], [1e6, -1e6, 1.0]]:
         img = relight(asset, light, model=MODEL)
@@ -263,6 +273,15 @@ def test_any_light_is_finite_clipped_and_windows_match():
         relight(asset, [1.0, 2.0], model=MODEL)
     with pytest.raises(InputError, match="components"):
         relight(asset, [0, 0, 1.0], model=MODEL, components=9)
+    with pytest.raises(InputError, match="coefficient planes"):
+        relight(dataclasses.replace(asset, coeffs=asset.coeffs[..., :5]), [0, 0, 1.0], model=MODEL)
+    with pytest.raises(InputError, match="residual_mean"):
+        relight(dataclasses.replace(asset, residual_mean=asset.residual_mean[:5]), [0, 0, 1.0], model=MODEL)
+    # No residual at all (M = 0, empty mean): the model alone.
+    bare = dataclasses.replace(
+        asset, residual_mean=np.zeros((0, 3), np.float32), residual_basis=None, coeffs=None
+    )
+    np.testing.assert_allclose(relight(bare, off, model=MODEL).reshape(-1, 3), model_only[:, 0], atol=1e-7)
 
 
 @pytest.mark.parametrize("kind", ["directions", "positions"])
@@ -270,7 +289,7 @@ def test_residual_beats_the_model_alone_on_held_out_lights(kind):
     scene = make_scene(H=24, W=28, seed=4, kind=kind)
     K = scene["stack"].shape[1]
     train, test = metrics.holdout_split(K)
-    asset, _ = build_asset(scene, idx=train, k=12)
+    asset, *_ = build_asset(scene, idx=train, k=12)
     obs = scene["stack"][:, test]
     res = component_curve(asset, scene["lights"][test], obs, model=MODEL)
     rms = np.array(res["rms"])
@@ -286,6 +305,6 @@ def test_residual_beats_the_model_alone_on_held_out_lights(kind):
 
 def test_component_curve_rejects_mismatched_observations():
     scene = make_scene(H=6, W=5)
-    asset, _ = build_asset(scene, k=2)
+    asset, *_ = build_asset(scene, k=2)
     with pytest.raises(InputError, match="observed"):
         component_curve(asset, scene["lights"][:2], scene["stack"][:, :3], model=MODEL)

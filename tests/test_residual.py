@@ -87,7 +87,9 @@ def test_tiles_merged_in_any_order_equal_one_svd(problem):
         left = left.merge(states[i])
     level = [states[i] for i in order]
     while len(level) > 1:
-        level = [level[j].merge(level[j + 1]) if j + 1 < len(level) else level[j] for j in range(0, len(level), 2)]
+        level = [
+            level[j].merge(level[j + 1]) if j + 1 < len(level) else level[j] for j in range(0, len(level), 2)
+        ]
     tree = level[0]
     assert left.n == tree.n == N
     # Float64 data, float64 products: agreement to machine precision times the squared distance

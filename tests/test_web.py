@@ -190,7 +190,8 @@ def test_js_basis_weights_equal_render_basis_weights(browser, tmp_path, rig):
         lights = np.vstack([lights, asset.light_dirs[:5].astype(np.float64), [[0, 0, 1], [0.99, 0, 0.1]]])
         worst = 0.0
         for light in lights:
-            js = np.asarray(pg.page.evaluate(f"paintlightViewer.basisWeights([{light[0]}, {light[1]}, {light[2]}])"))
+            call = f"paintlightViewer.basisWeights([{light[0]}, {light[1]}, {light[2]}])"
+            js = np.asarray(pg.page.evaluate(call))
             py = render.basis_weights(light, asset.light_dirs, asset.rig)
             err = float(np.max(np.abs(js - py)))
             if err > worst:

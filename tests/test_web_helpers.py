@@ -43,12 +43,14 @@ def make_asset(
     light_kind="directions",
     camera=False,
     seed=0,
+    dirs=None,
 ) -> Asset:
     """A synthetic asset with every feature the viewer must reproduce."""
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
     u, v = xx / max(W - 1, 1), yy / max(H - 1, 1)
-    dirs = dome_dirs() if rig == "dome" else arc_dirs()
+    if dirs is None:
+        dirs = dome_dirs() if rig == "dome" else arc_dirs()
     K = dirs.shape[0]
     params: dict[str, np.ndarray] = {}
     if model in ("paper", "diffuse", "auto"):

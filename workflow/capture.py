@@ -95,9 +95,7 @@ def parse_lp_text(text: str, path: str = "<lp>") -> list[LpEntry]:
             continue
         fields = s.rsplit(None, 3)
         if len(fields) != 4:
-            raise InputError(
-                f"expected '<image file> x y z', got {s[:60]!r}", path=path, line=i
-            )
+            raise InputError(f"expected '<image file> x y z', got {s[:60]!r}", path=path, line=i)
         name, values = fields[0], fields[1:]
         xyz = []
         for axis, v in zip(_AXES, values, strict=True):
@@ -165,7 +163,9 @@ def resolve_image_path(folder: Path, name: str, lp_path: str, line: int) -> tupl
     try:
         real = p.resolve()
     except (OSError, RuntimeError):  # symlink loops
-        raise InputError(f"image {name!r} cannot be resolved (symlink loop?)", path=lp_path, line=line) from None
+        raise InputError(
+            f"image {name!r} cannot be resolved (symlink loop?)", path=lp_path, line=line
+        ) from None
     if not real.is_relative_to(folder.resolve()):
         raise InputError(
             f"image {name!r} is a symlink that points outside the capture folder (to {real})",
@@ -186,17 +186,22 @@ _TOML_KEYS: dict[str, tuple[str, object]] = {
     # key: (what it must be, in words; check)
     "title": ("a string", lambda v: isinstance(v, str)),
     "artist": ("a string", lambda v: isinstance(v, str)),
-    "year": ("an integer or a string", lambda v: isinstance(v, str) or (isinstance(v, int) and not isinstance(v, bool))),
+    "year": (
+        "an integer or a string",
+        lambda v: isinstance(v, str) or (isinstance(v, int) and not isinstance(v, bool)),
+    ),
     "medium": ("a string", lambda v: isinstance(v, str)),
     "width_mm": ("a positive number", lambda v: _number(v) and math.isfinite(v) and v > 0),
     "height_mm": ("a positive number", lambda v: _number(v) and math.isfinite(v) and v > 0),
     "lights": ('"directions" or "positions"', lambda v: v in LIGHT_KINDS),
     "camera_mm": (
         "a list of three numbers [x, y, z] with z > 0",
-        lambda v: isinstance(v, list)
-        and len(v) == 3
-        and all(_number(c) and math.isfinite(c) for c in v)
-        and v[2] > 0,
+        lambda v: (
+            isinstance(v, list)
+            and len(v) == 3
+            and all(_number(c) and math.isfinite(c) for c in v)
+            and v[2] > 0
+        ),
     ),
     "colorspace": ('"srgb" or "linear"', lambda v: v in COLORSPACES),
     "saturation": ("a positive number", lambda v: _number(v) and math.isfinite(v) and v > 0),
@@ -205,7 +210,11 @@ TOML_KEYS = tuple(_TOML_KEYS)
 
 
 def _key_line(text: str, key: str) -> int | None:
-    m = re.search(rf"^[ \t]*[\"']?{re.escape(key)}[\"']?[ \t]*=", text, flags=re.MULTILINE)
+    k = re.escape(key)
+    # ``key = ...``, ``"key" = ...``, ``key.sub = ...`` or a ``[key]`` table header.
+    m = re.search(
+        rf"^[ \t]*(?:[\"']?{k}[\"']?[ \t]*[=.]|\[+[ \t]*[\"']?{k}[\"']?[ \t]*[\].])", text, flags=re.MULTILINE
+    )
     return text.count("\n", 0, m.start()) + 1 if m else None
 
 
@@ -226,9 +235,7 @@ def parse_capture_toml(text: str, path: str = "capture.toml") -> dict:
     for key, value in data.items():
         line = _key_line(text, key)
         if key not in _TOML_KEYS:
-            raise InputError(
-                f"unknown key {key!r} (known: {', '.join(TOML_KEYS)})", path=path, line=line
-            )
+            raise InputError(f"unknown key {key!r} (known: {', '.join(TOML_KEYS)})", path=path, line=line)
         what, ok = _TOML_KEYS[key]
         if not ok(value):
             raise InputError(f"{key} must be {what}, got {value!r}", path=path, line=line)
@@ -369,8 +376,9 @@ def validate_capture(folder: str | Path, max_pixels: int | None = None) -> Captu
     lps = find_lp(folder)
     if len(lps) != 1:
         raise InputError(
-            "no .lp light file" if not lps else f"{len(lps)} .lp files ({', '.join(p.name for p in lps)}); "
-            "a capture has exactly one",
+            "no .lp light file"
+            if not lps
+            else f"{len(lps)} .lp files ({', '.join(p.name for p in lps)}); a capture has exactly one",
             path=str(folder),
         )
     lp_path = lps[0]
@@ -405,7 +413,9 @@ def validate_capture(folder: str | Path, max_pixels: int | None = None) -> Captu
         rel, p = resolve_image_path(folder, e.name, str(lp_path), e.line)
         if rel in seen:
             raise InputError(
-                f"image {e.name!r} is listed twice (lines {seen[rel]} and {e.line})", path=str(lp_path), line=e.line
+                f"image {e.name!r} is listed twice (lines {seen[rel]} and {e.line})",
+                path=str(lp_path),
+                line=e.line,
             )
         seen[rel] = e.line
         if not p.is_file():
@@ -569,7 +579,9 @@ def open_capture(path: str | Path) -> CaptureStore:
     except Exception as exc:
         raise InputError(f"not a capture store ({type(exc).__name__}: {exc})", path=str(path)) from None
     if group.attrs.get("complete") is not True:
-        raise InputError("capture store is incomplete (an interrupted ingest?); re-run ingest", path=str(path))
+        raise InputError(
+            "capture store is incomplete (an interrupted ingest?); re-run ingest", path=str(path)
+        )
     if group.attrs.get("schema_version") != STORE_SCHEMA_VERSION:
         raise InputError(
             f"capture store schema {group.attrs.get('schema_version')!r} is not {STORE_SCHEMA_VERSION}; "

@@ -12,7 +12,13 @@ from catalog.cliutil import home_option, resolve_home
 @click.command("ingest")
 @click.argument("collection", type=click.Path(file_okay=False, path_type=str))
 @home_option
-@click.option("--tile", default=256, show_default=True, type=int, help="Tile edge in pixels (chunks are T x T x lights).")
+@click.option(
+    "--tile",
+    default=256,
+    show_default=True,
+    type=int,
+    help="Tile edge in pixels (chunks are T x T x lights).",
+)
 @click.option(
     "--max-pixels",
     default=None,

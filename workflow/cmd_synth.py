@@ -69,7 +69,9 @@ def write_capture(cap, folder: Path, file_format: str | None = None) -> Path:
     )
     if cap.camera_mm is not None:
         meta["camera_mm"] = [float(c) for c in cap.camera_mm]
-    (folder / "capture.toml").write_text("".join(f"{k} = {_toml_value(v)}\n" for k, v in meta.items()), "utf-8")
+    (folder / "capture.toml").write_text(
+        "".join(f"{k} = {_toml_value(v)}\n" for k, v in meta.items()), "utf-8"
+    )
     return folder
 
 
@@ -95,9 +97,25 @@ def _empty_or_new(p: Path, what: str) -> None:
 
 @click.command("synth")
 @click.argument("directory", type=click.Path(path_type=Path))
-@click.option("--size", nargs=2, type=int, default=(384, 288), show_default=True, metavar="W H", help="Image size in pixels.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same seed, same collection).")
-@click.option("--truth", "truth_dir", type=click.Path(path_type=Path), default=None, help="Ground-truth folder (default DIR.truth).")
+@click.option(
+    "--size",
+    nargs=2,
+    type=int,
+    default=(384, 288),
+    show_default=True,
+    metavar="W H",
+    help="Image size in pixels.",
+)
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="Random seed (same seed, same collection)."
+)
+@click.option(
+    "--truth",
+    "truth_dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Ground-truth folder (default DIR.truth).",
+)
 @click.option(
     "--format",
     "file_format",

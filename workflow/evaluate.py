@@ -61,7 +61,8 @@ RESULT_FIELDS = (
     "train_rms",  # RMS grey levels on the training lights (what a fit reports)
     "bytes_per_pixel",  # parameter maps at stored precision + quantised coefficients
     "fit_seconds",  # model fit + residual PCA + projection + quantisation
-    "fit_seconds_per_mp",  # fit_seconds per megapixel of the capture
+    "fit_seconds_per_mp",  # fit_seconds per megapixel of the capture (wall clock)
+    "fit_cpu_seconds_per_mp",  # the same in CPU seconds of this process (all its threads)
     "pixels",  # pixels fitted (after any subsampling)
     "n_train",  # lights fitted
     "n_test",  # lights held out
@@ -88,6 +89,7 @@ STRESS_FIELDS = (
     "nonconverged_frac",
     "saturated_frac",  # fraction of samples at the clip level in the capture
     "shadowed_frac",  # fraction of samples in cast shadow (synthetic truth)
+    "tested_on",  # "own" held-out lights, or the "clean" capture's (noise, lights, spread sweeps)
     "failed",  # fit error, nonfinite > 0, nonconverged > clean + FAIL_NONCONVERGED, drop > FAIL_DROP_DB
 )
 FAIL_DROP_DB = 3.0
@@ -408,17 +410,17 @@ def _build_asset(cap: EvalCapture, model_name: str, maps: dict, train: np.ndarra
     )
 
 
-def _render(asset, cap: EvalCapture, idx: np.ndarray) -> np.ndarray:
-    """Render the lights ``idx`` of the capture with ``paintlight.render.relight`` -> (P, k, C).
+def _render(asset, lights: np.ndarray) -> np.ndarray:
+    """Render ``lights`` (N, 3) with ``paintlight.render.relight`` -> (P, N, C).
 
-    The light is given in the capture's own convention (direction or position in mm), exactly as
+    Each light is given in the capture's own convention (direction or position in mm), exactly as
     ``catalog render --light`` gives it.
     """
     from paintlight import render
 
     out = []
-    for i in idx:  # one render per held-out light, each vectorised over the painting
-        img = render.relight(asset, np.asarray(cap.lights[i], dtype=np.float64))
+    for light in lights:  # one render per held-out light, each vectorised over the painting
+        img = render.relight(asset, np.asarray(light, dtype=np.float64))
         img = np.asarray(img, dtype=np.float32)
         out.append(img.reshape(-1, img.shape[-1]))
     return np.stack(out, axis=1)
@@ -455,6 +457,7 @@ def evaluate_capture(
     sample_pixels: int = 20000,
     record_errors: bool = False,
     dedupe: bool = True,
+    test_capture: EvalCapture | None = None,
     progress: Progress = _noop,
 ) -> tuple[list[dict], list[dict]]:
     """Fit, render and score every method on one capture.
@@ -483,6 +486,11 @@ def evaluate_capture(
     dedupe : bool
         When the selected count equals a fixed count also asked for, report one row (flagged
         ``selected``) instead of two identical ones (charts show one point per method).
+    test_capture : EvalCapture, optional
+        Score against the held-out lights of this capture instead (same painting and pixels,
+        other lights: the stress sweeps fit a narrow-spread or few-light capture and test it on
+        the full rig's held-out lights, which is where such a fit fails). ``cap`` is still fitted
+        on its own training split only.
 
     Returns
     -------
@@ -512,7 +520,10 @@ def evaluate_capture(
         raise InputError(
             f"capture {cap.id!r} has {K} lights: too few to hold any out (every {holdout_every})"
         )
-    ctx = _Context(cap, train, test, coeff_bits, float(target_rms), sample_pixels)
+    test_idx = None
+    if test_capture is not None:
+        test_idx = metrics.holdout_split(test_capture.n_lights, every=holdout_every, first=holdout_first)[1]
+    ctx = _Context(cap, train, test, coeff_bits, float(target_rms), sample_pixels, test_capture, test_idx)
 
     by_model: dict[str, list[MethodSpec]] = {}
     for s in specs:
@@ -554,7 +565,8 @@ def _error_rows(ctx, model_name: str, specs: Sequence[MethodSpec], exc: Exceptio
 class _Context:
     """What every method on one capture shares: the split, the stacks, the geometry, a sample."""
 
-    def __init__(self, cap: EvalCapture, train, test, coeff_bits: int, target_rms: float, sample_pixels: int):
+    def __init__(self, cap: EvalCapture, train, test, coeff_bits: int, target_rms: float, sample_pixels: int,
+                 test_capture: EvalCapture | None = None, test_idx=None):
         self.cap = cap
         self.H, self.W = cap.shape
         self.P = self.H * self.W
@@ -564,7 +576,15 @@ class _Context:
         self.geo = _geometry(cap)
         self.S_tr = _stack(cap.images, train).astype(np.float32)
         self.M_tr = _stack(cap.saturated, train)
-        self.S_te = _stack(cap.images, test).astype(np.float32)
+        if test_capture is None:
+            self.S_te = _stack(cap.images, test).astype(np.float32)
+            self.test_lights = np.asarray(cap.lights[test], dtype=np.float64)
+        else:  # scored against another capture of the same painting (same pixels, other lights)
+            if test_capture.shape != cap.shape or test_capture.light_kind != cap.light_kind:
+                raise InputError("the test capture must have the same size and kind of lights")
+            self.test = np.asarray(test_idx, dtype=np.intp)
+            self.S_te = _stack(test_capture.images, self.test).astype(np.float32)
+            self.test_lights = np.asarray(test_capture.lights[self.test], dtype=np.float64)
         self.L_tr = _take_lights(self.geo.L, train)
         # an evenly spread pixel sample for the training RMS and the component selection
         self.samp = np.unique(np.linspace(0, self.P - 1, min(self.P, sample_pixels)).round().astype(np.int64))
@@ -583,9 +603,9 @@ class _ModelRun:
         self.fig12_components = tuple(fig12_components)
         cap = ctx.cap
         model = get_model(model_name)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fr = model.fit(ctx.S_tr, ctx.L_tr, V=ctx.geo.V, saturated=ctx.M_tr)
-        self.t_fit = time.perf_counter() - t0
+        self.t_fit, self.c_fit = time.perf_counter() - t0, time.process_time() - c0
         conv = np.asarray(fr.diagnostics.get("converged", np.ones(ctx.P, bool)), dtype=bool)
         self.nonconverged = float(1.0 - conv.mean())
         lobe = fr.params.get("lobe")
@@ -593,7 +613,7 @@ class _ModelRun:
         # the residual is taken against the parameters as stored (what the renderer will see)
         flat = at_stored_precision(fr.params)
         self.maps = {n: v.reshape((ctx.H, ctx.W) + v.shape[1:]) for n, v in flat.items()}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         R = pfit.residuals(model, flat, ctx.S_tr, ctx.L_tr, V=ctx.geo.V, saturated=ctx.M_tr)
         self.X = residual.to_features(np.asarray(R, dtype=np.float32))
         R_s = self.X[ctx.samp].reshape(ctx.O_s.shape)
@@ -604,7 +624,7 @@ class _ModelRun:
         self.k_sel = int(residual.choose_components(
             self.basis, ctx.target_rms, curve=self.curve,
             max_components=min(residual.DEFAULT_MAX_COMPONENTS, self.basis.n_components)))
-        self.t_pca = time.perf_counter() - t0
+        self.t_pca, self.c_pca = time.perf_counter() - t0, time.process_time() - c0
         # training RMS of the model alone: the prediction is observed - residual (censored: 0)
         self.train_rms_model = float(metrics.rms_grey(ctx.O_s - R_s, ctx.O_s, cap.colorspace))
         self._sample_coeffs = residual.project(self.X[ctx.samp], self.basis, self.basis.n_components)
@@ -616,26 +636,27 @@ class _ModelRun:
         from paintlight import residual
 
         ctx = self.ctx
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         q = None
         if k > 0:
             coeffs = residual.project(self.X, self.basis, k).reshape(ctx.H, ctx.W, k)
             # plane ranges from the pixel sample's coefficients, as workflow run sets them
             scale, bias = pq.scale_bias_from_sample(self._sample_coeffs[:, :k], ctx.coeff_bits)
             q = pq.quantize(coeffs, ctx.coeff_bits, scale, bias)
-        t = time.perf_counter() - t0
+        t = (time.perf_counter() - t0, time.process_time() - c0)
         return _build_asset(ctx.cap, self.model_name, self.maps, ctx.train, ctx.geo, self.basis, k, q), t
 
     def score(self, k: int) -> dict:
         if k not in self._cache:
             ctx = self.ctx
             asset, t_proj = self.asset(k)
-            sc = _score(_render(asset, ctx.cap, ctx.test), ctx.S_te, ctx.cap, ctx.H, ctx.W)
+            sc = _score(_render(asset, ctx.test_lights), ctx.S_te, ctx.cap, ctx.H, ctx.W)
             self._cache[k] = {
                 "score": sc,
                 "train_rms": float(self.curve[k]),
                 # every asset keeps the residual mean, so the PCA is part of every fit
-                "fit_seconds": self.t_fit + self.t_pca + t_proj,
+                "fit_seconds": self.t_fit + self.t_pca + t_proj[0],
+                "fit_cpu_seconds": self.c_fit + self.c_pca + t_proj[1],
                 "bpp": bytes_per_pixel(self.maps, k, ctx.coeff_bits),
             }
         return self._cache[k]
@@ -659,6 +680,7 @@ class _ModelRun:
                 "heldout_ssim": r["score"]["ssim"], "train_rms": r["train_rms"],
                 "bytes_per_pixel": r["bpp"], "fit_seconds": r["fit_seconds"],
                 "fit_seconds_per_mp": r["fit_seconds"] / (ctx.P / 1e6),
+                "fit_cpu_seconds_per_mp": r["fit_cpu_seconds"] / (ctx.P / 1e6),
                 "pixels": ctx.P, "n_train": len(ctx.train), "n_test": len(ctx.test),
                 "nonconverged_frac": self.nonconverged, "nonfinite_frac": r["score"]["nonfinite_frac"],
                 "lobe_frac": self.lobe_frac, "error": None,
@@ -676,7 +698,7 @@ class _ModelRun:
         ctx = self.ctx
         kmax = min(max(self.fig12_components), self.basis.n_components)
         asset, _ = self.asset(kmax)
-        cc = render.component_curve(asset, ctx.cap.lights[ctx.test], ctx.S_te, colorspace=ctx.cap.colorspace)
+        cc = render.component_curve(asset, ctx.test_lights, ctx.S_te, colorspace=ctx.cap.colorspace)
         ks = sorted({k for k in self.fig12_components if k <= kmax} | {min(self.k_sel, kmax)})
         held = [float(cc["rms"][k]) for k in ks]
         return {
@@ -944,13 +966,15 @@ def chart_psnr_vs(rows: Sequence[dict], xkey: str, xlabel: str, path: Path, *, l
                        s=30, zorder=3)
             ax.annotate(r["method"], (r[xkey], r["heldout_psnr"]), fontsize=6, xytext=(3, 2),
                         textcoords="offset points")
+        for kind, label in ((0, "no residual"), (1, "fixed k"), (2, "selected k")):
+            ax.scatter([], [], color="0.5", marker=_MARKERS[kind], s=20, label=label)
         if pareto and rs:
             idx = pareto_front([(r[xkey], r["heldout_psnr"]) for r in rs])
             fx = [rs[i][xkey] for i in idx]
             fy = [rs[i]["heldout_psnr"] for i in idx]
             ax.step(fx, fy, where="post", color="k", lw=0.8, alpha=0.6, zorder=2, label="Pareto front")
             ax.scatter(fx, fy, facecolors="none", edgecolors="k", s=90, lw=0.8, zorder=4)
-            ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=6, loc="lower right")
         if logx:
             ax.set_xscale("log")
         ax.set_title(cap, fontsize=9)
@@ -959,7 +983,8 @@ def chart_psnr_vs(rows: Sequence[dict], xkey: str, xlabel: str, path: Path, *, l
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
     if title:
-        fig.suptitle(title, fontsize=10)
+        colours = ", ".join(f"{m} {c[4:]}" for m, c in _COLOURS.items())
+        fig.suptitle(f"{title}\ncolours: {colours}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -969,28 +994,34 @@ def chart_psnr_vs(rows: Sequence[dict], xkey: str, xlabel: str, path: Path, *, l
 def chart_fig12(fig12: Sequence[dict], path: Path, *, target: float | None = None) -> Path:
     """The paper's Figure 12, extended: RMS grey levels against residual components kept.
 
-    Solid: held-out lights (the protocol); dashed: training lights (what the paper plotted).
+    One panel per source (synthetic, real). Solid: held-out lights (the protocol); dashed:
+    training lights (what the paper plotted); star: the count the selection chose.
     """
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    sources = list(dict.fromkeys(e["source"] for e in fig12)) or ["synthetic"]
+    fig, axes = plt.subplots(1, len(sources), figsize=(5.6 * len(sources), 4.2), squeeze=False)
     cmap = plt.get_cmap("tab10")
-    for i, e in enumerate(fig12):
-        c = cmap(i % 10)
-        ax.plot(e["components"], e["heldout_rms"], "-o", color=c, ms=3, label=f"{e['capture']} held-out")
-        tr = [np.nan if v is None else v for v in e["train_rms"]]
-        ax.plot(e["components"], tr, "--", color=c, lw=0.9, alpha=0.8, label=f"{e['capture']} training")
-        if e.get("selected") in e["components"]:
-            j = e["components"].index(e["selected"])
-            ax.scatter([e["selected"]], [e["heldout_rms"][j]], marker="*", s=90, color=c, zorder=5)
-    ax.axhline(4.0, color="k", lw=0.7, ls=":", label="4 grey levels (paper, 13 comps.)")
-    if target is not None:
-        ax.axhline(target, color="tab:green", lw=0.7, ls="-.", label=f"selection target {target:g}")
     model = fig12[0]["model"] if fig12 else "paper"
-    ax.set_xlabel("residual components kept", fontsize=9)
-    ax.set_ylabel("RMS error (8-bit grey levels)", fontsize=9)
-    ax.set_title(f"Figure 12 reproduced: {model} model + residual PCA (star = selected)", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, ncol=2)
+    for ax, src in zip(axes[0], sources, strict=True):
+        for i, e in enumerate(e for e in fig12 if e["source"] == src):
+            c = cmap(i % 10)
+            ax.plot(e["components"], e["heldout_rms"], "-o", color=c, ms=3, label=f"{e['capture']} held-out")
+            tr = [np.nan if v is None else v for v in e["train_rms"]]
+            ax.plot(e["components"], tr, "--", color=c, lw=0.9, alpha=0.8, label=f"{e['capture']} training")
+            if e.get("selected") in e["components"]:
+                j = e["components"].index(e["selected"])
+                ax.scatter([e["selected"]], [e["heldout_rms"][j]], marker="*", s=110, color=c, zorder=5)
+        ax.axhline(4.0, color="k", lw=0.7, ls=":", label="4 grey levels (paper: 13 components)")
+        if target is not None:
+            ax.axhline(target, color="tab:green", lw=0.7, ls="-.", label=f"selection target {target:g}")
+        ax.set_xlabel("residual components kept", fontsize=9)
+        ax.set_ylabel("RMS error (8-bit grey levels)", fontsize=9)
+        ax.set_title(f"{src} captures", fontsize=9)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, ncol=2)
+    fig.suptitle(f"Figure 12 reproduced: {model} model + residual PCA (solid held-out, dashed training, "
+                 "star = selected)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -1007,9 +1038,10 @@ def write_outputs(result: dict, out: Path) -> dict[str, Path]:
         "psnr_vs_bytes": chart_psnr_vs(result["results"], "bytes_per_pixel", "bytes per pixel",
                                        out / "psnr_vs_bytes.png",
                                        title="held-out PSNR against storage (ringed: Pareto front)"),
-        "psnr_vs_time": chart_psnr_vs(result["results"], "fit_seconds_per_mp", "fit seconds per megapixel",
-                                      out / "psnr_vs_time.png", logx=True,
-                                      title="held-out PSNR against fit time (ringed: Pareto front)"),
+        "psnr_vs_time": chart_psnr_vs(result["results"], "fit_cpu_seconds_per_mp",
+                                      "fit CPU seconds per megapixel (log)", out / "psnr_vs_time.png",
+                                      logx=True,
+                                      title="held-out PSNR against fit time (CPU; ringed: Pareto front)"),
         "fig12": chart_fig12(result["fig12"], out / "fig12_components.png",
                              target=result["protocol"].get("target_rms")),
     }

@@ -14,6 +14,13 @@ spread         ``spread_deg``  every light within this angle of the view axis
 metallic       ``metallic``    coloured specular, no diffuse (a coin, gold leaf)
 =============  ==============  ==========================================================
 
+The noise, lights and spread sweeps are scored against the *clean* capture's held-out
+photographs (same painting and pixels, the default rig and noise): a fit from six lights, or from
+lights all within 30 degrees of the axis, must still relight the painting from everywhere the
+full rig lights it, and a noisy fit is judged against the painting, not against more noise. Held
+out from the narrow rig itself, a narrow-spread fit looks better, not worse (its own held-out
+lights are as close to the axis as its training lights).
+
 A method *fails* on a condition when its held-out render is not finite anywhere, when the
 fraction of its pixels that did not converge is more than :data:`workflow.evaluate.FAIL_NONCONVERGED`
 above that on the clean capture (the kernel flags a few pixels even on clean data), when its held-out
@@ -42,14 +49,20 @@ class Sweep:
     x_label: str
     #: for "saturation": the values are target saturated fractions, reached by searching exposure
     target_saturation: bool = False
+    #: score against the clean capture's held-out photographs (same painting, default rig and
+    #: noise) instead of the condition's own: a narrow-spread or few-light fit must relight the
+    #: whole rig, and a noisy fit is judged against what the painting looks like
+    test_on_clean: bool = False
 
 
 SWEEPS = (
     Sweep("saturation", "exposure", (0.0, 0.05, 0.10, 0.20, 0.30), "saturated samples (fraction)", True),
     Sweep("shadows", "relief", (0.0, 1.0, 2.0, 4.0, 8.0), "relief (height scale; 1 = default)"),
-    Sweep("noise", "noise", (0.0, 0.003, 0.01, 0.02, 0.04), "noise std (linear; 0.003 = default)"),
-    Sweep("lights", "n_lights", (6, 9, 12, 24, 36, 48), "number of lights"),
-    Sweep("spread", "spread_deg", (75.0, 60.0, 45.0, 30.0, 15.0), "max light angle from the axis (deg)"),
+    Sweep("noise", "noise", (0.0, 0.003, 0.01, 0.02, 0.04), "noise std (linear; 0.003 = default)",
+          test_on_clean=True),
+    Sweep("lights", "n_lights", (6, 9, 12, 24, 36, 48), "number of lights", test_on_clean=True),
+    Sweep("spread", "spread_deg", (75.0, 60.0, 45.0, 30.0, 15.0), "max light angle from the axis (deg)",
+          test_on_clean=True),
     Sweep("metallic", "metallic", (0.0, 0.15, 0.5, 1.0), "fraction of the area gilded (metal)"),
 )
 QUICK_VALUES = {
@@ -101,9 +114,11 @@ def exposure_for_saturation(target: float, base: str, width: int, height: int, s
     return math.exp(0.5 * (lo + hi))
 
 
-def _condition_rows(sweep: Sweep, value, x, cap, specs, clean: dict, holdout_every: int) -> list[dict]:
+def _condition_rows(sweep: Sweep, value, x, cap, specs, clean: dict, holdout_every: int,
+                    clean_cap) -> list[dict]:
     rows, _ = ev.evaluate_capture(cap, specs, holdout_every=holdout_every, fig12_model=None,
-                                  record_errors=True, sample_pixels=5000, dedupe=False)
+                                  record_errors=True, sample_pixels=5000, dedupe=False,
+                                  test_capture=clean_cap if sweep.test_on_clean else None)
     sat_frac = float(np.mean(cap.saturated))
     shadowed = cap.metadata.get("_shadowed_frac")
     out = []
@@ -129,6 +144,7 @@ def _condition_rows(sweep: Sweep, value, x, cap, specs, clean: dict, holdout_eve
             "nonfinite_frac": r["nonfinite_frac"], "nonconverged_frac": r["nonconverged_frac"],
             "saturated_frac": sat_frac, "shadowed_frac": shadowed, "failed": bool(failed),
             "error": r["error"], "selected": r["selected"],
+            "tested_on": "clean" if sweep.test_on_clean else "own",
         })
     return out
 
@@ -189,7 +205,7 @@ def run_stress(
                 kn = {sw.knob: (int(v) if sw.knob == "n_lights" else float(v))}
                 cap = _capture(base, width, height, seed, **kn)
                 value, x = kn[sw.knob], kn[sw.knob]
-            rows.extend(_condition_rows(sw, value, x, cap, specs, clean_lookup, holdout_every))
+            rows.extend(_condition_rows(sw, value, x, cap, specs, clean_lookup, holdout_every, clean_cap))
             done += 1
     progress("stress done", total, total)
     rates: dict[str, dict[str, float]] = {}

@@ -130,7 +130,9 @@ def _png_header(path: Path) -> ImageInfo:
 def _jpeg_header(path: Path) -> ImageInfo:
     with open(path, "rb") as f:
         if f.read(2) != b"\xff\xd8":
-            raise InputError("not a JPEG file (no start-of-image marker); the file is corrupt", path=str(path))
+            raise InputError(
+                "not a JPEG file (no start-of-image marker); the file is corrupt", path=str(path)
+            )
         # Walk the marker segments up to the first start-of-frame: only the header is read.
         while True:
             b = f.read(1)
@@ -361,7 +363,9 @@ def write_image(path: str | os.PathLike, image: np.ndarray, *, quality: int = 95
         "exr": ("float32", "float16"),
     }[fmt]
     if image.dtype.name not in allowed:
-        raise InputError(f"cannot write {image.dtype} as {fmt} (allowed: {', '.join(allowed)})", path=str(path))
+        raise InputError(
+            f"cannot write {image.dtype} as {fmt} (allowed: {', '.join(allowed)})", path=str(path)
+        )
     image = np.ascontiguousarray(image)
     if fmt == "png":
         import imagecodecs

@@ -266,8 +266,9 @@ def ingest_capture(
     final = capture_store_path(home, spec.id)
     old = _existing(final) if final.exists() else None
     if old is not None and old.attrs.get("revision") == revision and old.attrs.get("tile") == tile:
-        return IngestResult(spec.id, "unchanged", f"unchanged (revision {revision[:12]}), nothing to do",
-                            revision, path=final)
+        return IngestResult(
+            spec.id, "unchanged", f"unchanged (revision {revision[:12]}), nothing to do", revision, path=final
+        )
     if old is not None and old.attrs.get("revision") == revision:
         status = "retiled"
     else:

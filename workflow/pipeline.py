@@ -444,23 +444,50 @@ def _marker_paths(job: TileJob, tile: Tile) -> tuple[str, str]:
     return base + ".npz", base + ".done"
 
 
+def _dataclass_arrays(prefix: str, obj) -> dict[str, np.ndarray]:
+    """The fields of a dataclass of arrays / scalars / None / dicts of arrays, as npz entries."""
+    import dataclasses
+
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if v is None:
+            out[f"{prefix}{f.name}.none"] = np.zeros(0)
+        elif isinstance(v, dict):
+            out[f"{prefix}{f.name}.dict"] = np.zeros(0)
+            for k, a in v.items():
+                out[f"{prefix}{f.name}.dict.{k}"] = np.asarray(a)
+        else:
+            out[f"{prefix}{f.name}"] = np.asarray(v)
+    return out
+
+
+def _dataclass_from(cls, prefix: str, z) -> object:
+    """Inverse of :func:`_dataclass_arrays` for class ``cls``."""
+    import dataclasses
+
+    kw = {}
+    for f in dataclasses.fields(cls):
+        key = prefix + f.name
+        if key + ".none" in z.files:
+            kw[f.name] = None
+        elif key + ".dict" in z.files:
+            head = key + ".dict."
+            kw[f.name] = {k[len(head):]: z[k] for k in z.files if k.startswith(head)}
+        else:
+            v = z[key]
+            kw[f.name] = v.item() if v.ndim == 0 else v
+    return cls(**kw)
+
+
 def _save_partial(job: TileJob, tile: Tile, part: TilePartial) -> None:
     npz, done = _marker_paths(job, tile)
-    s = part.sample
     arrays = {
-        "pca_n": np.int64(part.pca.n),
-        "pca_shift": part.pca.shift if part.pca.shift is not None else np.zeros(0),
-        "pca_s1": part.pca.s1,
-        "pca_s2": part.pca.s2,
-        "sample_capacity": np.int64(s.capacity),
-        "sample_seed": np.int64(s.seed),
-        "sample_index": s.index,
-        "sample_keys": s.keys,
+        **_dataclass_arrays("pca.", part.pca),
+        **_dataclass_arrays("sample.", part.sample),
         "counts": np.array([getattr(part, k) for k in _COUNTS], dtype=np.int64),
         "seconds": np.array([getattr(part, k) for k in _SECONDS], dtype=np.float64),
     }
-    for name, a in s.arrays.items():
-        arrays[f"sample_arr_{name}"] = a
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     _atomic_write(npz, buf.getvalue())
@@ -469,19 +496,21 @@ def _save_partial(job: TileJob, tile: Tile, part: TilePartial) -> None:
 
 
 def _load_partial(job: TileJob, tile: Tile) -> TilePartial | None:
+    """The stored partial of a finished tile, or None (no marker, or unreadable: fit it again)."""
     from paintlight.residual import PCAState, PixelSample
 
     npz, done = _marker_paths(job, tile)
     if not (os.path.exists(done) and os.path.exists(npz)):
         return None
-    with np.load(npz) as z:
-        shift = z["pca_shift"]
-        pca = PCAState(int(z["pca_n"]), shift if shift.size else None, z["pca_s1"], z["pca_s2"])
-        arrays = {k[len("sample_arr_"):]: z[k] for k in z.files if k.startswith("sample_arr_")}
-        sample = PixelSample(int(z["sample_capacity"]), int(z["sample_seed"]), z["sample_index"], z["sample_keys"],
-                             arrays)
-        counts = dict(zip(_COUNTS, (int(v) for v in z["counts"]), strict=True))
-        seconds = dict(zip(_SECONDS, (float(v) for v in z["seconds"]), strict=True))
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            pca = _dataclass_from(PCAState, "pca.", z)
+            sample = _dataclass_from(PixelSample, "sample.", z)
+            counts = dict(zip(_COUNTS, (int(v) for v in z["counts"]), strict=True))
+            seconds = dict(zip(_SECONDS, (float(v) for v in z["seconds"]), strict=True))
+    except (OSError, ValueError, KeyError, TypeError):
+        # written by another version of the code: refitting the tile is always safe
+        return None
     counts.update(n_fitted=0, n_reused=1)
     return TilePartial(pca=pca, sample=sample, **counts, **seconds)
 

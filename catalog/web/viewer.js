@@ -40,6 +40,12 @@
     return [v[0] / n, v[1] / n, v[2] / n];
   };
   const dot3 = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+  // The manifest writes float32 values as their shortest decimal; Math.fround gives back the
+  // exact float32 (a double read of "0.1" is not float32(0.1)), so the CPU side here works on
+  // the same numbers as paintlight.render.
+  for (const key of ["light_dirs", "light_positions_mm", "camera_mm", "residual_mean", "residual_basis"]) {
+    if (Array.isArray(man[key])) man[key] = man[key].map(Math.fround);
+  }
   const K = man.n_lights, C = man.channels, M = man.n_components;
   const lightDirs = [];
   for (let k = 0; k < K; k++) lightDirs.push(man.light_dirs.slice(3 * k, 3 * k + 3));
@@ -477,13 +483,14 @@ ${residualGLSL()}
   };
 
   function tileKey(l, r, c) { return `${l}/${r}_${c}`; }
-  function tileInfo(l, r, c) {
+  function tileInfo(l, r, c, peek) {
     const key = tileKey(l, r, c);
     let t = tiles.get(key);
+    if (!t && peek) return null;
     if (!t) {
       const lv = levels[l], T = man.tile;
       t = { key, level: l, row: r, col: c, w: Math.min(T, lv.width - c * T), h: Math.min(T, lv.height - r * T),
-        state: "new", tex: null, used: 0 };
+        state: "new", tex: null, used: 0, wanted: 0 };
       tiles.set(key, t);
     }
     return t;
@@ -499,6 +506,8 @@ ${residualGLSL()}
   function pump() {
     while (inFlight < MAX_IN_FLIGHT && queue.length) {
       const t = queue.shift();
+      // the view moved on before this tile's turn came: forget it (asked again if needed)
+      if (t.wanted < frame - 1 && t.level !== top) { t.state = "new"; tiles.delete(t.key); continue; }
       inFlight++;
       load(t).then(() => { t.state = "ready"; stats.loaded++; },
         (e) => { t.state = "failed"; stats.errors++; console.error("paintlight viewer: tile " + t.key + ": " + e); })
@@ -559,7 +568,7 @@ ${residualGLSL()}
     return Math.max(0, Math.min(top, l));
   }
 
-  function visibleTiles(l) {
+  function visibleTiles(l, peek) {
     const lv = levels[l], T = man.tile;
     const sx = man.width / lv.width, sy = man.height / lv.height;
     const halfW = canvas.width / 2 / state.zoom, halfH = canvas.height / 2 / state.zoom;
@@ -568,7 +577,12 @@ ${residualGLSL()}
     const c0 = Math.max(0, Math.floor(x0 / T)), c1 = Math.min(lv.cols - 1, Math.floor(x1 / T));
     const r0 = Math.max(0, Math.floor(y0 / T)), r1 = Math.min(lv.rows - 1, Math.floor(y1 / T));
     const out = [];
-    for (let r = r0; r <= r1; r++) for (let c = c0; c <= c1; c++) out.push(tileInfo(l, r, c));
+    for (let r = r0; r <= r1; r++) {
+      for (let c = c0; c <= c1; c++) {
+        const t = tileInfo(l, r, c, peek);
+        if (t) out.push(t);
+      }
+    }
     // nearest to the centre first
     const mx = state.cx / sx / T, my = state.cy / sy / T;
     out.sort((a, b) => Math.hypot(a.col + 0.5 - mx, a.row + 0.5 - my) - Math.hypot(b.col + 0.5 - mx, b.row + 0.5 - my));
@@ -598,13 +612,13 @@ ${residualGLSL()}
     const want = desiredLevel();
     request(tileInfo(top, 0, 0));
     const wanted = visibleTiles(want);
-    for (const t of wanted) request(t);
+    for (const t of wanted) { t.wanted = frame; request(t); }
     let complete = wanted.every((t) => t.state === "ready" || t.state === "failed");
     // coarse levels first, finer ones over them: the view is never empty while tiles load
     for (let l = top; l >= want; l--) {
       const lv = levels[l];
       gl.uniform2f(U.uLevelToImage, man.width / lv.width, man.height / lv.height);
-      for (const t of (l === want ? wanted : visibleTiles(l))) {
+      for (const t of (l === want ? wanted : visibleTiles(l, true))) {
         if (t.state !== "ready") continue;
         t.used = frame;
         gl.bindTexture(gl.TEXTURE_2D_ARRAY, t.tex);

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from paintlight import _kernel, geometry
+from paintlight import _kernel, _kernel_numba, geometry
 from paintlight.errors import InputError
 from paintlight.models.base import FitResult, Model
 from paintlight.models.common import check_lights, check_stack, check_view, require_lights
@@ -100,13 +100,16 @@ class PaperModel(Model):
         Noise standard deviation floor of the BIC (``auto``), linear units (default 2e-3).
     block : int
         Pixels per vectorised block (memory / cache trade-off; default 4096).
+    engine : {"auto", "numpy", "numba"}
+        ``auto`` uses numba when it is installed (same algorithm and answers, several times
+        faster; threads follow ``NUMBA_NUM_THREADS``), else numpy.
     """
 
     def __init__(self, mode: str = "paper", lobe: str = "half", rig: str = "auto", censor: bool = True,
                  n_min: float = 1.0, n_max: float = 500.0, max_tilt: float = 60.0,
                  shadow_fraction: float = 0.35, shadow_floor: float = 0.02,
                  noise_floor: float = noise_floor_default, block: int = 4096,
-                 iters_naive: int = 12, iters_censored: int = 8):
+                 iters_naive: int = 25, iters_censored: int = 25, engine: str = "auto"):
         if mode not in ("paper", "diffuse", "auto"):
             raise InputError(f"unknown mode {mode!r} (paper, diffuse, auto)")
         if lobe not in _LOBE_CODE:
@@ -117,6 +120,11 @@ class PaperModel(Model):
             raise InputError(f"need 0 < n_min < n_max, got {n_min}, {n_max}")
         if not (0 < max_tilt < 89):
             raise InputError(f"max_tilt must be in (0, 89) degrees, got {max_tilt}")
+        if engine not in ("auto", "numpy", "numba"):
+            raise InputError(f"engine must be 'auto', 'numpy' or 'numba', got {engine!r}")
+        if engine == "numba" and not _kernel_numba.AVAILABLE:
+            raise InputError("engine 'numba' requested but numba is not installed (pip install numba)")
+        self.engine = ("numba" if _kernel_numba.AVAILABLE else "numpy") if engine == "auto" else engine
         self.name = mode
         self.mode, self.lobe, self.rig, self.censor = mode, lobe, rig, bool(censor)
         self.n_min, self.n_max, self.max_tilt = float(n_min), float(n_max), float(max_tilt)
@@ -157,7 +165,7 @@ class PaperModel(Model):
         n_sat = np.minimum(sat.any(axis=2).sum(axis=1), np.iinfo(np.int16).max).astype(np.int16)
         kw = dict(lobe=self.lobe, censor=self.censor, n_min=self.n_min, n_max=self.n_max,
                   shadow_fraction=self.shadow_fraction, shadow_floor=self.shadow_floor,
-                  iters_naive=self.iters_naive, iters_censored=self.iters_censored)
+                  iters_naive=self.iters_naive, iters_censored=self.iters_censored, engine=self.engine)
         for p0 in range(0, P, self.block):
             sl = slice(p0, min(P, p0 + self.block))
             Y = np.ascontiguousarray(stack[sl].transpose(0, 2, 1))
