@@ -64,8 +64,10 @@ def reading(result: dict, stress: dict | None) -> list[str]:
         classic = _best(rows, lambda r: r["model"] in CLASSIC and r["components"] == 0)
         if classic is None:
             continue
-        ours = _best(rows, lambda r, b=classic["bytes_per_pixel"]: r["model"] not in CLASSIC
-                     and r["bytes_per_pixel"] <= b)
+        ours = _best(
+            rows,
+            lambda r, b=classic["bytes_per_pixel"]: r["model"] not in CLASSIC and r["bytes_per_pixel"] <= b,
+        )
         if ours is None:
             continue
         d = ours["heldout_psnr"] - classic["heldout_psnr"]
@@ -75,21 +77,33 @@ def reading(result: dict, stress: dict | None) -> list[str]:
             "**Where the paper's model family wins.** At no more bytes per pixel than the best classic "
             "fit (PTM or HSH, no residual), a paper-family method (`paper`, `auto`, `diffuse`, with or "
             "without residual components) is more accurate on held-out lights on "
-            + ", ".join(f"`{c['id']}` ({o['method']} {d:+.2f} dB over {k['method']}, "
-                        f"{o['bytes_per_pixel']:.0f} vs {k['bytes_per_pixel']:.0f} B/px)" for c, o, k, d in wins)
+            + ", ".join(
+                f"`{c['id']}` ({o['method']} {d:+.2f} dB over {k['method']}, "
+                f"{o['bytes_per_pixel']:.0f} vs {k['bytes_per_pixel']:.0f} B/px)"
+                for c, o, k, d in wins
+            )
             + "."
         )
     if losses:
         out.append(
             "**Where it loses.** On "
-            + ", ".join(f"`{c['id']}` ({o['method']} {d:+.2f} dB against {k['method']})" for c, o, k, d in losses)
+            + ", ".join(
+                f"`{c['id']}` ({o['method']} {d:+.2f} dB against {k['method']})" for c, o, k, d in losses
+            )
             + " the best paper-family method at no more bytes per pixel is *less* accurate than the "
             "best classic fit."
         )
-        for c, o, k, d in losses:
+        for c, o, k, _d in losses:
             why = _why_lose(result, c, o, k)
             if why:
                 out.append(why)
+    errs = [r for r in result["results"] if r["error"]]
+    if errs:
+        out.append(
+            "**Fits that failed outright** (no asset, no score): "
+            + "; ".join(f"`{r['capture']}` {r['method']}: {r['error']}" for r in errs)
+            + "."
+        )
     # residual components on held-out lights
     for e in result["fig12"]:
         ks, held, train = e["components"], e["heldout_rms"], e["train_rms"]
@@ -98,6 +112,7 @@ def reading(result: dict, stress: dict | None) -> list[str]:
         j13 = ks.index(13) if 13 in ks else len(ks) - 1
         gain_tr = train[0] - train[j13]
         gain_ho = held[0] - held[j13]
+
         def moved(a, b):
             return f"{'falls' if b < a else 'rises'} from {a:.2f} to {b:.2f}"
 
@@ -105,8 +120,12 @@ def reading(result: dict, stress: dict | None) -> list[str]:
             f"`{e['capture']}` ({e['model']}): with {ks[j13]} residual components the training-light RMS "
             f"{moved(train[0], train[j13])} grey levels, the held-out RMS {moved(held[0], held[j13])} "
             f"(the selection kept {e['selected']})."
-            + (" Most of what the residual learns at the captured lights does not carry over to the "
-               "lights between them." if gain_tr > 0 and gain_ho < 0.5 * gain_tr else "")
+            + (
+                " Most of what the residual learns at the captured lights does not carry over to the "
+                "lights between them."
+                if gain_tr > 0 and gain_ho < 0.5 * gain_tr
+                else ""
+            )
         )
     # cost
     per_model = {}
@@ -128,8 +147,12 @@ def reading(result: dict, stress: dict | None) -> list[str]:
         parts = []
         for sweep, rates in fr.items():
             bad = sorted(((m, r) for m, r in rates.items() if r > 0), key=lambda t: -t[1])
-            parts.append(f"{sweep}: " + (", ".join(f"`{m}` {r:.0%}" for m, r in bad) if bad else "no failures"))
-        out.append("**Stress (failure rate = share of a sweep's conditions failed).** " + "; ".join(parts) + ".")
+            parts.append(
+                f"{sweep}: " + (", ".join(f"`{m}` {r:.0%}" for m, r in bad) if bad else "no failures")
+            )
+        out.append(
+            "**Stress (failure rate = share of a sweep's conditions failed).** " + "; ".join(parts) + "."
+        )
     return out
 
 
@@ -140,19 +163,26 @@ def _why_lose(result, c, ours, classic) -> str | None:
     diffuse = _best(rows, lambda r: r["model"] == "diffuse" and r["components"] == 0)
     paper = _best(rows, lambda r: r["model"] == "paper" and r["components"] == 0)
     if diffuse and paper:
-        facts.append(f"the lobe adds {paper['heldout_psnr'] - diffuse['heldout_psnr']:+.2f} dB over diffuse-only")
+        facts.append(
+            f"the lobe adds {paper['heldout_psnr'] - diffuse['heldout_psnr']:+.2f} dB over diffuse-only"
+        )
     hsh3 = _best(rows, lambda r: r["method"] == "hsh3")
     if hsh3 and paper:
-        facts.append(f"HSH order 3 (9 coefficients per channel, {hsh3['bytes_per_pixel']:.0f} B/px) is "
-                     f"{hsh3['heldout_psnr'] - paper['heldout_psnr']:+.2f} dB from the paper model")
+        facts.append(
+            f"HSH order 3 (9 coefficients per channel, {hsh3['bytes_per_pixel']:.0f} B/px) is "
+            f"{hsh3['heldout_psnr'] - paper['heldout_psnr']:+.2f} dB from the paper model"
+        )
     if ours["nonconverged_frac"]:
         facts.append(f"{ours['nonconverged_frac']:.0%} of pixels were flagged not converged")
     medium = c.get("medium") or ""
     note = ""
     if c["id"] == "item10" or "coin" in (c.get("title") or "").lower():
-        note = (" The coin is bare metal: its appearance is mirror-like highlights and interreflection "
-                "in the relief, not a Lambertian base with one Phong lobe; a smooth basis spread over "
-                "the whole hemisphere (PTM/HSH) follows the broad changes better at this resolution.")
+        note = (
+            " The coin is bare metal: no Lambertian base, mirror-like highlights and interreflection "
+            "inside the relief. The paper's model spends its parameters on a diffuse colour the coin "
+            "does not have and one lobe around one normal; a linear basis over the whole hemisphere "
+            "(PTM/HSH) makes no such assumption. That is the likely reason, not a measured one."
+        )
     if not facts and not note:
         return None
     return f"On `{c['id']}`{' (' + medium + ')' if medium else ''}: " + "; ".join(facts) + "." + note
@@ -166,7 +196,8 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
         "# Evaluation: accuracy on held-out lights, storage, fit time, stability",
         "",
         "Generated by `make evaluate` (`.venv/bin/python -m bench.evaluation_record"
-        + (" " + " ".join(argv) if argv else "") + "`); do not edit by hand.",
+        + (" " + " ".join(argv) if argv else "")
+        + "`); do not edit by hand.",
         f"Run {result['started']} in {seconds:.0f} s on {m['cpu']} ({m['cpus']} cores, "
         f"{m['memory_gb']} GB, shared with other jobs; load {_f(m.get('load_average_1min_at_start'))} "
         f"at start), {m['platform']}, Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, "
@@ -182,7 +213,8 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
         "fitted on the other lights.",
         "- The held-out directions are rendered from the in-memory asset exactly as `workflow run` stores "
         "it (parameter maps rounded to their storage dtypes, residual mean, k residual components "
-        f"quantised to {result['protocol']['coeff_bits']} bits with plane ranges from a pixel sample) by "
+        f"quantised to {result['protocol']['coeff_bits']} bits with plane ranges from a pixel sample; the "
+        "residual is kept in float32 between fit and PCA, where the pipeline's work area keeps float16) by "
         "`paintlight.render.relight`, the renderer `catalog render` uses: the residual, known only at the "
         "captured lights, is interpolated between them.",
         "- Scores (`paintlight.metrics`): RMS in 8-bit grey levels after encoding (sRGB for the JPEG/PNG "
@@ -198,32 +230,73 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
     ]
     notes = [f"`{c['id']}`: {c['note']}" for c in result["captures"] if c.get("note")]
     if notes:
-        lines += ["Subsampled for time (every s-th row and column, so each kept sample is an unmodified "
-                  "photograph pixel): " + "; ".join(notes) + ".", ""]
+        lines += [
+            "Subsampled for time (every s-th row and column, so each kept sample is an unmodified "
+            "photograph pixel): " + "; ".join(notes) + ".",
+            "",
+        ]
     lines += ["## Summary: best method per capture", ""]
     srows = []
     for s in result["summary"]:
-        srows.append([
-            f"`{s['capture']}`", s["source"], f"{s['best_method']}", _f(s["best_psnr"]),
-            _f(s["best_bytes_per_pixel"], 0), s.get("best_classic", "-"), _f(s.get("best_classic_psnr")),
-            _f(s.get("best_classic_bytes_per_pixel"), 0), s.get("best_at_classic_bytes", "-"),
-            _f(s.get("best_at_classic_bytes_psnr")), _f(s.get("margin_at_classic_bytes_db")),
-        ])
-    lines += [_table(["capture", "source", "best method", "PSNR dB", "B/px", "best classic", "PSNR dB", "B/px",
-                      "best ours at <= classic B/px", "PSNR dB", "margin dB"], srows), ""]
-    lines += ["'Classic' = PTM or HSH without residual (what RTI tools ship). 'Ours' = `paper`, `auto` or "
-              "`diffuse`, with or without residual components, using no more bytes per pixel than that "
-              "classic fit. A negative margin is a loss.", ""]
+        srows.append(
+            [
+                f"`{s['capture']}`",
+                s["source"],
+                f"{s['best_method']}",
+                _f(s["best_psnr"]),
+                _f(s["best_bytes_per_pixel"], 0),
+                s.get("best_classic", "-"),
+                _f(s.get("best_classic_psnr")),
+                _f(s.get("best_classic_bytes_per_pixel"), 0),
+                s.get("best_at_classic_bytes", "-"),
+                _f(s.get("best_at_classic_bytes_psnr")),
+                _f(s.get("margin_at_classic_bytes_db")),
+            ]
+        )
+    lines += [
+        _table(
+            [
+                "capture",
+                "source",
+                "best method",
+                "PSNR dB",
+                "B/px",
+                "best classic",
+                "PSNR dB",
+                "B/px",
+                "best ours at <= classic B/px",
+                "PSNR dB",
+                "margin dB",
+            ],
+            srows,
+        ),
+        "",
+    ]
+    lines += [
+        "'Classic' = PTM or HSH without residual (what RTI tools ship). 'Ours' = `paper`, `auto` or "
+        "`diffuse`, with or without residual components, using no more bytes per pixel than that "
+        "classic fit. A negative margin is a loss.",
+        "",
+    ]
     lines += ["## Reading", ""]
     lines += [f"- {s}" for s in reading(result, stress)]
-    lines += ["", "## Accuracy against storage and time", "",
-              "![held-out PSNR against bytes per pixel](figures/evaluation/psnr_vs_bytes.png)", "",
-              "![held-out PSNR against fit time](figures/evaluation/psnr_vs_time.png)", "",
-              "## Figure 12 of the paper, reproduced and extended", "",
-              "Held-out (solid) and training-light (dashed) RMS against residual components kept, "
-              "for the paper model. The paper reports under 4 grey levels with 13 components on its "
-              "training images.", "",
-              "![RMS against residual components](figures/evaluation/fig12_components.png)", ""]
+    lines += [
+        "",
+        "## Accuracy against storage and time",
+        "",
+        "![held-out PSNR against bytes per pixel](figures/evaluation/psnr_vs_bytes.png)",
+        "",
+        "![held-out PSNR against fit time](figures/evaluation/psnr_vs_time.png)",
+        "",
+        "## Figure 12 of the paper, reproduced and extended",
+        "",
+        "Held-out (solid) and training-light (dashed) RMS against residual components kept, "
+        "for the paper model. The paper reports under 4 grey levels with 13 components on its "
+        "training images.",
+        "",
+        "![RMS against residual components](figures/evaluation/fig12_components.png)",
+        "",
+    ]
     f12rows = []
     for e in result["fig12"]:
         for k, h, t in zip(e["components"], e["heldout_rms"], e["train_rms"], strict=True):
@@ -232,30 +305,61 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
         lines += [_table(["capture", "components", "held-out RMS", "training RMS"], f12rows), ""]
     lines += ["## Every method on every capture", ""]
     for c in result["captures"]:
-        lines += [f"### `{c['id']}` ({c['source']}; {c.get('medium') or c.get('title') or ''}; "
-                  f"{c['width']} x {c['height']} px, {c['n_lights']} lights, {c['light_kind']}, "
-                  f"{c['saturated_frac']:.1%} of samples saturated)", ""]
+        lines += [
+            f"### `{c['id']}` ({c['source']}; {c.get('medium') or c.get('title') or ''}; "
+            f"{c['width']} x {c['height']} px, {c['n_lights']} lights, {c['light_kind']}, "
+            f"{c['saturated_frac']:.1%} of samples saturated)",
+            "",
+        ]
         trows = []
         for r in _rows_of(result, c["id"]):
             if r["error"]:
                 trows.append([r["method"], "-", "-", "-", "-", "-", "-", "-", "-", f"error: {r['error']}"])
                 continue
-            trows.append([
-                r["method"] + (" (sel)" if r["selected"] else ""), _f(r["heldout_rms"]), _f(r["heldout_psnr"]),
-                _f(r["heldout_ssim"], 3), _f(r["train_rms"]), _f(r["bytes_per_pixel"], 0),
-                _f(r["fit_cpu_seconds_per_mp"], 0), _f(r["fit_seconds_per_mp"], 0), _f(r["nonconverged_frac"], 3),
-                "" if r["lobe_frac"] is None else f"lobe on {r['lobe_frac']:.0%} of pixels",
-            ])
-        lines += [_table(["method", "held-out RMS", "PSNR dB", "SSIM", "train RMS", "B/px", "fit CPU s/MP",
-                          "fit wall s/MP", "not converged", "notes"], trows), ""]
+            trows.append(
+                [
+                    r["method"] + (" (sel)" if r["selected"] else ""),
+                    _f(r["heldout_rms"]),
+                    _f(r["heldout_psnr"]),
+                    _f(r["heldout_ssim"], 3),
+                    _f(r["train_rms"]),
+                    _f(r["bytes_per_pixel"], 0),
+                    _f(r["fit_cpu_seconds_per_mp"], 0),
+                    _f(r["fit_seconds_per_mp"], 0),
+                    _f(r["nonconverged_frac"], 3),
+                    "" if r["lobe_frac"] is None else f"lobe on {r['lobe_frac']:.0%} of pixels",
+                ]
+            )
+        lines += [
+            _table(
+                [
+                    "method",
+                    "held-out RMS",
+                    "PSNR dB",
+                    "SSIM",
+                    "train RMS",
+                    "B/px",
+                    "fit CPU s/MP",
+                    "fit wall s/MP",
+                    "not converged",
+                    "notes",
+                ],
+                trows,
+            ),
+            "",
+        ]
     if stress:
         st = stress["settings"]
-        lines += ["## Stability where methods fail (stress sweeps)", "",
-                  f"Synthetic `{st['base']}` capture, {st['width']} x {st['height']} px, seed {st['seed']}; "
-                  "one knob turned per sweep, every other knob at its default. A method *fails* a "
-                  f"condition on a fit error, any non-finite render, a non-converged fraction more than "
-                  f"{st['fail_nonconverged']:.0%} above the clean capture's, or a held-out PSNR more than "
-                  f"{st['fail_drop_db']:g} dB below the clean capture's.", ""]
+        lines += [
+            "## Stability where methods fail (stress sweeps)",
+            "",
+            f"Synthetic `{st['base']}` capture, {st['width']} x {st['height']} px, seed {st['seed']}; "
+            "one knob turned per sweep, every other knob at its default. A method *fails* a "
+            f"condition on a fit error, any non-finite render, a non-converged fraction more than "
+            f"{st['fail_nonconverged']:.0%} above the clean capture's, or a held-out PSNR more than "
+            f"{st['fail_drop_db']:g} dB below the clean capture's.",
+            "",
+        ]
         lines += [_table(["method", "clean PSNR dB"], [[m, _f(v)] for m, v in stress["clean"].items()]), ""]
         for sweep, spec in st["sweeps"].items():
             rs = [r for r in stress["conditions"] if r["sweep"] == sweep]
@@ -273,20 +377,31 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
                     else:
                         cells.append(_f(r["heldout_psnr"], 1) + (" **x**" if r["failed"] else ""))
                 trows.append([mth, *cells, f"{stress['failure_rates'][sweep].get(mth, 0):.0%}"])
-            xl = [(f"{x:.1%}" if sweep == "saturation" else _f(x, 3 if isinstance(x, float) and x < 0.1 else 1))
-                  for x in xs]
-            lines += [f"### {sweep}: `{spec['knob']}` ({spec['x_label']})", "",
-                      _table(["method", *xl, "failure rate"], trows), "",
-                      f"![stress {sweep}](figures/evaluation/stress_{sweep}.png)", ""]
+            xl = [
+                (f"{x:.1%}" if sweep == "saturation" else _f(x, 3 if isinstance(x, float) and x < 0.1 else 1))
+                for x in xs
+            ]
+            lines += [
+                f"### {sweep}: `{spec['knob']}` ({spec['x_label']})",
+                "",
+                _table(["method", *xl, "failure rate"], trows),
+                "",
+                f"![stress {sweep}](figures/evaluation/stress_{sweep}.png)",
+                "",
+            ]
         errs = sorted({r["error"] for r in stress["conditions"] if r["error"]})
         if errs:
             lines += ["Fit errors met in the sweeps:", ""] + [f"- {e}" for e in errs] + [""]
-    lines += ["## How to read the classic baselines", "",
-              f"The classic models ({', '.join(CLASSIC)}) are fitted by the same kernel interface and scored "
-              "through the same renderer; like every asset they keep the mean residual at the captured "
-              "lights (per-painting data, 0 bytes per pixel). Their coefficient maps are stored as "
-              "float32 (`catalog.store.storage_dtype`), which is why they cost more bytes per pixel than "
-              "the paper model's float16 colours.", ""]
+    lines += [
+        "## How to read the classic baselines",
+        "",
+        f"The classic models ({', '.join(CLASSIC)}) are fitted by the same kernel interface and scored "
+        "through the same renderer; like every asset they keep the mean residual at the captured "
+        "lights (per-painting data, 0 bytes per pixel). Their coefficient maps are stored as "
+        "float32 (`catalog.store.storage_dtype`), which is why they cost more bytes per pixel than "
+        "the paper model's float16 colours.",
+        "",
+    ]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -347,7 +462,10 @@ def load_real(root: Path) -> list:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, few methods (smoke run)")
-    parser.add_argument("--max-pixels", type=int, default=None, help="subsample captures above this")
+    parser.add_argument("--max-pixels", type=int, default=None, help="subsample real captures above this")
+    parser.add_argument(
+        "--synth-max-pixels", type=int, default=30000, help="subsample the synthetic captures above this"
+    )
     parser.add_argument("--synth-size", type=int, nargs=2, default=(384, 288), metavar=("W", "H"))
     parser.add_argument("--no-real", action="store_true")
     parser.add_argument("--no-stress", action="store_true")
@@ -373,18 +491,23 @@ def main(argv=None) -> int:
     else:
         specs = ev.parse_methods(None, ev.DEFAULT_COMPONENTS)
         size, max_px = tuple(args.synth_size), args.max_pixels
-    captures = [ev.from_synth(c) for c in synth.make_collection(*size)]
+    synth_px = max_px if args.quick else args.synth_max_pixels
+    captures = [ev.from_synth(c).subsample(synth_px) for c in synth.make_collection(*size)]
     if not args.no_real:
         if REALRTI.is_dir():
             captures += load_real(REALRTI)
         else:
             print(f"note: {REALRTI} not found; real captures skipped", file=sys.stderr)
     result = ev.run_evaluation(captures, specs, max_pixels=max_px, progress=progress)
+    result["command"] = "make evaluate  # = .venv/bin/python -m bench.evaluation_record " + " ".join(argv)
     ev.write_outputs(result, fig)
     stress = None
     if not args.no_stress:
         sspecs = ev.parse_methods(None, [0, "sel"])
-        stress = st.run_stress(sspecs, quick=args.quick, progress=progress)
+        size_st = (48, 36) if args.quick else (64, 48)
+        stress = st.run_stress(
+            sspecs, quick=args.quick, width=size_st[0], height=size_st[1], progress=progress
+        )
         st.write_stress(stress, fig)
     seconds = time.perf_counter() - t0
     out = write_markdown(result, stress, docs / "evaluation.md", argv=argv, seconds=seconds)

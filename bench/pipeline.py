@@ -157,13 +157,11 @@ def painting_fill(H: int, W: int, lights: np.ndarray, noise: float = 0.004, seed
 # ------------------------------------------------------------------------------------------ memory
 
 
-def _rss_sampler_start(interval: float = 0.05) -> bool:
-    """Run inside a worker: start a daemon thread that tracks this process's peak RSS."""
+def _rss_sampler_start(dask_worker=None, interval: float = 0.05) -> bool:
+    """Run inside a worker (``client.run``): start a daemon thread that tracks this process's peak RSS."""
     import threading
 
-    import distributed
-
-    w = distributed.get_worker()
+    w = dask_worker
     if getattr(w, "_pl_rss", None) is not None:
         w._pl_rss["peak"] = 0
         return True
@@ -182,10 +180,8 @@ def _rss_sampler_start(interval: float = 0.05) -> bool:
     return True
 
 
-def _rss_sampler_peak() -> int:
-    import distributed
-
-    return int(distributed.get_worker()._pl_rss["peak"])
+def _rss_sampler_peak(dask_worker=None) -> int:
+    return int(dask_worker._pl_rss["peak"])
 
 
 # ------------------------------------------------------------------------------------------ runs
@@ -294,7 +290,8 @@ def run(out_dir, quick: bool = False, sizes=None, tile: int = 256, keep: bool = 
     # projection: end-to-end rate per worker (1-worker run), scaled by cores, for 100 MP x 50 lights
     per_worker = big["workers_1"]["pixels_per_s"] * N_LIGHTS / 50
     report["projection_100mp_50_lights"] = {
-        "assumes": "rate per worker of the largest 1-worker run, cost proportional to lights, linear in cores",
+        "assumes": "rate per worker of the largest 1-worker run, cost proportional to lights, "
+                   "linear in cores",
         "seconds_2_cores": 1e8 / (per_worker * min(2, big["speedup_2_vs_1"])),
         "seconds_64_cores": 1e8 / (per_worker * 64 * min(1.0, big["speedup_2_vs_1"] / 2)),
     }
@@ -343,7 +340,8 @@ def main(argv=None) -> int:
     report = run(args.out, quick=args.quick, sizes=args.sizes, tile=args.tile)
     for r in report["runs"]:
         print(f"{r['size']}^2: kernel {r['kernel']['pixels_per_s']:.0f} px/s; pipeline 1 worker "
-              f"{r['workers_1']['pixels_per_s']:.0f} px/s ({r['pipeline_vs_kernel_1_worker']:.0%} of kernel), "
+              f"{r['workers_1']['pixels_per_s']:.0f} px/s "
+              f"({r['pipeline_vs_kernel_1_worker']:.0%} of kernel), "
               f"2 workers {r['workers_2']['pixels_per_s']:.0f} px/s (x{r['speedup_2_vs_1']:.2f}); peak RSS "
               f"{max(r['workers_2']['worker_peak_rss_mb']):.0f} MB")
     return 0

@@ -24,7 +24,11 @@ byte (``bits = 8``) or two (``bits = 16``, high byte then low byte) of a plane, 
 .. math:: t = q / (2^{bits} - 1), \\qquad v = \\mathrm{bias} + \\mathrm{scale} \\cdot T^{-1}(t)
 
 where ``T`` is the identity (``transfer = "linear"``) or the sRGB encoding (``"srgb"``: spends the
-8 bits where a display needs them, on dark diffuse colours). Bytes are packed three to a layer
+8 bits where a display needs them, on dark diffuse colours); or, for ``transfer = "log"``,
+:math:`v = \\mathrm{bias} \\cdot (e^{\\mathrm{scale} \\cdot t} - 1)` (``bias`` is the knee below
+which steps are absolute): specular colours of fitted assets are heavy-tailed (a sharp lobe with a
+large exponent is fitted with a colour of 1e5 whose peak is never seen), and a linear scale set
+by such an outlier would erase every ordinary value. Bytes are packed three to a layer
 (RGB, no alpha: browsers may premultiply alpha and lose the colour bytes); the layers of one tile
 are stacked vertically into one PNG, which the viewer uploads as a ``TEXTURE_2D_ARRAY``.
 
@@ -64,6 +68,11 @@ WEB_DIR = Path(__file__).parent / "web"
 VIEWER_FILES = ("index.html", "viewer.js")
 
 PAPER_FAMILY = ("paper", "diffuse", "auto")
+#: knee of the "log" transfer: below it steps are absolute (1e-4 linear is 0.3 grey levels at
+#: black); above it relative (16 bits over 1e-4 .. 1e6 give 3.5e-4 relative steps)
+LOG_KNEE = 1e-4
+#: a diffuse colour above this goes to the log transfer too (a display never needs more)
+LOG_ABOVE = 4.0
 
 
 def model_family(model: str) -> str:
@@ -163,11 +172,14 @@ def plan_channels(asset: Asset, precision: str = "standard") -> list[Channel]:
             for c in range(a.shape[2]):
                 v = a[..., c]
                 lo, hi = _range(v)
-                if lo >= 0.0:
+                if lo < 0.0:
+                    chans.append(Channel(f"{pname}[{c}]", pname, (c,), 16, "linear", hi - lo, lo))
+                elif pname == "ks" or hi > LOG_ABOVE:
+                    chans.append(Channel(f"{pname}[{c}]", pname, (c,), 16, "log",
+                                         float(np.log1p(hi / LOG_KNEE)), LOG_KNEE))
+                else:
                     # colours are non-negative: bias 0 keeps the sRGB transfer meaningful
                     chans.append(Channel(f"{pname}[{c}]", pname, (c,), colour_bits, colour_transfer, hi, 0.0))
-                else:
-                    chans.append(Channel(f"{pname}[{c}]", pname, (c,), 16, "linear", hi - lo, lo))
         n = require("normal").astype(np.float32)
         if n.shape[2:] != (3,):
             raise InputError(f"parameter map 'normal' must be (H, W, 3), got {n.shape}")
@@ -231,18 +243,77 @@ def _reduce2(a: np.ndarray) -> np.ndarray:
     return a.mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
 
 
-def _level0_values(asset: Asset, chans: list[Channel]) -> np.ndarray:
-    """Float32 ``(H, W, n_channels)`` of the channel values at full resolution."""
+def _level0_values(asset: Asset, chans: list[Channel], r0: int = 0, r1: int | None = None) -> np.ndarray:
+    """Float32 ``(r1 - r0, W, n_channels)`` of the channel values of rows ``r0:r1`` at full resolution.
+
+    Only those rows of each map are read (maps may be lazy arrays, e.g. zarr).
+    """
     H, W = asset.shape
-    out = np.empty((H, W, len(chans)), dtype=np.float32)
-    res = asset.coefficient_array() if asset.n_components else None
+    r1 = H if r1 is None else r1
+    out = np.empty((r1 - r0, W, len(chans)), dtype=np.float32)
+    res = None
+    if asset.n_components:
+        c = asset.coeffs
+        if isinstance(c, QuantizedPlanes):
+            res = c.q[r0:r1].astype(np.float32) * c.scale.astype(np.float32) + c.bias.astype(np.float32)
+        else:
+            res = np.asarray(c[r0:r1], dtype=np.float32)
+    rows = {}
     for i, ch in enumerate(chans):
         if ch.param == "res":
             out[..., i] = res[..., ch.index[0]]
         else:
-            a = np.asarray(asset.params[ch.param], dtype=np.float32)
-            out[..., i] = a[(slice(None), slice(None), *ch.index)]
+            if ch.param not in rows:
+                rows[ch.param] = np.asarray(asset.params[ch.param][r0:r1], dtype=np.float32)
+            out[..., i] = rows[ch.param][(slice(None), slice(None), *ch.index)]
     return out
+
+
+class _LevelWriter:
+    """Streams one pyramid level: buffers rows, writes each full band of tiles, and feeds row
+    pairs, reduced, to the next level. Memory is a band of ``tile`` rows per level, never a map."""
+
+    def __init__(self, level: int, info: dict, write_tile, chans, nxt=None):
+        self.level, self.info, self.write_tile, self.chans, self.next = level, info, write_tile, chans, nxt
+        self.buf = None  # rows waiting for a full band
+        self.pair = None  # rows waiting to be reduced for the next level (an odd one at most)
+        self.band = 0
+        self.rows_in = 0
+
+    @staticmethod
+    def _cat(a, b):
+        return b if a is None or a.shape[0] == 0 else np.concatenate([a, b], axis=0)
+
+    def push(self, v: np.ndarray) -> None:
+        assert v.shape[1] == self.info["width"], (v.shape, self.info)
+        self.rows_in += v.shape[0]
+        T = self.write_tile.tile
+        self.buf = self._cat(self.buf, v)
+        while self.buf.shape[0] >= T:
+            self._emit(self.buf[:T])
+            self.buf = self.buf[T:]
+        if self.next is not None:
+            self.pair = self._cat(self.pair, v)
+            even = self.pair.shape[0] - self.pair.shape[0] % 2
+            if even:
+                self.next.push(_next_level(self.pair[:even], self.chans))
+                self.pair = self.pair[even:]
+
+    def finish(self) -> None:
+        if self.buf is not None and self.buf.shape[0]:
+            self._emit(self.buf)
+        assert self.rows_in == self.info["height"], (self.rows_in, self.info)
+        if self.next is not None:
+            if self.pair is not None and self.pair.shape[0]:
+                # the odd last row pairs with itself, as _reduce2 does for a whole map
+                self.next.push(_next_level(self.pair, self.chans))
+            self.next.finish()
+
+    def _emit(self, band: np.ndarray) -> None:
+        T = self.write_tile.tile
+        for c in range(self.info["cols"]):
+            self.write_tile(self.level, self.band, c, band[:, c * T:(c + 1) * T])
+        self.band += 1
 
 
 def _next_level(values: np.ndarray, chans: list[Channel]) -> np.ndarray:
@@ -271,7 +342,10 @@ def encode_bytes(values: np.ndarray, chans: list[Channel]) -> np.ndarray:
     n_bytes = sum(c.bits // 8 for c in chans)
     out = np.zeros((h, w, n_bytes), dtype=np.uint8)
     for i, ch in enumerate(chans):
-        t = (values[..., i].astype(np.float64) - ch.bias) / ch.scale
+        if ch.transfer == "log":
+            t = np.log1p(np.maximum(values[..., i].astype(np.float64), 0.0) / ch.bias) / ch.scale
+        else:
+            t = (values[..., i].astype(np.float64) - ch.bias) / ch.scale
         t = np.clip(t, 0.0, 1.0)
         if ch.transfer == "srgb":
             t = linear_to_srgb(t.astype(np.float32)).astype(np.float64)
@@ -296,6 +370,9 @@ def decode_bytes(planes: np.ndarray, chans: list[Channel]) -> np.ndarray:
         else:
             q = planes[..., ch.bytes[0]].astype(np.float32) * 256.0 + planes[..., ch.bytes[1]]
             t = q / 65535.0
+        if ch.transfer == "log":
+            out[..., i] = np.float32(ch.bias) * np.expm1(np.float32(ch.scale) * t)
+            continue
         if ch.transfer == "srgb":
             t = srgb_to_linear(t)
         out[..., i] = np.float32(ch.bias) + np.float32(ch.scale) * t
@@ -502,19 +579,19 @@ def write_bundle(
         shutil.rmtree(staging)
     staging.mkdir()
     try:
-        values = _level0_values(asset, chans)
-        for lvl, info in enumerate(man["levels"]):
-            if lvl > 0:
-                values = _next_level(values, chans)
-            assert values.shape[:2] == (info["height"], info["width"])
-            d = staging / "tiles" / str(lvl)
-            d.mkdir(parents=True)
-            for r in range(info["rows"]):
-                for c in range(info["cols"]):
-                    block = values[r * tile:(r + 1) * tile, c * tile:(c + 1) * tile]
-                    planes = encode_bytes(block, chans)
-                    js = _png_js(f"{lvl}/{r}_{c}", planes, n_layers, compress_level)
-                    (d / f"{r}_{c}.js").write_bytes(js)
+        def write_tile(lvl, r, c, block):
+            js = _png_js(f"{lvl}/{r}_{c}", encode_bytes(block, chans), n_layers, compress_level)
+            (staging / "tiles" / str(lvl) / f"{r}_{c}.js").write_bytes(js)
+
+        write_tile.tile = tile
+        writers = None
+        for lvl in reversed(range(len(man["levels"]))):
+            (staging / "tiles" / str(lvl)).mkdir(parents=True)
+            writers = _LevelWriter(lvl, man["levels"][lvl], write_tile, chans, writers)
+        H = man["height"]
+        for r0 in range(0, H, tile):
+            writers.push(_level0_values(asset, chans, r0, min(H, r0 + tile)))
+        writers.finish()
         text = json.dumps(man, separators=(",", ":"), allow_nan=False)
         (staging / "manifest.json").write_text(text + "\n", encoding="utf-8")
         (staging / "manifest.js").write_text(f"window.PAINTLIGHT_MANIFEST = {text};\n", encoding="utf-8")

@@ -29,6 +29,14 @@ coefficient index, shared by the three channels.
 
 ``(l_u, l_v)`` are the x (right) and y (up) components of the unit light direction, which is the
 PTM convention with its origin at the bottom-left corner (hence rows bottom to top).
+
+Two choices a PTM forces
+------------------------
+- A PTM has one light direction for the whole image. For captures with light *positions* the
+  asset is rendered at each position (per-pixel directions, paper eq. 1) and the fit uses the
+  nominal direction from the painting's centre, which is what a PTM viewer will be given.
+- On an arc rig every light has ``l_v = c l_u``, so the six coefficients are not determined off the
+  arc; the pseudo-inverse gives the minimum-norm fit, exact along the arc, smooth elsewhere.
 """
 
 from __future__ import annotations

@@ -58,7 +58,8 @@ def published_dir(home) -> Path:
               help="Bundle folder (default: <home>/published/<ID>, which `catalog serve` serves).")
 @click.option("--tile", default=512, show_default=True, type=int, help="Tile edge in pixels (power of two).")
 @click.option("--precision", default="standard", show_default=True, type=click.Choice(["standard", "high"]),
-              help="standard: colours in 8 bits (sRGB transfer), geometry in 16; high: every map in 16 bits.")
+              help="standard: diffuse colour in 8 bits (sRGB transfer), the rest in 16 (specular colour "
+                   "on a log scale); high: diffuse colour in 16 bits too.")
 @home_option
 def publish(asset_id, version, output, tile, precision, home):
     """Write a static web viewer bundle: relight the painting in any browser, no server needed.

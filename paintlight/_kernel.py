@@ -325,6 +325,10 @@ def lm_step(ev: Eval, lam, M: int, m: int, use_lobe: bool):
 
 
 MAX_SLOPE_STEP = 0.15
+#: shininess regions of the coarse search (broad lobes: n <= N_SPLIT); the best node of the
+#: other region is a second LM start where its cost is below SECOND_START x the first result
+N_SPLIT = 9.0
+SECOND_START = 2.0
 MAX_LOGN_STEP = 0.7
 
 # --------------------------------------------------------------------------------------------
@@ -430,12 +434,17 @@ def _select(mask, new, old):
 
 
 def grid_search(blk, geo, cand_normals, use_lobe, n_grid):
-    """Best (theta, cost) over candidate normals x n grid, naive loss, closed-form colours."""
+    """Coarse search over candidate normals x n grid, naive loss, closed-form colours.
+
+    Returns ``(theta, cost)`` of the best node and of the best node in the other shininess
+    region (``n <= N_SPLIT`` versus ``n > N_SPLIT``): broad lobes trade off against the diffuse
+    term, so the second basin is a second start for LM.
+    """
     P = blk.Y.shape[0]
     m = geo.m
-    best_cost = np.full(P, np.inf)
     M = m + (1 if use_lobe else 0)
-    best = np.zeros((P, M))
+    best = [np.zeros((P, M)), np.zeros((P, M))]
+    best_cost = [np.full(P, np.inf), np.full(P, np.inf)]
     W = blk.WSH
     WY = W * blk.Y
     Syy = np.einsum("pck,pck->p", WY, blk.Y).astype(np.float64)
@@ -469,10 +478,16 @@ def grid_search(blk, geo, cand_normals, use_lobe, n_grid):
                 a = nnls1(Sdd, Rd)
                 q = a * a * Sdd - 2 * a * Rd
             cost = Syy + q.sum(axis=1)
-            better = cost < best_cost
-            best = _select(better, theta, best)
-            best_cost = np.where(better, cost, best_cost)
-    return best
+            r = 1 if (n is not None and n > N_SPLIT) else 0
+            better = cost < best_cost[r]
+            best[r] = _select(better, theta, best[r])
+            best_cost[r] = np.where(better, cost, best_cost[r])
+    first = best_cost[1] < best_cost[0]
+    th1 = _select(first, best[1], best[0])
+    c1 = np.where(first, best_cost[1], best_cost[0])
+    th2 = _select(first, best[0], best[1])
+    c2 = np.where(first, best_cost[0], best_cost[1])
+    return th1, c1, th2, c2
 
 
 def rescan_n(theta, blk, geo, censor, n_grid):
@@ -569,13 +584,26 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, *, use_lobe, lobe, censor, n_min, n
             Y, SATn, has_sat, np.ascontiguousarray(WSH[:, 0, :]), *Lc, *Xc, cand, geo.m,
             float(geo.axis[0]), float(geo.axis[1]), bool(use_lobe), bool(censor),
             np.asarray(n_grid, np.float64), geo.max_slope, float(logn_lo), float(logn_hi),
-            int(iters_naive), int(iters_censored), 1e-6, MAX_SLOPE_STEP, MAX_LOGN_STEP)
+            int(iters_naive), int(iters_censored), 1e-6, MAX_SLOPE_STEP, MAX_LOGN_STEP, N_SPLIT, SECOND_START)
         return {"theta": theta, "alpha": alpha, "beta": beta, "cost": cost, "converged": conv,
                 "shadow": sh, "active": active}
     # stage 1: naive (saturated samples as data)
-    theta = grid_search(blk, geo, cands, use_lobe, n_grid)
+    theta, _, theta_alt, cost_alt = grid_search(blk, geo, cands, use_lobe, n_grid)
     theta = _clip_theta(theta, geo, use_lobe, logn_lo, logn_hi)
     theta, ev, conv = levenberg_marquardt(theta, blk, geo, use_lobe, False, iters_naive, logn_lo, logn_hi)
+    if use_lobe:
+        # second start: the best node of the other shininess region, where it is competitive
+        idx = np.flatnonzero(cost_alt < SECOND_START * ev.cost)
+        if idx.size:
+            sub = blk.take(idx)
+            th2 = _clip_theta(theta_alt[idx], geo, use_lobe, logn_lo, logn_hi)
+            th2, ev2, cv2 = levenberg_marquardt(th2, sub, geo, use_lobe, False, iters_naive, logn_lo, logn_hi)
+            ok = ev2.cost < ev.cost[idx]
+            j = idx[ok]
+            theta[j] = th2[ok]
+            ev.alpha[j], ev.beta[j], ev.cost[j] = ev2.alpha[ok], ev2.beta[ok], ev2.cost[ok]
+            ev.W[j] = ev2.W[ok]
+            conv[j] = cv2[ok]
     # stage 2: censored, only where there is something to censor
     if censor and SAT is not None:
         idx = np.flatnonzero(sat_any.any(axis=1))

@@ -335,9 +335,90 @@ if AVAILABLE:
                 break
         return cost, conv
 
+    @njit(cache=True, fastmath=_FM)
+    def _grid(cand, y, wsh, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, n_grid, max_slope, d, s, Dd, Ds,
+              th, thb, tha, n_split):
+        """Coarse search (naive loss, closed-form colours): best node into ``thb`` and the best of
+        the other shininess region into ``tha``; returns (best cost, other region's cost)."""
+        C, K = y.shape
+        M = th.shape[0]
+        Syy = 0.0
+        for c in range(C):
+            for k in range(K):
+                Syy += wsh[k] * y[c, k] * y[c, k]
+        bc0 = 1e300
+        bc1 = 1e300
+        t0 = np.zeros(M)
+        t1 = np.zeros(M)
+        n_ng = n_grid.shape[0] if use_lobe else 1
+        for ci in range(cand.shape[0]):
+            Nx = cand[ci, 0]
+            Ny = cand[ci, 1]
+            Nz = cand[ci, 2]
+            if Nz > 1e-6:
+                sa = min(max(Nx / Nz, -max_slope), max_slope)
+                sb = min(max(Ny / Nz, -max_slope), max_slope)
+            else:
+                sa = 0.0
+                sb = 0.0
+            if m == 1:
+                th[0] = min(max(sa * ux + sb * uy, -max_slope), max_slope)
+            else:
+                th[0] = sa
+                th[1] = sb
+            # n_grid is made of doubling chains: s(2n) = s(n)^2, one exp per chain
+            for gi in range(n_ng):
+                if use_lobe:
+                    th[m] = np.log(n_grid[gi])
+                if use_lobe and gi > 0 and abs(n_grid[gi] - 2.0 * n_grid[gi - 1]) < 1e-9 * n_grid[gi]:
+                    for k in range(K):
+                        s[k] = s[k] * s[k]
+                else:
+                    _features(th, m, ux, uy, use_lobe, False, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds)
+                Sdd = 0.0
+                Sds = 0.0
+                Sss = 0.0
+                for k in range(K):
+                    Sdd += wsh[k] * d[k] * d[k]
+                    if use_lobe:
+                        Sds += wsh[k] * d[k] * s[k]
+                        Sss += wsh[k] * s[k] * s[k]
+                tot = Syy
+                for c in range(C):
+                    Rd = 0.0
+                    Rs = 0.0
+                    for k in range(K):
+                        Rd += wsh[k] * y[c, k] * d[k]
+                        if use_lobe:
+                            Rs += wsh[k] * y[c, k] * s[k]
+                    if use_lobe:
+                        aa, bv = _nnls2(Sdd, Sds, Sss, Rd, Rs)
+                        tot += aa * aa * Sdd + 2 * aa * bv * Sds + bv * bv * Sss - 2 * (aa * Rd + bv * Rs)
+                    else:
+                        aa = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
+                        tot += aa * aa * Sdd - 2 * aa * Rd
+                if use_lobe and n_grid[gi] > n_split:
+                    if tot < bc1:
+                        bc1 = tot
+                        for j in range(M):
+                            t1[j] = th[j]
+                elif tot < bc0:
+                    bc0 = tot
+                    for j in range(M):
+                        t0[j] = th[j]
+        if bc1 < bc0:
+            for j in range(M):
+                thb[j] = t1[j]
+                tha[j] = t0[j]
+            return bc1, bc0
+        for j in range(M):
+            thb[j] = t0[j]
+            tha[j] = t1[j]
+        return bc0, bc1
+
     @njit(cache=True, parallel=True, fastmath=_FM)
     def fit_pixels(Y, SAT, has_sat, WSH, Lx, Ly, Lz, Xx, Xy, Xz, cands, m, ux, uy, use_lobe, censor,
-                   n_grid, max_slope, lo, hi, iters_naive, iters_censored, tol, mss, mls):
+                   n_grid, max_slope, lo, hi, iters_naive, iters_censored, tol, mss, mls, n_split, second):
         P, C, K = Y.shape
         M = m + (1 if use_lobe else 0)
         theta = np.zeros((P, M))
@@ -361,74 +442,39 @@ if AVAILABLE:
             bbv = np.zeros(C)
             th = np.zeros(M)
             thb = np.zeros(M)
+            th2 = np.zeros(M)
+            a2 = np.zeros(C)
+            b2 = np.zeros(C)
+            W2 = np.zeros((C, K))
+            cand1 = np.zeros((1, 3))
             for p in range(ch, P, n_chunks):
                 q = p if per_pixel_L else 0
                 y = Y[p]
                 sat = SAT[p]
                 wsh = WSH[p]
-                # grid: candidate normals x n, naive loss, channel-shared weights
-                Syy = 0.0
-                for c in range(C):
-                    for k in range(K):
-                        Syy += wsh[k] * y[c, k] * y[c, k]
-                best = np.inf
-                n_ng = n_grid.shape[0] if use_lobe else 1
-                for ci in range(cands.shape[1]):
-                    Nx = cands[p, ci, 0]
-                    Ny = cands[p, ci, 1]
-                    Nz = cands[p, ci, 2]
-                    if Nz > 1e-6:
-                        sa = min(max(Nx / Nz, -max_slope), max_slope)
-                        sb = min(max(Ny / Nz, -max_slope), max_slope)
-                    else:
-                        sa = 0.0
-                        sb = 0.0
-                    if m == 1:
-                        th[0] = min(max(sa * ux + sb * uy, -max_slope), max_slope)
-                    else:
-                        th[0] = sa
-                        th[1] = sb
-                    # n_grid is made of doubling chains: s(2n) = s(n)^2, one exp per chain
-                    for gi in range(n_ng):
-                        if use_lobe:
-                            th[m] = np.log(n_grid[gi])
-                        if use_lobe and gi > 0 and abs(n_grid[gi] - 2.0 * n_grid[gi - 1]) < 1e-9 * n_grid[gi]:
-                            for k in range(K):
-                                s[k] = s[k] * s[k]
-                        else:
-                            _features(th, m, ux, uy, use_lobe, False, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q],
-                                      Xz[q], d, s, Dd, Ds)
-                        Sdd = 0.0
-                        Sds = 0.0
-                        Sss = 0.0
-                        for k in range(K):
-                            Sdd += wsh[k] * d[k] * d[k]
-                            if use_lobe:
-                                Sds += wsh[k] * d[k] * s[k]
-                                Sss += wsh[k] * s[k] * s[k]
-                        tot = Syy
-                        for c in range(C):
-                            Rd = 0.0
-                            Rs = 0.0
-                            for k in range(K):
-                                Rd += wsh[k] * y[c, k] * d[k]
-                                if use_lobe:
-                                    Rs += wsh[k] * y[c, k] * s[k]
-                            if use_lobe:
-                                aa, bv = _nnls2(Sdd, Sds, Sss, Rd, Rs)
-                                tot += aa * aa * Sdd + 2 * aa * bv * Sds + bv * bv * Sss - 2 * (aa * Rd + bv * Rs)
-                            else:
-                                aa = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
-                                tot += aa * aa * Sdd - 2 * aa * Rd
-                        if tot < best:
-                            best = tot
-                            for j in range(M):
-                                thb[j] = th[j]
+                best, alt = _grid(cands[p], y, wsh, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q], m, ux, uy,
+                                  use_lobe, n_grid, max_slope, d, s, Dd, Ds, th, thb, th2, n_split)
                 for j in range(M):
                     th[j] = thb[j]
                 _clip(th, m, use_lobe, max_slope, lo, hi)
                 cst, cv = _lm(th, y, sat, wsh, W, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q], m, ux, uy,
                               use_lobe, False, iters_naive, max_slope, lo, hi, a, b, d, s, Dd, Ds, tol, mss, mls)
+                if use_lobe and alt < second * cst:
+                    # second start: the best node of the other shininess region
+                    if True:
+                        _clip(th2, m, use_lobe, max_slope, lo, hi)
+                        c2, cv2 = _lm(th2, y, sat, wsh, W2, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q], m, ux, uy,
+                                      use_lobe, False, iters_naive, max_slope, lo, hi, a2, b2, d, s, Dd, Ds, tol,
+                                      mss, mls)
+                        if c2 < cst:
+                            cst, cv = c2, cv2
+                            for j in range(M):
+                                th[j] = th2[j]
+                            for c in range(C):
+                                a[c] = a2[c]
+                                b[c] = b2[c]
+                                for k in range(K):
+                                    W[c, k] = W2[c, k]
                 if censor and has_sat[p]:
                     # censored cost of the naive answer (same colour solve as the numpy engine)
                     for j in range(M):

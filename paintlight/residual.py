@@ -15,6 +15,20 @@ the per-pixel coefficients. For a few hundred features and millions of pixels th
 How many components to keep is decided from the error the user sees: grey levels of the
 sRGB-encoded 8-bit image, measured on a uniform sample of pixels (:class:`PixelSample`,
 :func:`reconstruction_curve`, :func:`choose_components`).
+
+The tiled pipeline, in outline (``r`` is a tile's ``paintlight.fit.residuals``, ``obs`` its
+linear stack, ``idx`` the tile's global pixel indices ``row * W + col``)::
+
+    state, sample = PCAState.empty(K * C), PixelSample.empty(20000)
+    # pass 1, per tile (map), then merge in any order (reduce):
+    state = state.merge(PCAState.empty(K * C).update(to_features(r)))
+    sample = sample.merge(PixelSample.empty(20000).update(idx, observed=obs, residual=r))
+    basis = state.finalize(max_components=DEFAULT_MAX_COMPONENTS)
+    k = choose_components(basis, target, sample.arrays["observed"], sample.arrays["residual"])
+    basis = basis.truncate(k)
+    scale, bias = paintlight.quantize.scale_bias_from_bounds(basis.coeff_lo, basis.coeff_hi, bits)
+    # pass 2, per tile: quantize(project(to_features(r), basis), bits, scale, bias)
+    residual_mean, residual_basis = basis.for_asset(K, C)
 """
 
 from __future__ import annotations
@@ -34,6 +48,16 @@ DEFAULT_MAX_COMPONENTS = 16
 # Rows per BLAS call in ``update``: float32 products summed over at most this many rows keep a
 # relative error near 1e-6 before the float64 accumulation (STACK-NOTES: 4e-7 measured).
 _BLOCK_ROWS = 1 << 15
+
+
+def _gram(Y: np.ndarray) -> np.ndarray:
+    """``Y^T Y`` as float64, the product formed by BLAS in ``Y``'s precision.
+
+    (``syrk``, which forms one triangle, measured no faster than this single-threaded; with two
+    BLAS threads on a loaded 2-core machine either is 5-10x slower: the pipeline's workers run
+    BLAS single-threaded.)
+    """
+    return np.dot(Y.T, Y).astype(np.float64)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -232,7 +256,7 @@ class PCAState:
         for start in range(0, N, _BLOCK_ROWS):  # blocks of rows (not pixels one by one)
             Y = X[start : start + _BLOCK_ROWS] - a
             s1 += Y.sum(axis=0, dtype=np.float64)
-            s2 += (Y.T @ Y).astype(np.float64)
+            s2 += _gram(Y)
         xmin = np.minimum(self.xmin, X.min(axis=0))
         xmax = np.maximum(self.xmax, X.max(axis=0))
         return PCAState(self.n + N, shift, _frozen(s1), _frozen(s2), _frozen(xmin), _frozen(xmax))

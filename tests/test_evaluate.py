@@ -78,8 +78,11 @@ def test_fig12_curve_agrees_with_the_per_method_renders(result):
     assert f["model"] == "paper"
     assert f["components"][:3] == [0, 1, 2]
     for k, rms in zip(f["components"], f["heldout_rms"], strict=True):
-        rows = [r for r in result["results"] if r["capture"] == "oil" and r["model"] == "paper"
-                and r["components"] == k]
+        rows = [
+            r
+            for r in result["results"]
+            if r["capture"] == "oil" and r["model"] == "paper" and r["components"] == k
+        ]
         if rows:
             assert rows[0]["heldout_rms"] == pytest.approx(rms, rel=1e-3, abs=1e-3)
     # more residual components never fit the training lights worse
@@ -124,3 +127,48 @@ def test_stress_fewer_lights_than_parameters_is_a_recorded_failure(tmp_path):
     files = st.write_stress(res, tmp_path)
     assert (tmp_path / "stress_lights.png").is_file() and "stress_csv" in files
     assert res["failure_rates"]["lights"]["ptm"] >= 1 / 3
+
+
+def test_command_quick_on_a_written_collection(tmp_path):
+    # the path `make demo` takes: files on disk -> workflow.capture -> evaluation -> charts
+    from click.testing import CliRunner
+
+    from workflow.cli import main
+    from workflow.cmd_synth import write_capture
+
+    coll = tmp_path / "coll"
+    write_capture(synth.make_oil(48, 36, seed=2), coll / "oil")
+    out = tmp_path / "out"
+    res = CliRunner().invoke(
+        main, ["evaluate", str(coll), "--quick", "--quiet", "--methods", "ptm,paper", "-o", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    for name in (
+        "results.json",
+        "results.csv",
+        "psnr_vs_bytes.png",
+        "psnr_vs_time.png",
+        "fig12_components.png",
+    ):
+        assert (out / name).is_file(), name
+    data = json.loads((out / "results.json").read_text())
+    methods = {r["method"] for r in data["results"]}
+    assert {"ptm", "paper"} <= methods
+    # read back from 8-bit PNG files, the oil still ranks the lobe model above PTM
+    by = {r["method"]: r for r in data["results"]}
+    assert by["paper"]["heldout_psnr"] > by["ptm"]["heldout_psnr"]
+    assert "oil: best" in res.output
+
+
+def test_command_rejects_bad_input(tmp_path):
+    from click.testing import CliRunner
+
+    from workflow.cli import main
+
+    res = CliRunner().invoke(main, ["evaluate", str(tmp_path / "missing"), "-o", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "collection folder not found" in res.output
+    (tmp_path / "c").mkdir()
+    res = CliRunner().invoke(
+        main, ["evaluate", str(tmp_path / "c"), "--methods", "nope", "-o", str(tmp_path / "o")]
+    )
+    assert res.exit_code == 2 and "unknown method 'nope'" in res.output

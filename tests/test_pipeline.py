@@ -249,7 +249,7 @@ def test_existing_cluster_from_another_working_directory(serial_reference, oil, 
     assert not list(wd.iterdir())  # the workers wrote nothing into their own working directory
 
 
-# ------------------------------------------------------------------------------------------ incremental, resumable
+# ------------------------------------------------------------------------------ incremental, resumable
 
 
 def run_cli(home: Path, *args) -> dict:
@@ -316,7 +316,7 @@ def test_kill_9_of_workflow_then_rerun_reuses_tiles_and_publishes_once(tmp_path)
     assert_same_asset(load(home)[0], load(ref)[0])
 
 
-# ------------------------------------------------------------------------------------------ progress and errors
+# ------------------------------------------------------------------------------ progress and errors
 
 
 def test_plain_progress_lines_and_silent(oil, tmp_path):
@@ -354,7 +354,7 @@ def test_log_progress_reports_rate_and_eta():
         p("x: fit", i, 100)
     lines = buf.getvalue().splitlines()
     assert lines[0] == "x: fit: 0/100"
-    assert len(lines) == 12  # start, every 10 %, the end
+    assert len(lines) == 11  # start, every 10 % up to 90 %, the end
     assert "s left" in lines[1] and lines[-1].startswith("x: fit: 100/100 done in")
 
 

@@ -143,6 +143,22 @@ def test_catalog_export_ptm_command(tmp_path, diffuse_asset):
     assert grey_rms(ptm_render(ptm, [0.3, 0.2, 0.93]), flt) < 1.0
 
 
+def test_arc_rig_exports_the_minimum_norm_fit(tmp_path):
+    from tests.test_web_helpers import arc_dirs
+
+    a = make_asset(H=12, W=16, model="diffuse", rig="arc", M=0, seed=24, dirs=arc_dirs(n=15, step_deg=6))
+    export_ptm(a, tmp_path / "arc.ptm")
+    ptm = read_ptm(tmp_path / "arc.ptm")
+    coef, dirs = fit_ptm(a)
+    for k in (0, 4, 7, 10, 14):
+        light = dirs[k]
+        flt = np.clip(np.rint(coef.astype(np.float64) @ _basis(light)), 0, 255)
+        assert grey_rms(ptm_render(ptm, light), flt) < 1.0
+        if 4 <= k <= 10:
+            # within 25 degrees of the axis the quadratic in lu follows the asset along the arc
+            assert grey_rms(ptm_render(ptm, light), render.render_display(a, light.astype(float))) < 4.0
+
+
 def test_too_few_lights_is_an_input_error(tmp_path):
     from paintlight.errors import InputError
 

@@ -140,3 +140,19 @@ def test_half_precision_maps_cost_nothing_visible(oil_heldout, oil):
     f = np.stack([relight(asset, li, model=model) for li in lights])
     g = np.stack([relight(half, li, model=model) for li in lights])
     assert metrics.rms_grey(g, f) < 0.05
+
+
+@pytest.mark.parametrize("name", ["paper", "diffuse", "auto", "ptm", "hsh2", "hsh3"])
+def test_every_model_renders_its_captured_lights_back(name):
+    cap = synth.make_oil(24, 18, seed=2)
+    asset, model, *_ = fit_asset(cap, model_name=name, k=None)
+    stack, _ = capture_stack(cap)
+    for j in (3, 30):
+        img = relight(asset, cap.lights[j])  # the model from get_model(asset.model)
+        np.testing.assert_allclose(img.reshape(-1, 3), stack[:, j], atol=5e-5)
+    # Between two captured lights: finite, in range, and between the two photographs' mean levels.
+    mid = 0.5 * (cap.lights[20] + cap.lights[21])
+    img = relight(asset, mid)
+    assert np.all(np.isfinite(img)) and 0.0 <= img.min() and img.max() <= 1.0
+    lo, hi = sorted((stack[:, 20].mean(), stack[:, 21].mean()))
+    assert lo - 0.01 <= img.mean() <= hi + 0.01

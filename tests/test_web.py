@@ -274,3 +274,39 @@ def test_bundle_opens_when_copied_elsewhere(browser, tmp_path):
         assert not pg.errors and not pg.outside()
     finally:
         pg.close()
+
+
+def test_published_from_the_catalog_matches_catalog_render_png(browser, tmp_path):
+    """The whole path a user takes: catalog publish, open the bundle, then catalog render -o PNG."""
+    pytest.importorskip("catalog.api")
+    from click.testing import CliRunner
+    from PIL import Image
+
+    from catalog.api import Catalog
+    from catalog.cli import main
+
+    home = tmp_path / "home"
+    asset = make_asset(H=36, W=52, rig="arc", light_kind="positions", M=3, seed=12)
+    with Catalog(home) as cat:
+        cat.write_asset("oil", asset, {"settings": {"model": "paper"}, "settings_hash": "h",
+                                       "capture_revision": None,
+                                       "metrics": {"fit_rms": 1.0, "bytes_per_pixel": 3.0,
+                                                   "fit_seconds": 0.1}})
+    runner = CliRunner()
+    r = runner.invoke(main, ["publish", "oil", "--home", str(home)])
+    assert r.exit_code == 0, r.output
+    out = home / "published" / "oil"
+    pg = Page(browser, out.as_uri() + "/").open((out / "index.html").as_uri())
+    try:
+        for light in [(250.0, 0.0, 545.0), (-80.0, 10.0, 590.0)]:
+            png = tmp_path / "r.png"
+            r = runner.invoke(main, ["render", "oil", "--light", ",".join(map(str, light)), "-o", str(png),
+                                     "--home", str(home)])
+            assert r.exit_code == 0, r.output
+            ref = np.asarray(Image.open(png).convert("RGB"))
+            rms = grey_rms(show_1to1(pg, asset, light), ref)
+            print(f"catalog render PNG vs browser at {light}: RMS {rms:.3f}")
+            assert rms < 2.0
+        assert not pg.errors and not pg.outside()
+    finally:
+        pg.close()

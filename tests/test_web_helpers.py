@@ -66,6 +66,11 @@ def make_asset(
         normal = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
         shin = (5 + 120 * rng.random((H, W))).astype(np.float32)
         lobe = rng.integers(0, 3, (H, W)).astype(np.uint8)
+        # as real fits have: a few sharp lobes with a huge specular colour whose peak falls
+        # between the lights (a linear 16-bit scale set by these would erase every other ks)
+        sharp = rng.random((H, W)) < 0.01
+        ks[sharp] = 5e4  # below float16 max: catalog.store keeps maps as float16
+        shin[sharp] = 500.0
         if model == "diffuse":
             ks[:] = 0
             lobe[:] = 0
@@ -168,3 +173,41 @@ def test_pyramid_levels_halve_until_one_tile():
     # odd sizes: the last row / column is repeated, so its mean is itself
     assert r[2, 1, 0] == v[4, 2, 0]
     assert r[0, 0, 0] == np.mean(v[:2, :2, 0])
+
+
+def read_level(out, man, lvl) -> np.ndarray:
+    """Reassemble one level's byte planes from the bundle's tile scripts."""
+    import base64
+    import io
+    import re
+
+    from PIL import Image
+
+    info, T, L = man["levels"][lvl], man["tile"], man["n_layers"]
+    planes = np.zeros((info["height"], info["width"], L * 3), np.uint8)
+    for r in range(info["rows"]):
+        for c in range(info["cols"]):
+            text = (out / "tiles" / str(lvl) / f"{r}_{c}.js").read_text()
+            pattern = r'paintlightTile\("(\d+)/(\d+)_(\d+)","data:image/png;base64,([A-Za-z0-9+/=]+)"\);\n'
+            m = re.fullmatch(pattern, text)
+            assert m and m.group(1, 2, 3) == (str(lvl), str(r), str(c))
+            img = np.asarray(Image.open(io.BytesIO(base64.b64decode(m.group(4)))).convert("RGB"))
+            h = img.shape[0] // L
+            tile = img.reshape(L, h, img.shape[1], 3).transpose(1, 2, 0, 3).reshape(h, img.shape[1], L * 3)
+            planes[r * T:r * T + h, c * T:c * T + img.shape[1]] = tile
+    return planes[..., : man["n_bytes"]]
+
+
+def test_streamed_pyramid_equals_the_whole_map_pyramid(tmp_path):
+    """Tiles are written band by band; every level must equal the reduction of the whole map,
+    on sizes that no tile divides (odd rows and columns at every level)."""
+    a = make_asset(H=37, W=53, M=3, seed=5)
+    out = tmp_path / "b"
+    man = bundle.write_bundle(a, out, asset_id="b", tile=16)
+    chans = bundle.plan_channels(a)
+    assert [(lv["height"], lv["width"]) for lv in man["levels"]] == [(37, 53), (19, 27), (10, 14)]
+    values = bundle._level0_values(a, chans)
+    for lvl in range(len(man["levels"])):
+        if lvl:
+            values = bundle._next_level(values, chans)
+        np.testing.assert_array_equal(read_level(out, man, lvl), bundle.encode_bytes(values, chans))

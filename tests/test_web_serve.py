@@ -5,6 +5,9 @@ from __future__ import annotations
 import http.client
 import json
 import os
+import re
+import subprocess
+import sys
 
 import pytest
 from click.testing import CliRunner
@@ -162,6 +165,22 @@ def test_publish_and_serve_commands(tmp_path, monkeypatch):
     assert r.exit_code == 2
     r = runner.invoke(main, ["publish", "oil", "--home", str(home), "--tile", "100"])
     assert r.exit_code == 2 and "power of two" in r.output
+    # serve, as a real process: prints its URL, answers on 127.0.0.1, lists the bundle
+    cmd = [sys.executable, "-m", "catalog.cli", "serve", "--port", "0", "--home", str(home)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        m = re.search(r"http://(127\.0\.0\.1):(\d+)/", line)
+        assert m, line
+        status, _, body = get(m.group(1), int(m.group(2)), "/")
+        assert status == 200 and b'href="oil/"' in body
+        status, _, body = get(m.group(1), int(m.group(2)), "/oil/manifest.json")
+        assert status == 200 and json.loads(body)["id"] == "oil"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        proc.stdout.close()
+        proc.stderr.close()
     # serve refuses a home with nothing published
     r = runner.invoke(main, ["serve", "--home", str(tmp_path / "empty"), "--port", "0"])
     assert r.exit_code == 2 and "publish" in r.output

@@ -32,34 +32,92 @@ def _progress(quiet: bool):
 
 @click.command("evaluate")
 @click.argument("collection", required=False, type=click.Path(path_type=Path))
-@click.option("-o", "--out", "out", required=True, type=click.Path(path_type=Path), metavar="DIR",
-              help="Folder for results.json, results.csv and the charts (created).")
-@click.option("--holdout-every", default=6, show_default=True, type=click.IntRange(2, None),
-              help="Hold out every N-th light, starting at index 2 (the shared protocol).")
-@click.option("--methods", multiple=True, metavar="M[,M...]",
-              help="Methods: ptm, hsh2, hsh3, diffuse, paper, auto (each with 0, 4 and the selected number "
-                   "of residual components), or exactly <model>+k<M> / <model>+sel. Default: all.")
-@click.option("--components", default="0,4,sel", show_default=True, metavar="LIST",
-              help="Residual component settings for bare model names: counts and/or 'sel'.")
-@click.option("--target-rms", type=float, default=None, metavar="GREY",
-              help="Target of the component selection (grey levels on training lights); default the "
-                   "residual module's default.")
-@click.option("--coeff-bits", type=click.Choice(["8", "16"]), default="8", show_default=True,
-              help="Quantisation of the residual coefficient planes.")
-@click.option("--max-pixels", type=click.IntRange(100, None), default=None, metavar="N",
-              help="Subsample each capture (every s-th row and column) to at most N pixels.")
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(path_type=Path),
+    metavar="DIR",
+    help="Folder for results.json, results.csv and the charts (created).",
+)
+@click.option(
+    "--holdout-every",
+    default=6,
+    show_default=True,
+    type=click.IntRange(2, None),
+    help="Hold out every N-th light, starting at index 2 (the shared protocol).",
+)
+@click.option(
+    "--methods",
+    multiple=True,
+    metavar="M[,M...]",
+    help="Methods: ptm, hsh2, hsh3, diffuse, paper, auto (each with 0, 4 and the selected number "
+    "of residual components), or exactly <model>+k<M> / <model>+sel. Default: all.",
+)
+@click.option(
+    "--components",
+    default="0,4,sel",
+    show_default=True,
+    metavar="LIST",
+    help="Residual component settings for bare model names: counts and/or 'sel'.",
+)
+@click.option(
+    "--target-rms",
+    type=float,
+    default=None,
+    metavar="GREY",
+    help="Target of the component selection (grey levels on training lights); default the "
+    "residual module's default.",
+)
+@click.option(
+    "--coeff-bits",
+    type=click.Choice(["8", "16"]),
+    default="8",
+    show_default=True,
+    help="Quantisation of the residual coefficient planes.",
+)
+@click.option(
+    "--max-pixels",
+    type=click.IntRange(100, None),
+    default=None,
+    metavar="N",
+    help="Subsample each capture (every s-th row and column) to at most N pixels.",
+)
 @click.option("--only", multiple=True, metavar="ID", help="Evaluate only these captures of the collection.")
-@click.option("--stress", is_flag=True,
-              help="Also run the synthetic stress sweeps (stress.json/.csv, stress_*.png).")
-@click.option("--stress-base", type=click.Choice(["dome", "oil"]), default="dome", show_default=True,
-              help="Synthetic capture the stress sweeps start from.")
-@click.option("--quick", is_flag=True,
-              help=f"Smoke run: at most {QUICK_MAX_PIXELS} pixels per capture, methods "
-                   f"{', '.join(QUICK_METHODS)} with 0 and the selected components, shorter sweeps "
-                   "(under a minute).")
+@click.option(
+    "--stress", is_flag=True, help="Also run the synthetic stress sweeps (stress.json/.csv, stress_*.png)."
+)
+@click.option(
+    "--stress-base",
+    type=click.Choice(["dome", "oil"]),
+    default="dome",
+    show_default=True,
+    help="Synthetic capture the stress sweeps start from.",
+)
+@click.option(
+    "--quick",
+    is_flag=True,
+    help=f"Smoke run: at most {QUICK_MAX_PIXELS} pixels per capture, methods "
+    f"{', '.join(QUICK_METHODS)} with 0 and the selected components, shorter sweeps "
+    "(under a minute).",
+)
 @click.option("--quiet", is_flag=True, help="No progress lines.")
-def evaluate(collection, out, holdout_every, methods, components, target_rms, coeff_bits, max_pixels, only,
-             stress, stress_base, quick, quiet):
+def evaluate(
+    collection,
+    out,
+    holdout_every,
+    methods,
+    components,
+    target_rms,
+    coeff_bits,
+    max_pixels,
+    only,
+    stress,
+    stress_base,
+    quick,
+    quiet,
+):
     """Score every method on held-out lights of every capture in COLLECTION.
 
     For each capture, every 6th light (indices 2, 8, 14, ...) is held out, each method is fitted on
@@ -93,8 +151,13 @@ def evaluate(collection, out, holdout_every, methods, components, target_rms, co
     if collection is not None:
         captures = ev.load_collection(collection, source="collection", only=only or None)
         result = ev.run_evaluation(
-            captures, specs, holdout_every=holdout_every, coeff_bits=int(coeff_bits), max_pixels=max_pixels,
-            fig12_components=QUICK_FIG12 if quick else ev.FIG12_COMPONENTS, target_rms=target_rms,
+            captures,
+            specs,
+            holdout_every=holdout_every,
+            coeff_bits=int(coeff_bits),
+            max_pixels=max_pixels,
+            fig12_components=QUICK_FIG12 if quick else ev.FIG12_COMPONENTS,
+            target_rms=target_rms,
             progress=report,
         )
         argv = sys.argv[1:]
@@ -106,15 +169,26 @@ def evaluate(collection, out, holdout_every, methods, components, target_rms, co
             if "best_classic" in s:
                 line += f"; best classic {s['best_classic']} {s['best_classic_psnr']:.2f} dB"
             if "best_at_classic_bytes" in s:
-                line += (f"; at <= its bytes: {s['best_at_classic_bytes']} "
-                         f"{s['margin_at_classic_bytes_db']:+.2f} dB")
+                line += (
+                    f"; at <= its bytes: {s['best_at_classic_bytes']} "
+                    f"{s['margin_at_classic_bytes_db']:+.2f} dB"
+                )
             click.echo(line)
+        for r in result["results"]:
+            if r["error"]:
+                click.echo(f"{r['capture']}: {r['method']} failed: {r['error']}")
     if stress:
         from workflow import evaluate_stress as st
 
-        sres = st.run_stress(specs, base=stress_base, quick=quick,
-                             width=48 if quick else 64, height=36 if quick else 48,
-                             holdout_every=holdout_every, progress=report)
+        sres = st.run_stress(
+            specs,
+            base=stress_base,
+            quick=quick,
+            width=48 if quick else 64,
+            height=36 if quick else 48,
+            holdout_every=holdout_every,
+            progress=report,
+        )
         written.update(st.write_stress(sres, out))
         for sweep, rates in sres["failure_rates"].items():
             worst = ", ".join(f"{m} {r:.0%}" for m, r in rates.items() if r > 0) or "none"

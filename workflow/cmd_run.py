@@ -87,7 +87,8 @@ def summary_rows(results) -> list[list[str]]:
     return rows
 
 
-HEADERS = ["capture", "status", "pixels", "seconds", "fit RMS", "bytes/px", "components", "version", "tiles fitted"]
+HEADERS = ["capture", "status", "pixels", "seconds", "fit RMS", "bytes/px", "components", "version",
+           "tiles fitted"]
 
 
 def print_summary(results, seconds: float, tty: bool) -> None:

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from paintlight.errors import InputError, PaintlightError
+from paintlight.errors import FitError, InputError, PaintlightError
 
 SCHEMA_VERSION = 1
 
@@ -165,8 +165,18 @@ class EvalCapture:
             f"every {s}th pixel in each axis ({H}x{W} -> {images.shape[1]}x{images.shape[2]})"
         )
         return EvalCapture(
-            self.id, images, sat, self.lights, self.light_kind, self.width_mm, self.height_mm,
-            self.camera_mm, self.colorspace, dict(self.metadata), self.source, note,
+            self.id,
+            images,
+            sat,
+            self.lights,
+            self.light_kind,
+            self.width_mm,
+            self.height_mm,
+            self.camera_mm,
+            self.colorspace,
+            dict(self.metadata),
+            self.source,
+            note,
         )
 
 
@@ -188,9 +198,17 @@ def from_synth(sc, colorspace: str | None = None) -> EvalCapture:
         colorspace = "linear" if getattr(sc, "file_format", "png8") == "exr" else "srgb"
     cam = None if sc.camera_mm is None else np.asarray(sc.camera_mm, dtype=np.float64)
     return EvalCapture(
-        id=sc.id, images=images, saturated=sat, lights=np.asarray(sc.lights, dtype=np.float64),
-        light_kind=sc.light_kind, width_mm=sc.width_mm, height_mm=sc.height_mm, camera_mm=cam,
-        colorspace=colorspace, metadata=dict(sc.metadata), source="synthetic",
+        id=sc.id,
+        images=images,
+        saturated=sat,
+        lights=np.asarray(sc.lights, dtype=np.float64),
+        light_kind=sc.light_kind,
+        width_mm=sc.width_mm,
+        height_mm=sc.height_mm,
+        camera_mm=cam,
+        colorspace=colorspace,
+        metadata=dict(sc.metadata),
+        source="synthetic",
     )
 
 
@@ -217,9 +235,17 @@ def load_folder(folder: Path, source: str = "real") -> EvalCapture:
         images[i] = decode(np.minimum(a.astype(np.float32) / level, 1.0), spec.colorspace)
     cam = None if spec.camera_mm is None else np.asarray(spec.camera_mm, dtype=np.float64)
     return EvalCapture(
-        id=spec.id, images=images, saturated=sat, lights=np.asarray(spec.lights, dtype=np.float64),
-        light_kind=spec.light_kind, width_mm=spec.width_mm, height_mm=spec.height_mm, camera_mm=cam,
-        colorspace=spec.colorspace, metadata=dict(spec.metadata or {}), source=source,
+        id=spec.id,
+        images=images,
+        saturated=sat,
+        lights=np.asarray(spec.lights, dtype=np.float64),
+        light_kind=spec.light_kind,
+        width_mm=spec.width_mm,
+        height_mm=spec.height_mm,
+        camera_mm=cam,
+        colorspace=spec.colorspace,
+        metadata=dict(spec.metadata or {}),
+        source=source,
     )
 
 
@@ -237,8 +263,9 @@ def load_collection(collection: Path, source: str = "real", only: Sequence[str] 
     if only:
         folders = [p for p in folders if p.name in set(only)]
         if not folders:
-            raise InputError(f"none of the captures {', '.join(only)} is in the collection",
-                             path=str(collection))
+            raise InputError(
+                f"none of the captures {', '.join(only)} is in the collection", path=str(collection)
+            )
     return [load_folder(p, source=source) for p in folders]
 
 
@@ -285,8 +312,9 @@ def parse_methods(
     for w in words:
         base, _, suffix = w.partition("+")
         if base not in MODELS:
-            raise InputError(f"unknown method {w!r}: models are {', '.join(MODELS)} "
-                             "(optionally +k<M> or +sel)")
+            raise InputError(
+                f"unknown method {w!r}: models are {', '.join(MODELS)} (optionally +k<M> or +sel)"
+            )
         if not suffix:
             new = [MethodSpec(base, c) for c in comps]
         elif suffix in ("sel", "selected"):
@@ -326,9 +354,27 @@ def at_stored_precision(params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
     The residual is computed against these, and the held-out renders are made from them, exactly
     as ``workflow run`` does: the accuracy reported is the accuracy of the stored asset.
+
+    Raises
+    ------
+    FitError
+        A map that does not fit its storage dtype (the catalog refuses to store it, so the method
+        has no asset): the message names the map, the number of pixels and the largest value.
     """
+    from catalog.store import storage_dtype
     from workflow.pipeline import as_loaded, as_stored
 
+    for n, v in params.items():
+        v = np.asarray(v)
+        dt = storage_dtype(n, v.dtype)
+        if dt.kind == "f" and v.dtype.kind == "f":
+            big = ~(np.abs(v) <= np.finfo(dt).max)  # also catches NaN
+            if big.any():
+                raise FitError(
+                    f"parameter {n!r} is outside the {dt.name} storage range at "
+                    f"{int(big.reshape(big.shape[0], -1).any(axis=1).sum())} pixels "
+                    f"(largest {float(np.nanmax(np.abs(v))):.3g}): the asset cannot be stored"
+                )
     return as_loaded({n: as_stored(n, np.asarray(v)) for n, v in params.items()})
 
 
@@ -371,16 +417,20 @@ def _geometry(cap: EvalCapture) -> _Geometry:
         L = geometry.light_directions(cap.lights, "directions", None)
         nominal = L
         V = None
-    return _Geometry(np.asarray(nominal, dtype=np.float32), np.asarray(L, dtype=np.float32),
-                     None if V is None else np.asarray(V, dtype=np.float32))
+    return _Geometry(
+        np.asarray(nominal, dtype=np.float32),
+        np.asarray(L, dtype=np.float32),
+        None if V is None else np.asarray(V, dtype=np.float32),
+    )
 
 
 def _take_lights(L: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return L[idx] if L.ndim == 2 else np.ascontiguousarray(L[:, idx])
 
 
-def _build_asset(cap: EvalCapture, model_name: str, maps: dict, train: np.ndarray, geo: _Geometry,
-                 basis, k: int, coeffs_q):
+def _build_asset(
+    cap: EvalCapture, model_name: str, maps: dict, train: np.ndarray, geo: _Geometry, basis, k: int, coeffs_q
+):
     """The in-memory asset ``workflow run`` would store for this fit and ``k`` components."""
     from paintlight import geometry
     from paintlight.asset import Asset
@@ -396,8 +446,9 @@ def _build_asset(cap: EvalCapture, model_name: str, maps: dict, train: np.ndarra
         params=maps,
         light_dirs=dirs,
         light_kind=cap.light_kind,
-        light_positions_mm=(np.asarray(cap.lights[train], dtype=np.float32)
-                            if cap.light_kind == "positions" else None),
+        light_positions_mm=(
+            np.asarray(cap.lights[train], dtype=np.float32) if cap.light_kind == "positions" else None
+        ),
         rig=geometry.rig_kind(dirs),
         width_mm=cap.width_mm,
         height_mm=cap.height_mm,
@@ -554,9 +605,15 @@ def _error_rows(ctx, model_name: str, specs: Sequence[MethodSpec], exc: Exceptio
         k = 0 if s.components is None else int(s.components)
         name = method_name(model_name, k) if s.components is not None else f"{model_name}+sel"
         out[name] = {f: None for f in RESULT_FIELDS} | {
-            "capture": ctx.cap.id, "source": ctx.cap.source, "method": name, "model": model_name,
-            "components": k, "selected": s.components is None, "pixels": ctx.P,
-            "n_train": len(ctx.train), "n_test": len(ctx.test),
+            "capture": ctx.cap.id,
+            "source": ctx.cap.source,
+            "method": name,
+            "model": model_name,
+            "components": k,
+            "selected": s.components is None,
+            "pixels": ctx.P,
+            "n_train": len(ctx.train),
+            "n_test": len(ctx.test),
             "error": str(exc) if isinstance(exc, PaintlightError) else f"{type(exc).__name__}: {exc}",
         }
     return list(out.values())
@@ -565,8 +622,17 @@ def _error_rows(ctx, model_name: str, specs: Sequence[MethodSpec], exc: Exceptio
 class _Context:
     """What every method on one capture shares: the split, the stacks, the geometry, a sample."""
 
-    def __init__(self, cap: EvalCapture, train, test, coeff_bits: int, target_rms: float, sample_pixels: int,
-                 test_capture: EvalCapture | None = None, test_idx=None):
+    def __init__(
+        self,
+        cap: EvalCapture,
+        train,
+        test,
+        coeff_bits: int,
+        target_rms: float,
+        sample_pixels: int,
+        test_capture: EvalCapture | None = None,
+        test_idx=None,
+    ):
         self.cap = cap
         self.H, self.W = cap.shape
         self.P = self.H * self.W
@@ -621,9 +687,14 @@ class _ModelRun:
         kmax = min(self.X.shape[1], max(wanted + [residual.DEFAULT_MAX_COMPONENTS]))
         self.basis = residual.PCAState.empty(self.X.shape[1]).update(self.X).finalize(max_components=kmax)
         self.curve = residual.reconstruction_curve(self.basis, ctx.O_s, R_s, cap.colorspace)
-        self.k_sel = int(residual.choose_components(
-            self.basis, ctx.target_rms, curve=self.curve,
-            max_components=min(residual.DEFAULT_MAX_COMPONENTS, self.basis.n_components)))
+        self.k_sel = int(
+            residual.choose_components(
+                self.basis,
+                ctx.target_rms,
+                curve=self.curve,
+                max_components=min(residual.DEFAULT_MAX_COMPONENTS, self.basis.n_components),
+            )
+        )
         self.t_pca, self.c_pca = time.perf_counter() - t0, time.process_time() - c0
         # training RMS of the model alone: the prediction is observed - residual (censored: 0)
         self.train_rms_model = float(metrics.rms_grey(ctx.O_s - R_s, ctx.O_s, cap.colorspace))
@@ -674,16 +745,27 @@ class _ModelRun:
                 continue
             r = self.score(k)
             row = {
-                "capture": ctx.cap.id, "source": ctx.cap.source, "method": name, "model": self.model_name,
-                "components": k, "selected": s.components is None,
-                "heldout_rms": r["score"]["rms"], "heldout_psnr": r["score"]["psnr"],
-                "heldout_ssim": r["score"]["ssim"], "train_rms": r["train_rms"],
-                "bytes_per_pixel": r["bpp"], "fit_seconds": r["fit_seconds"],
+                "capture": ctx.cap.id,
+                "source": ctx.cap.source,
+                "method": name,
+                "model": self.model_name,
+                "components": k,
+                "selected": s.components is None,
+                "heldout_rms": r["score"]["rms"],
+                "heldout_psnr": r["score"]["psnr"],
+                "heldout_ssim": r["score"]["ssim"],
+                "train_rms": r["train_rms"],
+                "bytes_per_pixel": r["bpp"],
+                "fit_seconds": r["fit_seconds"],
                 "fit_seconds_per_mp": r["fit_seconds"] / (ctx.P / 1e6),
                 "fit_cpu_seconds_per_mp": r["fit_cpu_seconds"] / (ctx.P / 1e6),
-                "pixels": ctx.P, "n_train": len(ctx.train), "n_test": len(ctx.test),
-                "nonconverged_frac": self.nonconverged, "nonfinite_frac": r["score"]["nonfinite_frac"],
-                "lobe_frac": self.lobe_frac, "error": None,
+                "pixels": ctx.P,
+                "n_train": len(ctx.train),
+                "n_test": len(ctx.test),
+                "nonconverged_frac": self.nonconverged,
+                "nonfinite_frac": r["score"]["nonfinite_frac"],
+                "lobe_frac": self.lobe_frac,
+                "error": None,
             }
             seen[name] = row
             out.append(row)
@@ -702,13 +784,17 @@ class _ModelRun:
         ks = sorted({k for k in self.fig12_components if k <= kmax} | {min(self.k_sel, kmax)})
         held = [float(cc["rms"][k]) for k in ks]
         return {
-            "capture": ctx.cap.id, "source": ctx.cap.source, "model": self.model_name, "components": ks,
+            "capture": ctx.cap.id,
+            "source": ctx.cap.source,
+            "model": self.model_name,
+            "components": ks,
             "heldout_rms": held,
             "train_rms": [float(self.curve[k]) for k in ks],
             "heldout_rms_model_only": float(cc["model_only"]),
             "train_rms_model_only": self.train_rms_model,
             "bytes_per_pixel": [bytes_per_pixel(self.maps, k, ctx.coeff_bits) for k in ks],
-            "selected": self.k_sel, "target_rms": ctx.target_rms,
+            "selected": self.k_sel,
+            "target_rms": ctx.target_rms,
         }
 
 
@@ -746,22 +832,35 @@ def summarise(rows: Sequence[dict]) -> list[dict]:
             continue
         best = max(rs, key=lambda r: r["heldout_psnr"])
         classic = [r for r in rs if r["model"] in CLASSIC and r["components"] == 0]
-        entry = {"capture": cap, "source": rs[0]["source"], "best_method": best["method"],
-                 "best_psnr": best["heldout_psnr"], "best_rms": best["heldout_rms"],
-                 "best_bytes_per_pixel": best["bytes_per_pixel"]}
+        entry = {
+            "capture": cap,
+            "source": rs[0]["source"],
+            "best_method": best["method"],
+            "best_psnr": best["heldout_psnr"],
+            "best_rms": best["heldout_rms"],
+            "best_bytes_per_pixel": best["bytes_per_pixel"],
+        }
         if classic:
             bc = max(classic, key=lambda r: r["heldout_psnr"])
-            entry.update(best_classic=bc["method"], best_classic_psnr=bc["heldout_psnr"],
-                         best_classic_bytes_per_pixel=bc["bytes_per_pixel"],
-                         margin_db=best["heldout_psnr"] - bc["heldout_psnr"])
-            ours = [r for r in rs
-                    if r["model"] not in CLASSIC and r["bytes_per_pixel"] <= bc["bytes_per_pixel"] + 1e-9]
+            entry.update(
+                best_classic=bc["method"],
+                best_classic_psnr=bc["heldout_psnr"],
+                best_classic_bytes_per_pixel=bc["bytes_per_pixel"],
+                margin_db=best["heldout_psnr"] - bc["heldout_psnr"],
+            )
+            ours = [
+                r
+                for r in rs
+                if r["model"] not in CLASSIC and r["bytes_per_pixel"] <= bc["bytes_per_pixel"] + 1e-9
+            ]
             if ours:
                 bo = max(ours, key=lambda r: r["heldout_psnr"])
-                entry.update(best_at_classic_bytes=bo["method"],
-                             best_at_classic_bytes_psnr=bo["heldout_psnr"],
-                             best_at_classic_bytes_bpp=bo["bytes_per_pixel"],
-                             margin_at_classic_bytes_db=bo["heldout_psnr"] - bc["heldout_psnr"])
+                entry.update(
+                    best_at_classic_bytes=bo["method"],
+                    best_at_classic_bytes_psnr=bo["heldout_psnr"],
+                    best_at_classic_bytes_bpp=bo["bytes_per_pixel"],
+                    margin_at_classic_bytes_db=bo["heldout_psnr"] - bc["heldout_psnr"],
+                )
         out.append(entry)
     return out
 
@@ -789,9 +888,16 @@ def machine_info() -> dict:
         load = os.getloadavg()[0]
     except OSError:
         load = None
-    info = {"platform": platform.platform(), "cpu": cpu, "cpus": os.cpu_count(), "memory_gb": mem_gb,
-            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
-            "load_average_1min_at_start": load}
+    info = {
+        "platform": platform.platform(),
+        "cpu": cpu,
+        "cpus": os.cpu_count(),
+        "memory_gb": mem_gb,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "load_average_1min_at_start": load,
+    }
     try:
         import numba
 
@@ -836,19 +942,36 @@ def run_evaluation(
     for cap in captures:
         cap = cap.subsample(max_pixels)
         rows, fig12 = evaluate_capture(
-            cap, specs, holdout_every=holdout_every, holdout_first=holdout_first, coeff_bits=coeff_bits,
-            fig12_model=fig12_model, fig12_components=fig12_components, target_rms=target_rms,
-            record_errors=record_errors, progress=progress,
+            cap,
+            specs,
+            holdout_every=holdout_every,
+            holdout_first=holdout_first,
+            coeff_bits=coeff_bits,
+            fig12_model=fig12_model,
+            fig12_components=fig12_components,
+            target_rms=target_rms,
+            record_errors=record_errors,
+            progress=progress,
         )
         _, test = metrics.holdout_split(cap.n_lights, every=holdout_every, first=holdout_first)
         H, W = cap.shape
-        caps_info.append({
-            "id": cap.id, "source": cap.source, "height": H, "width": W, "n_lights": cap.n_lights,
-            "channels": int(cap.images.shape[3]), "light_kind": cap.light_kind, "colorspace": cap.colorspace,
-            "heldout_lights": [int(i) for i in test], "medium": cap.metadata.get("medium"),
-            "title": cap.metadata.get("title"), "saturated_frac": float(np.mean(cap.saturated)),
-            "note": cap.note,
-        })
+        caps_info.append(
+            {
+                "id": cap.id,
+                "source": cap.source,
+                "height": H,
+                "width": W,
+                "n_lights": cap.n_lights,
+                "channels": int(cap.images.shape[3]),
+                "light_kind": cap.light_kind,
+                "colorspace": cap.colorspace,
+                "heldout_lights": [int(i) for i in test],
+                "medium": cap.metadata.get("medium"),
+                "title": cap.metadata.get("title"),
+                "saturated_frac": float(np.mean(cap.saturated)),
+                "note": cap.note,
+            }
+        )
         all_rows.extend(rows)
         all_fig12.extend(fig12)
     return {
@@ -858,13 +981,16 @@ def run_evaluation(
         "seconds": time.perf_counter() - t0,
         "protocol": {
             "holdout": f"paintlight.metrics.holdout_split(K, every={holdout_every}, first={holdout_first})",
-            "holdout_every": holdout_every, "holdout_first": holdout_first,
+            "holdout_every": holdout_every,
+            "holdout_first": holdout_first,
             "metrics": "RMS of 255*encode(clip(render)) - 255*encode(photo) over pixels, channels and "
-                       "held-out lights; PSNR = 20 log10(255/RMS); SSIM averaged over held-out images",
+            "held-out lights; PSNR = 20 log10(255/RMS); SSIM averaged over held-out images",
             "render": "paintlight.render.relight on the in-memory Asset (model + interpolated residual)",
-            "coeff_bits": coeff_bits, "max_pixels": max_pixels, "target_rms": _target(target_rms),
+            "coeff_bits": coeff_bits,
+            "max_pixels": max_pixels,
+            "target_rms": _target(target_rms),
             "bytes_per_pixel": "catalog.store.planned_bytes_per_pixel: per-pixel maps at their stored "
-                               "dtypes + M coefficient planes; per-painting basis and mean excluded",
+            "dtypes + M coefficient planes; per-painting basis and mean excluded",
         },
         "machine": machine_info(),
         "methods": [s.label for s in specs],
@@ -931,8 +1057,14 @@ def _plt():
     return plt
 
 
-_COLOURS = {"ptm": "tab:gray", "hsh2": "tab:olive", "hsh3": "tab:brown", "diffuse": "tab:blue",
-            "paper": "tab:red", "auto": "tab:purple"}
+_COLOURS = {
+    "ptm": "tab:gray",
+    "hsh2": "tab:olive",
+    "hsh3": "tab:brown",
+    "diffuse": "tab:blue",
+    "paper": "tab:red",
+    "auto": "tab:purple",
+}
 _MARKERS = {0: "o", 1: "s", 2: "^"}
 
 
@@ -942,8 +1074,16 @@ def _grid(n: int):
     return rws, cols
 
 
-def chart_psnr_vs(rows: Sequence[dict], xkey: str, xlabel: str, path: Path, *, logx: bool = False,
-                  pareto: bool = True, title: str = "") -> Path:
+def chart_psnr_vs(
+    rows: Sequence[dict],
+    xkey: str,
+    xlabel: str,
+    path: Path,
+    *,
+    logx: bool = False,
+    pareto: bool = True,
+    title: str = "",
+) -> Path:
     """One panel per capture: held-out PSNR against ``xkey``, one point per method.
 
     With ``pareto`` the non-dominated methods (fewer ``xkey``, higher PSNR) are joined by a step
@@ -953,19 +1093,31 @@ def chart_psnr_vs(rows: Sequence[dict], xkey: str, xlabel: str, path: Path, *, l
     caps = list(dict.fromkeys(r["capture"] for r in rows))
     nr, nc = _grid(max(1, len(caps)))
     fig, axes = plt.subplots(nr, nc, figsize=(4.6 * nc, 3.8 * nr), squeeze=False)
-    for ax in axes.ravel()[len(caps):]:
+    for ax in axes.ravel()[len(caps) :]:
         ax.axis("off")
     for ax, cap in zip(axes.ravel(), caps, strict=False):
-        rs = [r for r in rows
-              if r["capture"] == cap and r.get(xkey) is not None and r.get("heldout_psnr") is not None]
-        kinds = {}
+        rs = [
+            r
+            for r in rows
+            if r["capture"] == cap and r.get(xkey) is not None and r.get("heldout_psnr") is not None
+        ]
         for r in rs:
             kind = 0 if r["components"] == 0 else (2 if r["selected"] else 1)
-            kinds[r["method"]] = kind
-            ax.scatter(r[xkey], r["heldout_psnr"], color=_COLOURS.get(r["model"], "k"), marker=_MARKERS[kind],
-                       s=30, zorder=3)
-            ax.annotate(r["method"], (r[xkey], r["heldout_psnr"]), fontsize=6, xytext=(3, 2),
-                        textcoords="offset points")
+            ax.scatter(
+                r[xkey],
+                r["heldout_psnr"],
+                color=_COLOURS.get(r["model"], "k"),
+                marker=_MARKERS[kind],
+                s=30,
+                zorder=3,
+            )
+            ax.annotate(
+                r["method"],
+                (r[xkey], r["heldout_psnr"]),
+                fontsize=6,
+                xytext=(3, 2),
+                textcoords="offset points",
+            )
         for kind, label in ((0, "no residual"), (1, "fixed k"), (2, "selected k")):
             ax.scatter([], [], color="0.5", marker=_MARKERS[kind], s=20, label=label)
         if pareto and rs:
@@ -1020,8 +1172,11 @@ def chart_fig12(fig12: Sequence[dict], path: Path, *, target: float | None = Non
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, ncol=2)
-    fig.suptitle(f"Figure 12 reproduced: {model} model + residual PCA (solid held-out, dashed training, "
-                 "star = selected)", fontsize=9)
+    fig.suptitle(
+        f"Figure 12 reproduced: {model} model + residual PCA (solid held-out, dashed training, "
+        "star = selected)",
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -1035,15 +1190,24 @@ def write_outputs(result: dict, out: Path) -> dict[str, Path]:
     files = {
         "json": write_json(result, out / "results.json"),
         "csv": write_csv(result["results"], RESULT_FIELDS, out / "results.csv"),
-        "psnr_vs_bytes": chart_psnr_vs(result["results"], "bytes_per_pixel", "bytes per pixel",
-                                       out / "psnr_vs_bytes.png",
-                                       title="held-out PSNR against storage (ringed: Pareto front)"),
-        "psnr_vs_time": chart_psnr_vs(result["results"], "fit_cpu_seconds_per_mp",
-                                      "fit CPU seconds per megapixel (log)", out / "psnr_vs_time.png",
-                                      logx=True,
-                                      title="held-out PSNR against fit time (CPU; ringed: Pareto front)"),
-        "fig12": chart_fig12(result["fig12"], out / "fig12_components.png",
-                             target=result["protocol"].get("target_rms")),
+        "psnr_vs_bytes": chart_psnr_vs(
+            result["results"],
+            "bytes_per_pixel",
+            "bytes per pixel",
+            out / "psnr_vs_bytes.png",
+            title="held-out PSNR against storage (ringed: Pareto front)",
+        ),
+        "psnr_vs_time": chart_psnr_vs(
+            result["results"],
+            "fit_cpu_seconds_per_mp",
+            "fit CPU seconds per megapixel (log)",
+            out / "psnr_vs_time.png",
+            logx=True,
+            title="held-out PSNR against fit time (CPU; ringed: Pareto front)",
+        ),
+        "fig12": chart_fig12(
+            result["fig12"], out / "fig12_components.png", target=result["protocol"].get("target_rms")
+        ),
     }
     return files
 

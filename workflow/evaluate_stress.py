@@ -58,11 +58,21 @@ class Sweep:
 SWEEPS = (
     Sweep("saturation", "exposure", (0.0, 0.05, 0.10, 0.20, 0.30), "saturated samples (fraction)", True),
     Sweep("shadows", "relief", (0.0, 1.0, 2.0, 4.0, 8.0), "relief (height scale; 1 = default)"),
-    Sweep("noise", "noise", (0.0, 0.003, 0.01, 0.02, 0.04), "noise std (linear; 0.003 = default)",
-          test_on_clean=True),
+    Sweep(
+        "noise",
+        "noise",
+        (0.0, 0.003, 0.01, 0.02, 0.04),
+        "noise std (linear; 0.003 = default)",
+        test_on_clean=True,
+    ),
     Sweep("lights", "n_lights", (6, 9, 12, 24, 36, 48), "number of lights", test_on_clean=True),
-    Sweep("spread", "spread_deg", (75.0, 60.0, 45.0, 30.0, 15.0), "max light angle from the axis (deg)",
-          test_on_clean=True),
+    Sweep(
+        "spread",
+        "spread_deg",
+        (75.0, 60.0, 45.0, 30.0, 15.0),
+        "max light angle from the axis (deg)",
+        test_on_clean=True,
+    ),
     Sweep("metallic", "metallic", (0.0, 0.15, 0.5, 1.0), "fraction of the area gilded (metal)"),
 )
 QUICK_VALUES = {
@@ -82,8 +92,9 @@ def _make(base: str, width: int, height: int, seed: int, **knobs):
     return maker(width=width, height=height, seed=seed, **knobs)
 
 
-def exposure_for_saturation(target: float, base: str, width: int, height: int, seed: int,
-                            tol: float = 0.01) -> float:
+def exposure_for_saturation(
+    target: float, base: str, width: int, height: int, seed: int, tol: float = 0.01
+) -> float:
     """The synth ``exposure`` at which about ``target`` of the samples are at the clip level.
 
     The saturated fraction grows monotonically with exposure, so a bisection on log exposure
@@ -114,11 +125,19 @@ def exposure_for_saturation(target: float, base: str, width: int, height: int, s
     return math.exp(0.5 * (lo + hi))
 
 
-def _condition_rows(sweep: Sweep, value, x, cap, specs, clean: dict, holdout_every: int,
-                    clean_cap) -> list[dict]:
-    rows, _ = ev.evaluate_capture(cap, specs, holdout_every=holdout_every, fig12_model=None,
-                                  record_errors=True, sample_pixels=5000, dedupe=False,
-                                  test_capture=clean_cap if sweep.test_on_clean else None)
+def _condition_rows(
+    sweep: Sweep, value, x, cap, specs, clean: dict, holdout_every: int, clean_cap
+) -> list[dict]:
+    rows, _ = ev.evaluate_capture(
+        cap,
+        specs,
+        holdout_every=holdout_every,
+        fig12_model=None,
+        record_errors=True,
+        sample_pixels=5000,
+        dedupe=False,
+        test_capture=clean_cap if sweep.test_on_clean else None,
+    )
     sat_frac = float(np.mean(cap.saturated))
     shadowed = cap.metadata.get("_shadowed_frac")
     out = []
@@ -137,15 +156,30 @@ def _condition_rows(sweep: Sweep, value, x, cap, specs, clean: dict, holdout_eve
             or more_nonconv > ev.FAIL_NONCONVERGED
             or (drop is not None and drop > ev.FAIL_DROP_DB)
         )
-        out.append({
-            "sweep": sweep.name, "knob": sweep.knob, "value": value, "x": x, "x_label": sweep.x_label,
-            "method": r["method"], "model": r["model"], "components": r["components"],
-            "heldout_psnr": psnr, "heldout_rms": r["heldout_rms"], "clean_psnr": c, "psnr_drop_db": drop,
-            "nonfinite_frac": r["nonfinite_frac"], "nonconverged_frac": r["nonconverged_frac"],
-            "saturated_frac": sat_frac, "shadowed_frac": shadowed, "failed": bool(failed),
-            "error": r["error"], "selected": r["selected"],
-            "tested_on": "clean" if sweep.test_on_clean else "own",
-        })
+        out.append(
+            {
+                "sweep": sweep.name,
+                "knob": sweep.knob,
+                "value": value,
+                "x": x,
+                "x_label": sweep.x_label,
+                "method": r["method"],
+                "model": r["model"],
+                "components": r["components"],
+                "heldout_psnr": psnr,
+                "heldout_rms": r["heldout_rms"],
+                "clean_psnr": c,
+                "psnr_drop_db": drop,
+                "nonfinite_frac": r["nonfinite_frac"],
+                "nonconverged_frac": r["nonconverged_frac"],
+                "saturated_frac": sat_frac,
+                "shadowed_frac": shadowed,
+                "failed": bool(failed),
+                "error": r["error"],
+                "selected": r["selected"],
+                "tested_on": "clean" if sweep.test_on_clean else "own",
+            }
+        )
     return out
 
 
@@ -154,8 +188,9 @@ def _capture(base, width, height, seed, **knobs):
     cap = ev.from_synth(sc)
     sh = sc.truth.get("shadowed") if isinstance(sc.truth, dict) else None
     cap.metadata["_shadowed_frac"] = None if sh is None else float(np.mean(sh))
-    cap.id = f"{base}:" + (",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                                    for k, v in knobs.items()) or "clean")
+    cap.id = f"{base}:" + (
+        ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in knobs.items()) or "clean"
+    )
     return cap
 
 
@@ -182,8 +217,15 @@ def run_stress(
     """
     chosen = [s for s in SWEEPS if sweeps is None or s.name in sweeps]
     clean_cap = _capture(base, width, height, seed)
-    clean_rows, _ = ev.evaluate_capture(clean_cap, specs, holdout_every=holdout_every, fig12_model=None,
-                                        record_errors=True, sample_pixels=5000, dedupe=False)
+    clean_rows, _ = ev.evaluate_capture(
+        clean_cap,
+        specs,
+        holdout_every=holdout_every,
+        fig12_model=None,
+        record_errors=True,
+        sample_pixels=5000,
+        dedupe=False,
+    )
     ok = [r for r in clean_rows if r["heldout_psnr"] is not None]
     clean = {_rule_name(r): r["heldout_psnr"] for r in ok}
     clean_lookup = {}
@@ -218,12 +260,24 @@ def run_stress(
     return {
         "schema_version": ev.SCHEMA_VERSION,
         "kind": "stress",
-        "settings": {"base": base, "width": width, "height": height, "seed": seed, "quick": quick,
-                     "holdout_every": holdout_every, "fail_drop_db": ev.FAIL_DROP_DB,
-                     "fail_nonconverged": ev.FAIL_NONCONVERGED,
-                     "sweeps": {s.name: {"knob": s.knob,
-                                         "values": list(QUICK_VALUES[s.name] if quick else s.values),
-                                         "x_label": s.x_label} for s in chosen}},
+        "settings": {
+            "base": base,
+            "width": width,
+            "height": height,
+            "seed": seed,
+            "quick": quick,
+            "holdout_every": holdout_every,
+            "fail_drop_db": ev.FAIL_DROP_DB,
+            "fail_nonconverged": ev.FAIL_NONCONVERGED,
+            "sweeps": {
+                s.name: {
+                    "knob": s.knob,
+                    "values": list(QUICK_VALUES[s.name] if quick else s.values),
+                    "x_label": s.x_label,
+                }
+                for s in chosen
+            },
+        },
         "fields": list(ev.STRESS_FIELDS),
         "clean": clean,
         "conditions": rows,
@@ -257,12 +311,20 @@ def chart_sweep(result: dict, sweep: str, path: Path) -> Path:
         ax.scatter(fx, fy, marker="x", s=50, color=ev._COLOURS.get(model, "k"), zorder=5)
         for r in mine:
             if r["heldout_psnr"] is None:
-                ax.annotate("fit error", (r["x"], 0.02), xycoords=("data", "axes fraction"), fontsize=6,
-                            rotation=90, color=ev._COLOURS.get(model, "k"))
+                ax.annotate(
+                    "fit error",
+                    (r["x"], 0.02),
+                    xycoords=("data", "axes fraction"),
+                    fontsize=6,
+                    rotation=90,
+                    color=ev._COLOURS.get(model, "k"),
+                )
     ax.set_xlabel(rs[0]["x_label"] if rs else sweep, fontsize=9)
     ax.set_ylabel("held-out PSNR (dB)", fontsize=9)
-    ax.set_title(f"stress: {sweep} (x = failed: non-finite, non-converged, or > {ev.FAIL_DROP_DB:g} dB drop)",
-                 fontsize=8)
+    ax.set_title(
+        f"stress: {sweep} (x = failed: non-finite, non-converged, or > {ev.FAIL_DROP_DB:g} dB drop)",
+        fontsize=8,
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()

@@ -241,14 +241,19 @@ def check_complete(info: ImageInfo) -> None:
     path = Path(info.path)
     size = path.stat().st_size
     if info.format in ("png", "jpeg"):
+        # Some cameras append data after the JPEG end-of-image marker, hence a search in the
+        # tail; the window stays in the last quarter so that the EXIF thumbnail's own marker
+        # (near the start) cannot make a truncated file look complete.
+        window = 64 if info.format == "png" else max(2, min(65536, size // 4))
         with open(path, "rb") as f:
-            f.seek(max(0, size - 4096))
+            f.seek(max(0, size - window))
             tail = f.read()
-        if info.format == "png" and b"IEND" not in tail[-64:]:
+        if info.format == "png" and b"IEND" not in tail:
             raise InputError("truncated PNG: the file ends before its IEND chunk", path=info.path)
-        # Some cameras append data after the end-of-image marker, hence a search in the tail.
         if info.format == "jpeg" and b"\xff\xd9" not in tail:
-            raise InputError("truncated JPEG: the file ends before its end-of-image marker", path=info.path)
+            raise InputError(
+                "truncated JPEG: no end-of-image marker in the last 64 KB of the file", path=info.path
+            )
     elif info.format == "tiff":
         import tifffile
 

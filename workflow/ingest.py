@@ -136,6 +136,28 @@ def _compressors(dtype: str, fast: bool):
     return [BloscCodec(cname="zstd", clevel=3, shuffle=shuffle)]
 
 
+def _release_memory() -> None:
+    """Return freed heap to the OS (glibc only; a no-op elsewhere).
+
+    Measured: streaming 20 decoded 4096 x 4096 images through zarr grew the resident set by
+    ~15 MB per image although nothing was retained (glibc keeps freed blocks in fragmented
+    per-thread arenas); trimming after each image keeps the peak at one image, whatever K is.
+    """
+    global _malloc_trim
+    if _malloc_trim is None:
+        try:
+            import ctypes
+
+            _malloc_trim = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _malloc_trim = False
+    if _malloc_trim:
+        _malloc_trim(0)
+
+
+_malloc_trim = None
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -169,7 +191,7 @@ def write_store(
 
     Stage 1 streams each image into ``dest/../bands.zarr`` (shards = one image x T rows, inner
     chunks T x T). Stage 2 reads, per output tile, the K inner chunks of that tile and writes one
-    ``(T, T, K, C)`` chunk. ``attrs["complete"] = True`` is written last.
+    ``(T, T, K, C)`` chunk (a few neighbouring tiles per round trip, at most ~64 MB). ``attrs["complete"] = True`` is written last.
     """
     import zarr
     from zarr.storage import LocalStore
@@ -193,9 +215,13 @@ def write_store(
             raise InputError(
                 f"decoded image is {img.shape} {img.dtype}, expected {(H, W, C)} {dtype}", path=str(p)
             )
-        for r0 in range(0, H, T):  # one shard per write: no read-modify-write of shards
-            tmp[k, r0 : r0 + T] = img[r0 : r0 + T]
+        # Whole shards per write (never a read-modify-write of a shard), several at once up to
+        # ~64 MB: fewer round trips through zarr's event loop, bounded extra memory.
+        step = T * max(1, (64 << 20) // max(1, T * W * C * dtype.itemsize))
+        for r0 in range(0, H, step):
+            tmp[k, r0 : r0 + step] = img[r0 : r0 + step]
         del img
+        _release_memory()
         if on_image is not None:
             on_image(k + 1, K)
 
@@ -209,10 +235,15 @@ def write_store(
         fill_value=0,
         dimension_names=("y", "x", "light", "channel"),
     )
+    # A few whole tiles per round trip (up to ~64 MB of tile stacks): memory stays bounded by
+    # tiles, not by the image width.
+    span = T * max(1, (64 << 20) // max(1, T * T * K * C * dtype.itemsize))
     for r0 in range(0, H, T):
-        for c0 in range(0, W, T):
-            block = tmp[:, r0 : r0 + T, c0 : c0 + T, :]  # (K, h, w, C): K inner chunks
-            images[r0 : r0 + T, c0 : c0 + T] = np.moveaxis(block, 0, 2)
+        for c0 in range(0, W, span):
+            block = tmp[:, r0 : r0 + T, c0 : c0 + span, :]  # (K, h, w, C): whole inner chunks
+            images[r0 : r0 + T, c0 : c0 + span] = np.moveaxis(block, 0, 2)
+            del block
+        _release_memory()
     shutil.rmtree(tmp_path)
     group.attrs["complete"] = True  # last: a store without it is never read
 
@@ -278,7 +309,7 @@ def ingest_capture(
     dirs.ensure(staging_root)
     _clean_stale_staging(staging_root, spec.id)
     stage = staging_root / f"{spec.id}.{os.getpid()}.{secrets.token_hex(4)}"
-    stage.mkdir()
+    stage.mkdir(parents=True)  # parents: another run's tidy-up may just have removed .staging
     try:
         dest = stage / "store.zarr"
         write_store(spec, dest, store_attrs(spec, inputs, revision, tile), tile, max_pixels)

@@ -58,7 +58,7 @@ import os
 import shutil
 import time
 import uuid
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -392,7 +392,8 @@ def tile_geometry(capture: CaptureInfo, tile: Tile):
             range(rows.start, rows.stop), range(cols.start, cols.stop),
             capture.height, capture.width, capture.width_mm, capture.height_mm,
         )
-    L = geometry.light_directions(lights, capture.light_kind, xy if capture.light_kind == "positions" else None)
+    per_pixel = xy if capture.light_kind == "positions" else None
+    L = geometry.light_directions(lights, capture.light_kind, per_pixel)
     V = None
     if capture.camera_mm is not None:
         V = geometry.view_directions(np.asarray(capture.camera_mm), xy)
@@ -680,7 +681,8 @@ class DaskExecutor:
         progress(stage, 0, len(items))
         name = fn.__name__.replace("_", "-")
         return [
-            self.client.submit(fn, *const, item, key=f"{name}-{self._token}-{i}", retries=self.retries, pure=False)
+            self.client.submit(fn, *const, item, key=f"{name}-{self._token}-{i}", retries=self.retries,
+                               pure=False)
             for i, item in enumerate(items)
         ]
 
@@ -699,7 +701,8 @@ class DaskExecutor:
         for li, level in enumerate(reduction_tree(len(slots))):
             for a, b in level:
                 slots[a] = self.client.submit(
-                    fn, slots[a], slots[b], key=f"{name}-{self._token}-{li}-{a}", retries=self.retries, pure=False
+                    fn, slots[a], slots[b], key=f"{name}-{self._token}-{li}-{a}", retries=self.retries,
+                    pure=False,
                 )
         return slots[0]
 
@@ -984,7 +987,8 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
     t0 = time.perf_counter()
     existing = catalog.find_version(cap.id, cap.revision, plan.settings_hash)
     if existing is not None:
-        return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels, run_key=plan.run_key)
+        return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels,
+                             run_key=plan.run_key)
     home = Path(catalog.home)
     work = Path(job.work_url)
     lock = RunLock(work / "lock")
@@ -1114,8 +1118,10 @@ def find_captures(home: Path, ids=None) -> list[CaptureInfo]:
     if ids:
         missing = sorted(set(ids) - set(known))
         if missing:
-            raise InputError(f"no ingested capture {', '.join(missing)} (ingested: {', '.join(known) or 'none'})",
-                             path=str(home))
+            raise InputError(
+                f"no ingested capture {', '.join(missing)} (ingested: {', '.join(known) or 'none'})",
+                path=str(home),
+            )
         known = [k for k in known if k in set(ids)]
     return [CaptureInfo.open(capture_store_path(home, k)) for k in known]
 
@@ -1165,13 +1171,11 @@ def run_home(home, settings: Settings, executor, progress, *, captures=None, not
             if r.status == "busy":
                 note(f"{cap.id}: skipped, another run holds {Path(plan.job.work_url) / 'lock'}")
             elif r.status == "published":
-                extra = f", {r.tiles_reused} of {r.tiles} tiles reused from an interrupted run" if r.tiles_reused else ""
+                extra = ""
+                if r.tiles_reused:
+                    extra = f", {r.tiles_reused} of {r.tiles} tiles reused from an interrupted run"
                 note(f"{cap.id}: published version {r.version} ({r.components} components, "
                      f"fit RMS {r.fit_rms:.2f} grey levels{extra})")
             results.append(r)
     order = {c.id: i for i, c in enumerate(sorted(todo + [c for c, _ in done], key=lambda c: c.id))}
     return sorted(results, key=lambda r: order.get(r.id, 0))
-
-
-def with_tile(settings: Settings, tile: int | None) -> Settings:
-    return replace(settings, tile=tile)

@@ -191,6 +191,10 @@
       let t;
       if (p.bits === 8) t = `${byteRef(p.bytes[0])} / 255.0`;
       else t = `(${byteRef(p.bytes[0])} * 256.0 + ${byteRef(p.bytes[1])}) / 65535.0`;
+      if (p.transfer === "log") {
+        out.push(`  float ${channelVar(p)} = ${glslFloat(p.bias)} * (exp(${glslFloat(p.scale)} * (${t})) - 1.0);`);
+        continue;
+      }
       if (p.transfer === "srgb") t = `srgbToLinear(${t})`;
       out.push(`  float ${channelVar(p)} = ${glslFloat(p.bias)} + ${glslFloat(p.scale)} * (${t});`);
     }
@@ -473,7 +477,8 @@ ${residualGLSL()}
   let inFlight = 0;
   const MAX_IN_FLIGHT = 4;
   const MAX_TILES = 192; // textures kept; least recently drawn ones are dropped beyond this
-  const stats = { requested: [], loaded: 0, errors: 0 };
+  // firstTileMs: page time when the first tile (the coarsest level) could be drawn
+  const stats = { requested: [], loaded: 0, errors: 0, firstTileMs: null };
   const waiting = new Map(); // key -> resolve(dataUrl)
   let frame = 0;
 
@@ -509,7 +514,10 @@ ${residualGLSL()}
       // the view moved on before this tile's turn came: forget it (asked again if needed)
       if (t.wanted < frame - 1 && t.level !== top) { t.state = "new"; tiles.delete(t.key); continue; }
       inFlight++;
-      load(t).then(() => { t.state = "ready"; stats.loaded++; },
+      load(t).then(() => {
+        t.state = "ready"; stats.loaded++;
+        if (stats.firstTileMs === null) stats.firstTileMs = performance.now();
+      },
         (e) => { t.state = "failed"; stats.errors++; console.error("paintlight viewer: tile " + t.key + ": " + e); })
         .finally(() => { inFlight--; pump(); schedule(); });
     }

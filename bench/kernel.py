@@ -1,0 +1,154 @@
+"""Kernel benchmark: pixels per second of every model on a synthetic tile, against scipy.
+
+The tile is ``paintlight.synth.make_oil`` (43 lights on the paper's arc, positions in mm, so the
+light directions are per pixel, RGB, about 2 % of the samples saturated), at least 250,000 pixels
+(``quick``: about 20,000). In the same run, ``scipy.optimize.least_squares`` fits a sample of the
+same pixels one at a time with the same objective (``paintlight._kernel_reference``), from
+several starts (the accuracy reference) and from one start; the report gives both rates, the
+ratios, and how our cost compares with the reference's on the sample.
+
+Machines are shared: besides wall-clock rates, rates per CPU-second of this process are given
+(``pixels_per_cpu_s``), and the load average at the start.
+
+Usage: ``python -m bench.kernel -o DIR [--quick]`` (writes ``DIR/kernel.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _timed(fn):
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - w0, time.process_time() - c0
+
+
+def _tile(quick: bool):
+    from paintlight import geometry, synth
+
+    W, H = (160, 128) if quick else (576, 448)
+    cap = synth.make_oil(width=W, height=H, seed=0)
+    K, H, W, C = cap.images.shape
+    stack = np.ascontiguousarray(cap.images.transpose(1, 2, 0, 3).reshape(H * W, K, C))
+    sat = np.ascontiguousarray(cap.truth["saturated"].transpose(1, 2, 0, 3).reshape(H * W, K, C))
+    xy = geometry.pixel_positions_mm(slice(0, H), slice(0, W), H, W, cap.width_mm, cap.height_mm)
+    L = geometry.light_directions(cap.lights, cap.light_kind, xy)
+    V = geometry.view_directions(cap.camera_mm, xy) if cap.camera_mm is not None else None
+    return cap, stack, sat, L, V
+
+
+def run(out_dir, quick: bool = False) -> dict:
+    """Run the benchmark, write ``out_dir/kernel.json``, print one line, return the record."""
+    from paintlight import _kernel, _kernel_numba, _kernel_reference, geometry
+    from paintlight.fit import censored_cost
+    from paintlight.models import get_model
+    from paintlight.models.paper import lobe_vectors
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    cap, stack, sat, L, V = _tile(quick)
+    P, K, C = stack.shape
+    rec = {
+        "tile": {"pixels": P, "lights": K, "channels": C, "source": "paintlight.synth.make_oil",
+                 "saturated_fraction": float(sat.mean()), "per_pixel_lights": L.ndim == 3},
+        "load_average_1min": load,
+        "numba": {"available": _kernel_numba.AVAILABLE, "threads": _kernel_numba.threads()},
+        "models": {},
+    }
+    # warm the numba cache (compilation is not fitting)
+    get_model("paper").fit(stack[:64], L[:64], V=None if V is None else V[:64], saturated=sat[:64])
+    get_model("diffuse").fit(stack[:64], L[:64], V=None if V is None else V[:64], saturated=sat[:64])
+    fits = {}
+    runs = [("paper", {}), ("paper_uncensored", {"censor": False}), ("diffuse", {}), ("auto", {}),
+            ("ptm", {}), ("hsh2", {}), ("hsh3", {})]
+    for label, opts in runs:
+        name = label.split("_")[0]
+        model = get_model(name, **opts)
+        fit, wall, cpu = _timed(lambda model=model: model.fit(stack, L, V=V, saturated=sat))
+        fits[label] = (model, fit)
+        rec["models"][label] = {"pixels_per_s": P / wall, "pixels_per_cpu_s": P / max(cpu, 1e-9),
+                                "seconds": wall, "median_fit_rms": float(np.median(fit.diagnostics["fit_rms"])),
+                                "converged": float(fit.diagnostics["converged"].mean())}
+    # the pure-numpy engine on part of the tile (same algorithm, same answers)
+    n_np = min(P, 5000 if quick else 20000)
+    sl = slice(0, n_np)
+    model_np = get_model("paper", engine="numpy")
+    fit_np, wall, cpu = _timed(lambda: model_np.fit(stack[sl], L[sl], V=None if V is None else V[sl],
+                                                     saturated=sat[sl]))
+    rec["models"]["paper_numpy_engine"] = {"pixels_per_s": n_np / wall, "pixels_per_cpu_s": n_np / max(cpu, 1e-9),
+                                           "pixels": n_np}
+    model, fit = fits["paper"]
+    c_nb = censored_cost(model, {k: v[sl] for k, v in fit.params.items()}, stack[sl], L[sl],
+                         None if V is None else V[sl], sat[sl])
+    c_np = censored_cost(model, fit_np.params, stack[sl], L[sl], None if V is None else V[sl], sat[sl])
+    rec["engines_agree_fraction"] = float(np.mean(np.abs(c_nb / np.maximum(c_np, 1e-15) - 1) < 1e-3))
+
+    # scipy per pixel on a sample, same objective (shadow flags as the kernel found none/any)
+    rng = np.random.default_rng(0)
+    n_ref = 20 if quick else 100
+    sample = np.sort(rng.choice(P, n_ref, replace=False))
+    rig = geometry.rig_kind(L)
+    geo = _kernel.Geometry(rig, geometry.arc_axis(L.mean(axis=0)), model.max_tilt)
+    Vv = np.float32([0, 0, 1]) if V is None else V
+    X = lobe_vectors(L, Vv, model.lobe)
+    keep = np.ones(K, bool)
+    ours = censored_cost(model, fit.params, stack, L, V, sat)[sample]
+
+    def scipy_multi():
+        return np.array([_kernel_reference.fit_pixel(stack[p], sat[p], keep, L[p].astype(np.float64),
+                                                     X[p].astype(np.float64), geo)[1] for p in sample])
+
+    def scipy_single():
+        return np.array([_kernel_reference.fit_pixel(
+            stack[p], sat[p], keep, L[p].astype(np.float64), X[p].astype(np.float64), geo,
+            starts=_kernel_reference.default_starts(stack[p], geo, slopes=(0.0,), shininess=(30.0,)))[1]
+            for p in sample])
+
+    ref_multi, w_multi, _ = _timed(scipy_multi)
+    ref_single, w_single, _ = _timed(scipy_single)
+    ratio = ours / np.maximum(ref_multi, 1e-15)
+    paper_rate = rec["models"]["paper"]["pixels_per_s"]
+    rec["scipy"] = {
+        "sample_pixels": n_ref,
+        "multistart_starts": len(_kernel_reference.default_starts(stack[0], geo)),
+        "multistart_pixels_per_s": n_ref / w_multi,
+        "single_start_pixels_per_s": n_ref / w_single,
+        "speedup_vs_multistart": paper_rate / (n_ref / w_multi),
+        "speedup_vs_single_start": paper_rate / (n_ref / w_single),
+        "our_cost_over_reference": {
+            "median": float(np.median(ratio)), "p99": float(np.percentile(ratio, 99)),
+            "fraction_within_1pct": float(np.mean(ratio <= 1.01)),
+            "single_start_fraction_within_1pct": float(np.mean(ref_single <= 1.01 * ref_multi)),
+        },
+    }
+    (out_dir / "kernel.json").write_text(json.dumps(rec, indent=2, default=float))
+    m = rec["models"]
+    print(f"kernel: paper {m['paper']['pixels_per_s']:,.0f} px/s (censored, {P:,} px, {K} lights, "
+          f"{rec['numba']['threads']} threads, load {load if load is None else round(load, 1)}), "
+          f"diffuse {m['diffuse']['pixels_per_s']:,.0f}, auto {m['auto']['pixels_per_s']:,.0f}, "
+          f"ptm {m['ptm']['pixels_per_s']:,.0f}; "
+          f"{rec['scipy']['speedup_vs_multistart']:,.0f}x scipy multistart "
+          f"({rec['scipy']['speedup_vs_single_start']:,.0f}x single start); cost within 1% of scipy on "
+          f"{100 * rec['scipy']['our_cost_over_reference']['fraction_within_1pct']:.0f}% of the sample")
+    return rec
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("-o", "--out", default="bench-results", help="output folder")
+    parser.add_argument("--quick", action="store_true", help="small tile (smoke run)")
+    args = parser.parse_args(argv)
+    run(args.out, quick=args.quick)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
