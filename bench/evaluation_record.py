@@ -101,7 +101,7 @@ def reading(result: dict, stress: dict | None) -> list[str]:
     if errs:
         out.append(
             "**Fits that failed outright** (no asset, no score): "
-            + "; ".join(f"`{r['capture']}` {r['method']}: {r['error']}" for r in errs)
+            + "; ".join(f"`{cap}` {', '.join(ms)}: {err}" for (cap, err), ms in _group_errors(errs).items())
             + "."
         )
     # residual components on held-out lights
@@ -154,6 +154,13 @@ def reading(result: dict, stress: dict | None) -> list[str]:
             "**Stress (failure rate = share of a sweep's conditions failed).** " + "; ".join(parts) + "."
         )
     return out
+
+
+def _group_errors(errs):
+    groups: dict = {}
+    for r in errs:
+        groups.setdefault((r["capture"], r["error"]), []).append(r["method"])
+    return groups
 
 
 def _why_lose(result, c, ours, classic) -> str | None:
@@ -377,10 +384,7 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
                     else:
                         cells.append(_f(r["heldout_psnr"], 1) + (" **x**" if r["failed"] else ""))
                 trows.append([mth, *cells, f"{stress['failure_rates'][sweep].get(mth, 0):.0%}"])
-            xl = [
-                (f"{x:.1%}" if sweep == "saturation" else _f(x, 3 if isinstance(x, float) and x < 0.1 else 1))
-                for x in xs
-            ]
+            xl = [(f"{x:.1%}" if sweep == "saturation" else f"{x:g}") for x in xs]
             lines += [
                 f"### {sweep}: `{spec['knob']}` ({spec['x_label']})",
                 "",

@@ -57,8 +57,14 @@ def run(out_dir, quick: bool = False) -> dict:
     cap, stack, sat, L, V = _tile(quick)
     P, K, C = stack.shape
     rec = {
-        "tile": {"pixels": P, "lights": K, "channels": C, "source": "paintlight.synth.make_oil",
-                 "saturated_fraction": float(sat.mean()), "per_pixel_lights": L.ndim == 3},
+        "tile": {
+            "pixels": P,
+            "lights": K,
+            "channels": C,
+            "source": "paintlight.synth.make_oil",
+            "saturated_fraction": float(sat.mean()),
+            "per_pixel_lights": L.ndim == 3,
+        },
         "load_average_1min": load,
         "numba": {"available": _kernel_numba.AVAILABLE, "threads": _kernel_numba.threads()},
         "models": {},
@@ -67,27 +73,48 @@ def run(out_dir, quick: bool = False) -> dict:
     get_model("paper").fit(stack[:64], L[:64], V=None if V is None else V[:64], saturated=sat[:64])
     get_model("diffuse").fit(stack[:64], L[:64], V=None if V is None else V[:64], saturated=sat[:64])
     fits = {}
-    runs = [("paper", {}), ("paper_uncensored", {"censor": False}), ("diffuse", {}), ("auto", {}),
-            ("ptm", {}), ("hsh2", {}), ("hsh3", {})]
+    runs = [
+        ("paper", {}),
+        ("paper_uncensored", {"censor": False}),
+        ("diffuse", {}),
+        ("auto", {}),
+        ("ptm", {}),
+        ("hsh2", {}),
+        ("hsh3", {}),
+    ]
     for label, opts in runs:
         name = label.split("_")[0]
         model = get_model(name, **opts)
         fit, wall, cpu = _timed(lambda model=model: model.fit(stack, L, V=V, saturated=sat))
         fits[label] = (model, fit)
-        rec["models"][label] = {"pixels_per_s": P / wall, "pixels_per_cpu_s": P / max(cpu, 1e-9),
-                                "seconds": wall, "median_fit_rms": float(np.median(fit.diagnostics["fit_rms"])),
-                                "converged": float(fit.diagnostics["converged"].mean())}
+        rec["models"][label] = {
+            "pixels_per_s": P / wall,
+            "pixels_per_cpu_s": P / max(cpu, 1e-9),
+            "seconds": wall,
+            "median_fit_rms": float(np.median(fit.diagnostics["fit_rms"])),
+            "converged": float(fit.diagnostics["converged"].mean()),
+        }
     # the pure-numpy engine on part of the tile (same algorithm, same answers)
     n_np = min(P, 5000 if quick else 20000)
     sl = slice(0, n_np)
     model_np = get_model("paper", engine="numpy")
-    fit_np, wall, cpu = _timed(lambda: model_np.fit(stack[sl], L[sl], V=None if V is None else V[sl],
-                                                     saturated=sat[sl]))
-    rec["models"]["paper_numpy_engine"] = {"pixels_per_s": n_np / wall, "pixels_per_cpu_s": n_np / max(cpu, 1e-9),
-                                           "pixels": n_np}
+    fit_np, wall, cpu = _timed(
+        lambda: model_np.fit(stack[sl], L[sl], V=None if V is None else V[sl], saturated=sat[sl])
+    )
+    rec["models"]["paper_numpy_engine"] = {
+        "pixels_per_s": n_np / wall,
+        "pixels_per_cpu_s": n_np / max(cpu, 1e-9),
+        "pixels": n_np,
+    }
     model, fit = fits["paper"]
-    c_nb = censored_cost(model, {k: v[sl] for k, v in fit.params.items()}, stack[sl], L[sl],
-                         None if V is None else V[sl], sat[sl])
+    c_nb = censored_cost(
+        model,
+        {k: v[sl] for k, v in fit.params.items()},
+        stack[sl],
+        L[sl],
+        None if V is None else V[sl],
+        sat[sl],
+    )
     c_np = censored_cost(model, fit_np.params, stack[sl], L[sl], None if V is None else V[sl], sat[sl])
     rec["engines_agree_fraction"] = float(np.mean(np.abs(c_nb / np.maximum(c_np, 1e-15) - 1) < 1e-3))
 
@@ -103,14 +130,30 @@ def run(out_dir, quick: bool = False) -> dict:
     ours = censored_cost(model, fit.params, stack, L, V, sat)[sample]
 
     def scipy_multi():
-        return np.array([_kernel_reference.fit_pixel(stack[p], sat[p], keep, L[p].astype(np.float64),
-                                                     X[p].astype(np.float64), geo)[1] for p in sample])
+        return np.array(
+            [
+                _kernel_reference.fit_pixel(
+                    stack[p], sat[p], keep, L[p].astype(np.float64), X[p].astype(np.float64), geo
+                )[1]
+                for p in sample
+            ]
+        )
 
     def scipy_single():
-        return np.array([_kernel_reference.fit_pixel(
-            stack[p], sat[p], keep, L[p].astype(np.float64), X[p].astype(np.float64), geo,
-            starts=_kernel_reference.default_starts(stack[p], geo, slopes=(0.0,), shininess=(30.0,)))[1]
-            for p in sample])
+        return np.array(
+            [
+                _kernel_reference.fit_pixel(
+                    stack[p],
+                    sat[p],
+                    keep,
+                    L[p].astype(np.float64),
+                    X[p].astype(np.float64),
+                    geo,
+                    starts=_kernel_reference.default_starts(stack[p], geo, slopes=(0.0,), shininess=(30.0,)),
+                )[1]
+                for p in sample
+            ]
+        )
 
     ref_multi, w_multi, _ = _timed(scipy_multi)
     ref_single, w_single, _ = _timed(scipy_single)
@@ -124,20 +167,23 @@ def run(out_dir, quick: bool = False) -> dict:
         "speedup_vs_multistart": paper_rate / (n_ref / w_multi),
         "speedup_vs_single_start": paper_rate / (n_ref / w_single),
         "our_cost_over_reference": {
-            "median": float(np.median(ratio)), "p99": float(np.percentile(ratio, 99)),
+            "median": float(np.median(ratio)),
+            "p99": float(np.percentile(ratio, 99)),
             "fraction_within_1pct": float(np.mean(ratio <= 1.01)),
             "single_start_fraction_within_1pct": float(np.mean(ref_single <= 1.01 * ref_multi)),
         },
     }
     (out_dir / "kernel.json").write_text(json.dumps(rec, indent=2, default=float))
     m = rec["models"]
-    print(f"kernel: paper {m['paper']['pixels_per_s']:,.0f} px/s (censored, {P:,} px, {K} lights, "
-          f"{rec['numba']['threads']} threads, load {load if load is None else round(load, 1)}), "
-          f"diffuse {m['diffuse']['pixels_per_s']:,.0f}, auto {m['auto']['pixels_per_s']:,.0f}, "
-          f"ptm {m['ptm']['pixels_per_s']:,.0f}; "
-          f"{rec['scipy']['speedup_vs_multistart']:,.0f}x scipy multistart "
-          f"({rec['scipy']['speedup_vs_single_start']:,.0f}x single start); cost within 1% of scipy on "
-          f"{100 * rec['scipy']['our_cost_over_reference']['fraction_within_1pct']:.0f}% of the sample")
+    print(
+        f"kernel: paper {m['paper']['pixels_per_s']:,.0f} px/s (censored, {P:,} px, {K} lights, "
+        f"{rec['numba']['threads']} threads, load {load if load is None else round(load, 1)}), "
+        f"diffuse {m['diffuse']['pixels_per_s']:,.0f}, auto {m['auto']['pixels_per_s']:,.0f}, "
+        f"ptm {m['ptm']['pixels_per_s']:,.0f}; "
+        f"{rec['scipy']['speedup_vs_multistart']:,.0f}x scipy multistart "
+        f"({rec['scipy']['speedup_vs_single_start']:,.0f}x single start); cost within 1% of scipy on "
+        f"{100 * rec['scipy']['our_cost_over_reference']['fraction_within_1pct']:.0f}% of the sample"
+    )
     return rec
 
 

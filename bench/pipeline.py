@@ -115,13 +115,14 @@ def arc_directions(n: int = N_LIGHTS, step_deg: float = 2.5) -> np.ndarray:
     return np.stack([np.sin(a), np.zeros(n), np.cos(a)], axis=1)
 
 
-def painting_params(r0: int, r1: int, c0: int, c1: int, H: int, W: int) -> dict:
+def painting_params(r0: int, r1: int, c0: int, c1: int, H: int, W: int, shift: float = 0.0) -> dict:
     """Smooth, known paper-model parameters of pixels ``[r0:r1, c0:c1]`` of an ``H x W`` painting.
 
-    Fields are functions of the global pixel position only, so any tiling gives the same pixels.
+    Fields are functions of the global pixel position only (plus ``shift`` along x), so any tiling
+    gives the same pixels.
     """
     y = (np.arange(r0, r1, dtype=np.float64)[:, None] + 0.5) / H
-    x = (np.arange(c0, c1, dtype=np.float64)[None, :] + 0.5) / W
+    x = (np.arange(c0, c1, dtype=np.float64)[None, :] + 0.5) / W + shift
     y, x = np.broadcast_arrays(y, x)
     kd = np.stack([0.35 + 0.25 * np.sin(7 * x + 3 * y), 0.30 + 0.2 * np.cos(5 * y - 2 * x),
                    0.25 + 0.15 * np.sin(11 * x * y + 1.0)], axis=-1)
@@ -137,19 +138,35 @@ def painting_params(r0: int, r1: int, c0: int, c1: int, H: int, W: int) -> dict:
     }
 
 
-def painting_fill(H: int, W: int, lights: np.ndarray, noise: float = 0.004, seed: int = 0):
-    """``fill`` for :func:`write_capture_store`: render the paper model, add noise, 8-bit sRGB."""
+def painting_fill(H: int, W: int, lights: np.ndarray, noise: float = 0.004, seed: int = 0,
+                  variants: int | None = None):
+    """``fill`` for :func:`write_capture_store`: render the paper model, add noise, 8-bit sRGB.
+
+    With ``variants=V`` only V distinct tiles are rendered (each tile of the image is one of them,
+    chosen by its position): the fitting cost is the same, and a 4096^2 capture is written in a
+    minute instead of rendering 700 million samples.
+    """
     from paintlight.color import encode, to_uint8
     from paintlight.models import get_model
 
     model = get_model("paper")
     L = np.asarray(lights, dtype=np.float32)
+    cache: dict = {}
 
-    def fill(r0, r1, c0, c1):
-        img = model.evaluate(painting_params(r0, r1, c0, c1, H, W), L)  # (P, K, 3)
-        rng = np.random.default_rng([seed, r0, c0])
+    def render(r0, r1, c0, c1, shift, rng_key):
+        img = model.evaluate(painting_params(r0, r1, c0, c1, H, W, shift), L)  # (P, K, 3)
+        rng = np.random.default_rng([seed, *rng_key])
         img = img + rng.normal(0.0, noise, img.shape).astype(np.float32)
         return to_uint8(encode(np.clip(img, 0, 1), "srgb")).reshape(r1 - r0, c1 - c0, L.shape[0], 3)
+
+    def fill(r0, r1, c0, c1):
+        if variants is None:
+            return render(r0, r1, c0, c1, 0.0, (r0, c0))
+        v = (r0 * 7919 + c0 * 104729) % variants
+        key = (r1 - r0, c1 - c0, v)
+        if key not in cache:
+            cache[key] = render(0, r1 - r0, 0, c1 - c0, 0.37 * v, key)
+        return cache[key]
 
     return fill
 
@@ -226,8 +243,14 @@ def _pipeline_run(home: Path, n_workers: int, settings) -> dict:
     try:
         client.run(_rss_sampler_start)
         base = {k: v for k, v in client.run(_rss_sampler_peak).items()}
+        stages: dict = {}
+
+        def progress(stage, done, total):
+            now = time.perf_counter()
+            stages.setdefault(stage.split(": ")[-1], [now, now])[1] = now
+
         t0 = time.perf_counter()
-        results = run_home(home, settings, DaskExecutor(client), lambda *a: None)
+        results = run_home(home, settings, DaskExecutor(client), progress)
         wall = time.perf_counter() - t0
         peaks = client.run(_rss_sampler_peak)
     finally:
@@ -241,6 +264,8 @@ def _pipeline_run(home: Path, n_workers: int, settings) -> dict:
         "pixels": r.pixels,
         "pixels_per_s": r.pixels / wall,
         "kernel_seconds_sum": r.kernel_seconds,
+        "tile_seconds_sum": r.tile_seconds,
+        "stage_seconds": {k: b - a for k, (a, b) in stages.items()},
         "fit_rms": r.fit_rms,
         "components": r.components,
         "bytes_per_pixel": r.bytes_per_pixel,
@@ -268,7 +293,8 @@ def run(out_dir, quick: bool = False, sizes=None, tile: int = 256, keep: bool = 
             home = root / f"home-{n}"
             t0 = time.perf_counter()
             store = write_capture_store(home, f"synthetic{n}", height=n, width=n, lights=lights, tile=tile,
-                                        fill=painting_fill(n, n, lights), metadata={"medium": "oil"})
+                                        fill=painting_fill(n, n, lights, variants=None if n <= 512 else 8),
+                                        metadata={"medium": "oil"})
             gen = time.perf_counter() - t0
             kernel = _kernel_rate(store, tile, settings.model)
             entry = {"size": n, "pixels": n * n, "generate_seconds": gen, "kernel": kernel}

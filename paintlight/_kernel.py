@@ -22,14 +22,25 @@ Fitting, all vectorised over pixels (no Python loop over pixels):
    ``n_shadowed``; if more than half the lights of a pixel would be flagged the flags are dropped
    (the pixel is simply dark, not shadowed).
 3. **Stage 1 (naive, as the paper)**: saturated samples are treated as ordinary data. A coarse
-   search over candidate normals (``N0`` and the normal that puts the lobe's peak on the brightest
-   sample) times a log-spaced grid of ``n``, with closed-form colours at each node, then a few
-   Levenberg-Marquardt steps on ``theta``.
+   search over candidate normals (five points on the segment from ``N0`` to the normal that puts
+   the lobe's peak on the brightest sample: broad lobes pull photometric stereo past the true
+   normal, and the brightest sample sits short of the peak) times a grid of ``n`` (1.5 to 384 in
+   doubling steps plus a half-octave chain 2.1 to 17, so that ``s(2n) = s(n)^2`` costs no exp),
+   with closed-form colours at each node; then vectorised Levenberg-Marquardt on ``theta``. The
+   best node of the other shininess region (``n <= 9`` versus ``n > 9``) is a second start where
+   its cost is within 2x of the first result: a broad lobe traded against the diffuse term is a
+   separate basin that a local method does not leave.
 4. **Stage 2 (censored)**: where a sample is saturated the residual is ``max(0, I - pred)``: a
    prediction at or above the recorded clip value costs nothing. The pixels with saturated
-   samples re-scan the ``n`` grid under this loss, then LM continues. The colour solve under
-   censoring is an active-set iteration (drop saturated samples whose prediction exceeds the clip,
-   re-solve), exact for this piecewise-quadratic convex problem once the set is stable.
+   samples re-scan the ``n`` grid under this loss, then LM continues, and the better of the naive
+   and the censored answers (under the censored loss) is kept. The colour solve under censoring
+   is an active-set iteration (drop saturated samples whose prediction exceeds the clip, re-solve;
+   three passes), exact for this piecewise-quadratic convex problem once the set is stable.
+
+Guards: ``Cs <= KS_MAX`` (16 x the clip level; an unconstrained lobe whose peak no light reaches
+would otherwise grow without bound), non-finite steps are dropped, every division is guarded.
+``converged`` means the last accepted LM step changed the cost by less than 1e-5 relative (or the
+step vanished, or the damping saturated at a minimum) within the iteration budget.
 
 The LM step is the Gauss-Newton step of the joint problem with the colours eliminated by a Schur
 complement (per channel 2x2 blocks), i.e. Kaufman's variable-projection step; colours at a bound
@@ -40,6 +51,8 @@ are held there. Steps are projected onto the bounds ``|slope| <= tan(max_tilt)``
 from __future__ import annotations
 
 import numpy as np
+
+from paintlight._kernel_params import KS_MAX
 
 TINY = np.float32(1e-30)
 
@@ -150,13 +163,13 @@ def features(theta, geo: Geometry, blk: Block, use_lobe: bool, deriv: bool):
         dirs = geo.directions()
         for e in dirs:
             Le = Lx * np.float32(e[0]) + Ly * np.float32(e[1])
-            Ne = (N[:, 0:1] * np.float32(e[0]) + N[:, 1:2] * np.float32(e[1]))
+            Ne = N[:, 0:1] * np.float32(e[0]) + N[:, 1:2] * np.float32(e[1])
             rows.append(np.where(lit, (Le - c * Ne) * inv, np.float32(0.0)))
         if use_lobe:
             ns_h = np.where(pos, n * s / np.maximum(h, TINY), np.float32(0.0))
             for e in dirs:
                 Xe = Xx * np.float32(e[0]) + Xy * np.float32(e[1])
-                Ne = (N[:, 0:1] * np.float32(e[0]) + N[:, 1:2] * np.float32(e[1]))
+                Ne = N[:, 0:1] * np.float32(e[0]) + N[:, 1:2] * np.float32(e[1])
                 rows.append(ns_h * (Xe - h * Ne) * inv)
             rows.append(np.where(pos, n * lh * s, np.float32(0.0)))
     P = theta.shape[0]
@@ -189,6 +202,13 @@ def nnls2(Sdd, Sds, Sss, Rd, Rs):
     use_d = qd <= qs
     a = np.where(both, a2, np.where(use_d, ad, 0.0))
     b = np.where(both, b2, np.where(use_d, 0.0, bs))
+    # guard: a lobe whose peak no light reaches can grow without bound; hold Cs at KS_MAX and
+    # re-solve Cd on that face (the exact optimum on the face b = KS_MAX)
+    over = b > KS_MAX
+    if np.any(over):
+        b = np.where(over, KS_MAX, b)
+        a_f = np.where(Sdd > 0, np.maximum(Rd - KS_MAX * Sds, 0) / np.where(Sdd > 0, Sdd, 1.0), 0.0)
+        a = np.where(over, a_f, a)
     return a, b
 
 
@@ -325,6 +345,8 @@ def lm_step(ev: Eval, lam, M: int, m: int, use_lobe: bool):
 
 
 MAX_SLOPE_STEP = 0.15
+#: LM stops when an accepted step changes the cost by less than this fraction
+LM_TOL = 1e-5
 #: shininess regions of the coarse search (broad lobes: n <= N_SPLIT); the best node of the
 #: other region is a second LM start where its cost is below SECOND_START x the first result
 N_SPLIT = 9.0
@@ -451,7 +473,7 @@ def grid_search(blk, geo, cand_normals, use_lobe, n_grid):
     for N in cand_normals:
         tg = geo.theta_geo_from_normals(N)
         grid = n_grid if use_lobe else (None,)
-        prev = None
+        prev, d, s = None, None, None
         for n in grid:
             if use_lobe:
                 theta = np.concatenate([tg, np.full((P, 1), np.log(n))], axis=1)
@@ -506,8 +528,9 @@ def rescan_n(theta, blk, geo, censor, n_grid):
     return best
 
 
-def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_hi, tol=1e-6):
+def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_hi, tol=None):
     """Vectorised LM on theta with variable projection. Returns (theta, Eval, converged)."""
+    tol = LM_TOL if tol is None else tol
     P = theta.shape[0]
     m = geo.m
     M = theta.shape[1]
@@ -547,8 +570,25 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
     return theta, ev, conv
 
 
-def fit_block(Y, SAT, Lc, Xc, geo: Geometry, *, use_lobe, lobe, censor, n_min, n_max,
-              shadow_fraction, shadow_floor, iters_naive, iters_censored, n_params, engine="numpy"):
+def fit_block(
+    Y,
+    SAT,
+    Lc,
+    Xc,
+    geo: Geometry,
+    *,
+    use_lobe,
+    lobe,
+    censor,
+    n_min,
+    n_max,
+    shadow_fraction,
+    shadow_floor,
+    iters_naive,
+    iters_censored,
+    n_params,
+    engine="numpy",
+):
     """Fit one block. Y (P, C, K) float32; SAT (P, C, K) bool or None; Lc/Xc 3-tuples (P|1, K).
 
     Returns a dict with ``theta`` (P, M) float64, ``alpha``, ``beta`` (P, C) float64, ``cost``,
@@ -581,12 +621,39 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, *, use_lobe, lobe, censor, n_min, n
         has_sat = np.zeros(P, bool) if sat_any is None else sat_any.any(axis=1)
         cand = np.ascontiguousarray(np.stack(cands, axis=1), dtype=np.float64)
         theta, alpha, beta, cost, conv, active = nb.fit_pixels(
-            Y, SATn, has_sat, np.ascontiguousarray(WSH[:, 0, :]), *Lc, *Xc, cand, geo.m,
-            float(geo.axis[0]), float(geo.axis[1]), bool(use_lobe), bool(censor),
-            np.asarray(n_grid, np.float64), geo.max_slope, float(logn_lo), float(logn_hi),
-            int(iters_naive), int(iters_censored), 1e-6, MAX_SLOPE_STEP, MAX_LOGN_STEP, N_SPLIT, SECOND_START)
-        return {"theta": theta, "alpha": alpha, "beta": beta, "cost": cost, "converged": conv,
-                "shadow": sh, "active": active}
+            Y,
+            SATn,
+            has_sat,
+            np.ascontiguousarray(WSH[:, 0, :]),
+            *Lc,
+            *Xc,
+            cand,
+            geo.m,
+            float(geo.axis[0]),
+            float(geo.axis[1]),
+            bool(use_lobe),
+            bool(censor),
+            np.asarray(n_grid, np.float64),
+            geo.max_slope,
+            float(logn_lo),
+            float(logn_hi),
+            int(iters_naive),
+            int(iters_censored),
+            LM_TOL,
+            MAX_SLOPE_STEP,
+            MAX_LOGN_STEP,
+            N_SPLIT,
+            SECOND_START,
+        )
+        return {
+            "theta": theta,
+            "alpha": alpha,
+            "beta": beta,
+            "cost": cost,
+            "converged": conv,
+            "shadow": sh,
+            "active": active,
+        }
     # stage 1: naive (saturated samples as data)
     theta, _, theta_alt, cost_alt = grid_search(blk, geo, cands, use_lobe, n_grid)
     theta = _clip_theta(theta, geo, use_lobe, logn_lo, logn_hi)
@@ -622,8 +689,11 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, *, use_lobe, lobe, censor, n_min, n
             ev.cost[idx] = np.where(better, evs.cost, naive_ev.cost)
             conv[idx] = np.where(better, cs, False)
             Wc = np.broadcast_to(ev.W, (P, C, K)).copy() if ev.W.shape[1] != C else ev.W
-            Wc[idx] = _select(better, np.broadcast_to(evs.W, (idx.size, C, K)),
-                              np.broadcast_to(naive_ev.W, (idx.size, C, K)))
+            Wc[idx] = _select(
+                better,
+                np.broadcast_to(evs.W, (idx.size, C, K)),
+                np.broadcast_to(naive_ev.W, (idx.size, C, K)),
+            )
             ev.W = Wc
     active = np.broadcast_to(ev.W, (P, C, K)).sum(axis=(1, 2))
     return {

@@ -16,6 +16,8 @@ import os
 
 import numpy as np
 
+from paintlight._kernel_params import KS_MAX
+
 AVAILABLE = False
 if os.environ.get("PAINTLIGHT_NUMBA", "1") != "0":
     try:  # numba is an optional extra ("fast")
@@ -91,7 +93,7 @@ if AVAILABLE:
                     Ds[m, k] = n * lh * sv if h > 0.0 else 0.0
 
     @njit(cache=True, inline="always", fastmath=_FM)
-    def _nnls2(Sdd, Sds, Sss, Rd, Rs):
+    def _nnls2_free(Sdd, Sds, Sss, Rd, Rs):
         det = Sdd * Sss - Sds * Sds
         if det > 1e-9 * max(Sdd * Sss, 1e-300):
             a2 = (Sss * Rd - Sds * Rs) / det
@@ -106,13 +108,21 @@ if AVAILABLE:
             return ad, 0.0
         return 0.0, bs
 
+    @njit(cache=True, inline="always", fastmath=_FM)
+    def _nnls2(Sdd, Sds, Sss, Rd, Rs):
+        a, b = _nnls2_free(Sdd, Sds, Sss, Rd, Rs)
+        if b > KS_MAX:  # the same guard as the numpy engine
+            b = KS_MAX
+            a = max(Rd - KS_MAX * Sds, 0.0) / Sdd if Sdd > 0 else 0.0
+        return a, b
+
     @njit(cache=True, fastmath=_FM)
     def _colours(y, sat, wsh, W, d, s, use_lobe, censor_on, inner, alpha, beta):
         """Colours and censored cost; W (C, K) is the active set in and out. Returns cost."""
         C, K = y.shape
         passes = inner if censor_on else 1
         cost = 0.0
-        for it in range(passes):
+        for _ in range(passes):
             for c in range(C):
                 Sdd = 0.0
                 Sds = 0.0
@@ -173,19 +183,23 @@ if AVAILABLE:
             b[i] = acc / S[i, i]
 
     @njit(cache=True, fastmath=_FM)
-    def _step(y, W, d, s, Dd, Ds, alpha, beta, m, M, use_lobe, lam, max_slope_step, max_logn_step, out):
+    def _step(y, W, d, s, Dd, Ds, alpha, beta, m, M, use_lobe, lam, max_slope_step, max_logn_step, out, wk):
         C, K = y.shape
         nb = 2 if use_lobe else 1
-        S = np.zeros((M, M))
-        rhs = np.zeros(M)
-        g = np.zeros(M)
+        # views into the caller's workspace: no allocation in the inner loop
+        S = wk[0 : M * M].reshape((M, M))
+        rhs = wk[M * M : M * M + M]
+        g = wk[M * M + M : M * M + 2 * M]
+        B = wk[M * M + 2 * M : M * M + 4 * M].reshape((2, M))
+        S[:, :] = 0.0
+        rhs[:] = 0.0
         for c in range(C):
             a = alpha[c]
             bb = beta[c]
             A00 = 0.0
             A01 = 0.0
             A11 = 0.0
-            B = np.zeros((2, M))
+            B[:, :] = 0.0
             e0 = 0.0
             e1 = 0.0
             for k in range(K):
@@ -272,8 +286,38 @@ if AVAILABLE:
             th[m] = min(max(th[m], lo), hi)
 
     @njit(cache=True, fastmath=_FM)
-    def _lm(th, y, sat, wsh, W, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, censor_on, iters,
-            max_slope, lo, hi, alpha, beta, d, s, Dd, Ds, tol, mss, mls):
+    def _lm(
+        th,
+        y,
+        sat,
+        wsh,
+        W,
+        Lx,
+        Ly,
+        Lz,
+        Xx,
+        Xy,
+        Xz,
+        m,
+        ux,
+        uy,
+        use_lobe,
+        censor_on,
+        iters,
+        max_slope,
+        lo,
+        hi,
+        alpha,
+        beta,
+        d,
+        s,
+        Dd,
+        Ds,
+        tol,
+        mss,
+        mls,
+        wk,
+    ):
         """LM from ``th`` (in place). W, alpha, beta in/out. Returns (cost, converged).
 
         The trial point's features are computed with their derivatives, so an accepted trial
@@ -287,17 +331,28 @@ if AVAILABLE:
         cost = _colours(y, sat, wsh, W, d, s, use_lobe, censor_on, 3, alpha, beta)
         lam = 1e-3
         conv = False
-        step = np.zeros(M)
-        thn = np.zeros(M)
-        an = np.zeros(C)
-        bn = np.zeros(C)
-        Wn = np.zeros((C, K))
-        dn = np.zeros(K)
-        sn = np.zeros(K)
-        Ddn = np.zeros(Dd.shape)
-        Dsn = np.zeros(Ds.shape)
+        o = 0
+        step = wk[o : o + M]
+        o += M
+        thn = wk[o : o + M]
+        o += M
+        an = wk[o : o + C]
+        o += C
+        bn = wk[o : o + C]
+        o += C
+        Wn = wk[o : o + C * K].reshape((C, K))
+        o += C * K
+        dn = wk[o : o + K]
+        o += K
+        sn = wk[o : o + K]
+        o += K
+        Ddn = wk[o : o + Dd.shape[0] * K].reshape((Dd.shape[0], K))
+        o += Dd.shape[0] * K
+        Dsn = wk[o : o + Ds.shape[0] * K].reshape((Ds.shape[0], K))
+        o += Ds.shape[0] * K
+        wstep = wk[o:]
         for _ in range(iters):
-            _step(y, W, d, s, Dd, Ds, alpha, beta, m, M, use_lobe, lam, mss, mls, step)
+            _step(y, W, d, s, Dd, Ds, alpha, beta, m, M, use_lobe, lam, mss, mls, step, wstep)
             moved = 0.0
             for j in range(M):
                 thn[j] = th[j] + step[j]
@@ -336,8 +391,31 @@ if AVAILABLE:
         return cost, conv
 
     @njit(cache=True, fastmath=_FM)
-    def _grid(cand, y, wsh, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, n_grid, max_slope, d, s, Dd, Ds,
-              th, thb, tha, n_split):
+    def _grid(
+        cand,
+        y,
+        wsh,
+        Lx,
+        Ly,
+        Lz,
+        Xx,
+        Xy,
+        Xz,
+        m,
+        ux,
+        uy,
+        use_lobe,
+        n_grid,
+        max_slope,
+        d,
+        s,
+        Dd,
+        Ds,
+        th,
+        thb,
+        tha,
+        n_split,
+    ):
         """Coarse search (naive loss, closed-form colours): best node into ``thb`` and the best of
         the other shininess region into ``tha``; returns (best cost, other region's cost)."""
         C, K = y.shape
@@ -348,6 +426,9 @@ if AVAILABLE:
                 Syy += wsh[k] * y[c, k] * y[c, k]
         bc0 = 1e300
         bc1 = 1e300
+        Rdc = np.zeros(C)
+        wss = np.zeros(K)
+        Sdd = 0.0
         t0 = np.zeros(M)
         t1 = np.zeros(M)
         n_ng = n_grid.shape[0] if use_lobe else 1
@@ -375,22 +456,31 @@ if AVAILABLE:
                         s[k] = s[k] * s[k]
                 else:
                     _features(th, m, ux, uy, use_lobe, False, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds)
-                Sdd = 0.0
+                if gi == 0:
+                    # the diffuse sums depend on the normal only, not on n
+                    Sdd = 0.0
+                    for k in range(K):
+                        Sdd += wsh[k] * d[k] * d[k]
+                    for c in range(C):
+                        acc = 0.0
+                        for k in range(K):
+                            acc += wsh[k] * y[c, k] * d[k]
+                        Rdc[c] = acc
                 Sds = 0.0
                 Sss = 0.0
-                for k in range(K):
-                    Sdd += wsh[k] * d[k] * d[k]
-                    if use_lobe:
-                        Sds += wsh[k] * d[k] * s[k]
-                        Sss += wsh[k] * s[k] * s[k]
+                if use_lobe:
+                    for k in range(K):
+                        ws = wsh[k] * s[k]
+                        Sds += ws * d[k]
+                        Sss += ws * s[k]
+                        wss[k] = ws
                 tot = Syy
                 for c in range(C):
-                    Rd = 0.0
+                    Rd = Rdc[c]
                     Rs = 0.0
-                    for k in range(K):
-                        Rd += wsh[k] * y[c, k] * d[k]
-                        if use_lobe:
-                            Rs += wsh[k] * y[c, k] * s[k]
+                    if use_lobe:
+                        for k in range(K):
+                            Rs += wss[k] * y[c, k]
                     if use_lobe:
                         aa, bv = _nnls2(Sdd, Sds, Sss, Rd, Rs)
                         tot += aa * aa * Sdd + 2 * aa * bv * Sds + bv * bv * Sss - 2 * (aa * Rd + bv * Rs)
@@ -417,8 +507,35 @@ if AVAILABLE:
         return bc0, bc1
 
     @njit(cache=True, parallel=True, fastmath=_FM)
-    def fit_pixels(Y, SAT, has_sat, WSH, Lx, Ly, Lz, Xx, Xy, Xz, cands, m, ux, uy, use_lobe, censor,
-                   n_grid, max_slope, lo, hi, iters_naive, iters_censored, tol, mss, mls, n_split, second):
+    def fit_pixels(
+        Y,
+        SAT,
+        has_sat,
+        WSH,
+        Lx,
+        Ly,
+        Lz,
+        Xx,
+        Xy,
+        Xz,
+        cands,
+        m,
+        ux,
+        uy,
+        use_lobe,
+        censor,
+        n_grid,
+        max_slope,
+        lo,
+        hi,
+        iters_naive,
+        iters_censored,
+        tol,
+        mss,
+        mls,
+        n_split,
+        second,
+    ):
         P, C, K = Y.shape
         M = m + (1 if use_lobe else 0)
         theta = np.zeros((P, M))
@@ -446,41 +563,138 @@ if AVAILABLE:
             a2 = np.zeros(C)
             b2 = np.zeros(C)
             W2 = np.zeros((C, K))
-            cand1 = np.zeros((1, 3))
+            wk = np.zeros(2 * M + 2 * C + C * K + 2 * K + (max(m, 1) + m + 1) * K + M * M + 4 * M + 8)
             for p in range(ch, P, n_chunks):
                 q = p if per_pixel_L else 0
                 y = Y[p]
                 sat = SAT[p]
                 wsh = WSH[p]
-                best, alt = _grid(cands[p], y, wsh, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q], m, ux, uy,
-                                  use_lobe, n_grid, max_slope, d, s, Dd, Ds, th, thb, th2, n_split)
+                best, alt = _grid(
+                    cands[p],
+                    y,
+                    wsh,
+                    Lx[q],
+                    Ly[q],
+                    Lz[q],
+                    Xx[q],
+                    Xy[q],
+                    Xz[q],
+                    m,
+                    ux,
+                    uy,
+                    use_lobe,
+                    n_grid,
+                    max_slope,
+                    d,
+                    s,
+                    Dd,
+                    Ds,
+                    th,
+                    thb,
+                    th2,
+                    n_split,
+                )
                 for j in range(M):
                     th[j] = thb[j]
                 _clip(th, m, use_lobe, max_slope, lo, hi)
-                cst, cv = _lm(th, y, sat, wsh, W, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q], m, ux, uy,
-                              use_lobe, False, iters_naive, max_slope, lo, hi, a, b, d, s, Dd, Ds, tol, mss, mls)
+                cst, cv = _lm(
+                    th,
+                    y,
+                    sat,
+                    wsh,
+                    W,
+                    Lx[q],
+                    Ly[q],
+                    Lz[q],
+                    Xx[q],
+                    Xy[q],
+                    Xz[q],
+                    m,
+                    ux,
+                    uy,
+                    use_lobe,
+                    False,
+                    iters_naive,
+                    max_slope,
+                    lo,
+                    hi,
+                    a,
+                    b,
+                    d,
+                    s,
+                    Dd,
+                    Ds,
+                    tol,
+                    mss,
+                    mls,
+                    wk,
+                )
                 if use_lobe and alt < second * cst:
                     # second start: the best node of the other shininess region
-                    if True:
-                        _clip(th2, m, use_lobe, max_slope, lo, hi)
-                        c2, cv2 = _lm(th2, y, sat, wsh, W2, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q], m, ux, uy,
-                                      use_lobe, False, iters_naive, max_slope, lo, hi, a2, b2, d, s, Dd, Ds, tol,
-                                      mss, mls)
-                        if c2 < cst:
-                            cst, cv = c2, cv2
-                            for j in range(M):
-                                th[j] = th2[j]
-                            for c in range(C):
-                                a[c] = a2[c]
-                                b[c] = b2[c]
-                                for k in range(K):
-                                    W[c, k] = W2[c, k]
+                    _clip(th2, m, use_lobe, max_slope, lo, hi)
+                    c2, cv2 = _lm(
+                        th2,
+                        y,
+                        sat,
+                        wsh,
+                        W2,
+                        Lx[q],
+                        Ly[q],
+                        Lz[q],
+                        Xx[q],
+                        Xy[q],
+                        Xz[q],
+                        m,
+                        ux,
+                        uy,
+                        use_lobe,
+                        False,
+                        iters_naive,
+                        max_slope,
+                        lo,
+                        hi,
+                        a2,
+                        b2,
+                        d,
+                        s,
+                        Dd,
+                        Ds,
+                        tol,
+                        mss,
+                        mls,
+                        wk,
+                    )
+                    if c2 < cst:
+                        cst, cv = c2, cv2
+                        for j in range(M):
+                            th[j] = th2[j]
+                        for c in range(C):
+                            a[c] = a2[c]
+                            b[c] = b2[c]
+                            for k in range(K):
+                                W[c, k] = W2[c, k]
                 if censor and has_sat[p]:
                     # censored cost of the naive answer (same colour solve as the numpy engine)
                     for j in range(M):
                         thb[j] = th[j]
-                    _features(thb, m, ux, uy, use_lobe, False, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q],
-                              d, s, Dd, Ds)
+                    _features(
+                        thb,
+                        m,
+                        ux,
+                        uy,
+                        use_lobe,
+                        False,
+                        Lx[q],
+                        Ly[q],
+                        Lz[q],
+                        Xx[q],
+                        Xy[q],
+                        Xz[q],
+                        d,
+                        s,
+                        Dd,
+                        Ds,
+                    )
                     for c in range(C):
                         for k in range(K):
                             Wb[c, k] = wsh[k]
@@ -491,8 +705,24 @@ if AVAILABLE:
                         bestn = th[m]
                         for gi in range(n_grid.shape[0]):
                             th[m] = np.log(n_grid[gi])
-                            _features(th, m, ux, uy, use_lobe, False, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q],
-                                      d, s, Dd, Ds)
+                            _features(
+                                th,
+                                m,
+                                ux,
+                                uy,
+                                use_lobe,
+                                False,
+                                Lx[q],
+                                Ly[q],
+                                Lz[q],
+                                Xx[q],
+                                Xy[q],
+                                Xz[q],
+                                d,
+                                s,
+                                Dd,
+                                Ds,
+                            )
                             for c in range(C):
                                 for k in range(K):
                                     W[c, k] = wsh[k]
@@ -501,9 +731,38 @@ if AVAILABLE:
                                 bestc = cc
                                 bestn = th[m]
                         th[m] = bestn
-                    cs, cvs = _lm(th, y, sat, wsh, W, Lx[q], Ly[q], Lz[q], Xx[q], Xy[q], Xz[q], m, ux, uy,
-                                  use_lobe, True, iters_censored, max_slope, lo, hi, a, b, d, s, Dd, Ds, tol,
-                                  mss, mls)
+                    cs, cvs = _lm(
+                        th,
+                        y,
+                        sat,
+                        wsh,
+                        W,
+                        Lx[q],
+                        Ly[q],
+                        Lz[q],
+                        Xx[q],
+                        Xy[q],
+                        Xz[q],
+                        m,
+                        ux,
+                        uy,
+                        use_lobe,
+                        True,
+                        iters_censored,
+                        max_slope,
+                        lo,
+                        hi,
+                        a,
+                        b,
+                        d,
+                        s,
+                        Dd,
+                        Ds,
+                        tol,
+                        mss,
+                        mls,
+                        wk,
+                    )
                     if cs <= c_naive:
                         cst, cv = cs, cvs
                     else:

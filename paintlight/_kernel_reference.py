@@ -86,8 +86,17 @@ def fit_pixel(y, sat, keep, L, X, geo: Geometry, n_min=1.0, n_max=500.0, starts=
     best, best_cost = None, np.inf
     for x0 in starts:
         x0 = np.clip(np.asarray(x0, np.float64), lo + 1e-9, np.where(np.isfinite(hi), hi - 1e-9, 1e9))
-        res = least_squares(resid, x0, jac=jac, bounds=(lo, hi), method="trf", xtol=1e-10, ftol=1e-10,
-                            gtol=1e-10, max_nfev=200)
+        res = least_squares(
+            resid,
+            x0,
+            jac=jac,
+            bounds=(lo, hi),
+            method="trf",
+            xtol=1e-10,
+            ftol=1e-10,
+            gtol=1e-10,
+            max_nfev=200,
+        )
         cost = float(np.sum(res.fun**2))
         if cost < best_cost:
             best, best_cost = res.x, cost
@@ -114,6 +123,10 @@ def x_to_params(x, geo: Geometry, C: int) -> dict:
     else:
         a, b = x[0], x[1]
     N, _ = normals_from_slopes(np.float64(a), np.float64(b))
-    return {"kd": x[m + 1 : m + 1 + C][None].astype(np.float32), "ks": x[m + 1 + C :][None].astype(np.float32),
-            "normal": N[None].astype(np.float32), "shininess": np.float32([np.exp(x[m])]),
-            "lobe": np.uint8([1])}
+    return {
+        "kd": x[m + 1 : m + 1 + C][None].astype(np.float32),
+        "ks": x[m + 1 + C :][None].astype(np.float32),
+        "normal": N[None].astype(np.float32),
+        "shininess": np.float32([np.exp(x[m])]),
+        "lobe": np.uint8([1]),
+    }

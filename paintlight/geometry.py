@@ -24,7 +24,9 @@ def _as_index(v, n: int) -> np.ndarray:
     return np.asarray(v)
 
 
-def pixel_positions_mm(rows, cols, height_px: int, width_px: int, width_mm: float, height_mm: float) -> np.ndarray:
+def pixel_positions_mm(
+    rows, cols, height_px: int, width_px: int, width_mm: float, height_mm: float
+) -> np.ndarray:
     """Positions ``P = (X, Y)`` in mm of pixel centres on the painting plane.
 
     Parameters
@@ -123,7 +125,9 @@ def view_directions(camera_mm, pixel_xy_mm=None) -> np.ndarray:
         return np.array([0.0, 0.0, 1.0], dtype=np.float32)
     c = np.asarray(camera_mm, dtype=np.float64).reshape(-1)
     if c.shape != (3,) or not np.all(np.isfinite(c)) or c[2] <= 0:
-        raise InputError(f"camera_mm must be [x, y, z] with z > 0 (in front of the painting), got {camera_mm}")
+        raise InputError(
+            f"camera_mm must be [x, y, z] with z > 0 (in front of the painting), got {camera_mm}"
+        )
     if pixel_xy_mm is None:
         return _normalize(c, "camera position").astype(np.float32)
     p = np.asarray(pixel_xy_mm, dtype=np.float64)
@@ -154,19 +158,24 @@ def arc_axis(light_dirs) -> np.ndarray:
 
 
 def rig_kind(light_dirs) -> str:
-    """``"arc"`` if all lights lie in one plane through the view (z) axis, else ``"dome"``.
+    """``"arc"`` if all lights lie in one plane with the pixel (the paper's arc), else ``"dome"``.
 
-    The test: the xy components of the unit directions are collinear, i.e. the square root of the
-    ratio of the eigenvalues of their 2x2 scatter matrix (not centred) is below
-    :data:`ARC_TOLERANCE`. Per-pixel directions ``(P, K, 3)`` are reduced to their mean over pixels.
+    The test: the unit directions ``(K, 3)`` span only a plane through the origin, i.e. the ratio
+    of the smallest to the largest singular value of the direction matrix is below
+    :data:`ARC_TOLERANCE`. For per-pixel directions ``(P, K, 3)`` every pixel must pass (an arc of
+    light positions seen from a pixel off the arc's plane is still a plane of directions, tilted
+    through that pixel, so tiles anywhere on the painting agree).
     """
     d = np.asarray(light_dirs, dtype=np.float64)
-    if d.ndim == 3:
-        d = d.mean(axis=0)
-    if d.ndim != 2 or d.shape[1] != 3:
-        raise InputError(f"light directions must be (K, 3), got shape {d.shape}")
-    xy = d[:, :2]
-    w = np.linalg.eigvalsh(xy.T @ xy)
-    if w[1] <= 1e-12:
-        return "arc"  # every light on the axis: no azimuth information at all
-    return "arc" if np.sqrt(max(w[0], 0.0) / w[1]) < ARC_TOLERANCE else "dome"
+    if d.ndim == 2:
+        d = d[None]
+    if d.ndim != 3 or d.shape[-1] != 3:
+        raise InputError(f"light directions must be (K, 3) or (P, K, 3), got shape {d.shape}")
+    if d.shape[1] < 3:
+        return "arc"
+    # a few pixels suffice (the corners and the centre of a tile are the extremes)
+    if d.shape[0] > 5:
+        d = d[np.unique(np.linspace(0, d.shape[0] - 1, 5).astype(int))]
+    s = np.linalg.svd(d, compute_uv=False)  # (P', 3)
+    ratio = s[:, 2] / np.maximum(s[:, 0], 1e-300)
+    return "arc" if np.all(ratio < ARC_TOLERANCE) else "dome"

@@ -424,9 +424,10 @@ def relight(
             out = np.empty((h, w, img.shape[-1]), dtype=np.float32)
         np.clip(img, 0.0, 1.0, out=img)
         out[a:b] = img.reshape(b - a, w, -1)
-    if out is None:
-        C = np.asarray(asset.residual_mean).shape[-1] if asset.residual_mean is not None else 3
-        out = np.zeros((0, 0, C), np.float32)
+    if out is None:  # an empty window: ask the model for one pixel to learn C
+        rs, cs = _axis_index(rows, prep.H, "row"), _axis_index(cols, prep.W, "column")
+        C = prep.model_term(slice(0, 1), slice(0, 1)).shape[-1]
+        out = np.zeros((_length(rs, prep.H), _length(cs, prep.W), C), np.float32)
     return out
 
 

@@ -405,6 +405,11 @@ class PixelSample:
                     f"sample array {name!r} has {np.shape(a)[0]} rows for {index.shape[0]} pixels"
                 )
         keys = _splitmix64(index + np.int64(self.seed) * np.int64(0x100000001))
+        if keys.shape[0] > self.capacity:
+            # Only the batch's own bottom-k can survive: select them before copying any data.
+            keep = np.argpartition(keys, self.capacity - 1)[: self.capacity]
+            index, keys = index[keep], keys[keep]
+            arrays = {k: np.asarray(v)[keep] for k, v in arrays.items()}
         return self._combine(index, keys, {k: np.asarray(v) for k, v in arrays.items()})
 
     def merge(self, other: PixelSample) -> PixelSample:

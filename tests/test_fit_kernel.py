@@ -32,13 +32,22 @@ def test_cost_no_worse_than_scipy_multistart_reference(rig):
     X = lobe_vectors(L, np.float32([0, 0, 1]), "half").astype(np.float64)
     keep = np.ones(len(L), bool)
     slopes = (-0.35, 0.0, 0.35)
-    ref = np.array([
-        _kernel_reference.fit_pixel(
-            stack[p], sat[p], keep, L.astype(np.float64), X, geo,
-            starts=_kernel_reference.default_starts(stack[p], geo, slopes=slopes if rig == "arc" else (-0.2, 0.2)),
-        )[1]
-        for p in range(P)
-    ])
+    ref = np.array(
+        [
+            _kernel_reference.fit_pixel(
+                stack[p],
+                sat[p],
+                keep,
+                L.astype(np.float64),
+                X,
+                geo,
+                starts=_kernel_reference.default_starts(
+                    stack[p], geo, slopes=slopes if rig == "arc" else (-0.2, 0.2)
+                ),
+            )[1]
+            for p in range(P)
+        ]
+    )
     ratio = ours / np.maximum(ref, 1e-12)
     assert np.mean(ratio <= 1.01) >= 0.99, np.sort(ratio)[-5:]
 
@@ -54,7 +63,10 @@ def test_censoring_fits_the_unsaturated_samples_better():
         r = stack[hit] - model.evaluate(fit.params, L)
         ok = ~sat[hit]
         errs[censor] = np.sqrt((r**2 * ok).sum(axis=(1, 2)) / ok.sum(axis=(1, 2)))
-    assert np.median(errs[True]) < 0.7 * np.median(errs[False]), (np.median(errs[True]), np.median(errs[False]))
+    assert np.median(errs[True]) < 0.7 * np.median(errs[False]), (
+        np.median(errs[True]),
+        np.median(errs[False]),
+    )
     assert np.mean(errs[True] < errs[False]) > 0.8
     # and it sees through the clip: the peak it predicts is above the clip level
     fit = get_model("paper").fit(stack[hit], L, saturated=sat[hit])
@@ -135,7 +147,9 @@ def test_numpy_and_numba_engines_give_the_same_answers(rig):
     c = {e: censored_cost(model, f.params, stack, L, saturated=sat) for e, f in fits.items()}
     rel = np.abs(c["numba"] / c["numpy"] - 1)
     assert np.mean(rel < 1e-3) >= 0.99, np.sort(rel)[-5:]
-    ang = np.degrees(np.arccos(np.clip((fits["numpy"].params["normal"] * fits["numba"].params["normal"]).sum(1), -1, 1)))
+    ang = np.degrees(
+        np.arccos(np.clip((fits["numpy"].params["normal"] * fits["numba"].params["normal"]).sum(1), -1, 1))
+    )
     assert np.mean(ang < 0.1) >= 0.99
 
 
@@ -153,3 +167,24 @@ def test_residuals_are_censored_where_the_sensor_clipped():
     low = dict(truth, ks=truth["ks"] * 0.5)
     r2 = residuals(model, low, stack, L, saturated=sat)
     assert np.all(r2[sat] >= 0) and r2[sat].max() > 0.1
+
+
+def test_numba_is_optional():
+    """With numba switched off the models fall back to the numpy engine and still fit."""
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from paintlight import _kernel_numba\n"
+        "from paintlight.models import get_model\n"
+        "from tests.test_fit_scenes import arc_lights, random_truth, render_capture\n"
+        "L = arc_lights(); t = random_truth(20, seed=1)\n"
+        "stack, sat, _ = render_capture(t, L, noise=0.002)\n"
+        "m = get_model('paper'); f = m.fit(stack, L, saturated=sat)\n"
+        "print(_kernel_numba.AVAILABLE, m.engine, float(np.median(f.diagnostics['fit_rms'])))\n"
+    )
+    env = dict(__import__("os").environ, PAINTLIGHT_NUMBA="0")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    avail, engine, rms = out.stdout.split()
+    assert avail == "False" and engine == "numpy" and float(rms) < 0.003

@@ -27,8 +27,17 @@ def dome_lights(elevations=(20, 40, 60, 80), per_ring=(12, 12, 10, 6)):
     return np.concatenate(out).astype(np.float32)
 
 
-def random_truth(P, C=3, rig="arc", seed=0, max_tilt_deg=25.0, ks_range=(0.0, 0.6), n_range=(5.0, 150.0),
-                 kd_range=(0.1, 0.6), lobe=LOBE_HALF):
+def random_truth(
+    P,
+    C=3,
+    rig="arc",
+    seed=0,
+    max_tilt_deg=25.0,
+    ks_range=(0.0, 0.6),
+    n_range=(5.0, 150.0),
+    kd_range=(0.1, 0.6),
+    lobe=LOBE_HALF,
+):
     rng = np.random.default_rng(seed)
     tilt = np.radians(rng.uniform(0, max_tilt_deg, P))
     if rig == "arc":
@@ -38,7 +47,8 @@ def random_truth(P, C=3, rig="arc", seed=0, max_tilt_deg=25.0, ks_range=(0.0, 0.
     N = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], 1).astype(np.float32)
     return {
         "kd": rng.uniform(*kd_range, (P, C)).astype(np.float32),
-        "ks": rng.uniform(*ks_range, (P, 1)).astype(np.float32) * rng.uniform(0.7, 1.0, (P, C)).astype(np.float32),
+        "ks": rng.uniform(*ks_range, (P, 1)).astype(np.float32)
+        * rng.uniform(0.7, 1.0, (P, C)).astype(np.float32),
         "normal": N,
         "shininess": np.exp(rng.uniform(np.log(n_range[0]), np.log(n_range[1]), P)).astype(np.float32),
         "lobe": np.full(P, lobe, np.uint8),

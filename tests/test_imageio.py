@@ -12,6 +12,7 @@ from paintlight.errors import InputError
 from workflow.imageio import (
     DEFAULT_MAX_PIXELS,
     check_size,
+    iter_bands,
     max_pixels_limit,
     read_header,
     read_image,
@@ -151,3 +152,41 @@ def test_missing_and_unsupported(tmp_path):
         read_header(tmp_path / "a.gif")
     with pytest.raises(InputError, match="cannot write uint16 as jpeg"):
         write_image(tmp_path / "a.jpg", np.zeros((4, 4, 3), np.uint16))
+
+
+@pytest.mark.parametrize("suffix, planar", [(".tif", "contig"), (".tif", "separate"), (".png", None)])
+def test_bands_reassemble_the_image(tmp_path, suffix, planar):
+    import tifffile
+
+    img = _ramp16(50, 37, 3)
+    p = tmp_path / f"a{suffix}"
+    if suffix == ".tif":
+        tifffile.imwrite(
+            p,
+            img if planar == "contig" else np.moveaxis(img, -1, 0),
+            photometric="rgb",
+            planarconfig=planar,
+            rowsperstrip=7,
+            compression="zlib",
+        )
+    else:
+        write_image(p, img)
+    bands = list(iter_bands(p, 16))
+    assert [r0 for r0, _ in bands] == [0, 16, 32, 48] and bands[-1][1].shape == (2, 37, 3)
+    np.testing.assert_array_equal(np.concatenate([b for _, b in bands]), img)
+    assert bands[0][1].dtype == np.uint16
+
+
+def test_bands_of_a_corrupt_tiff_strip_name_the_file(tmp_path):
+    img = _ramp16(64, 40, 3)
+    p = write_image(tmp_path / "a.tif", img)
+    import tifffile
+
+    with tifffile.TiffFile(p) as tf:
+        off, n = tf.pages[0].dataoffsets[0], tf.pages[0].databytecounts[0]
+    d = bytearray(p.read_bytes())
+    d[off : off + n] = b"\x00" * n  # the first strip's compressed data destroyed, sizes intact
+    p.write_bytes(bytes(d))
+    with pytest.raises(InputError) as e:
+        list(iter_bands(p, 16))
+    assert e.value.path == str(p) and "corrupt TIFF" in e.value.message

@@ -306,27 +306,27 @@ def test_interrupted_ingest_leaves_no_store_and_keeps_the_old_one(tmp_path, monk
     coll = tmp_path / "coll"
     cap = make_capture(coll / "c", seed=7)
     home = tmp_path / "home"
-    real = ing.read_image
+    real = ing.iter_bands
     calls = {"n": 0}
 
-    def failing(path, max_pixels=None):
+    def failing(path, band_rows, max_pixels=None):
         calls["n"] += 1
         if calls["n"] == 4:
             raise KeyboardInterrupt  # as if the user pressed Ctrl-C mid-write
-        return real(path, max_pixels)
+        return real(path, band_rows, max_pixels)
 
-    monkeypatch.setattr(ing, "read_image", failing)
+    monkeypatch.setattr(ing, "iter_bands", failing)
     with pytest.raises(KeyboardInterrupt):
         ing.ingest_collection(coll, home)
     assert not capture_store_path(home, "c").exists()
     assert not home.exists()  # nothing was left behind, not even empty folders
     # With a previous revision in place, an interrupted re-ingest keeps it intact.
-    monkeypatch.setattr(ing, "read_image", real)
+    monkeypatch.setattr(ing, "iter_bands", real)
     ing.ingest_collection(coll, home)
     old = open_capture(capture_store_path(home, "c")).attrs["revision"]
     write_image(cap / "img00.png", np.zeros((48, 64, 3), np.uint8))
     calls["n"] = 0
-    monkeypatch.setattr(ing, "read_image", failing)
+    monkeypatch.setattr(ing, "iter_bands", failing)
     with pytest.raises(KeyboardInterrupt):
         ing.ingest_collection(coll, home)
     assert open_capture(capture_store_path(home, "c")).attrs["revision"] == old

@@ -17,7 +17,9 @@ def _angles_deg(a, b):
 @pytest.mark.parametrize("rig", ["arc", "dome"])
 def test_recovers_orientation_shininess_and_colours(rig):
     L = arc_lights() if rig == "arc" else dome_lights()
-    truth = random_truth(600, rig=rig, seed=5, ks_range=(0.3, 0.6), n_range=(10.0, 120.0), kd_range=(0.15, 0.5))
+    truth = random_truth(
+        600, rig=rig, seed=5, ks_range=(0.3, 0.6), n_range=(10.0, 120.0), kd_range=(0.15, 0.5)
+    )
     stack, sat, _ = render_capture(truth, L, noise=0.002, seed=6)
     fit = get_model("paper").fit(stack, L, saturated=sat)
     p = fit.params
@@ -91,7 +93,9 @@ def test_per_pixel_light_directions_from_positions():
     Ln = geometry.light_directions(pos, "positions")
     rough = get_model("paper").fit(stack, Ln, saturated=sat)
     assert np.mean(rough.diagnostics["fit_rms"]) > 1.5 * np.mean(fit.diagnostics["fit_rms"])
-    assert np.percentile(_angles_deg(rough.params["normal"], truth["normal"]), 90) > 2 * np.percentile(ang, 90)
+    assert np.percentile(_angles_deg(rough.params["normal"], truth["normal"]), 90) > 2 * np.percentile(
+        ang, 90
+    )
 
 
 def test_auto_keeps_the_lobe_only_where_the_scene_has_one():
@@ -146,3 +150,32 @@ def test_bad_options_and_inputs_are_input_errors():
         get_model("paper").fit(np.full((2, 43, 3), np.nan, np.float32), L)
     with pytest.raises(InputError, match="light"):
         get_model("paper").fit(np.zeros((2, 40, 3), np.float32), L)
+
+
+def _synth_stack(cap):
+    from paintlight import geometry
+
+    K, H, W, C = cap.images.shape
+    stack = cap.images.transpose(1, 2, 0, 3).reshape(H * W, K, C)
+    sat = cap.truth["saturated"].transpose(1, 2, 0, 3).reshape(H * W, K, C)
+    if cap.light_kind == "positions":
+        xy = geometry.pixel_positions_mm(slice(0, H), slice(0, W), H, W, cap.width_mm, cap.height_mm)
+        L = geometry.light_directions(cap.lights, "positions", xy)
+    else:
+        L = geometry.light_directions(cap.lights, "directions")
+    return stack, sat, L
+
+
+def test_auto_on_the_synthetic_watercolour_and_oil():
+    synth = pytest.importorskip("paintlight.synth")
+    water = synth.make_watercolour(width=64, height=48, seed=2)
+    stack, sat, L = _synth_stack(water)
+    fit = get_model("auto").fit(stack, L, saturated=sat)
+    assert np.mean(fit.params["lobe"] == 0) >= 0.95
+    oil = synth.make_oil(width=64, height=48, seed=2)
+    stack, sat, L = _synth_stack(oil)
+    fit = get_model("auto").fit(stack, L, saturated=sat)
+    ks = oil.truth["ks"].reshape(-1, 3).mean(axis=1)
+    strong = ks > 0.1
+    assert strong.sum() > 100
+    assert np.mean(fit.params["lobe"][strong] > 0) >= 0.95

@@ -30,7 +30,7 @@ from paintlight.synth import make_dome, make_oil
 from workflow.cli import main as workflow_main
 from workflow.pipeline import DaskExecutor, SerialExecutor, Settings, run_home
 from workflow.progress import LogProgress, NullProgress
-from workflow.tiles import reduction_tree, tile_grid
+from workflow.tiles import TreeAccumulator, reduction_tree, tile_grid
 
 BIN = Path(sys.executable).parent
 TILE = 32
@@ -111,6 +111,20 @@ def test_reduction_tree_merges_every_part_exactly_once(n):
             assert not slots[a] & slots[b]
             slots[a] = slots[a] | slots[b]
     assert slots[0] == frozenset(range(n))
+
+
+@given(st.integers(1, 300))
+def test_streaming_accumulator_builds_the_same_tree(n):
+    """The serial executor's online merge adds the same numbers in the same order as the Dask tree."""
+    slots = [str(i) for i in range(n)]
+    for level in reduction_tree(n):
+        for a, b in level:
+            slots[a] = f"({slots[a]}+{slots[b]})"
+    acc = TreeAccumulator(lambda a, b: f"({a}+{b})")
+    for i in range(n):
+        acc.push(str(i))
+        assert len(acc._stack) <= n.bit_length()  # bounded memory
+    assert acc.result() == slots[0]
 
 
 # ------------------------------------------------------------------------------------------ the serial oracle
@@ -272,6 +286,10 @@ def test_rerun_does_nothing_and_new_settings_make_a_new_version(oil, tmp_path):
     with Catalog(home) as cat:
         assert cat.versions("oil") == [1, 2]
         assert cat.get("oil", 2).components == 3
+    # back to the first settings: the latest version no longer has them, so they are fitted again
+    back = run_cli(home, "--components", "2")
+    assert back["published"] == 1 and back["captures"][0]["version"] == 3
+    assert run_cli(home, "--components", "2")["up_to_date"] == 1
     assert not (home / "work" / "oil").exists()  # the work area is removed after publishing
 
 
@@ -372,3 +390,24 @@ def test_bad_usage_exits_2_with_one_line(tmp_path, oil):
         res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--scheduler",
                                                  f"tcp://127.0.0.1:{_free_port()}"])
     assert res.exit_code == 2 and "cannot reach the Dask scheduler" in res.stderr
+
+
+def test_rich_progress_draws_a_bar_per_stage():
+    import io
+
+    from rich.console import Console
+
+    from workflow.progress import RichProgress, make_progress
+
+    buf = io.StringIO()
+    with RichProgress(Console(file=buf, force_terminal=True, width=120)) as p:
+        for i in range(13):
+            p("oil: fit", i, 12)
+        for i in range(13):
+            p("oil: project", i, 12)
+        p.note("oil: published version 1")
+    text = buf.getvalue()
+    assert "oil: fit" in text and "oil: project" in text and "12/12" in text
+    assert "oil: published version 1" in text
+    assert isinstance(make_progress(silent=True), NullProgress)
+    assert isinstance(make_progress(stream=io.StringIO()), LogProgress)  # not a terminal

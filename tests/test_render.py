@@ -260,6 +260,7 @@ def test_any_light_is_finite_clipped_and_windows_match():
     full = relight(asset, [0.3, 0.0, 0.95], model=MODEL)
     win = relight(asset, [0.3, 0.0, 0.95], model=MODEL, rows=slice(3, 11), cols=range(5, 20), chunk_pixels=7)
     np.testing.assert_array_equal(win, full[3:11, 5:20])
+    assert relight(asset, [0.3, 0.0, 0.95], model=MODEL, rows=slice(5, 5)).shape == (0, 22, 3)
     idx = relight(asset, [0.3, 0.0, 0.95], model=MODEL, rows=[0, 4], cols=[1, 2, 21])
     np.testing.assert_array_equal(idx, full[np.ix_([0, 4], [1, 2, 21])])
     u8 = render_display(asset, [0.3, 0.0, 0.95], model=MODEL)

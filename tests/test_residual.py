@@ -186,8 +186,11 @@ def test_pixel_sample_is_independent_of_tiling_and_order():
         return out
 
     a, b = sample_tiled(8, False), sample_tiled(13, True)
+    whole = PixelSample.empty(300, seed=5).update(idx.ravel(), v=val.ravel())  # one batch > capacity
     assert len(a) == 300
     np.testing.assert_array_equal(a.index, b.index)
+    np.testing.assert_array_equal(a.index, whole.index)
+    np.testing.assert_array_equal(whole.arrays["v"], 2.0 * whole.index)
     np.testing.assert_array_equal(a.arrays["v"], 2.0 * a.index)
     assert len(np.unique(a.index)) == 300
     # Uniform over the painting: the mean index of 300 uniform draws is within 4 standard errors.

@@ -350,6 +350,65 @@ def read_image(path: str | os.PathLike, max_pixels: int | None = None) -> tuple[
     return np.ascontiguousarray(arr), info
 
 
+def _fix_band(arr: np.ndarray, path: Path, info: ImageInfo) -> np.ndarray:
+    arr = _to_hwc(np.asarray(arr), path)
+    if arr.dtype.kind == "f" and arr.dtype != np.float32:
+        arr = arr.astype(np.float32)
+    if arr.shape[1] != info.width or arr.shape[2] != info.channels or arr.dtype.name != info.dtype:
+        raise InputError(
+            f"decoded rows are {arr.shape[1]} wide x {arr.shape[2]} {arr.dtype}, but the header says "
+            f"{info.width} x {info.channels} {info.dtype}: the file is corrupt",
+            path=str(path),
+        )
+    return arr
+
+
+def iter_bands(path: str | os.PathLike, band_rows: int, max_pixels: int | None = None):
+    """Yield ``(r0, rows)`` bands of ``band_rows`` rows, ``(h, W, C)`` in the file's dtype.
+
+    TIFF is read band by band through tifffile's zarr view (only the strips or tiles a band
+    needs are decoded), so memory is one band, not one image. Other formats decode the whole
+    image once (their codecs cannot stream) and yield views of it. Checks as :func:`read_image`.
+    """
+    path = Path(path)
+    info = read_header(path)
+    check_size(info, max_pixels)
+    check_complete(info)
+    if info.format != "tiff":
+        arr, _ = read_image(path, max_pixels)
+        for r0 in range(0, info.height, band_rows):
+            yield r0, arr[r0 : r0 + band_rows]
+        return
+    import tifffile
+    import zarr
+
+    try:
+        tf = tifffile.TiffFile(path)
+    except Exception as exc:
+        raise InputError(f"corrupt TIFF ({type(exc).__name__}: {exc})", path=str(path)) from None
+    with tf:
+        page = tf.pages[0]
+        separate = page.planarconfig == tifffile.PLANARCONFIG.SEPARATE and page.samplesperpixel > 1
+        try:
+            store = page.aszarr()
+            z = zarr.open(store, mode="r")
+        except Exception as exc:
+            raise InputError(f"corrupt TIFF ({type(exc).__name__}: {exc})", path=str(path)) from None
+        try:
+            for r0 in range(0, info.height, band_rows):
+                try:
+                    band = z[:, r0 : r0 + band_rows] if separate else z[r0 : r0 + band_rows]
+                except Exception as exc:
+                    raise InputError(
+                        f"corrupt TIFF image data ({type(exc).__name__}: {exc})", path=str(path)
+                    ) from None
+                if separate:
+                    band = np.moveaxis(band, 0, -1)
+                yield r0, _fix_band(band, path, info)
+        finally:
+            store.close()
+
+
 def write_image(path: str | os.PathLike, image: np.ndarray, *, quality: int = 95) -> Path:
     """Write ``(H, W)`` or ``(H, W, C)`` pixels in the format the suffix names.
 

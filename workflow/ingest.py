@@ -5,10 +5,11 @@ the files' own dtype, chunked ``(T, T, K, C)`` so that one chunk is one spatial 
 light (what a fitting worker reads), plus the geometry, metadata and input hashes as attributes
 (docs/architecture.md, "Capture store").
 
-Memory. A capture is never read whole. Images are decoded one at a time and streamed into a
-temporary array sharded by (image, band of T rows) with (T x T) inner chunks; then each output
-tile gathers its K inner chunks. Peak memory is about one decoded image plus one tile stack
-(``T * T * K * C`` samples), independent of the number of lights.
+Memory. A capture is never read whole. Images are decoded one at a time (TIFF band by band,
+other formats whole: their codecs cannot stream) and streamed into a temporary array sharded by
+(image, band of T rows) with (T x T) inner chunks; then each output tile gathers its K inner
+chunks. Peak memory is about one decoded image (one band for TIFF)
+plus a few tile stacks (``T * T * K * C`` samples), independent of the number of lights.
 
 Atomicity. Everything is written under ``captures/.staging/<id>.<pid>.<token>/``; the
 ``complete`` attribute is set last; the finished store is then renamed into place. An interrupted
@@ -43,7 +44,7 @@ from workflow.capture import (
     open_capture,
     validate_capture,
 )
-from workflow.imageio import read_image
+from workflow.imageio import iter_bands
 
 DEFAULT_TILE = 256
 MIN_TILE, MAX_TILE = 16, 8192
@@ -191,7 +192,8 @@ def write_store(
 
     Stage 1 streams each image into ``dest/../bands.zarr`` (shards = one image x T rows, inner
     chunks T x T). Stage 2 reads, per output tile, the K inner chunks of that tile and writes one
-    ``(T, T, K, C)`` chunk (a few neighbouring tiles per round trip, at most ~64 MB). ``attrs["complete"] = True`` is written last.
+    ``(T, T, K, C)`` chunk (a few neighbouring tiles per round trip, at most ~64 MB).
+    ``attrs["complete"] = True`` is written last.
     """
     import zarr
     from zarr.storage import LocalStore
@@ -209,18 +211,18 @@ def write_store(
         compressors=_compressors(spec.dtype, fast=True),
         fill_value=0,
     )
+    # Whole shards per write (never a read-modify-write of a shard), several at once up to
+    # ~64 MB: fewer round trips through zarr's event loop, bounded extra memory.
+    step = T * max(1, (64 << 20) // max(1, T * W * C * dtype.itemsize))
     for k, p in enumerate(spec.image_paths):
-        img, info = read_image(p, max_pixels)
-        if img.shape != (H, W, C) or img.dtype != dtype:
-            raise InputError(
-                f"decoded image is {img.shape} {img.dtype}, expected {(H, W, C)} {dtype}", path=str(p)
-            )
-        # Whole shards per write (never a read-modify-write of a shard), several at once up to
-        # ~64 MB: fewer round trips through zarr's event loop, bounded extra memory.
-        step = T * max(1, (64 << 20) // max(1, T * W * C * dtype.itemsize))
-        for r0 in range(0, H, step):
-            tmp[k, r0 : r0 + step] = img[r0 : r0 + step]
-        del img
+        for r0, band in iter_bands(p, step, max_pixels):
+            if band.shape[1:] != (W, C) or band.dtype != dtype or r0 + band.shape[0] > H:
+                raise InputError(
+                    f"decoded image rows are {band.shape} {band.dtype}, expected {H} x {W} x {C} {dtype}",
+                    path=str(p),
+                )
+            tmp[k, r0 : r0 + band.shape[0]] = band
+            del band
         _release_memory()
         if on_image is not None:
             on_image(k + 1, K)

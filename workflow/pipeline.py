@@ -64,7 +64,7 @@ from pathlib import Path
 import numpy as np
 
 from paintlight.errors import InputError
-from workflow.tiles import Tile, reduction_tree, tile_grid
+from workflow.tiles import Tile, TreeAccumulator, reduction_tree, tile_grid
 
 #: bump when the work-area layout or the stage semantics change (part of the run key)
 PIPELINE_SCHEMA = 1
@@ -344,13 +344,31 @@ def merge_project(a: ProjectPartial, b: ProjectPartial) -> ProjectPartial:
 
 
 def _atomic_write(path: str, data: bytes) -> None:
-    # temporary name + rename: a reader (or a resumed run) sees the whole file or none of it
+    # temporary name + rename: a reader (or a resumed run) sees the whole file or none of it. No
+    # fsync: this protects against the death of a process (kill -9, a lost worker), where the page
+    # cache survives; the zarr chunks it vouches for are not fsynced either.
     tmp = f"{path}.{uuid.uuid4().hex[:8]}.tmp"
     with open(tmp, "wb") as f:
         f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+_LUTS: dict = {}
+
+
+def _decode_lut(dtype: np.dtype, saturation: float, colorspace: str) -> np.ndarray:
+    """``decode(min(v / saturation, 1))`` for every value ``v`` of an 8- or 16-bit dtype (cached).
+
+    Decoding by table costs one gather per sample instead of a power per sample (the sRGB curve
+    was a fifth of a tile's time outside the kernel).
+    """
+    from paintlight.color import decode
+
+    key = (np.dtype(dtype).str, float(saturation), colorspace)
+    if key not in _LUTS:
+        levels = np.arange(np.iinfo(dtype).max + 1, dtype=np.float32)
+        _LUTS[key] = decode(np.clip(levels / np.float32(saturation), 0.0, 1.0), colorspace).astype(np.float32)
+    return _LUTS[key]
 
 
 def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]:
@@ -358,8 +376,9 @@ def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]
 
     Notes
     -----
-    ``values = min(raw / saturation, 1)`` then ``decode(values, colorspace)``; a sample is
-    saturated where ``raw >= saturation`` (the sensor clipped: censored in the fit).
+    ``values = clip(raw / saturation, 0, 1)`` then ``decode(values, colorspace)`` (by table for
+    8- and 16-bit data); a sample is saturated where ``raw >= saturation`` (the sensor clipped:
+    censored in the fit).
     """
     import zarr
 
@@ -371,6 +390,8 @@ def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]
     h, w = tile.shape
     raw = raw.reshape(h * w, capture.n_lights, capture.channels)
     saturated = raw >= capture.saturation
+    if raw.dtype in (np.uint8, np.uint16):
+        return _decode_lut(raw.dtype, capture.saturation, capture.colorspace)[raw], saturated
     values = np.clip(raw.astype(np.float32) / np.float32(capture.saturation), 0.0, 1.0)
     return decode(values, capture.colorspace).astype(np.float32, copy=False), saturated
 
@@ -623,35 +644,24 @@ def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
 
 
 class SerialExecutor:
-    """Runs the stages in this process, tile after tile: the oracle the Dask run must match."""
+    """Runs the stages in this process, tile after tile: the oracle the Dask run must match.
+
+    Partial results are merged as they arrive (:class:`workflow.tiles.TreeAccumulator`), in the
+    same fixed tree as the Dask run, holding only O(log n) partials at a time.
+    """
 
     name = "serial"
     n_workers = 1
 
-    def map(self, stage: str, fn, const, items, progress):
-        out = []
+    def map_reduce(self, stage: str, fn, const: tuple, items: list, merge, progress):
+        """``merge``-reduce ``fn(*const, item)`` over ``items`` (fixed tree), reporting each item."""
+        acc = TreeAccumulator(merge)
         total = len(items)
         progress(stage, 0, total)
         for i, item in enumerate(items):
-            out.append(fn(*const, item))
+            acc.push(fn(*const, item))
             progress(stage, i + 1, total)
-        return out
-
-    def wait(self, stage: str, handles, progress):
-        pass
-
-    def tree_reduce(self, fn, handles):
-        slots = list(handles)
-        for level in reduction_tree(len(slots)):
-            for a, b in level:
-                slots[a] = fn(slots[a], slots[b])
-        return slots[0]
-
-    def result(self, handle):
-        return handle
-
-    def release(self, handles) -> None:
-        pass
+        return acc.result()
 
     def describe(self) -> dict:
         return {"executor": "serial", "workers": 1}
@@ -663,7 +673,8 @@ class DaskExecutor:
     Each tile is one task (the unit of retry): a task lost with its worker is re-run by the
     scheduler, and the tile functions are idempotent (``.done`` markers), so a re-run costs a file
     read. ``retries`` re-runs a task that raised (e.g. a transient I/O error on shared storage).
-    Merges run on the cluster in the same fixed tree as :class:`SerialExecutor`.
+    Merges run on the cluster in the same fixed tree as :class:`SerialExecutor`
+    (:func:`workflow.tiles.reduction_tree`); the client only ever receives the final result.
     """
 
     name = "dask"
@@ -672,47 +683,42 @@ class DaskExecutor:
         self.client = client
         self.retries = retries
         self._token = uuid.uuid4().hex[:8]
+        self._calls = 0
 
     @property
     def n_workers(self) -> int:
         return len(self.client.scheduler_info(n_workers=-1)["workers"])
 
-    def map(self, stage: str, fn, const, items, progress):
-        progress(stage, 0, len(items))
-        name = fn.__name__.replace("_", "-")
-        return [
-            self.client.submit(fn, *const, item, key=f"{name}-{self._token}-{i}", retries=self.retries,
-                               pure=False)
-            for i, item in enumerate(items)
-        ]
-
-    def wait(self, stage: str, handles, progress):
+    def map_reduce(self, stage: str, fn, const: tuple, items: list, merge, progress):
+        """As :meth:`SerialExecutor.map_reduce`, on the cluster."""
         from distributed import as_completed
 
-        total = len(handles)
-        for done, fut in enumerate(as_completed(handles), start=1):
-            if fut.status == "error":
-                fut.result()  # raises the task's exception here
-            progress(stage, done, total)
-
-    def tree_reduce(self, fn, handles):
-        slots = list(handles)
-        name = fn.__name__.replace("_", "-")
+        self._calls += 1
+        # unique keys per call: a key that already exists on the scheduler would return the old task
+        prefix = f"{fn.__name__.replace('_', '-')}-{self._token}-{self._calls}"
+        total = len(items)
+        progress(stage, 0, total)
+        futures = [
+            self.client.submit(fn, *const, item, key=f"{prefix}-{i}", retries=self.retries, pure=False)
+            for i, item in enumerate(items)
+        ]
+        slots = list(futures)
         for li, level in enumerate(reduction_tree(len(slots))):
             for a, b in level:
-                slots[a] = self.client.submit(
-                    fn, slots[a], slots[b], key=f"{name}-{self._token}-{li}-{a}", retries=self.retries,
-                    pure=False,
-                )
-        return slots[0]
-
-    def result(self, handle):
-        return handle.result()
-
-    def release(self, handles) -> None:
-        for h in handles:
-            with contextlib.suppress(Exception):
-                h.release()
+                slots[a] = self.client.submit(merge, slots[a], slots[b], key=f"{prefix}-merge-{li}-{a}",
+                                              retries=self.retries, pure=False)
+        final = slots[0]
+        del slots
+        done = 0
+        for fut in as_completed(futures):
+            if fut.status == "error":
+                fut.result()  # raises the task's exception here
+            done += 1
+            progress(stage, done, total)
+        # the client lets go of the tile results; the scheduler keeps (or recomputes) what the
+        # pending merges still need
+        del futures, fut
+        return final.result()
 
     def describe(self) -> dict:
         import dask
@@ -824,6 +830,8 @@ def prepare_work(plan_args: dict, work: Path) -> None:
     cap, T = plan_args["capture"], plan_args["tile_size"]
     H, W, K, C = cap.height, cap.width, cap.n_lights, cap.channels
     th, tw = min(T, H), min(T, W)
+    # markers vouch for chunks of the work zarr: a new work zarr starts with none
+    shutil.rmtree(work / "tiles", ignore_errors=True)
     (work / "tiles").mkdir(parents=True, exist_ok=True)
     g = zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
     pg = g.require_group("params")
@@ -944,6 +952,7 @@ class CaptureResult:
     tiles_fitted: int = 0
     tiles_reused: int = 0
     kernel_seconds: float = 0.0
+    tile_seconds: float = 0.0
     run_key: str | None = None
 
     def to_dict(self) -> dict:
@@ -985,7 +994,7 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
     cap = plan.capture
     job = plan.job
     t0 = time.perf_counter()
-    existing = catalog.find_version(cap.id, cap.revision, plan.settings_hash)
+    existing = up_to_date(catalog, cap, plan.settings_hash)
     if existing is not None:
         return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels,
                              run_key=plan.run_key)
@@ -995,6 +1004,11 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
     if not lock.acquire():
         return CaptureResult(cap.id, "busy", pixels=cap.n_pixels, run_key=plan.run_key)
     try:
+        # again under the lock: a run that held it may have just published this very version
+        existing = up_to_date(catalog, cap, plan.settings_hash)
+        if existing is not None:
+            return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels,
+                                 run_key=plan.run_key)
         clean_dead_runs(home, cap.id, plan.run_key, catalog)
         meta = _read_run_json(work)
         # staging folders of a dead attempt of this same run are never reused: the project stage
@@ -1013,11 +1027,8 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
         stage = f"{cap.id}: fit"
         if on_stage:
             on_stage("fit")
-        handles = executor.map(stage, fit_tile, (job,), list(plan.tiles), progress)
-        total_h = executor.tree_reduce(merge_partials, handles)
-        executor.wait(stage, handles, progress)
-        total: TilePartial = executor.result(total_h)
-        executor.release(handles)
+        total: TilePartial = executor.map_reduce(stage, fit_tile, (job,), list(plan.tiles), merge_partials,
+                                                 progress)
 
         # 3: basis, components, plane mapping
         if on_stage:
@@ -1039,11 +1050,7 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
             on_stage("project")
         proj = Projection(basis=fin.basis, k=fin.k, bits=job.settings.coeff_bits, scale=fin.scale,
                           bias=fin.bias, staging_url=str(Path(staging).resolve()))
-        handles = executor.map(stage, project_tile, (job, proj), list(plan.tiles), progress)
-        ptotal_h = executor.tree_reduce(merge_project, handles)
-        executor.wait(stage, handles, progress)
-        executor.result(ptotal_h)
-        executor.release(handles)
+        executor.map_reduce(stage, project_tile, (job, proj), list(plan.tiles), merge_project, progress)
 
         # 5: publish
         if on_stage:
@@ -1080,6 +1087,7 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
                 "model_rms": fin.model_rms,
                 "fit_seconds": seconds,
                 "kernel_seconds": total.kernel_seconds,
+                "tile_seconds": total.tile_seconds,
                 "pixels": cap.n_pixels,
                 "converged_fraction": total.n_converged / max(total.n_pixels, 1),
                 "saturated_fraction": total.n_saturated / max(total.n_pixels * K * C, 1),
@@ -1101,6 +1109,7 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
             cap.id, "published", version=version, pixels=cap.n_pixels, seconds=seconds, fit_rms=fin.fit_rms,
             model_rms=fin.model_rms, bytes_per_pixel=bpp, components=fin.k, tiles=total.n_tiles,
             tiles_fitted=total.n_fitted, tiles_reused=total.n_reused, kernel_seconds=total.kernel_seconds,
+            tile_seconds=total.tile_seconds,
             run_key=plan.run_key,
         )
     finally:
@@ -1126,13 +1135,25 @@ def find_captures(home: Path, ids=None) -> list[CaptureInfo]:
     return [CaptureInfo.open(capture_store_path(home, k)) for k in known]
 
 
+def up_to_date(catalog, capture: CaptureInfo, settings_hash: str) -> int | None:
+    """The asset's latest version if it was fitted from this capture revision with these settings.
+
+    Only the latest version counts: after fitting with settings B, going back to settings A fits
+    (and publishes) again, so that the asset's current version is always what was last asked for.
+    """
+    v = catalog.find_version(capture.id, capture.revision, settings_hash)
+    if v is None or v != catalog.versions(capture.id)[-1]:
+        return None
+    return v
+
+
 def pending(home: Path, settings: Settings, catalog, captures=None) -> tuple[list, list]:
-    """Split a home's captures into (to fit, already published as ``(capture, version)``)."""
+    """Split a home's captures into (to fit, up to date as ``(capture, version)``)."""
     captures = find_captures(home) if captures is None else captures
     todo, done = [], []
     h = settings.hash()
     for cap in captures:
-        v = catalog.find_version(cap.id, cap.revision, h)
+        v = up_to_date(catalog, cap, h)
         (done.append((cap, v)) if v is not None else todo.append(cap))
     return todo, done
 

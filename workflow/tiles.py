@@ -123,3 +123,42 @@ def reduction_tree(n: int) -> list[list[tuple[int, int]]]:
         levels.append(pairs)
         step *= 2
     return levels
+
+
+class TreeAccumulator:
+    """Merge values as they arrive, in exactly the tree of :func:`reduction_tree`.
+
+    A binary counter: value ``i`` is merged with the completed subtree to its left as long as one
+    of equal size exists, so at most ``log2(n) + 1`` partial results are held. :meth:`result`
+    merges the remaining subtrees right to left, which is how the level-by-level schedule carries
+    an odd slot up. The serial executor uses this; the Dask executor submits the same tree.
+
+    Examples
+    --------
+    >>> acc = TreeAccumulator(lambda a, b: f"({a}+{b})")
+    >>> for v in "abcde":
+    ...     acc.push(v)
+    >>> acc.result()
+    '(((a+b)+(c+d))+e)'
+    """
+
+    def __init__(self, merge):
+        self.merge = merge
+        self._stack: list[tuple[int, object]] = []  # (subtree size, value), sizes strictly decreasing
+
+    def push(self, value) -> None:
+        size = 1
+        while self._stack and self._stack[-1][0] == size:
+            left_size, left = self._stack.pop()
+            value = self.merge(left, value)
+            size += left_size
+        self._stack.append((size, value))
+
+    def result(self):
+        if not self._stack:
+            raise ValueError("nothing to reduce")
+        _, value = self._stack.pop()
+        while self._stack:
+            _, left = self._stack.pop()
+            value = self.merge(left, value)
+        return value

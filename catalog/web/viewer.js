@@ -604,7 +604,6 @@ ${residualGLSL()}
     requestAnimationFrame(() => { scheduled = false; draw(); });
   }
 
-  let lastComplete = false;
   function draw() {
     frame++;
     gl.viewport(0, 0, canvas.width, canvas.height);
@@ -636,7 +635,6 @@ ${residualGLSL()}
       }
     }
     evict();
-    lastComplete = complete;
     $("status").textContent = `level ${want} of ${top}, zoom ${state.zoom.toFixed(3)}, ` +
       `${stats.loaded} tiles loaded` + (complete ? "" : ", loading...");
     if (complete) for (const r of readyWaiters.splice(0)) r();

@@ -16,10 +16,12 @@ def check_lights(L, P: int | None = None) -> np.ndarray:
         raise InputError(f"per-pixel light directions have {L.shape[0]} pixels, the stack has {P}")
     if not np.all(np.isfinite(L)):
         raise InputError("light directions contain NaN or inf")
-    n = np.linalg.norm(L, axis=-1, keepdims=True)
+    n = np.sqrt(np.einsum("...i,...i->...", L, L))[..., None]
     if np.any(n < 1e-6):
         k = int(np.argwhere(n[..., 0] < 1e-6)[0][-1])
         raise InputError(f"light direction {k} has zero length")
+    if np.all(np.abs(n - 1.0) < 1e-6):
+        return L  # already unit (the common case): no copy of a (P, K, 3) array
     return (L / n).astype(np.float32)
 
 

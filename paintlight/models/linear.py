@@ -49,14 +49,20 @@ def hsh_basis(L: np.ndarray, order: int) -> np.ndarray:
     phi = np.arctan2(L[..., 1], L[..., 0])
     w = np.sqrt(np.maximum(t - t * t, 0.0))
     cp, sp = np.cos(phi), np.sin(phi)
-    b = [np.full_like(t, 1.0 / np.sqrt(2 * np.pi)), np.sqrt(6 / np.pi) * cp * w,
-         np.sqrt(3 / (2 * np.pi)) * (2 * t - 1), np.sqrt(6 / np.pi) * sp * w]
+    b = [
+        np.full_like(t, 1.0 / np.sqrt(2 * np.pi)),
+        np.sqrt(6 / np.pi) * cp * w,
+        np.sqrt(3 / (2 * np.pi)) * (2 * t - 1),
+        np.sqrt(6 / np.pi) * sp * w,
+    ]
     if order >= 3:
-        b += [np.sqrt(30 / np.pi) * np.cos(2 * phi) * (t * t - t),
-              np.sqrt(30 / np.pi) * cp * (2 * t - 1) * w,
-              np.sqrt(5 / (2 * np.pi)) * (1 - 6 * t + 6 * t * t),
-              np.sqrt(30 / np.pi) * sp * (2 * t - 1) * w,
-              np.sqrt(30 / np.pi) * np.sin(2 * phi) * (t * t - t)]
+        b += [
+            np.sqrt(30 / np.pi) * np.cos(2 * phi) * (t * t - t),
+            np.sqrt(30 / np.pi) * cp * (2 * t - 1) * w,
+            np.sqrt(5 / (2 * np.pi)) * (1 - 6 * t + 6 * t * t),
+            np.sqrt(30 / np.pi) * sp * (2 * t - 1) * w,
+            np.sqrt(30 / np.pi) * np.sin(2 * phi) * (t * t - t),
+        ]
     return np.stack(b, axis=-1)
 
 
@@ -97,7 +103,11 @@ class LinearBasisModel(Model):
             # one pseudo-inverse for every pixel (rank-deficient lights are handled by pinv)
             coef = np.einsum("mk,pkc->pmc", np.linalg.pinv(B), Y)
         else:
-            coef = self._solve(Bp, Y, np.ones((P, K, C)))
+            # per-pixel design matrices: one normal-equation system per pixel, C right-hand sides
+            G = np.matmul(B.transpose(0, 2, 1), B)
+            tr = np.einsum("pmm->p", G)
+            G = G + np.eye(M) * (self.ridge * tr + 1e-12)[:, None, None]
+            coef = np.linalg.solve(G, np.matmul(B.transpose(0, 2, 1), Y))
         W = np.ones((P, K, C))
         if self.censor and sat.any():
             idx = np.flatnonzero(sat.any(axis=(1, 2)))
@@ -107,7 +117,7 @@ class LinearBasisModel(Model):
                 Wi = ~(sat[idx] & (pred >= Y[idx]))
                 coef[idx] = self._solve(Bi, Y[idx], Wi.astype(np.float64))
             W[idx] = Wi
-        pred = np.einsum("pkm,pmc->pkc", Bp, coef)
+        pred = np.einsum("km,pmc->pkc", B, coef) if B.ndim == 2 else np.matmul(B, coef)
         r = (Y - pred) * W
         rms = np.sqrt(np.einsum("pkc,pkc->p", r, r) / np.maximum(W.sum(axis=(1, 2)), 1))
         coef = np.nan_to_num(coef, nan=0.0, posinf=0.0, neginf=0.0)

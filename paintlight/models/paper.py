@@ -42,7 +42,7 @@ def lobe_vectors(L: np.ndarray, V: np.ndarray, kind: str) -> np.ndarray:
         return L
     Vb = V if V.ndim == 1 else V[:, None, :]
     H = L + Vb
-    n = np.linalg.norm(H, axis=-1, keepdims=True)
+    n = np.sqrt(np.einsum("...i,...i->...", H, H))[..., None]
     # L = -V (light behind the surface, opposite the camera): no half vector; any unit vector
     # does, the lobe is clamped to 0 there anyway because N.L < 0 for every admissible N.
     return np.where(n > 1e-6, H / np.maximum(n, 1e-6), np.float32([0.0, 0.0, 1.0])).astype(np.float32)
@@ -77,14 +77,23 @@ def render(params: dict, L: np.ndarray, V: np.ndarray | None = None) -> np.ndarr
     return out.astype(np.float32)
 
 
+def _components(A: np.ndarray, sl: slice, K: int):
+    """x, y, z of shared (K, 3) or per-pixel (P, K, 3) vectors for block ``sl``: (1|Pb, K) each."""
+    A = A if A.ndim == 2 else A[sl]
+    return tuple(np.ascontiguousarray(A[..., i]).reshape(-1 if A.ndim == 3 else 1, K) for i in range(3))
+
+
 class PaperModel(Model):
     """Lambert + lobe (``mode="paper"``), Lambert only (``"diffuse"``) or per-pixel BIC (``"auto"``).
 
     Parameters (``get_model`` options)
     ----------------------------------
     lobe : {"half", "nl"}
-        Lobe shape to fit (see the module docstring). Default ``"half"``: on held-out lights it
-        predicted better (measured; see ``tests/test_models_paper.py`` and the kernel report).
+        Lobe shape to fit (see the module docstring). Default ``"half"``: it predicted held-out
+        lights (every 6th, from index 2) better on 5 of 6 captures measured: RMS grey levels half
+        / nl, synthetic oil 0.78 / 2.00, synthetic dome 2.20 / 2.45, RealRTI item5 8.48 / 8.54,
+        item6 4.64 / 4.85, item10 26.46 / 26.49; item7 (clay relief) 12.69 / 11.15
+        (160 x 120 centre crops). ``tests/test_models_paper.py`` asserts the synthetic case.
     rig : {"auto", "arc", "dome"}
         ``"arc"``: one orientation angle in the plane of the lights (the paper); ``"dome"``: two.
     censor : bool
@@ -105,11 +114,23 @@ class PaperModel(Model):
         faster; threads follow ``NUMBA_NUM_THREADS``), else numpy.
     """
 
-    def __init__(self, mode: str = "paper", lobe: str = "half", rig: str = "auto", censor: bool = True,
-                 n_min: float = 1.0, n_max: float = 500.0, max_tilt: float = 60.0,
-                 shadow_fraction: float = 0.35, shadow_floor: float = 0.02,
-                 noise_floor: float = noise_floor_default, block: int = 4096,
-                 iters_naive: int = 25, iters_censored: int = 25, engine: str = "auto"):
+    def __init__(
+        self,
+        mode: str = "paper",
+        lobe: str = "half",
+        rig: str = "auto",
+        censor: bool = True,
+        n_min: float = 1.0,
+        n_max: float = 500.0,
+        max_tilt: float = 60.0,
+        shadow_fraction: float = 0.35,
+        shadow_floor: float = 0.02,
+        noise_floor: float = noise_floor_default,
+        block: int = 4096,
+        iters_naive: int = 25,
+        iters_censored: int = 25,
+        engine: str = "auto",
+    ):
         if mode not in ("paper", "diffuse", "auto"):
             raise InputError(f"unknown mode {mode!r} (paper, diffuse, auto)")
         if lobe not in _LOBE_CODE:
@@ -163,27 +184,30 @@ class PaperModel(Model):
         conv = np.zeros(P, bool)
         n_sh = np.zeros(P, np.int16)
         n_sat = np.minimum(sat.any(axis=2).sum(axis=1), np.iinfo(np.int16).max).astype(np.int16)
-        kw = dict(lobe=self.lobe, censor=self.censor, n_min=self.n_min, n_max=self.n_max,
-                  shadow_fraction=self.shadow_fraction, shadow_floor=self.shadow_floor,
-                  iters_naive=self.iters_naive, iters_censored=self.iters_censored, engine=self.engine)
+        kw = dict(
+            lobe=self.lobe,
+            censor=self.censor,
+            n_min=self.n_min,
+            n_max=self.n_max,
+            shadow_fraction=self.shadow_fraction,
+            shadow_floor=self.shadow_floor,
+            iters_naive=self.iters_naive,
+            iters_censored=self.iters_censored,
+            engine=self.engine,
+        )
         for p0 in range(0, P, self.block):
             sl = slice(p0, min(P, p0 + self.block))
             Y = np.ascontiguousarray(stack[sl].transpose(0, 2, 1))
             S = np.ascontiguousarray(sat[sl].transpose(0, 2, 1)) if sat[sl].any() else None
 
-            def comps(A):
-                A = A if A.ndim == 2 else A[sl]
-                return tuple(np.ascontiguousarray(A[..., i]).reshape(-1 if A.ndim == 3 else 1, K)
-                             for i in range(3))
-
-            Lc, Xc = comps(L), comps(X)
+            Lc, Xc = _components(L, sl, K), _components(X, sl, K)
             res = {}
             if self.mode in ("paper", "auto"):
-                res["lobe"] = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=True,
-                                                n_params=self.n_params(C, m), **kw)
+                res["lobe"] = _kernel.fit_block(
+                    Y, S, Lc, Xc, geo, use_lobe=True, n_params=self.n_params(C, m), **kw
+                )
             if self.mode in ("diffuse", "auto"):
-                res["diffuse"] = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=False,
-                                                   n_params=C + m, **kw)
+                res["diffuse"] = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=False, n_params=C + m, **kw)
             if self.mode == "auto":
                 rl, rd = res["lobe"], res["diffuse"]
                 b_l = bic(rl["cost"], rl["active"], 2 * C + m + 1, self.noise_floor)
@@ -196,15 +220,17 @@ class PaperModel(Model):
             pick = rl if rd is None else (rd if rl is None else None)
             if pick is None:
                 # per-pixel choice between the two fits
-                def choose(key):
-                    a, b = rl[key], rd[key]
-                    return _kernel._select(keep, a, b)
-                alpha, cost, cv, sh, act = (choose(k) for k in ("alpha", "cost", "converged", "shadow", "active"))
+                alpha, cost, cv, sh, act = (
+                    _kernel._select(keep, rl[k], rd[k])
+                    for k in ("alpha", "cost", "converged", "shadow", "active")
+                )
                 beta = np.where(keep[:, None], rl["beta"], 0.0)
                 tg = _kernel._select(keep, rl["theta"][:, :m], rd["theta"][:, :m])
                 logn = np.where(keep, rl["theta"][:, m], np.log(self.n_min))
             else:
-                alpha, cost, cv, sh, act = (pick[k] for k in ("alpha", "cost", "converged", "shadow", "active"))
+                alpha, cost, cv, sh, act = (
+                    pick[k] for k in ("alpha", "cost", "converged", "shadow", "active")
+                )
                 beta = pick["beta"]
                 tg = pick["theta"][:, :m]
                 logn = pick["theta"][:, m] if pick is rl else np.full(Y.shape[0], np.log(self.n_min))
@@ -221,6 +247,10 @@ class PaperModel(Model):
         params = {"kd": kd, "ks": ks, "normal": normal, "shininess": shin, "lobe": lobe}
         for v in params.values():
             np.nan_to_num(v, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-        diagnostics = {"fit_rms": np.nan_to_num(rms, nan=0.0, posinf=0.0), "converged": conv,
-                       "n_saturated": n_sat, "n_shadowed": n_sh}
+        diagnostics = {
+            "fit_rms": np.nan_to_num(rms, nan=0.0, posinf=0.0),
+            "converged": conv,
+            "n_saturated": n_sat,
+            "n_shadowed": n_sh,
+        }
         return FitResult(params=params, diagnostics=diagnostics)
