@@ -23,6 +23,13 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 REALRTI = REPO / ".." / "shared" / "data" / "realrti"
+#: what the RealRTI folders hold (from its SOURCE.md; the folders carry no capture.toml)
+REAL_TITLES = {
+    "item5": ("canvas painting (fattori), handheld light", "oil on canvas"),
+    "item6": ("canvas painting (marina), light dome", "oil on canvas"),
+    "item7": ("relief on clay (leaf), light dome", "clay relief"),
+    "item10": ("coin, light dome", "metal"),
+}
 DOCS = REPO / "docs"
 FIG = DOCS / "figures" / "evaluation"
 
@@ -97,6 +104,8 @@ def reading(result: dict, stress: dict | None) -> list[str]:
             why = _why_lose(result, c, o, k)
             if why:
                 out.append(why)
+    out += _absolute(result)
+    out += _overfit(result)
     errs = [r for r in result["results"] if r["error"]]
     if errs:
         out.append(
@@ -105,27 +114,51 @@ def reading(result: dict, stress: dict | None) -> list[str]:
             + "."
         )
     # residual components on held-out lights
+    parts, poor = [], []
     for e in result["fig12"]:
         ks, held, train = e["components"], e["heldout_rms"], e["train_rms"]
         if len(ks) < 2:
             continue
-        j13 = ks.index(13) if 13 in ks else len(ks) - 1
-        gain_tr = train[0] - train[j13]
-        gain_ho = held[0] - held[j13]
-
-        def moved(a, b):
-            return f"{'falls' if b < a else 'rises'} from {a:.2f} to {b:.2f}"
-
+        j = ks.index(13) if 13 in ks else len(ks) - 1
+        gain_tr, gain_ho = train[0] - train[j], held[0] - held[j]
+        parts.append(
+            f"`{e['capture']}` training {train[0]:.2f} -> {train[j]:.2f}, held-out {held[0]:.2f} -> "
+            f"{held[j]:.2f} (selected {e['selected']})"
+        )
+        if gain_tr > 0 and gain_ho < 0.5 * gain_tr:
+            poor.append(f"`{e['capture']}`")
+    if parts:
         out.append(
-            f"`{e['capture']}` ({e['model']}): with {ks[j13]} residual components the training-light RMS "
-            f"{moved(train[0], train[j13])} grey levels, the held-out RMS {moved(held[0], held[j13])} "
-            f"(the selection kept {e['selected']})."
+            "**Residual components, 0 -> 13, paper model (RMS grey levels):** "
+            + "; ".join(parts)
+            + "."
             + (
-                " Most of what the residual learns at the captured lights does not carry over to the "
-                "lights between them."
-                if gain_tr > 0 and gain_ho < 0.5 * gain_tr
+                " On " + ", ".join(poor) + " less than half of what the residual gains at the captured "
+                "lights carries over to the held-out lights between them: the residual basis is known "
+                "only at the captured directions and is interpolated, so the paper's training-image "
+                "Figure 12 overstates what the residual buys for a light that was never captured."
+                if poor
                 else ""
             )
+        )
+    under4_tr = [
+        e["capture"]
+        for e in result["fig12"]
+        if 13 in e["components"] and e["train_rms"][e["components"].index(13)] < 4
+    ]
+    under4_ho = [
+        e["capture"]
+        for e in result["fig12"]
+        if 13 in e["components"] and e["heldout_rms"][e["components"].index(13)] < 4
+    ]
+    if result["fig12"]:
+        out.append(
+            "**The paper's Figure 12 claim** (under 4 grey levels RMS with 13 components, on the images "
+            "fitted): met on the training lights of "
+            + (", ".join(f"`{c}`" for c in under4_tr) or "no capture")
+            + "; on held-out lights of "
+            + (", ".join(f"`{c}`" for c in under4_ho) or "no capture")
+            + "."
         )
     # cost
     per_model = {}
@@ -166,33 +199,62 @@ def _group_errors(errs):
 def _why_lose(result, c, ours, classic) -> str | None:
     """What the numbers say about a loss (the reasons we can measure, not guesses)."""
     rows = _rows_of(result, c["id"])
-    facts = []
-    diffuse = _best(rows, lambda r: r["model"] == "diffuse" and r["components"] == 0)
-    paper = _best(rows, lambda r: r["model"] == "paper" and r["components"] == 0)
-    if diffuse and paper:
-        facts.append(
-            f"the lobe adds {paper['heldout_psnr'] - diffuse['heldout_psnr']:+.2f} dB over diffuse-only"
-        )
-    hsh3 = _best(rows, lambda r: r["method"] == "hsh3")
-    if hsh3 and paper:
-        facts.append(
-            f"HSH order 3 (9 coefficients per channel, {hsh3['bytes_per_pixel']:.0f} B/px) is "
-            f"{hsh3['heldout_psnr'] - paper['heldout_psnr']:+.2f} dB from the paper model"
-        )
-    if ours["nonconverged_frac"]:
-        facts.append(f"{ours['nonconverged_frac']:.0%} of pixels were flagged not converged")
-    medium = c.get("medium") or ""
+
+    def psnr(method):
+        r = next((r for r in rows if r["method"] == method and r["heldout_psnr"] is not None), None)
+        return None if r is None else r["heldout_psnr"]
+
+    got = {m: psnr(m) for m in ("paper", "auto", "diffuse", "ptm", "hsh2", "hsh3")}
+    facts = ", ".join(f"{m} {v:.2f}" for m, v in got.items() if v is not None)
     note = ""
-    if c["id"] == "item10" or "coin" in (c.get("title") or "").lower():
-        note = (
-            " The coin is bare metal: no Lambertian base, mirror-like highlights and interreflection "
-            "inside the relief. The paper's model spends its parameters on a diffuse colour the coin "
-            "does not have and one lobe around one normal; a linear basis over the whole hemisphere "
-            "(PTM/HSH) makes no such assumption. That is the likely reason, not a measured one."
+    if got["paper"] is not None and got["diffuse"] is not None and got["paper"] < got["diffuse"]:
+        note += (
+            " The specular lobe does not help here (paper below diffuse-only): likely because the "
+            "relief's shading and cast shadows, not gloss, are what changes with the light."
         )
-    if not facts and not note:
-        return None
-    return f"On `{c['id']}`{' (' + medium + ')' if medium else ''}: " + "; ".join(facts) + "." + note
+    if c.get("medium") == "metal":
+        note += (
+            " The coin is bare metal: no Lambertian base, mirror-like highlights and "
+            "interreflection inside the relief. The paper's model spends its parameters on a "
+            "diffuse colour the coin does not have and one lobe around one normal; that is the "
+            "likely reason, not a measured one."
+        )
+    return (
+        f"On `{c['id']}` ({c.get('title') or c.get('medium') or ''}), held-out PSNR without "
+        f"residual: {facts} dB." + note
+    )
+
+
+def _absolute(result) -> list[str]:
+    """Captures no method reproduces well, whatever the ranking says."""
+    out = []
+    for c in result["captures"]:
+        best = _best(_rows_of(result, c["id"]))
+        if best is not None and best["heldout_rms"] > 10:
+            out.append(
+                f"**No method is good on `{c['id']}`** ({c.get('title') or ''}): the best held-out RMS is "
+                f"{best['heldout_rms']:.1f} grey levels ({best['method']}, {best['heldout_psnr']:.1f} dB). "
+                "Winning the ranking there means being less wrong."
+            )
+    return out
+
+
+def _overfit(result) -> list[str]:
+    """Where forcing the lobe (``paper``) is worse than letting ``auto`` drop it."""
+    out = []
+    for c in result["captures"]:
+        rows = _rows_of(result, c["id"])
+        p = next((r for r in rows if r["method"] == "paper" and r["heldout_psnr"] is not None), None)
+        a = next((r for r in rows if r["method"] == "auto" and r["heldout_psnr"] is not None), None)
+        if p and a and a["heldout_psnr"] - p["heldout_psnr"] > 0.5:
+            out.append(
+                f"**Model no more than the scene needs:** on `{c['id']}` `auto` keeps the lobe on "
+                f"{a['lobe_frac']:.0%} of pixels and is {a['heldout_psnr'] - p['heldout_psnr']:.2f} dB "
+                "better "
+                "on held-out lights than `paper`, which forces it everywhere (a lobe fitted to noise "
+                "predicts highlights that are not there), at the same bytes per pixel."
+            )
+    return out
 
 
 def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, seconds: float) -> Path:
@@ -460,6 +522,10 @@ def load_real(root: Path) -> list:
             shutil.rmtree(tmp.parent, ignore_errors=True)
         cap.note = "grazing light below the horizon nudged up: " + ", ".join(changed)
         caps.append(cap)
+    for cap in caps:
+        title, medium = REAL_TITLES.get(cap.id, (None, None))
+        cap.metadata.setdefault("title", title)
+        cap.metadata.setdefault("medium", medium)
     return caps
 
 
@@ -474,8 +540,30 @@ def main(argv=None) -> int:
     parser.add_argument("--no-real", action="store_true")
     parser.add_argument("--no-stress", action="store_true")
     parser.add_argument("--docs", default=str(DOCS), help="docs folder to write (default the repository's)")
+    parser.add_argument(
+        "--from-json",
+        action="store_true",
+        help="only rewrite evaluation.md from the results.json and stress.json already in the docs",
+    )
     args = parser.parse_args(argv)
     argv = sys.argv[1:] if argv is None else list(argv)
+    if args.from_json:
+        import json
+
+        fig = Path(args.docs) / "figures" / "evaluation"
+        result = json.loads((fig / "results.json").read_text())
+        sp = fig / "stress.json"
+        stress = json.loads(sp.read_text()) if sp.is_file() else None
+        run = result.get("record", {})
+        out = write_markdown(
+            result,
+            stress,
+            Path(args.docs) / "evaluation.md",
+            argv=run.get("argv", []),
+            seconds=run.get("seconds", result["seconds"]),
+        )
+        print(f"evaluation: {out} rewritten from {fig}/results.json")
+        return 0
 
     from paintlight import synth
     from workflow import evaluate as ev
@@ -514,6 +602,9 @@ def main(argv=None) -> int:
         )
         st.write_stress(stress, fig)
     seconds = time.perf_counter() - t0
+    # how the record was made, so --from-json can rewrite the page without rerunning
+    result["record"] = {"argv": argv, "seconds": seconds}
+    ev.write_json(result, fig / "results.json")
     out = write_markdown(result, stress, docs / "evaluation.md", argv=argv, seconds=seconds)
     print(f"evaluation: {out} and {fig}/ written in {seconds:.0f} s")
     return 0

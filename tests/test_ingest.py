@@ -391,3 +391,42 @@ def test_real_captures(tmp_path):
     assert not capture_store_path(tmp_path / "home", "item7").exists()
     again = {r.id: r.status for r in ingest_collection(REALRTI, tmp_path / "home")}
     assert again == {"item5": "unchanged", "item6": "unchanged", "item10": "unchanged", "item7": "error"}
+
+
+def test_synth_collection_ingests_whole(tmp_path):
+    coll, home = tmp_path / "demo", tmp_path / "home"
+    r = CliRunner().invoke(main, ["synth", str(coll), "--size", "40", "30", "--seed", "1"])
+    assert r.exit_code == 0, r.output
+    r = run_ingest(coll, home, "--tile", "16")
+    assert r.exit_code == 0, r.output
+    assert list_captures(home) == ["dome", "oil", "watercolour"]
+    want = {
+        "oil": ("uint8", "positions", 43),
+        "watercolour": ("uint8", "positions", 36),
+        "dome": ("uint16", "directions", 48),
+    }
+    for cid, (dtype, kind, k) in want.items():
+        s = open_capture(capture_store_path(home, cid))
+        assert (s.attrs["dtype"], s.attrs["light_kind"], s.shape) == (dtype, kind, (30, 40, k, 3))
+        rows, cols = s.tile_slices()[-1]
+        img, _ = read_image(coll / cid / s.attrs["image_files"][k - 1])
+        np.testing.assert_array_equal(s.read_tile(rows, cols)[:, :, k - 1], img[rows, cols])
+    oil = open_capture(capture_store_path(home, "oil"))
+    assert oil.attrs["metadata"]["medium"] == "oil" and oil.attrs["width_mm"] == 400.0
+    np.testing.assert_allclose(np.linalg.norm(oil.attrs["lights"], axis=1), 1000.0, rtol=1e-6)
+    assert not (coll.parent / "demo.truth" / "oil.npz").is_relative_to(coll)
+
+
+@pytest.mark.realdata
+def test_real_item7_ingests_with_horizon_lights_dropped(tmp_path):
+    if not (REALRTI / "item7").is_dir():
+        pytest.skip(f"real capture item7 not found at {REALRTI / 'item7'} (../shared/data/realrti)")
+    home = tmp_path / "home"
+    r = run_ingest(REALRTI / "item7", home, "--drop-below-horizon")
+    assert r.exit_code == 0, r.stderr
+    assert "left out below the horizon" in r.output and "line 18" in r.output
+    s = open_capture(capture_store_path(home, "item7"))
+    k_file = int((REALRTI / "item7" / "dirs.lp").read_text().split()[0])
+    dropped = s.attrs["dropped_lights"]
+    assert len(dropped) >= 1 and s.shape[2] == k_file - len(dropped)
+    assert (s.light_dirs_nominal()[:, 2] > 0).all()

@@ -270,6 +270,8 @@ class CaptureSpec:
     metadata : dict
         The parsed ``capture.toml`` (empty when there is none).
     headers : list of ImageInfo
+    dropped_lights : list of str
+        Lights left out by ``drop_below_horizon`` ("name (line N, z = ...)").
     """
 
     id: str
@@ -291,6 +293,7 @@ class CaptureSpec:
     dtype: str
     metadata: dict = field(default_factory=dict)
     headers: list[ImageInfo] = field(default_factory=list)
+    dropped_lights: list[str] = field(default_factory=list)
 
     @property
     def n_lights(self) -> int:
@@ -309,6 +312,7 @@ class CaptureSpec:
         return (
             f"{self.n_lights} images {self.width} x {self.height} x {self.channels} {self.dtype}, "
             f"lights as {self.light_kind}, {self.colorspace}"
+            + (f"; left out below the horizon: {', '.join(self.dropped_lights)}" if self.dropped_lights else "")
         )
 
 
@@ -359,8 +363,25 @@ def discover_collection(root: str | Path) -> tuple[list[Path], list[InputError]]
     return captures, problems
 
 
-def validate_capture(folder: str | Path, max_pixels: int | None = None) -> CaptureSpec:
+def drop_lights_below_horizon(entries: list[LpEntry]) -> tuple[list[LpEntry], list[LpEntry]]:
+    """Split ``.lp`` entries into those above the horizon (z > 0) and those at or below it.
+
+    Real domes have a ring at the horizon whose calibration can land a hair below it (RealRTI
+    item7 has z = -0.0012): by default that is an error, and ``workflow ingest
+    --drop-below-horizon`` instead leaves those lights out, saying which.
+    """
+    kept = [e for e in entries if not (math.isfinite(e.xyz[2]) and e.xyz[2] <= 0)]
+    dropped = [e for e in entries if e not in kept]
+    return kept, dropped
+
+
+def validate_capture(
+    folder: str | Path, max_pixels: int | None = None, *, drop_below_horizon: bool = False
+) -> CaptureSpec:
     """Check one capture folder completely without decoding its pixels; return its spec.
+
+    With ``drop_below_horizon``, lights at or below the horizon are left out (listed in
+    ``CaptureSpec.dropped_lights``) instead of being an error.
 
     Checks, in order: exactly one ``.lp``; ``capture.toml`` keys and types; the ``.lp`` syntax and
     count; every light finite, non-zero, with z > 0; at least :data:`MIN_LIGHTS` lights; every
@@ -400,6 +421,9 @@ def validate_capture(folder: str | Path, max_pixels: int | None = None) -> Captu
     except UnicodeDecodeError:
         raise InputError("not a text file (expected UTF-8 or ASCII)", path=str(lp_path)) from None
     entries = parse_lp_text(lp_text, str(lp_path))
+    dropped: list[LpEntry] = []
+    if drop_below_horizon:
+        entries, dropped = drop_lights_below_horizon(entries)
     lights = check_lights(entries, light_kind, str(lp_path))
     if len(entries) < MIN_LIGHTS:
         raise InputError(
@@ -488,6 +512,7 @@ def validate_capture(folder: str | Path, max_pixels: int | None = None) -> Captu
         dtype=first.dtype,
         metadata=dict(meta),
         headers=headers,
+        dropped_lights=[f"{e.name} (line {e.line}, z = {e.xyz[2]:g})" for e in dropped],
     )
 
 

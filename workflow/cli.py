@@ -11,9 +11,9 @@ from catalog.cliutil import LazyGroup
     cls=LazyGroup,
     lazy={
         "synth": ("workflow.cmd_synth:synth", "Write a sample collection with known ground truth."),
-        "ingest": ("workflow.cmd_ingest:ingest", "Validate every capture of a collection and tile it into zarr."),
+        "ingest": ("workflow.cmd_ingest:ingest", "Validate every capture and tile it into zarr."),
         "run": ("workflow.cmd_run:run", "Fit every ingested capture that changed and publish assets."),
-        "evaluate": ("workflow.cmd_evaluate:evaluate", "Held-out accuracy, speed and stress sweeps, charted."),
+        "evaluate": ("workflow.cmd_evaluate:evaluate", "Held-out accuracy, speed, stress sweeps, charts."),
     },
 )
 @click.version_option(package_name="paintlight")

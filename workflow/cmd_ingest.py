@@ -25,7 +25,12 @@ from catalog.cliutil import home_option, resolve_home
     type=int,
     help="Refuse images above this many pixels (default $PAINTLIGHT_MAX_PIXELS or 250 million).",
 )
-def ingest(collection, home, tile, max_pixels):
+@click.option(
+    "--drop-below-horizon",
+    is_flag=True,
+    help="Leave out lights with z <= 0 (a dome's horizon ring) instead of refusing the capture.",
+)
+def ingest(collection, home, tile, max_pixels, drop_below_horizon):
     """Validate every capture of COLLECTION and tile it into $PAINTLIGHT_HOME/captures/<id>.zarr.
 
     Every capture is checked before anything is written; a bad capture gets one error line and no
@@ -45,7 +50,10 @@ def ingest(collection, home, tile, max_pixels):
         else:
             click.echo(f"{r.id}: {r.message}")
 
-    results = ingest_collection(collection, home_dir, tile=tile, max_pixels=max_pixels, report=report)
+    results = ingest_collection(
+        collection, home_dir, tile=tile, max_pixels=max_pixels, report=report,
+        drop_below_horizon=drop_below_horizon,
+    )
     bad = [r for r in results if not r.ok]
     good = len(results) - len(bad)
     click.echo(f"{good} capture(s) ingested or up to date, {len(bad)} with errors; home {home_dir}")

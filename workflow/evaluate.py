@@ -162,7 +162,8 @@ class EvalCapture:
         images = np.ascontiguousarray(self.images[:, o::s, o::s])
         sat = np.ascontiguousarray(self.saturated[:, o::s, o::s])
         note = (self.note + "; " if self.note else "") + (
-            f"every {s}th pixel in each axis ({H}x{W} -> {images.shape[1]}x{images.shape[2]})"
+            f"rows and columns subsampled with stride {s} "
+            f"({W} x {H} -> {images.shape[2]} x {images.shape[1]} px)"
         )
         return EvalCapture(
             self.id,
@@ -1126,7 +1127,6 @@ def chart_psnr_vs(
             fy = [rs[i]["heldout_psnr"] for i in idx]
             ax.step(fx, fy, where="post", color="k", lw=0.8, alpha=0.6, zorder=2, label="Pareto front")
             ax.scatter(fx, fy, facecolors="none", edgecolors="k", s=90, lw=0.8, zorder=4)
-        ax.legend(fontsize=6, loc="lower right")
         if logx:
             ax.set_xscale("log")
         ax.set_title(cap, fontsize=9)
@@ -1134,10 +1134,13 @@ def chart_psnr_vs(
         ax.set_ylabel("held-out PSNR (dB)", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
+    handles, labels = axes.ravel()[0].get_legend_handles_labels()
+    if handles:  # one legend for all panels, below them, so it never hides a point
+        fig.legend(handles, labels, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
     if title:
         colours = ", ".join(f"{m} {c[4:]}" for m, c in _COLOURS.items())
         fig.suptitle(f"{title}\ncolours: {colours}", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)

@@ -122,6 +122,7 @@ def store_attrs(spec: CaptureSpec, inputs: dict[str, str], revision: str, tile: 
         "channels": spec.channels,
         "tile": tile,
         "metadata": spec.metadata,
+        "dropped_lights": list(spec.dropped_lights),
         "complete": False,
     }
 
@@ -353,6 +354,7 @@ def ingest_collection(
     tile: int = DEFAULT_TILE,
     max_pixels: int | None = None,
     report: Callable[[IngestResult], None] | None = None,
+    drop_below_horizon: bool = False,
 ) -> list[IngestResult]:
     """Validate every capture of a collection, then ingest the valid ones.
 
@@ -366,6 +368,8 @@ def ingest_collection(
         Tile edge T in pixels: chunks are ``(T, T, K, C)``.
     max_pixels : int, optional
         Decompression-bomb limit per image.
+    drop_below_horizon : bool
+        Leave out lights with z <= 0 instead of refusing the capture.
     report : callable, optional
         Called with each :class:`IngestResult` as it happens: first one ``"valid"`` or ``"error"``
         result per capture, then one per ingested capture.
@@ -388,7 +392,7 @@ def ingest_collection(
     for folder in folders:
         cid = Path(os.path.abspath(folder)).name
         try:
-            spec = validate_capture(folder, max_pixels)
+            spec = validate_capture(folder, max_pixels, drop_below_horizon=drop_below_horizon)
         except InputError as exc:
             r = IngestResult(cid, "error", exc.one_line(), error=exc)
             results[cid] = r

@@ -573,6 +573,9 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     stored = {name: as_stored(name, v) for name, v in fit.params.items()}
     params = as_loaded(stored)
     res = residuals(model, params, stack, L, V, saturated)
+    if job.settings.residual_dtype == "float16":
+        # a wild prediction (a baseline model far outside its range) must not become inf in float16
+        np.clip(res, -65000.0, 65000.0, out=res)
     res_stored = res.astype(job.settings.residual_dtype)
 
     work = zarr.open_group(store=job.work_zarr, mode="r+")

@@ -55,7 +55,9 @@ class Model(abc.ABC):
         """Fit per-pixel parameters to ``stack`` lit from ``L``."""
 
     @abc.abstractmethod
-    def evaluate(self, params: dict[str, np.ndarray], L: np.ndarray, V: np.ndarray | None = None) -> np.ndarray:
+    def evaluate(
+        self, params: dict[str, np.ndarray], L: np.ndarray, V: np.ndarray | None = None
+    ) -> np.ndarray:
         """Predicted linear intensity ``(P, K, C)`` (float32) at lights ``L``: the one forward model."""
 
     def param_shapes(self, channels: int) -> dict[str, tuple[int, ...]]:
