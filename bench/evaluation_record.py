@@ -186,6 +186,20 @@ def reading(result: dict, stress: dict | None) -> list[str]:
         out.append(
             "**Stress (failure rate = share of a sweep's conditions failed).** " + "; ".join(parts) + "."
         )
+        best_parts = []
+        for sweep in fr:
+            rs = [r for r in stress["conditions"] if r["sweep"] == sweep and r["heldout_psnr"] is not None]
+            xs = list(dict.fromkeys(r["x"] for r in stress["conditions"] if r["sweep"] == sweep))
+            winners = []
+            for x in xs:
+                b = _best([r for r in rs if r["x"] == x])
+                winners.append("fit error" if b is None else f"{b['method']} {b['heldout_psnr']:.1f}")
+            best_parts.append(f"{sweep}: " + ", ".join(winners))
+        out.append(
+            "A failure is a drop from the method's *own* clean score, so the most accurate method on the "
+            "clean capture has the most to lose. The best method at each condition of each sweep "
+            "(held-out PSNR dB, in the tables' order): " + "; ".join(best_parts) + "."
+        )
     return out
 
 
@@ -427,6 +441,10 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
             f"condition on a fit error, any non-finite render, a non-converged fraction more than "
             f"{st['fail_nonconverged']:.0%} above the clean capture's, or a held-out PSNR more than "
             f"{st['fail_drop_db']:g} dB below the clean capture's.",
+            "The noise, lights and spread sweeps are scored against the *clean* capture's held-out "
+            "photographs (same painting, default rig and noise): a fit from few lights, or from lights "
+            "all near the axis, must still relight the painting from everywhere the full rig lights it "
+            "(scored on its own near-axis held-out lights, a narrow-spread fit looks better, not worse).",
             "",
         ]
         lines += [_table(["method", "clean PSNR dB"], [[m, _f(v)] for m, v in stress["clean"].items()]), ""]
@@ -482,46 +500,16 @@ def load_real(root: Path) -> list:
     """The real captures, read by ``workflow.capture`` / ``workflow.imageio`` as ingest reads them.
 
     One RealRTI capture (item7) lists a grazing light a hair below the horizon (z = -0.0012, a
-    calibration wobble of 0.07 degrees); ``workflow.capture.validate_capture`` rejects any z <= 0.
-    Rather than skip the capture, such a folder is staged in a temporary folder (copied, then
-    removed) with those z values set to +0.001, and the change is recorded in the capture's
-    note (and so in docs/evaluation.md).
+    calibration wobble of 0.07 degrees), which ``workflow ingest`` refuses by default; it is read
+    here as ``workflow ingest --drop-below-horizon`` reads it: that light is left out, and the
+    capture's note (and so docs/evaluation.md) says which.
     """
-    import shutil
-    import tempfile
-
-    from paintlight.errors import InputError
     from workflow import evaluate as ev
 
-    caps = []
-    for folder in sorted(p for p in root.iterdir() if p.is_dir() and any(p.glob("*.lp"))):
-        try:
-            caps.append(ev.load_folder(folder, source="real"))
-            continue
-        except InputError as exc:
-            if "horizon" not in str(exc):
-                raise
-        tmp = Path(tempfile.mkdtemp(prefix="paintlight-eval-")) / folder.name
-        tmp.mkdir()
-        changed = []
-        for f in folder.iterdir():
-            if f.suffix.lower() == ".lp":
-                lines = f.read_text().splitlines()
-                for i, line in enumerate(lines[1:], start=1):
-                    parts = line.split()
-                    if len(parts) == 4 and -0.01 < float(parts[3]) <= 0:
-                        changed.append(f"{parts[0]} z {parts[3]} -> 0.001")
-                        parts[3] = "0.001"
-                        lines[i] = " ".join(parts)
-                (tmp / f.name).write_text("\n".join(lines) + "\n")
-            else:
-                shutil.copy2(f, tmp / f.name)  # small JPEGs; the validator refuses outside links
-        try:
-            cap = ev.load_folder(tmp, source="real")
-        finally:
-            shutil.rmtree(tmp.parent, ignore_errors=True)
-        cap.note = "grazing light below the horizon nudged up: " + ", ".join(changed)
-        caps.append(cap)
+    caps = [
+        ev.load_folder(folder, source="real", drop_below_horizon=True)
+        for folder in sorted(p for p in root.iterdir() if p.is_dir() and any(p.glob("*.lp")))
+    ]
     for cap in caps:
         title, medium = REAL_TITLES.get(cap.id, (None, None))
         cap.metadata.setdefault("title", title)

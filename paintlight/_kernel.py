@@ -357,9 +357,11 @@ MAX_LOGN_STEP = 0.7
 # the fit of one block
 # --------------------------------------------------------------------------------------------
 
-#: coarse grid of the shininess, as doubling chains so that s(2n) = s(n)^2 (one exp per chain):
-#: 1.5 ... 384, then a half-octave chain 2.1 ... 17 where broad lobes and the diffuse term trade off
-N_GRID = tuple(1.5 * 2.0**i for i in range(9)) + tuple(1.5 * 2.0 ** (i + 0.5) for i in range(4))
+#: coarse grid of the shininess, as doubling chains so that s(2n) = s(n)^2: 1.5 ... 384, then an
+#: interleaved chain 2.25 ... 18 where broad lobes and the diffuse term trade off. The chain
+#: starts make the lobe a product of square roots, h^1.5 = h sqrt(h) and h^2.25 = h^2 sqrt(sqrt(h)),
+#: so the numba engine's grid needs no exp or log at all
+N_GRID = tuple(1.5 * 2.0**i for i in range(9)) + tuple(2.25 * 2.0**i for i in range(4))
 #: candidate normals between the photometric-stereo normal N0 (0) and the lobe-peak normal (1)
 SEGMENT = (0.0, 0.25, 0.5, 0.75, 1.0)
 
@@ -587,7 +589,6 @@ def fit_block(
     iters_naive,
     iters_censored,
     n_params,
-    engine="numpy",
 ):
     """Fit one block. Y (P, C, K) float32; SAT (P, C, K) bool or None; Lc/Xc 3-tuples (P|1, K).
 
@@ -614,46 +615,6 @@ def fit_block(
         # brightest sample sits short of the lobe's peak because of the diffuse cosine
         cands = [(1.0 - f) * N0 + f * Np for f in SEGMENT]
         cands = [c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-12) for c in cands]
-    if engine == "numba":
-        from paintlight import _kernel_numba as nb
-
-        SATn = np.zeros((P, C, K), bool) if SAT is None else SAT
-        has_sat = np.zeros(P, bool) if sat_any is None else sat_any.any(axis=1)
-        cand = np.ascontiguousarray(np.stack(cands, axis=1), dtype=np.float64)
-        theta, alpha, beta, cost, conv, active = nb.fit_pixels(
-            Y,
-            SATn,
-            has_sat,
-            np.ascontiguousarray(WSH[:, 0, :]),
-            *Lc,
-            *Xc,
-            cand,
-            geo.m,
-            float(geo.axis[0]),
-            float(geo.axis[1]),
-            bool(use_lobe),
-            bool(censor),
-            np.asarray(n_grid, np.float64),
-            geo.max_slope,
-            float(logn_lo),
-            float(logn_hi),
-            int(iters_naive),
-            int(iters_censored),
-            LM_TOL,
-            MAX_SLOPE_STEP,
-            MAX_LOGN_STEP,
-            N_SPLIT,
-            SECOND_START,
-        )
-        return {
-            "theta": theta,
-            "alpha": alpha,
-            "beta": beta,
-            "cost": cost,
-            "converged": conv,
-            "shadow": sh,
-            "active": active,
-        }
     # stage 1: naive (saturated samples as data)
     theta, _, theta_alt, cost_alt = grid_search(blk, geo, cands, use_lobe, n_grid)
     theta = _clip_theta(theta, geo, use_lobe, logn_lo, logn_hi)
@@ -703,5 +664,99 @@ def fit_block(
         "cost": ev.cost,
         "converged": conv,
         "shadow": sh,
+        "n_shadow": sh.sum(axis=1),
         "active": active,
     }
+
+
+def grid_chain(n_grid):
+    """How the numba grid gets each node's lobe: 0 square the previous (the chain doubles n),
+    1 ``h sqrt(h)`` (n = 1.5), 2 ``h^2 sqrt(sqrt(h))`` (n = 2.25), 3 ``exp(n log h)``."""
+    out = []
+    for i, n in enumerate(n_grid):
+        if i > 0 and abs(n - 2.0 * n_grid[i - 1]) < 1e-9 * n:
+            out.append(0)
+        elif n == 1.5:
+            out.append(1)
+        elif n == 2.25:
+            out.append(2)
+        else:
+            out.append(3)
+    return np.asarray(out, np.int64)
+
+
+def fit_pixels_numba(
+    stack,
+    sat,
+    L,
+    V,
+    geo: Geometry,
+    *,
+    lobe,
+    do_lobe,
+    do_diffuse,
+    censor,
+    n_min,
+    n_max,
+    shadow_fraction,
+    shadow_floor,
+    iters_naive,
+    iters_censored,
+    n_params_lobe,
+    n_params_diffuse,
+):
+    """``fit_block`` for every pixel at once with the fused numba kernel (the same algorithm).
+
+    ``stack`` (P, K, C) float32, ``sat`` (P, K, C) bool, ``L`` (K, 3) or (P, K, 3), ``V`` (3,) or
+    (P, 3), all in the model's layout: nothing is transposed or copied per block. Returns
+    ``(lobe_result, diffuse_result, n_saturated, lm_iterations)``; each result is a dict like
+    ``fit_block``'s (``n_shadow`` counts instead of the per-sample ``shadow`` flags), or None.
+    """
+    from paintlight import _kernel_numba as nb
+
+    P, K, C = stack.shape
+    n_grid = tuple(n for n in N_GRID if n_min <= n <= n_max) or (float(np.clip(6.0, n_min, n_max)),)
+    L3 = L if L.ndim == 3 else L[None]
+    V2 = np.asarray(V, np.float64).reshape(-1, 3)
+    lo_r, hi_r = int(np.floor(0.15 * K)), max(int(np.ceil(0.8 * K)) - 1, 0)
+    out = nb.fit_fused(
+        np.ascontiguousarray(stack, dtype=np.float32),
+        np.ascontiguousarray(sat, dtype=bool),
+        np.ascontiguousarray(L3, dtype=np.float32),
+        np.ascontiguousarray(V2),
+        lobe == "half",
+        geo.m,
+        float(geo.axis[0]),
+        float(geo.axis[1]),
+        bool(do_lobe),
+        bool(do_diffuse),
+        bool(censor),
+        np.asarray(n_grid, np.float64),
+        grid_chain(n_grid),
+        np.asarray(SEGMENT, np.float64),
+        geo.max_slope,
+        float(np.log(n_min)),
+        float(np.log(n_max)),
+        int(iters_naive),
+        int(iters_censored),
+        LM_TOL,
+        MAX_SLOPE_STEP,
+        MAX_LOGN_STEP,
+        N_SPLIT,
+        SECOND_START,
+        float(shadow_fraction),
+        float(shadow_floor),
+        min(K // 2, max(K - n_params_lobe, 0)),
+        min(K // 2, max(K - n_params_diffuse, 0)),
+        lo_r,
+        hi_r,
+    )
+    th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter = out
+    res_l = res_d = None
+    if do_lobe:
+        res_l = {"theta": th_l, "alpha": al, "beta": bl, "cost": cl, "converged": vl, "active": actl,
+                 "n_shadow": nsh_l}
+    if do_diffuse:
+        res_d = {"theta": th_d, "alpha": ad, "beta": np.zeros_like(ad), "cost": cd, "converged": vd,
+                 "active": actd, "n_shadow": nsh_d}
+    return res_l, res_d, nsat, n_iter

@@ -317,6 +317,7 @@ if AVAILABLE:
         mss,
         mls,
         wk,
+        cnt,
     ):
         """LM from ``th`` (in place). W, alpha, beta in/out. Returns (cost, converged).
 
@@ -352,6 +353,7 @@ if AVAILABLE:
         o += Ds.shape[0] * K
         wstep = wk[o:]
         for _ in range(iters):
+            cnt[0] += 1
             _step(y, W, d, s, Dd, Ds, alpha, beta, m, M, use_lobe, lam, mss, mls, step, wstep)
             moved = 0.0
             for j in range(M):
@@ -391,10 +393,507 @@ if AVAILABLE:
         return cost, conv
 
     @njit(cache=True, fastmath=_FM)
-    def _grid(
-        cand,
+    def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb):
+        """Basis rows and derivatives into ``Fb`` (nF, K), the layout of ``_kernel.features``:
+        d, [s], dd_j (m), [ds_j (m), ds/dlog n]."""
+        K = Lx.shape[0]
+        th1 = th[1] if m == 2 else 0.0
+        Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
+        nb = 2 if use_lobe else 1
+        if m == 1:
+            e0x, e0y = ux, uy
+        else:
+            e0x, e0y = 1.0, 0.0
+        Ne0 = Nx * e0x + Ny * e0y
+        Ne1 = Ny
+        for k in range(K):
+            c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
+            lit = c > 0.0
+            Fb[0, k] = c if lit else 0.0
+            Fb[nb, k] = (Lx[k] * e0x + Ly[k] * e0y - c * Ne0) * inv if lit else 0.0
+            if m == 2:
+                Fb[nb + 1, k] = (Ly[k] - c * Ne1) * inv if lit else 0.0
+        if use_lobe:
+            n = np.exp(th[m])
+            for k in range(K):
+                hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+                if hk > 0.0:
+                    lh = np.log(hk)
+                    sv = np.exp(n * lh)
+                    nsh = n * sv / hk
+                    Fb[1, k] = sv
+                    Fb[nb + m, k] = nsh * (Xx[k] * e0x + Xy[k] * e0y - hk * Ne0) * inv
+                    if m == 2:
+                        Fb[nb + m + 1, k] = nsh * (Xy[k] - hk * Ne1) * inv
+                    Fb[nb + 2 * m, k] = n * lh * sv
+                else:
+                    Fb[1, k] = 0.0
+                    Fb[nb + m, k] = 0.0
+                    if m == 2:
+                        Fb[nb + m + 1, k] = 0.0
+                    Fb[nb + 2 * m, k] = 0.0
+
+    @njit(cache=True, fastmath=_FM)
+    def _gram(Fb, nF, wsh, wy, G, R):
+        """``G = F diag(w) F^T`` (nF x nF) and ``R_c = F diag(w) y_c`` (C x nF)."""
+        C, K = wy.shape
+        for i in range(nF):
+            for j in range(i, nF):
+                acc = 0.0
+                for k in range(K):
+                    acc += wsh[k] * Fb[i, k] * Fb[j, k]
+                G[i, j] = acc
+                G[j, i] = acc
+            for c in range(C):
+                acc = 0.0
+                for k in range(K):
+                    acc += wy[c, k] * Fb[i, k]
+                R[c, i] = acc
+
+    @njit(cache=True, fastmath=_FM)
+    def _colours_gram(G, R, Syy, use_lobe, alpha, beta):
+        """Closed-form non-negative colours and the cost from the moments (shared weights)."""
+        C = R.shape[0]
+        cost = Syy
+        Sdd = G[0, 0]
+        for c in range(C):
+            Rd = R[c, 0]
+            if use_lobe:
+                Sds = G[0, 1]
+                Sss = G[1, 1]
+                Rs = R[c, 1]
+                a, b = _nnls2(Sdd, Sds, Sss, Rd, Rs)
+                cost += a * a * Sdd + 2 * a * b * Sds + b * b * Sss - 2 * (a * Rd + b * Rs)
+            else:
+                a = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
+                b = 0.0
+                cost += a * a * Sdd - 2 * a * Rd
+            alpha[c] = a
+            beta[c] = b
+        return max(cost, 0.0)
+
+    @njit(cache=True, fastmath=_FM)
+    def _step_gram(G, R, alpha, beta, m, M, use_lobe, lam, mss, mls, out, S, T, GT, rr):
+        """``_step`` from the moments ``G``, ``R`` (weights shared by the channels: the naive
+        stage). Same Schur complement, bounds handling, damping and trust region."""
+        C = R.shape[0]
+        nb = 2 if use_lobe else 1
+        nF = nb + m + (m + 1 if use_lobe else 0)
+        for i in range(M):
+            out[i] = 0.0
+            for j in range(M):
+                S[i, j] = 0.0
+        for c in range(C):
+            a = alpha[c]
+            bb = beta[c]
+            for i in range(nF):
+                for j in range(M):
+                    T[i, j] = 0.0
+            for j in range(m):
+                T[nb + j, j] = a
+                if use_lobe:
+                    T[nb + m + j, j] = bb
+            if use_lobe:
+                T[nb + 2 * m, m] = bb
+            # GT = G T, residual moments rr = R_c - a G[0] - b G[1]
+            for i in range(nF):
+                rr[i] = R[c, i] - a * G[0, i] - (bb * G[1, i] if use_lobe else 0.0)
+                for j in range(M):
+                    acc = 0.0
+                    for l2 in range(nF):
+                        acc += G[i, l2] * T[l2, j]
+                    GT[i, j] = acc
+            # D += T^T G T ; f += T^T rr
+            for j in range(M):
+                accf = 0.0
+                for i in range(nF):
+                    accf += T[i, j] * rr[i]
+                out[j] += accf
+                for l2 in range(M):
+                    acc = 0.0
+                    for i in range(nF):
+                        acc += T[i, j] * GT[i, l2]
+                    S[j, l2] += acc
+            fa = 1.0 if a > 0 else 0.0
+            if use_lobe:
+                fb = 1.0 if bb > 0 else 0.0
+                a00 = G[0, 0] * fa + (1.0 - fa)
+                a11 = G[1, 1] * fb + (1.0 - fb)
+                a01 = G[0, 1] * fa * fb
+                ridge = 1e-9 * (a00 + a11)
+                a00 += ridge
+                a11 += ridge
+                det = a00 * a11 - a01 * a01
+                if abs(det) < 1e-300:
+                    det = 1e-300
+                i00 = a11 / det
+                i11 = a00 / det
+                i01 = -a01 / det
+                e0 = rr[0] * fa
+                e1 = rr[1] * fb
+                for j in range(M):
+                    B0j = GT[0, j] * fa
+                    B1j = GT[1, j] * fb
+                    AiB0 = i00 * B0j + i01 * B1j
+                    AiB1 = i01 * B0j + i11 * B1j
+                    out[j] -= AiB0 * e0 + AiB1 * e1
+                    for l2 in range(M):
+                        S[l2, j] -= GT[0, l2] * fa * AiB0 + GT[1, l2] * fb * AiB1
+            else:
+                a00 = G[0, 0] * fa + (1.0 - fa)
+                if a00 < 1e-300:
+                    a00 = 1e-300
+                e0 = rr[0] * fa
+                for j in range(M):
+                    AiB0 = GT[0, j] * fa / a00
+                    out[j] -= AiB0 * e0
+                    for l2 in range(M):
+                        S[l2, j] -= GT[0, l2] * fa * AiB0
+        dmax = 0.0
+        for j in range(M):
+            dmax = max(dmax, abs(S[j, j]))
+        floor = 1e-6 * dmax + 1e-12
+        for j in range(M):
+            S[j, j] += lam * (max(S[j, j], 0.0) + floor)
+        _solve(S, out, M)
+        scale = 1.0
+        for j in range(M):
+            if not np.isfinite(out[j]):
+                out[j] = 0.0
+            lim = mls if (use_lobe and j == m) else mss
+            scale = max(scale, abs(out[j]) / lim)
+        for j in range(M):
+            out[j] = out[j] / scale
+
+    @njit(cache=True, fastmath=_FM)
+    def _lm_naive(
+        th, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, iters, max_slope, lo, hi,
+        alpha, beta, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T, GT, rr, tol, mss, mls, cnt,
+    ):
+        """LM of the naive stage (weights = shadow mask, shared by the channels) on moments:
+        each iteration is one feature evaluation and one weighted Gram matrix; the colours, the
+        cost and the step are small algebra on it. The same iteration as ``_lm`` (``censor_on``
+        False), in fewer operations. Returns (cost, converged); ``th``, ``alpha``, ``beta`` out."""
+        C = wy.shape[0]
+        M = th.shape[0]
+        nb = 2 if use_lobe else 1
+        nF = nb + m + (m + 1 if use_lobe else 0)
+        _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa)
+        _gram(Fa, nF, wsh, wy, G, R)
+        cost = _colours_gram(G, R, Syy, use_lobe, alpha, beta)
+        lam = 1e-3
+        conv = False
+        for _ in range(iters):
+            cnt[0] += 1
+            _step_gram(G, R, alpha, beta, m, M, use_lobe, lam, mss, mls, step, S, T, GT, rr)
+            moved = 0.0
+            for j in range(M):
+                thn[j] = th[j] + step[j]
+            _clip(thn, m, use_lobe, max_slope, lo, hi)
+            for j in range(M):
+                moved = max(moved, abs(thn[j] - th[j]))
+            _rows(thn, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fn)
+            _gram(Fn, nF, wsh, wy, Gn, Rn)
+            cn = _colours_gram(Gn, Rn, Syy, use_lobe, an, bn)
+            acc = cn < cost
+            small = abs(cost - cn) <= tol * cost + 1e-14 or moved < 1e-7
+            if acc:
+                lam = max(lam / 3.0, 1e-7)
+                for j in range(M):
+                    th[j] = thn[j]
+                for c in range(C):
+                    alpha[c] = an[c]
+                    beta[c] = bn[c]
+                for i in range(nF):
+                    for j in range(nF):
+                        G[i, j] = Gn[i, j]
+                    for c in range(C):
+                        R[c, i] = Rn[c, i]
+                cost = cn
+            else:
+                lam = min(lam * 8.0, 1e8)
+            if small or lam >= 1e8:
+                conv = True
+                break
+        return cost, conv
+
+    @njit(cache=True, fastmath=_FM)
+    def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe, alpha, beta):
+        """Colours and cost of ``_colours`` from the shared moments ``G``, ``R`` (shadow weights)
+        with the censored samples taken out by downdating.
+
+        Only saturated samples can leave the active set, and there are few of them: channel c's
+        moments are the shared ones minus the dropped samples' terms, the cost is the shared
+        quadratic minus their squared residuals. ``drop`` (the active set in) and the same
+        three passes as ``_colours``: solve on the current set, then re-test every saturated
+        sample (censored when predicted at or above its value). Returns the cost; ``drop``
+        holds the final set."""
+        C = R.shape[0]
+        passes = 3 if censor_on else 1
+        cost = Syy
+        for it in range(passes):
+            cost = Syy
+            for c in range(C):
+                Sdd = G[0, 0]
+                Rd = R[c, 0]
+                Sds = 0.0
+                Sss = 0.0
+                Rs = 0.0
+                if use_lobe:
+                    Sds = G[0, 1]
+                    Sss = G[1, 1]
+                    Rs = R[c, 1]
+                for i in range(nss):
+                    if drop[i] and sc[i] == c:
+                        k = sk[i]
+                        dk = Fb[0, k]
+                        yv = y[c, k]
+                        Sdd -= dk * dk
+                        Rd -= yv * dk
+                        if use_lobe:
+                            sv = Fb[1, k]
+                            Sds -= dk * sv
+                            Sss -= sv * sv
+                            Rs -= yv * sv
+                if use_lobe:
+                    a, b = _nnls2(Sdd, Sds, Sss, Rd, Rs)
+                else:
+                    a = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
+                    b = 0.0
+                alpha[c] = a
+                beta[c] = b
+                # the full (shadow-weighted) quadratic at these colours
+                Sdd0 = G[0, 0]
+                Rd0 = R[c, 0]
+                q = a * a * Sdd0 - 2 * a * Rd0
+                if use_lobe:
+                    q += 2 * a * b * G[0, 1] + b * b * G[1, 1] - 2 * b * R[c, 1]
+                cost += q
+            for i in range(nss):
+                c = sc[i]
+                k = sk[i]
+                r = y[c, k] - alpha[c] * Fb[0, k] - (beta[c] * Fb[1, k] if use_lobe else 0.0)
+                dn = censor_on and r <= 0.0
+                dnew[i] = dn
+                if dn:
+                    cost -= r * r
+            for i in range(nss):
+                drop[i] = dnew[i]
+        return max(cost, 0.0)
+
+    @njit(cache=True, fastmath=_FM)
+    def _step_mom(G, R, Fb, y, sc, sk, nss, drop, alpha, beta, m, M, use_lobe, lam, mss, mls, out, S, T, GT, rr, Gc):
+        """``_step`` from the moments: channel c's Gram matrix is the shared one downdated by
+        the censored samples of c; the same Schur complement, damping and trust region."""
+        C = R.shape[0]
+        nb = 2 if use_lobe else 1
+        nF = nb + m + (m + 1 if use_lobe else 0)
+        for i in range(M):
+            out[i] = 0.0
+            for j in range(M):
+                S[i, j] = 0.0
+        for c in range(C):
+            a = alpha[c]
+            bb = beta[c]
+            for i in range(nF):
+                rr[i] = R[c, i]
+                for j in range(nF):
+                    Gc[i, j] = G[i, j]
+            for i2 in range(nss):
+                if drop[i2] and sc[i2] == c:
+                    k = sk[i2]
+                    yv = y[c, k]
+                    for i in range(nF):
+                        fi = Fb[i, k]
+                        rr[i] -= yv * fi
+                        for j in range(nF):
+                            Gc[i, j] -= fi * Fb[j, k]
+            for i in range(nF):
+                for j in range(M):
+                    T[i, j] = 0.0
+            for j in range(m):
+                T[nb + j, j] = a
+                if use_lobe:
+                    T[nb + m + j, j] = bb
+            if use_lobe:
+                T[nb + 2 * m, m] = bb
+            for i in range(nF):
+                rr[i] -= a * Gc[0, i] + (bb * Gc[1, i] if use_lobe else 0.0)
+                for j in range(M):
+                    acc = 0.0
+                    for l2 in range(nF):
+                        acc += Gc[i, l2] * T[l2, j]
+                    GT[i, j] = acc
+            for j in range(M):
+                accf = 0.0
+                for i in range(nF):
+                    accf += T[i, j] * rr[i]
+                out[j] += accf
+                for l2 in range(M):
+                    acc = 0.0
+                    for i in range(nF):
+                        acc += T[i, j] * GT[i, l2]
+                    S[j, l2] += acc
+            fa = 1.0 if a > 0 else 0.0
+            if use_lobe:
+                fb = 1.0 if bb > 0 else 0.0
+                a00 = Gc[0, 0] * fa + (1.0 - fa)
+                a11 = Gc[1, 1] * fb + (1.0 - fb)
+                a01 = Gc[0, 1] * fa * fb
+                ridge = 1e-9 * (a00 + a11)
+                a00 += ridge
+                a11 += ridge
+                det = a00 * a11 - a01 * a01
+                if abs(det) < 1e-300:
+                    det = 1e-300
+                i00 = a11 / det
+                i11 = a00 / det
+                i01 = -a01 / det
+                e0 = rr[0] * fa
+                e1 = rr[1] * fb
+                for j in range(M):
+                    B0j = GT[0, j] * fa
+                    B1j = GT[1, j] * fb
+                    AiB0 = i00 * B0j + i01 * B1j
+                    AiB1 = i01 * B0j + i11 * B1j
+                    out[j] -= AiB0 * e0 + AiB1 * e1
+                    for l2 in range(M):
+                        S[l2, j] -= GT[0, l2] * fa * AiB0 + GT[1, l2] * fb * AiB1
+            else:
+                a00 = Gc[0, 0] * fa + (1.0 - fa)
+                if a00 < 1e-300:
+                    a00 = 1e-300
+                e0 = rr[0] * fa
+                for j in range(M):
+                    AiB0 = GT[0, j] * fa / a00
+                    out[j] -= AiB0 * e0
+                    for l2 in range(M):
+                        S[l2, j] -= GT[0, l2] * fa * AiB0
+        dmax = 0.0
+        for j in range(M):
+            dmax = max(dmax, abs(S[j, j]))
+        floor = 1e-6 * dmax + 1e-12
+        for j in range(M):
+            S[j, j] += lam * (max(S[j, j], 0.0) + floor)
+        _solve(S, out, M)
+        scale = 1.0
+        for j in range(M):
+            if not np.isfinite(out[j]):
+                out[j] = 0.0
+            lim = mls if (use_lobe and j == m) else mss
+            scale = max(scale, abs(out[j]) / lim)
+        for j in range(M):
+            out[j] = out[j] / scale
+
+    @njit(cache=True, fastmath=_FM)
+    def _lm_mom(
+        th, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, censor_on, iters, max_slope, lo,
+        hi, alpha, beta, sc, sk, nss, drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T,
+        GT, rr, Gc, tol, mss, mls, cnt,
+    ):
+        """``_lm`` on moments: per iteration one feature evaluation and one shadow-weighted Gram
+        matrix (vectorised over lights); colours, cost and step are small algebra on it, the
+        censored samples enter as downdates. The same iteration, acceptance and stopping rules.
+        ``th``, ``alpha``, ``beta``, ``drop`` (the censored set) out; returns (cost, converged).
+        ``Fa`` holds the features of the returned point."""
+        C = wy.shape[0]
+        M = th.shape[0]
+        nb = 2 if use_lobe else 1
+        nF = nb + m + (m + 1 if use_lobe else 0)
+        _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa)
+        _gram(Fa, nF, wsh, wy, G, R)
+        for i in range(nss):
+            drop[i] = False
+        cost = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, drop, dn, censor_on, use_lobe, alpha, beta)
+        lam = 1e-3
+        conv = False
+        for _ in range(iters):
+            cnt[0] += 1
+            _step_mom(G, R, Fa, y, sc, sk, nss, drop, alpha, beta, m, M, use_lobe, lam, mss, mls, step, S, T, GT, rr, Gc)
+            moved = 0.0
+            for j in range(M):
+                thn[j] = th[j] + step[j]
+            _clip(thn, m, use_lobe, max_slope, lo, hi)
+            for j in range(M):
+                moved = max(moved, abs(thn[j] - th[j]))
+            _rows(thn, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fn)
+            _gram(Fn, nF, wsh, wy, Gn, Rn)
+            for i in range(nss):
+                dtr[i] = drop[i]
+            cn = _colours_mom(Gn, Rn, Syy, Fn, y, sc, sk, nss, dtr, dn, censor_on, use_lobe, an, bn)
+            acc = cn < cost
+            small = abs(cost - cn) <= tol * cost + 1e-14 or moved < 1e-7
+            if acc:
+                lam = max(lam / 3.0, 1e-7)
+                for j in range(M):
+                    th[j] = thn[j]
+                for c in range(C):
+                    alpha[c] = an[c]
+                    beta[c] = bn[c]
+                for i in range(nF):
+                    for j in range(nF):
+                        G[i, j] = Gn[i, j]
+                    for c in range(C):
+                        R[c, i] = Rn[c, i]
+                for i in range(nF):
+                    for k in range(Fa.shape[1]):
+                        Fa[i, k] = Fn[i, k]
+                for i in range(nss):
+                    drop[i] = dtr[i]
+                cost = cn
+            else:
+                lam = min(lam * 8.0, 1e8)
+            if small or lam >= 1e8:
+                conv = True
+                break
+        return cost, conv
+
+    @njit(cache=True, fastmath=_FM)
+    def _rescan_mom(th, m, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, y, wsh, wy, Syy, n_grid, chain, sc, sk, nss, drop, dn, Fr, G, R, a, b):
+        """Best ``log n`` on the grid at the normal of ``th`` under the censored loss (stage 2's
+        re-scan); the lobe per node by the grid's chains (``Fr`` rows: d, s, h)."""
+        K = Lx.shape[0]
+        th1 = th[1] if m == 2 else 0.0
+        Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
+        for k in range(K):
+            c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
+            Fr[0, k] = c if c > 0.0 else 0.0
+            hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+            Fr[2, k] = hk if hk > 0.0 else 0.0
+        bestc = np.inf
+        bestn = th[m]
+        for gi in range(n_grid.shape[0]):
+            code = chain[gi]
+            if code == 0:
+                for k in range(K):
+                    Fr[1, k] = Fr[1, k] * Fr[1, k]
+            elif code == 1:
+                for k in range(K):
+                    Fr[1, k] = Fr[2, k] * np.sqrt(Fr[2, k])
+            elif code == 2:
+                for k in range(K):
+                    Fr[1, k] = Fr[2, k] * Fr[2, k] * np.sqrt(np.sqrt(Fr[2, k]))
+            else:
+                nn = n_grid[gi]
+                for k in range(K):
+                    Fr[1, k] = np.exp(nn * np.log(Fr[2, k])) if Fr[2, k] > 0.0 else 0.0
+            _gram(Fr, 2, wsh, wy, G, R)
+            for i in range(nss):
+                drop[i] = False
+            cc = _colours_mom(G, R, Syy, Fr, y, sc, sk, nss, drop, dn, True, True, a, b)
+            if cc < bestc:
+                bestc = cc
+                bestn = np.log(n_grid[gi])
+        return bestn
+
+    @njit(cache=True, fastmath=_FM)
+    def _grid_fast(
+        cands,
+        ncand,
         y,
+        wy,
         wsh,
+        Syy,
         Lx,
         Ly,
         Lz,
@@ -406,39 +905,38 @@ if AVAILABLE:
         uy,
         use_lobe,
         n_grid,
+        chain,
         max_slope,
         d,
         s,
-        Dd,
-        Ds,
+        h,
+        wd,
+        Rdc,
         th,
+        t0,
+        t1,
         thb,
         tha,
         n_split,
     ):
-        """Coarse search (naive loss, closed-form colours): best node into ``thb`` and the best of
-        the other shininess region into ``tha``; returns (best cost, other region's cost)."""
+        """The coarse search of ``_grid`` without transcendental functions where the n grid allows.
+
+        The lobe at the chain starts 1.5 and 2.25 is ``h sqrt(h)`` and ``h^2 sqrt(sqrt(h))``, the
+        doubling steps square it (``s(2n) = s(n)^2``): the whole grid costs square roots and
+        products only (a generic start falls back to ``exp(n log h)``). The diffuse sums and the
+        weighted observations are shared by every ``n`` of a candidate normal."""
         C, K = y.shape
         M = th.shape[0]
-        Syy = 0.0
-        for c in range(C):
-            for k in range(K):
-                Syy += wsh[k] * y[c, k] * y[c, k]
         bc0 = 1e300
         bc1 = 1e300
-        Rdc = np.zeros(C)
-        wss = np.zeros(K)
-        Sdd = 0.0
-        t0 = np.zeros(M)
-        t1 = np.zeros(M)
         n_ng = n_grid.shape[0] if use_lobe else 1
-        for ci in range(cand.shape[0]):
-            Nx = cand[ci, 0]
-            Ny = cand[ci, 1]
-            Nz = cand[ci, 2]
-            if Nz > 1e-6:
-                sa = min(max(Nx / Nz, -max_slope), max_slope)
-                sb = min(max(Ny / Nz, -max_slope), max_slope)
+        for ci in range(ncand):
+            Nx0 = cands[ci, 0]
+            Ny0 = cands[ci, 1]
+            Nz0 = cands[ci, 2]
+            if Nz0 > 1e-6:
+                sa = min(max(Nx0 / Nz0, -max_slope), max_slope)
+                sb = min(max(Ny0 / Nz0, -max_slope), max_slope)
             else:
                 sa = 0.0
                 sb = 0.0
@@ -447,41 +945,52 @@ if AVAILABLE:
             else:
                 th[0] = sa
                 th[1] = sb
-            # n_grid is made of doubling chains: s(2n) = s(n)^2, one exp per chain
+            th1 = th[1] if m == 2 else 0.0
+            Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
+            Sdd = 0.0
+            for k in range(K):
+                c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
+                dk = c if c > 0.0 else 0.0
+                d[k] = dk
+                wd[k] = wsh[k] * dk
+                Sdd += wd[k] * dk
+                if use_lobe:
+                    hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+                    h[k] = hk if hk > 0.0 else 0.0
+            for c in range(C):
+                acc = 0.0
+                for k in range(K):
+                    acc += wy[c, k] * d[k]
+                Rdc[c] = acc
             for gi in range(n_ng):
                 if use_lobe:
                     th[m] = np.log(n_grid[gi])
-                if use_lobe and gi > 0 and abs(n_grid[gi] - 2.0 * n_grid[gi - 1]) < 1e-9 * n_grid[gi]:
-                    for k in range(K):
-                        s[k] = s[k] * s[k]
-                else:
-                    _features(th, m, ux, uy, use_lobe, False, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds)
-                if gi == 0:
-                    # the diffuse sums depend on the normal only, not on n
-                    Sdd = 0.0
-                    for k in range(K):
-                        Sdd += wsh[k] * d[k] * d[k]
-                    for c in range(C):
-                        acc = 0.0
+                    code = chain[gi]
+                    if code == 0:
                         for k in range(K):
-                            acc += wsh[k] * y[c, k] * d[k]
-                        Rdc[c] = acc
-                Sds = 0.0
-                Sss = 0.0
-                if use_lobe:
+                            s[k] = s[k] * s[k]
+                    elif code == 1:
+                        for k in range(K):
+                            s[k] = h[k] * np.sqrt(h[k])
+                    elif code == 2:
+                        for k in range(K):
+                            s[k] = h[k] * h[k] * np.sqrt(np.sqrt(h[k]))
+                    else:
+                        nn = n_grid[gi]
+                        for k in range(K):
+                            s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
+                    Sds = 0.0
+                    Sss = 0.0
                     for k in range(K):
-                        ws = wsh[k] * s[k]
-                        Sds += ws * d[k]
-                        Sss += ws * s[k]
-                        wss[k] = ws
+                        Sds += wd[k] * s[k]
+                        Sss += wsh[k] * s[k] * s[k]
                 tot = Syy
                 for c in range(C):
                     Rd = Rdc[c]
-                    Rs = 0.0
                     if use_lobe:
+                        Rs = 0.0
                         for k in range(K):
-                            Rs += wss[k] * y[c, k]
-                    if use_lobe:
+                            Rs += wy[c, k] * s[k]
                         aa, bv = _nnls2(Sdd, Sds, Sss, Rd, Rs)
                         tot += aa * aa * Sdd + 2 * aa * bv * Sds + bv * bv * Sss - 2 * (aa * Rd + bv * Rs)
                     else:
@@ -506,25 +1015,147 @@ if AVAILABLE:
             tha[j] = t1[j]
         return bc0, bc1
 
+    @njit(cache=True, fastmath=_FM)
+    def _prepare(y, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0):
+        """Initial normal and cast shadows of one pixel (``initial_normals`` + ``detect_shadows``).
+
+        Returns the number of flagged samples; ``sh`` holds the flags, ``N0`` the normal."""
+        C, K = y.shape
+        for k in range(K):
+            acc = 0.0
+            for c in range(C):
+                acc += y[c, k]
+            g[k] = acc / C
+            gs[k] = g[k]
+        # the rank_lo-th and rank_hi-th order statistics (insertion sort: K is a few dozen)
+        for i in range(1, K):
+            v = gs[i]
+            j = i - 1
+            while j >= 0 and gs[j] > v:
+                gs[j + 1] = gs[j]
+                j -= 1
+            gs[j + 1] = v
+        glo = gs[rank_lo]
+        ghi = gs[rank_hi]
+        # unclamped Lambert by least squares on the middle ranks, unsaturated
+        M00 = 0.0
+        M01 = 0.0
+        M02 = 0.0
+        M11 = 0.0
+        M12 = 0.0
+        M22 = 0.0
+        r0 = 0.0
+        r1 = 0.0
+        r2 = 0.0
+        for k in range(K):
+            u = g[k] >= glo and g[k] <= ghi and not satk[k]
+            use[k] = u
+            if not u:
+                continue
+            if m == 1:
+                c0 = Lx[k] * ux + Ly[k] * uy
+                c1 = Lz[k]
+                M00 += c0 * c0
+                M01 += c0 * c1
+                M11 += c1 * c1
+                r0 += g[k] * c0
+                r1 += g[k] * c1
+            else:
+                M00 += Lx[k] * Lx[k]
+                M01 += Lx[k] * Ly[k]
+                M02 += Lx[k] * Lz[k]
+                M11 += Ly[k] * Ly[k]
+                M12 += Ly[k] * Lz[k]
+                M22 += Lz[k] * Lz[k]
+                r0 += g[k] * Lx[k]
+                r1 += g[k] * Ly[k]
+                r2 += g[k] * Lz[k]
+        if m == 1:
+            rg = 1e-9 * (M00 + M11) + 1e-30
+            a00 = M00 + rg
+            a11 = M11 + rg
+            det = a00 * a11 - M01 * M01
+            if det != 0.0:
+                b0 = (a11 * r0 - M01 * r1) / det
+                b1 = (a00 * r1 - M01 * r0) / det
+            else:
+                b0 = 0.0
+                b1 = 0.0
+            if not (np.isfinite(b0) and np.isfinite(b1)):
+                b0 = 0.0
+                b1 = 0.0
+            nx = b0 * ux
+            ny = b0 * uy
+            nz = b1
+        else:
+            rg = 1e-9 * (M00 + M11 + M22) + 1e-30
+            a00 = M00 + rg
+            a11 = M11 + rg
+            a22 = M22 + rg
+            # Cramer's rule on the symmetric 3 x 3 system
+            c00 = a11 * a22 - M12 * M12
+            c01 = M02 * M12 - M01 * a22
+            c02 = M01 * M12 - M02 * a11
+            det = a00 * c00 + M01 * c01 + M02 * c02
+            if det != 0.0:
+                c11 = a00 * a22 - M02 * M02
+                c12 = M01 * M02 - a00 * M12
+                c22 = a00 * a11 - M01 * M01
+                nx = (c00 * r0 + c01 * r1 + c02 * r2) / det
+                ny = (c01 * r0 + c11 * r1 + c12 * r2) / det
+                nz = (c02 * r0 + c12 * r1 + c22 * r2) / det
+            else:
+                nx = 0.0
+                ny = 0.0
+                nz = 0.0
+            if not (np.isfinite(nx) and np.isfinite(ny) and np.isfinite(nz)):
+                nx = 0.0
+                ny = 0.0
+                nz = 0.0
+        if not nz > 1e-9:
+            nx = 0.0
+            ny = 0.0
+            nz = 1.0
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        N0[0] = nx / nn
+        N0[1] = ny / nn
+        N0[2] = nz / nn
+        # cast shadows: much darker than the diffuse prediction of N0
+        Sdd = 0.0
+        Sdg = 0.0
+        for k in range(K):
+            dk = N0[0] * Lx[k] + N0[1] * Ly[k] + N0[2] * Lz[k]
+            dk = dk if dk > 0.0 else 0.0
+            gs[k] = dk
+            if use[k]:
+                Sdd += dk * dk
+                Sdg += dk * g[k]
+        alb = Sdg / Sdd if Sdd > 0.0 else 0.0
+        n_sh = 0
+        for k in range(K):
+            pred = alb * gs[k]
+            f = g[k] < fraction * pred and pred - g[k] > floor and not satk[k]
+            sh[k] = f
+            if f:
+                n_sh += 1
+        return n_sh
+
     @njit(cache=True, parallel=True, fastmath=_FM)
-    def fit_pixels(
-        Y,
-        SAT,
-        has_sat,
-        WSH,
-        Lx,
-        Ly,
-        Lz,
-        Xx,
-        Xy,
-        Xz,
-        cands,
+    def fit_fused(
+        stack,
+        satm,
+        Lall,
+        Vall,
+        half,
         m,
         ux,
         uy,
-        use_lobe,
+        do_lobe,
+        do_diffuse,
         censor,
         n_grid,
+        chain,
+        segment,
         max_slope,
         lo,
         hi,
@@ -535,20 +1166,71 @@ if AVAILABLE:
         mls,
         n_split,
         second,
+        fraction,
+        floor,
+        max_flag_l,
+        max_flag_d,
+        rank_lo,
+        rank_hi,
     ):
-        P, C, K = Y.shape
-        M = m + (1 if use_lobe else 0)
-        theta = np.zeros((P, M))
-        alpha = np.zeros((P, C))
-        beta = np.zeros((P, C))
-        cost = np.zeros(P)
-        conv = np.zeros(P, dtype=np.bool_)
-        active = np.zeros(P)
-        per_pixel_L = Lx.shape[0] > 1
+        """The whole fit of the paper family, one pixel per iteration, parallel over pixels.
+
+        Reads the stack ``(P, K, C)``, the mask ``(P, K, C)``, lights ``(1|P, K, 3)`` and view
+        ``(1|P, 3)`` in the caller's layout (no transposed copies) and does, per pixel and without
+        temporaries, what ``_kernel.fit_block`` does per block: lobe vectors, initial normal,
+        cast shadows, candidate normals, coarse search, LM, second start, censored stage. With
+        ``do_lobe`` and ``do_diffuse`` both set (``auto``) the two fits share the preparation.
+
+        Returns lobe fit ``(theta (P, m+1), alpha, beta (P, C), cost, converged, active)``, the
+        same for the diffuse fit (``theta (P, m)``, ``beta`` 0), shadow counts of each fit, the
+        number of lights with a saturated channel, and the LM iterations spent (diagnostic).
+        """
+        P, K, C = stack.shape
+        Ml = m + 1
+        Pl = P if do_lobe else 0
+        Pd = P if do_diffuse else 0
+        th_l = np.zeros((Pl, Ml))
+        al = np.zeros((Pl, C))
+        bl = np.zeros((Pl, C))
+        cl = np.zeros(Pl)
+        vl = np.zeros(Pl, dtype=np.bool_)
+        actl = np.zeros(Pl)
+        th_d = np.zeros((Pd, m))
+        ad = np.zeros((Pd, C))
+        cd = np.zeros(Pd)
+        vd = np.zeros(Pd, dtype=np.bool_)
+        actd = np.zeros(Pd)
+        nsh_l = np.zeros(P, dtype=np.int32)
+        nsh_d = np.zeros(P, dtype=np.int32)
+        nsat = np.zeros(P, dtype=np.int32)
+        n_iter = np.zeros(P, dtype=np.int32)
+        per_L = Lall.shape[0] > 1
+        per_V = Vall.shape[0] > 1
+        nseg = segment.shape[0]
         n_chunks = min(P, 256)
         for ch in prange(n_chunks):
+            y = np.zeros((C, K))
+            wy = np.zeros((C, K))
+            sb = np.zeros((C, K), dtype=np.bool_)
+            satk = np.zeros(K, dtype=np.bool_)
+            Lx = np.zeros(K)
+            Ly = np.zeros(K)
+            Lz = np.zeros(K)
+            Xx = np.zeros(K)
+            Xy = np.zeros(K)
+            Xz = np.zeros(K)
+            g = np.zeros(K)
+            gs = np.zeros(K)
+            use = np.zeros(K, dtype=np.bool_)
+            sh = np.zeros(K, dtype=np.bool_)
+            wsh = np.zeros(K)
+            N0 = np.zeros(3)
+            cands = np.zeros((max(nseg, 1), 3))
             d = np.zeros(K)
             s = np.zeros(K)
+            h = np.zeros(K)
+            wd = np.zeros(K)
+            Rdc = np.zeros(C)
             Dd = np.zeros((max(m, 1), K))
             Ds = np.zeros((m + 1, K))
             W = np.zeros((C, K))
@@ -557,241 +1239,242 @@ if AVAILABLE:
             b = np.zeros(C)
             ab = np.zeros(C)
             bbv = np.zeros(C)
-            th = np.zeros(M)
-            thb = np.zeros(M)
-            th2 = np.zeros(M)
             a2 = np.zeros(C)
             b2 = np.zeros(C)
-            W2 = np.zeros((C, K))
-            wk = np.zeros(2 * M + 2 * C + C * K + 2 * K + (max(m, 1) + m + 1) * K + M * M + 4 * M + 8)
+            th = np.zeros(Ml)
+            thb = np.zeros(Ml)
+            th2 = np.zeros(Ml)
+            t0 = np.zeros(Ml)
+            t1 = np.zeros(Ml)
+            cnt = np.zeros(1, dtype=np.int64)
+            nFx = 2 * m + 3
+            Fa = np.zeros((nFx, K))
+            Fn = np.zeros((nFx, K))
+            G = np.zeros((nFx, nFx))
+            Gn = np.zeros((nFx, nFx))
+            R = np.zeros((C, nFx))
+            Rn = np.zeros((C, nFx))
+            an = np.zeros(C)
+            bn = np.zeros(C)
+            thn = np.zeros(Ml)
+            step = np.zeros(Ml)
+            S = np.zeros((Ml, Ml))
+            T = np.zeros((nFx, Ml))
+            GT = np.zeros((nFx, Ml))
+            rr = np.zeros(nFx)
+            Gc = np.zeros((nFx, nFx))
+            sc = np.zeros(C * K, dtype=np.int64)
+            sk = np.zeros(C * K, dtype=np.int64)
+            drop = np.zeros(C * K, dtype=np.bool_)
+            dropb = np.zeros(C * K, dtype=np.bool_)
+            dn = np.zeros(C * K, dtype=np.bool_)
+            dtr = np.zeros(C * K, dtype=np.bool_)
+            wk = np.zeros(2 * Ml + 2 * C + C * K + 2 * K + (max(m, 1) + m + 1) * K + Ml * Ml + 4 * Ml + 8)
             for p in range(ch, P, n_chunks):
-                q = p if per_pixel_L else 0
-                y = Y[p]
-                sat = SAT[p]
-                wsh = WSH[p]
-                best, alt = _grid(
-                    cands[p],
-                    y,
-                    wsh,
-                    Lx[q],
-                    Ly[q],
-                    Lz[q],
-                    Xx[q],
-                    Xy[q],
-                    Xz[q],
-                    m,
-                    ux,
-                    uy,
-                    use_lobe,
-                    n_grid,
-                    max_slope,
-                    d,
-                    s,
-                    Dd,
-                    Ds,
-                    th,
-                    thb,
-                    th2,
-                    n_split,
-                )
-                for j in range(M):
-                    th[j] = thb[j]
-                _clip(th, m, use_lobe, max_slope, lo, hi)
-                cst, cv = _lm(
-                    th,
-                    y,
-                    sat,
-                    wsh,
-                    W,
-                    Lx[q],
-                    Ly[q],
-                    Lz[q],
-                    Xx[q],
-                    Xy[q],
-                    Xz[q],
-                    m,
-                    ux,
-                    uy,
-                    use_lobe,
-                    False,
-                    iters_naive,
-                    max_slope,
-                    lo,
-                    hi,
-                    a,
-                    b,
-                    d,
-                    s,
-                    Dd,
-                    Ds,
-                    tol,
-                    mss,
-                    mls,
-                    wk,
-                )
-                if use_lobe and alt < second * cst:
-                    # second start: the best node of the other shininess region
-                    _clip(th2, m, use_lobe, max_slope, lo, hi)
-                    c2, cv2 = _lm(
-                        th2,
-                        y,
-                        sat,
-                        wsh,
-                        W2,
-                        Lx[q],
-                        Ly[q],
-                        Lz[q],
-                        Xx[q],
-                        Xy[q],
-                        Xz[q],
-                        m,
-                        ux,
-                        uy,
-                        use_lobe,
-                        False,
-                        iters_naive,
-                        max_slope,
-                        lo,
-                        hi,
-                        a2,
-                        b2,
-                        d,
-                        s,
-                        Dd,
-                        Ds,
-                        tol,
-                        mss,
-                        mls,
-                        wk,
-                    )
-                    if c2 < cst:
-                        cst, cv = c2, cv2
-                        for j in range(M):
-                            th[j] = th2[j]
+                q = p if per_L else 0
+                qv = p if per_V else 0
+                ns = 0
+                for k in range(K):
+                    lx = np.float64(Lall[q, k, 0])
+                    ly = np.float64(Lall[q, k, 1])
+                    lz = np.float64(Lall[q, k, 2])
+                    Lx[k] = lx
+                    Ly[k] = ly
+                    Lz[k] = lz
+                    if half:
+                        hx = lx + Vall[qv, 0]
+                        hy = ly + Vall[qv, 1]
+                        hz = lz + Vall[qv, 2]
+                        hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+                        if hn > 1e-6:
+                            Xx[k] = hx / hn
+                            Xy[k] = hy / hn
+                            Xz[k] = hz / hn
+                        else:  # L = -V: no half vector (see paper.lobe_vectors)
+                            Xx[k] = 0.0
+                            Xy[k] = 0.0
+                            Xz[k] = 1.0
+                    else:
+                        Xx[k] = lx
+                        Xy[k] = ly
+                        Xz[k] = lz
+                    anys = False
+                    for c in range(C):
+                        y[c, k] = stack[p, k, c]
+                        sv = satm[p, k, c]
+                        sb[c, k] = sv
+                        anys = anys or sv
+                    satk[k] = anys
+                    if anys:
+                        ns += 1
+                nsat[p] = ns
+                has_sat = ns > 0
+                # the saturated samples: the only ones the censoring can take out
+                nss = 0
+                if has_sat:
+                    for k in range(K):
                         for c in range(C):
-                            a[c] = a2[c]
-                            b[c] = b2[c]
-                            for k in range(K):
-                                W[c, k] = W2[c, k]
-                if censor and has_sat[p]:
-                    # censored cost of the naive answer (same colour solve as the numpy engine)
-                    for j in range(M):
-                        thb[j] = th[j]
-                    _features(
-                        thb,
-                        m,
-                        ux,
-                        uy,
-                        use_lobe,
-                        False,
-                        Lx[q],
-                        Ly[q],
-                        Lz[q],
-                        Xx[q],
-                        Xy[q],
-                        Xz[q],
-                        d,
-                        s,
-                        Dd,
-                        Ds,
-                    )
+                            if sb[c, k]:
+                                sc[nss] = c
+                                sk[nss] = k
+                                nss += 1
+                n_flag = _prepare(
+                    y, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
+                )
+                cnt[0] = 0
+                for fitk in range(2):
+                    use_lobe = fitk == 0
+                    if use_lobe and not do_lobe:
+                        continue
+                    if (not use_lobe) and not do_diffuse:
+                        continue
+                    max_flag = max_flag_l if use_lobe else max_flag_d
+                    keep_sh = n_flag <= max_flag
+                    nfl = 0
+                    for k in range(K):
+                        if keep_sh and sh[k]:
+                            wsh[k] = 0.0
+                            nfl += 1
+                        else:
+                            wsh[k] = 1.0
+                    Syy = 0.0
                     for c in range(C):
                         for k in range(K):
-                            Wb[c, k] = wsh[k]
-                    c_naive = _colours(y, sat, wsh, Wb, d, s, use_lobe, True, 3, ab, bbv)
-                    # stage 2: re-scan n under censoring at the naive normal, then LM
+                            wy[c, k] = wsh[k] * y[c, k]
+                            Syy += wy[c, k] * y[c, k]
+                    M = m + 1 if use_lobe else m
+                    thv = th[:M]
+                    thbv = thb[:M]
+                    th2v = th2[:M]
                     if use_lobe:
-                        bestc = np.inf
-                        bestn = th[m]
-                        for gi in range(n_grid.shape[0]):
-                            th[m] = np.log(n_grid[gi])
-                            _features(
-                                th,
-                                m,
-                                ux,
-                                uy,
-                                use_lobe,
-                                False,
-                                Lx[q],
-                                Ly[q],
-                                Lz[q],
-                                Xx[q],
-                                Xy[q],
-                                Xz[q],
-                                d,
-                                s,
-                                Dd,
-                                Ds,
-                            )
+                        # peak normal: the lobe's peak on the brightest unshadowed sample
+                        kmax = 0
+                        gmax = -1e300
+                        for k in range(K):
+                            acc = 0.0
                             for c in range(C):
-                                for k in range(K):
-                                    W[c, k] = wsh[k]
-                            cc = _colours(y, sat, wsh, W, d, s, use_lobe, True, 3, a, b)
-                            if cc < bestc:
-                                bestc = cc
-                                bestn = th[m]
-                        th[m] = bestn
-                    cs, cvs = _lm(
-                        th,
-                        y,
-                        sat,
-                        wsh,
-                        W,
-                        Lx[q],
-                        Ly[q],
-                        Lz[q],
-                        Xx[q],
-                        Xy[q],
-                        Xz[q],
-                        m,
-                        ux,
-                        uy,
-                        use_lobe,
-                        True,
-                        iters_censored,
-                        max_slope,
-                        lo,
-                        hi,
-                        a,
-                        b,
-                        d,
-                        s,
-                        Dd,
-                        Ds,
-                        tol,
-                        mss,
-                        mls,
-                        wk,
+                                acc += y[c, k] * wsh[k]
+                            if acc > gmax:
+                                gmax = acc
+                                kmax = k
+                        px = Xx[kmax]
+                        py = Xy[kmax]
+                        pz = Xz[kmax]
+                        pn = max(np.sqrt(px * px + py * py + pz * pz), 1e-12)
+                        px /= pn
+                        py /= pn
+                        pz /= pn
+                        for i in range(nseg):
+                            f = segment[i]
+                            cx = (1.0 - f) * N0[0] + f * px
+                            cy = (1.0 - f) * N0[1] + f * py
+                            cz = (1.0 - f) * N0[2] + f * pz
+                            cn = max(np.sqrt(cx * cx + cy * cy + cz * cz), 1e-12)
+                            cands[i, 0] = cx / cn
+                            cands[i, 1] = cy / cn
+                            cands[i, 2] = cz / cn
+                        ncand = nseg
+                    else:
+                        cands[0, 0] = N0[0]
+                        cands[0, 1] = N0[1]
+                        cands[0, 2] = N0[2]
+                        ncand = 1
+                    best, alt = _grid_fast(
+                        cands, ncand, y, wy, wsh, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe,
+                        n_grid, chain, max_slope, d, s, h, wd, Rdc, thv, t0[:M], t1[:M], thbv, th2v,
+                        n_split,
                     )
-                    if cs <= c_naive:
-                        cst, cv = cs, cvs
+                    for j in range(M):
+                        thv[j] = thbv[j]
+                    _clip(thv, m, use_lobe, max_slope, lo, hi)
+                    cst, cv = _lm_mom(
+                        thv, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, False,
+                        iters_naive, max_slope, lo, hi, a, b, sc, sk, 0, drop, dn, dtr, Fa, Fn,
+                        G, R, Gn, Rn, an, bn, thn[:M], step[:M], S[:M, :M], T[:, :M], GT[:, :M], rr,
+                        Gc, tol, mss, mls, cnt,
+                    )
+                    if use_lobe and alt < second * cst:
+                        # second start: the best node of the other shininess region
+                        _clip(th2v, m, use_lobe, max_slope, lo, hi)
+                        c2, cv2 = _lm_mom(
+                            th2v, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, False,
+                            iters_naive, max_slope, lo, hi, a2, b2, sc, sk, 0, drop, dn, dtr, Fa, Fn,
+                            G, R, Gn, Rn, an, bn, thn[:M], step[:M], S[:M, :M], T[:, :M], GT[:, :M], rr,
+                            Gc, tol, mss, mls, cnt,
+                        )
+                        if c2 < cst:
+                            cst, cv = c2, cv2
+                            for j in range(M):
+                                thv[j] = th2v[j]
+                            for c in range(C):
+                                a[c] = a2[c]
+                                b[c] = b2[c]
+                    if censor and has_sat:
+                        # censored cost of the naive answer (the same colour solve as numpy's)
+                        for j in range(M):
+                            thbv[j] = thv[j]
+                        _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa)
+                        _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
+                        for i in range(nss):
+                            dropb[i] = False
+                        c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
+                        if use_lobe:
+                            # stage 2: re-scan n under censoring at the naive normal, then LM
+                            thv[m] = _rescan_mom(
+                                thv, m, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, y, wsh, wy, Syy, n_grid, chain, sc, sk,
+                                nss, drop, dn, Fn, G, R, a, b,
+                            )
+                        cs, cvs = _lm_mom(
+                            thv, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, True,
+                            iters_censored, max_slope, lo, hi, a, b, sc, sk, nss, drop, dn, dtr, Fa, Fn,
+                            G, R, Gn, Rn, an, bn, thn[:M], step[:M], S[:M, :M], T[:, :M], GT[:, :M], rr,
+                            Gc, tol, mss, mls, cnt,
+                        )
+                        if cs <= c_naive:
+                            cst, cv = cs, cvs
+                        else:
+                            for j in range(M):
+                                thv[j] = thbv[j]
+                            for c in range(C):
+                                a[c] = ab[c]
+                                b[c] = bbv[c]
+                            for i in range(nss):
+                                drop[i] = dropb[i]
+                            cst, cv = c_naive, False
+                        act = 0.0
+                        for k in range(K):
+                            act += wsh[k]
+                        act *= C
+                        for i in range(nss):
+                            if drop[i]:
+                                act -= 1.0
+                    else:
+                        act = 0.0
+                        for k in range(K):
+                            act += wsh[k]
+                        act *= C
+                    if use_lobe:
+                        for j in range(M):
+                            th_l[p, j] = thv[j]
+                        for c in range(C):
+                            al[p, c] = a[c]
+                            bl[p, c] = b[c]
+                        cl[p] = cst
+                        vl[p] = cv
+                        actl[p] = act
+                        nsh_l[p] = nfl
                     else:
                         for j in range(M):
-                            th[j] = thb[j]
+                            th_d[p, j] = thv[j]
                         for c in range(C):
-                            a[c] = ab[c]
-                            b[c] = bbv[c]
-                            for k in range(K):
-                                W[c, k] = Wb[c, k]
-                        cst, cv = c_naive, False
-                    act = 0.0
-                    for c in range(C):
-                        for k in range(K):
-                            act += W[c, k]
-                    active[p] = act
-                else:
-                    act = 0.0
-                    for k in range(K):
-                        act += wsh[k]
-                    active[p] = act * C
-                for j in range(M):
-                    theta[p, j] = th[j]
-                for c in range(C):
-                    alpha[p, c] = a[c]
-                    beta[p, c] = b[c]
-                cost[p] = cst
-                conv[p] = cv
-        return theta, alpha, beta, cost, conv, active
+                            ad[p, c] = a[c]
+                        cd[p] = cst
+                        vd[p] = cv
+                        actd[p] = act
+                        nsh_d[p] = nfl
+                n_iter[p] = cnt[0]
+        return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter
+
 
 
 def threads() -> int:

@@ -309,10 +309,11 @@ class CaptureSpec:
 
     def describe(self) -> str:
         """One line for progress output."""
+        dropped = ", ".join(self.dropped_lights)
         return (
             f"{self.n_lights} images {self.width} x {self.height} x {self.channels} {self.dtype}, "
             f"lights as {self.light_kind}, {self.colorspace}"
-            + (f"; left out below the horizon: {', '.join(self.dropped_lights)}" if self.dropped_lights else "")
+            + (f"; left out below the horizon: {dropped}" if dropped else "")
         )
 
 

@@ -213,20 +213,21 @@ def from_synth(sc, colorspace: str | None = None) -> EvalCapture:
     )
 
 
-def load_folder(folder: Path, source: str = "real") -> EvalCapture:
+def load_folder(folder: Path, source: str = "real", *, drop_below_horizon: bool = False) -> EvalCapture:
     """Read one capture folder (``.lp`` + images, optional ``capture.toml``) into memory.
 
     Validation is ``workflow.capture.validate_capture`` and decoding ``workflow.imageio.read_image``
     (the code ``workflow ingest`` runs), so a bad folder fails here with the message it would fail
     with there. Values are normalised so that the capture's ``saturation`` level is 1.0 and
     linearised with ``paintlight.color.decode``; samples at or above ``saturation`` are flagged
-    saturated.
+    saturated. ``drop_below_horizon`` leaves out lights with z <= 0, as ``workflow ingest
+    --drop-below-horizon`` does.
     """
     from paintlight.color import decode
     from workflow import capture as wcap
     from workflow import imageio
 
-    spec = wcap.validate_capture(Path(folder))
+    spec = wcap.validate_capture(Path(folder), drop_below_horizon=drop_below_horizon)
     images = np.empty((spec.n_lights, spec.height, spec.width, spec.channels), np.float32)
     sat = np.empty(images.shape, bool)
     level = float(spec.saturation)
@@ -235,7 +236,7 @@ def load_folder(folder: Path, source: str = "real") -> EvalCapture:
         sat[i] = a >= level
         images[i] = decode(np.minimum(a.astype(np.float32) / level, 1.0), spec.colorspace)
     cam = None if spec.camera_mm is None else np.asarray(spec.camera_mm, dtype=np.float64)
-    return EvalCapture(
+    cap = EvalCapture(
         id=spec.id,
         images=images,
         saturated=sat,
@@ -248,6 +249,9 @@ def load_folder(folder: Path, source: str = "real") -> EvalCapture:
         metadata=dict(spec.metadata or {}),
         source=source,
     )
+    if spec.dropped_lights:
+        cap.note = "left out below the horizon: " + ", ".join(spec.dropped_lights)
+    return cap
 
 
 def load_collection(collection: Path, source: str = "real", only: Sequence[str] | None = None) -> list:

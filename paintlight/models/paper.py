@@ -173,7 +173,6 @@ class PaperModel(Model):
         geo = _kernel.Geometry(rig, geometry.arc_axis(Lmean), self.max_tilt)
         m = geo.m
         require_lights(K, self.n_params(C, m), self.name)
-        X = lobe_vectors(L, V, self.lobe)
 
         kd = np.zeros((P, C), np.float32)
         ks = np.zeros((P, C), np.float32)
@@ -183,7 +182,6 @@ class PaperModel(Model):
         rms = np.zeros(P, np.float32)
         conv = np.zeros(P, bool)
         n_sh = np.zeros(P, np.int16)
-        n_sat = np.minimum(sat.any(axis=2).sum(axis=1), np.iinfo(np.int16).max).astype(np.int16)
         kw = dict(
             lobe=self.lobe,
             censor=self.censor,
@@ -193,47 +191,60 @@ class PaperModel(Model):
             shadow_floor=self.shadow_floor,
             iters_naive=self.iters_naive,
             iters_censored=self.iters_censored,
-            engine=self.engine,
         )
-        for p0 in range(0, P, self.block):
-            sl = slice(p0, min(P, p0 + self.block))
-            Y = np.ascontiguousarray(stack[sl].transpose(0, 2, 1))
-            S = np.ascontiguousarray(sat[sl].transpose(0, 2, 1)) if sat[sl].any() else None
+        do_lobe, do_diffuse = self.mode in ("paper", "auto"), self.mode in ("diffuse", "auto")
 
-            Lc, Xc = _components(L, sl, K), _components(X, sl, K)
-            res = {}
-            if self.mode in ("paper", "auto"):
-                res["lobe"] = _kernel.fit_block(
-                    Y, S, Lc, Xc, geo, use_lobe=True, n_params=self.n_params(C, m), **kw
+        def blocks():
+            """(slice, lobe result, diffuse result) per block of the fit."""
+            if self.engine == "numba":
+                # one fused parallel pass over every pixel: no per-block copies
+                rl, rd, nsat, _ = _kernel.fit_pixels_numba(
+                    stack, sat, L, V, geo, do_lobe=do_lobe, do_diffuse=do_diffuse,
+                    n_params_lobe=2 * C + m + 1,
+                    n_params_diffuse=C + m, **kw,
                 )
-            if self.mode in ("diffuse", "auto"):
-                res["diffuse"] = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=False, n_params=C + m, **kw)
+                blocks.n_sat = nsat
+                yield slice(0, P), rl, rd
+                return
+            X = lobe_vectors(L, V, self.lobe)
+            for p0 in range(0, P, self.block):
+                sl = slice(p0, min(P, p0 + self.block))
+                Y = np.ascontiguousarray(stack[sl].transpose(0, 2, 1))
+                S = np.ascontiguousarray(sat[sl].transpose(0, 2, 1)) if sat[sl].any() else None
+                Lc, Xc = _components(L, sl, K), _components(X, sl, K)
+                rl = rd = None
+                if do_lobe:
+                    rl = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=True, n_params=2 * C + m + 1, **kw)
+                if do_diffuse:
+                    rd = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=False, n_params=C + m, **kw)
+                yield sl, rl, rd
+
+        blocks.n_sat = None
+        for sl, rl, rd in blocks():
+            Pb = sl.stop - sl.start
             if self.mode == "auto":
-                rl, rd = res["lobe"], res["diffuse"]
                 b_l = bic(rl["cost"], rl["active"], 2 * C + m + 1, self.noise_floor)
                 b_d = bic(rd["cost"], rl["active"], C + m, self.noise_floor)
                 keep = b_l < b_d
             else:
-                keep = np.full(Y.shape[0], self.mode == "paper")
-            rl = res.get("lobe")
-            rd = res.get("diffuse")
+                keep = np.full(Pb, self.mode == "paper")
             pick = rl if rd is None else (rd if rl is None else None)
             if pick is None:
                 # per-pixel choice between the two fits
-                alpha, cost, cv, sh, act = (
+                alpha, cost, cv, nsh, act = (
                     _kernel._select(keep, rl[k], rd[k])
-                    for k in ("alpha", "cost", "converged", "shadow", "active")
+                    for k in ("alpha", "cost", "converged", "n_shadow", "active")
                 )
                 beta = np.where(keep[:, None], rl["beta"], 0.0)
                 tg = _kernel._select(keep, rl["theta"][:, :m], rd["theta"][:, :m])
                 logn = np.where(keep, rl["theta"][:, m], np.log(self.n_min))
             else:
-                alpha, cost, cv, sh, act = (
-                    pick[k] for k in ("alpha", "cost", "converged", "shadow", "active")
+                alpha, cost, cv, nsh, act = (
+                    pick[k] for k in ("alpha", "cost", "converged", "n_shadow", "active")
                 )
                 beta = pick["beta"]
                 tg = pick["theta"][:, :m]
-                logn = pick["theta"][:, m] if pick is rl else np.full(Y.shape[0], np.log(self.n_min))
+                logn = pick["theta"][:, m] if pick is rl else np.full(Pb, np.log(self.n_min))
             a, b = geo.slopes(np.asarray(tg))
             Nn, _ = _kernel.normals_from_slopes(a, b)
             kd[sl] = alpha
@@ -243,7 +254,11 @@ class PaperModel(Model):
             lobe[sl] = np.where(keep, _LOBE_CODE[self.lobe], LOBE_NONE)
             rms[sl] = np.sqrt(np.maximum(cost, 0.0) / np.maximum(act, 1))
             conv[sl] = cv
-            n_sh[sl] = sh.sum(axis=1)
+            n_sh[sl] = nsh
+        if blocks.n_sat is not None:
+            n_sat = np.minimum(blocks.n_sat, np.iinfo(np.int16).max).astype(np.int16)
+        else:
+            n_sat = np.minimum(sat.any(axis=2).sum(axis=1), np.iinfo(np.int16).max).astype(np.int16)
         params = {"kd": kd, "ks": ks, "normal": normal, "shininess": shin, "lobe": lobe}
         for v in params.values():
             np.nan_to_num(v, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
