@@ -329,6 +329,7 @@ def lm_step(ev: Eval, lam, M: int, m: int, use_lobe: bool):
     diag = np.einsum("pjj->pj", S).copy()
     floor = 1e-6 * np.max(np.abs(diag), axis=1, keepdims=True) + 1e-12
     damp = lam[:, None] * (np.maximum(diag, 0) + floor)
+    S0 = S
     S = S + damp[:, :, None] * np.eye(M)
     try:
         step = np.linalg.solve(S, rhs[..., None])[..., 0]
@@ -341,12 +342,17 @@ def lm_step(ev: Eval, lam, M: int, m: int, use_lobe: bool):
     if use_lobe:
         lim[m] = MAX_LOGN_STEP
     scale = np.max(np.abs(step) / lim, axis=1, keepdims=True)
-    return step / np.maximum(scale, 1.0)
+    step = step / np.maximum(scale, 1.0)
+    # the Gauss-Newton model's cost reduction for this step: 2 step.rhs - step^T S step
+    pred = 2.0 * np.einsum("pj,pj->p", step, rhs) - np.einsum("pj,pjl,pl->p", step, S0, step)
+    return step, pred
 
 
 MAX_SLOPE_STEP = 0.15
 #: LM stops when an accepted step changes the cost by less than this fraction
 LM_TOL = 1e-5
+#: ... or, before trying it, when the step's predicted change is below PRED_TOL * LM_TOL
+PRED_TOL = 0.5
 #: shininess regions of the coarse search (broad lobes: n <= N_SPLIT); the best node of the
 #: other region is a second LM start where its cost is below SECOND_START x the first result
 N_SPLIT = 9.0
@@ -548,14 +554,17 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
         evs = Eval()
         evs.F, evs.W, evs.r = ev.F[act], ev.W[act], ev.r[act]
         evs.alpha, evs.beta = alpha[act], beta[act]
-        step = lm_step(evs, lam[act], M, m, use_lobe)
+        step, pred = lm_step(evs, lam[act], M, m, use_lobe)
         th_old = theta[act]
         th_new = _clip_theta(th_old + step, geo, use_lobe, logn_lo, logn_hi)
         ev_new = evaluate_theta(th_new, geo, sub, use_lobe, censor, W0=evs.W, deriv=True)
         old = cost[act]
-        acc = ev_new.cost < old
+        # converged without trying the step when the model predicts a change below the
+        # tolerance (the trial would only confirm it: one evaluation saved per start)
+        done = pred <= PRED_TOL * tol * old + 1e-14
+        acc = (ev_new.cost < old) & ~done
         moved = np.max(np.abs(th_new - th_old), axis=1)
-        small = (np.abs(old - ev_new.cost) <= tol * old + 1e-14) | (moved < 1e-7)
+        small = (np.abs(old - ev_new.cost) <= tol * old + 1e-14) | (moved < 1e-7) | done
         lam[act] = np.where(acc, np.maximum(lam[act] / 3.0, 1e-7), np.minimum(lam[act] * 8.0, 1e8))
         conv[act] = small | (lam[act] >= 1e8)
         # accept
@@ -719,7 +728,8 @@ def fit_pixels_numba(
     L3 = L if L.ndim == 3 else L[None]
     V2 = np.asarray(V, np.float64).reshape(-1, 3)
     lo_r, hi_r = int(np.floor(0.15 * K)), max(int(np.ceil(0.8 * K)) - 1, 0)
-    out = nb.fit_fused(
+    out = nb.run_parallel(
+        nb.fit_fused,
         np.ascontiguousarray(stack, dtype=np.float32),
         np.ascontiguousarray(sat, dtype=bool),
         np.ascontiguousarray(L3, dtype=np.float32),
@@ -740,6 +750,7 @@ def fit_pixels_numba(
         int(iters_naive),
         int(iters_censored),
         LM_TOL,
+        PRED_TOL,
         MAX_SLOPE_STEP,
         MAX_LOGN_STEP,
         N_SPLIT,
@@ -751,11 +762,11 @@ def fit_pixels_numba(
         lo_r,
         hi_r,
     )
-    th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter = out
+    th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter, alt_ratio = out
     res_l = res_d = None
     if do_lobe:
         res_l = {"theta": th_l, "alpha": al, "beta": bl, "cost": cl, "converged": vl, "active": actl,
-                 "n_shadow": nsh_l}
+                 "n_shadow": nsh_l, "alt_ratio": alt_ratio}
     if do_diffuse:
         res_d = {"theta": th_d, "alpha": ad, "beta": np.zeros_like(ad), "cost": cd, "converged": vd,
                  "active": actd, "n_shadow": nsh_d}

@@ -18,6 +18,10 @@ import numpy as np
 
 from paintlight._kernel_params import KS_MAX
 
+#: ln 2 split for the argument reduction of exp (Cody and Waite)
+LN2_HI = 6.93147180369123816490e-01
+LN2_LO = 1.90821492927058770002e-10
+
 AVAILABLE = False
 if os.environ.get("PAINTLIGHT_NUMBA", "1") != "0":
     try:  # numba is an optional extra ("fast")
@@ -43,55 +47,6 @@ if AVAILABLE:
         inv = 1.0 / np.sqrt(1.0 + a * a + b * b)
         return a * inv, b * inv, inv, inv
 
-    @njit(cache=True, fastmath=_FM)
-    def _features(th, m, ux, uy, use_lobe, deriv, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds):
-        """d, s and (deriv) Dd[j], Ds[j] (j < m geo, Ds[m] = ds/dlog n) into the buffers."""
-        K = d.shape[0]
-        th1 = th[1] if m == 2 else 0.0
-        Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
-        n = np.exp(th[m]) if use_lobe else 1.0
-        for k in range(K):
-            c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
-            d[k] = c if c > 0.0 else 0.0
-            if deriv:
-                for j in range(m):
-                    if m == 1:
-                        ex, ey = ux, uy
-                    elif j == 0:
-                        ex, ey = 1.0, 0.0
-                    else:
-                        ex, ey = 0.0, 1.0
-                    if c > 0.0:
-                        Le = Lx[k] * ex + Ly[k] * ey
-                        Ne = Nx * ex + Ny * ey
-                        Dd[j, k] = (Le - c * Ne) * inv
-                    else:
-                        Dd[j, k] = 0.0
-            if use_lobe:
-                h = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
-                if h > 0.0:
-                    lh = np.log(h)
-                    sv = np.exp(n * lh)
-                else:
-                    lh = 0.0
-                    sv = 0.0
-                s[k] = sv
-                if deriv:
-                    for j in range(m):
-                        if m == 1:
-                            ex, ey = ux, uy
-                        elif j == 0:
-                            ex, ey = 1.0, 0.0
-                        else:
-                            ex, ey = 0.0, 1.0
-                        if h > 0.0:
-                            Xe = Xx[k] * ex + Xy[k] * ey
-                            Ne = Nx * ex + Ny * ey
-                            Ds[j, k] = n * sv / h * (Xe - h * Ne) * inv
-                        else:
-                            Ds[j, k] = 0.0
-                    Ds[m, k] = n * lh * sv if h > 0.0 else 0.0
-
     @njit(cache=True, inline="always", fastmath=_FM)
     def _nnls2_free(Sdd, Sds, Sss, Rd, Rs):
         det = Sdd * Sss - Sds * Sds
@@ -115,47 +70,6 @@ if AVAILABLE:
             b = KS_MAX
             a = max(Rd - KS_MAX * Sds, 0.0) / Sdd if Sdd > 0 else 0.0
         return a, b
-
-    @njit(cache=True, fastmath=_FM)
-    def _colours(y, sat, wsh, W, d, s, use_lobe, censor_on, inner, alpha, beta):
-        """Colours and censored cost; W (C, K) is the active set in and out. Returns cost."""
-        C, K = y.shape
-        passes = inner if censor_on else 1
-        cost = 0.0
-        for _ in range(passes):
-            for c in range(C):
-                Sdd = 0.0
-                Sds = 0.0
-                Sss = 0.0
-                Rd = 0.0
-                Rs = 0.0
-                for k in range(K):
-                    w = W[c, k]
-                    if w != 0.0:
-                        Sdd += w * d[k] * d[k]
-                        Rd += w * y[c, k] * d[k]
-                        if use_lobe:
-                            Sds += w * d[k] * s[k]
-                            Sss += w * s[k] * s[k]
-                            Rs += w * y[c, k] * s[k]
-                if use_lobe:
-                    a, b = _nnls2(Sdd, Sds, Sss, Rd, Rs)
-                else:
-                    a = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
-                    b = 0.0
-                alpha[c] = a
-                beta[c] = b
-            cost = 0.0
-            for c in range(C):
-                for k in range(K):
-                    r = y[c, k] - alpha[c] * d[k] - beta[c] * s[k]
-                    w = wsh[k]
-                    if censor_on:
-                        if sat[c, k] and r <= 0.0:
-                            w = 0.0
-                        W[c, k] = w
-                    cost += w * r * r
-        return cost
 
     @njit(cache=True, fastmath=_FM)
     def _solve(S, b, M):
@@ -183,102 +97,6 @@ if AVAILABLE:
             b[i] = acc / S[i, i]
 
     @njit(cache=True, fastmath=_FM)
-    def _step(y, W, d, s, Dd, Ds, alpha, beta, m, M, use_lobe, lam, max_slope_step, max_logn_step, out, wk):
-        C, K = y.shape
-        nb = 2 if use_lobe else 1
-        # views into the caller's workspace: no allocation in the inner loop
-        S = wk[0 : M * M].reshape((M, M))
-        rhs = wk[M * M : M * M + M]
-        g = wk[M * M + M : M * M + 2 * M]
-        B = wk[M * M + 2 * M : M * M + 4 * M].reshape((2, M))
-        S[:, :] = 0.0
-        rhs[:] = 0.0
-        for c in range(C):
-            a = alpha[c]
-            bb = beta[c]
-            A00 = 0.0
-            A01 = 0.0
-            A11 = 0.0
-            B[:, :] = 0.0
-            e0 = 0.0
-            e1 = 0.0
-            for k in range(K):
-                w = W[c, k]
-                if w == 0.0:
-                    continue
-                r = y[c, k] - a * d[k] - bb * s[k]
-                for j in range(m):
-                    g[j] = a * Dd[j, k] + (bb * Ds[j, k] if use_lobe else 0.0)
-                if use_lobe:
-                    g[m] = bb * Ds[m, k]
-                A00 += w * d[k] * d[k]
-                e0 += w * r * d[k]
-                if use_lobe:
-                    A01 += w * d[k] * s[k]
-                    A11 += w * s[k] * s[k]
-                    e1 += w * r * s[k]
-                for j in range(M):
-                    B[0, j] += w * d[k] * g[j]
-                    if use_lobe:
-                        B[1, j] += w * s[k] * g[j]
-                    rhs[j] += w * r * g[j]
-                    for l2 in range(M):
-                        S[j, l2] += w * g[j] * g[l2]
-            fa = 1.0 if a > 0 else 0.0
-            fb = 1.0 if (use_lobe and bb > 0) else 0.0
-            if nb == 2:
-                a00 = A00 * fa + (1.0 - fa)
-                a11 = A11 * fb + (1.0 - fb)
-                a01 = A01 * fa * fb
-                ridge = 1e-9 * (a00 + a11)
-                a00 += ridge
-                a11 += ridge
-                det = a00 * a11 - a01 * a01
-                if abs(det) < 1e-300:
-                    det = 1e-300
-                i00 = a11 / det
-                i11 = a00 / det
-                i01 = -a01 / det
-                for j in range(M):
-                    B[0, j] *= fa
-                    B[1, j] *= fb
-                e0 *= fa
-                e1 *= fb
-                for j in range(M):
-                    AiB0 = i00 * B[0, j] + i01 * B[1, j]
-                    AiB1 = i01 * B[0, j] + i11 * B[1, j]
-                    rhs[j] -= AiB0 * e0 + AiB1 * e1
-                    for l2 in range(M):
-                        S[l2, j] -= B[0, l2] * AiB0 + B[1, l2] * AiB1
-            else:
-                a00 = A00 * fa + (1.0 - fa)
-                if a00 < 1e-300:
-                    a00 = 1e-300
-                for j in range(M):
-                    B[0, j] *= fa
-                e0 *= fa
-                for j in range(M):
-                    AiB0 = B[0, j] / a00
-                    rhs[j] -= AiB0 * e0
-                    for l2 in range(M):
-                        S[l2, j] -= B[0, l2] * AiB0
-        dmax = 0.0
-        for j in range(M):
-            dmax = max(dmax, abs(S[j, j]))
-        floor = 1e-6 * dmax + 1e-12
-        for j in range(M):
-            S[j, j] += lam * (max(S[j, j], 0.0) + floor)
-        _solve(S, rhs, M)
-        scale = 1.0
-        for j in range(M):
-            if not np.isfinite(rhs[j]):
-                rhs[j] = 0.0
-            lim = max_logn_step if (use_lobe and j == m) else max_slope_step
-            scale = max(scale, abs(rhs[j]) / lim)
-        for j in range(M):
-            out[j] = rhs[j] / scale
-
-    @njit(cache=True, fastmath=_FM)
     def _clip(th, m, use_lobe, max_slope, lo, hi):
         for j in range(m):
             th[j] = min(max(th[j], -max_slope), max_slope)
@@ -286,114 +104,76 @@ if AVAILABLE:
             th[m] = min(max(th[m], lo), hi)
 
     @njit(cache=True, fastmath=_FM)
-    def _lm(
-        th,
-        y,
-        sat,
-        wsh,
-        W,
-        Lx,
-        Ly,
-        Lz,
-        Xx,
-        Xy,
-        Xz,
-        m,
-        ux,
-        uy,
-        use_lobe,
-        censor_on,
-        iters,
-        max_slope,
-        lo,
-        hi,
-        alpha,
-        beta,
-        d,
-        s,
-        Dd,
-        Ds,
-        tol,
-        mss,
-        mls,
-        wk,
-        cnt,
-    ):
-        """LM from ``th`` (in place). W, alpha, beta in/out. Returns (cost, converged).
+    def _powlog(h, n, s, lh, ib, mb, eb):
+        """``s = h^n`` and ``lh = log h`` (both 0 where ``h <= 0``) in loops the compiler vectorises.
 
-        The trial point's features are computed with their derivatives, so an accepted trial
-        needs no second evaluation (the numpy engine does the same)."""
-        C, K = y.shape
-        M = th.shape[0]
-        _features(th, m, ux, uy, use_lobe, True, Lx, Ly, Lz, Xx, Xy, Xz, d, s, Dd, Ds)
-        for c in range(C):
-            for k in range(K):
-                W[c, k] = wsh[k]
-        cost = _colours(y, sat, wsh, W, d, s, use_lobe, censor_on, 3, alpha, beta)
-        lam = 1e-3
-        conv = False
-        o = 0
-        step = wk[o : o + M]
-        o += M
-        thn = wk[o : o + M]
-        o += M
-        an = wk[o : o + C]
-        o += C
-        bn = wk[o : o + C]
-        o += C
-        Wn = wk[o : o + C * K].reshape((C, K))
-        o += C * K
-        dn = wk[o : o + K]
-        o += K
-        sn = wk[o : o + K]
-        o += K
-        Ddn = wk[o : o + Dd.shape[0] * K].reshape((Dd.shape[0], K))
-        o += Dd.shape[0] * K
-        Dsn = wk[o : o + Ds.shape[0] * K].reshape((Ds.shape[0], K))
-        o += Ds.shape[0] * K
-        wstep = wk[o:]
-        for _ in range(iters):
-            cnt[0] += 1
-            _step(y, W, d, s, Dd, Ds, alpha, beta, m, M, use_lobe, lam, mss, mls, step, wstep)
-            moved = 0.0
-            for j in range(M):
-                thn[j] = th[j] + step[j]
-            _clip(thn, m, use_lobe, max_slope, lo, hi)
-            for j in range(M):
-                moved = max(moved, abs(thn[j] - th[j]))
-            _features(thn, m, ux, uy, use_lobe, True, Lx, Ly, Lz, Xx, Xy, Xz, dn, sn, Ddn, Dsn)
-            for c in range(C):
-                for k in range(K):
-                    Wn[c, k] = W[c, k]
-            cn = _colours(y, sat, wsh, Wn, dn, sn, use_lobe, censor_on, 3, an, bn)
-            acc = cn < cost
-            small = abs(cost - cn) <= tol * cost + 1e-14 or moved < 1e-7
-            if acc:
-                lam = max(lam / 3.0, 1e-7)
-                for j in range(M):
-                    th[j] = thn[j]
-                for c in range(C):
-                    alpha[c] = an[c]
-                    beta[c] = bn[c]
-                    for k in range(K):
-                        W[c, k] = Wn[c, k]
-                for k in range(K):
-                    d[k] = dn[k]
-                    s[k] = sn[k]
-                    for j in range(Dd.shape[0]):
-                        Dd[j, k] = Ddn[j, k]
-                    for j in range(Ds.shape[0]):
-                        Ds[j, k] = Dsn[j, k]
-                cost = cn
-            else:
-                lam = min(lam * 8.0, 1e8)
-            if small or lam >= 1e8:
-                conv = True
-                break
-        return cost, conv
+        libm's scalar exp and log were most of an LM iteration. Here ``log`` splits ``h = m 2^e``
+        with ``m`` in [sqrt(1/2), sqrt(2)) by bit operations and sums ``2 atanh((m-1)/(m+1))`` to
+        ``f^21`` (|f| <= 0.172: error below 1e-16); ``exp`` reduces ``x = k ln 2 + r``, |r| <= ln2/2,
+        and sums the Taylor series of ``e^r`` to ``r^13`` (error below 1e-16), times ``2^k`` built
+        from bits. Measured against libm: relative error of ``s`` below 1e-13 for n up to 500.
+        ``h`` below 1e-300 is treated as 1e-300 (``s`` underflows to 0 long before)."""
+        K = h.shape[0]
+        for k in range(K):
+            hk = h[k]
+            eb[k] = hk if hk > 1e-300 else 1e-300
+        bits = eb.view(np.int64)
+        for k in range(K):
+            b = bits[k]
+            e = (b >> 52) - 1023
+            ib[k] = (b & 0x000FFFFFFFFFFFFF) | 0x3FF0000000000000
+            mb[k] = e
+        mf = ib.view(np.float64)
+        for k in range(K):
+            mm = mf[k]
+            e = mb[k]
+            big = mm > 1.4142135623730951
+            mm = mm * 0.5 if big else mm
+            e = e + 1.0 if big else e
+            f = (mm - 1.0) / (mm + 1.0)
+            f2 = f * f
+            p = 1.0 / 21.0
+            p = p * f2 + 1.0 / 19.0
+            p = p * f2 + 1.0 / 17.0
+            p = p * f2 + 1.0 / 15.0
+            p = p * f2 + 1.0 / 13.0
+            p = p * f2 + 1.0 / 11.0
+            p = p * f2 + 1.0 / 9.0
+            p = p * f2 + 1.0 / 7.0
+            p = p * f2 + 1.0 / 5.0
+            p = p * f2 + 1.0 / 3.0
+            p = p * f2 + 1.0
+            lh[k] = e * LN2_HI + (2.0 * f * p + e * LN2_LO)
+        for k in range(K):
+            lh[k] = lh[k] if h[k] > 0.0 else 0.0
+        for k in range(K):
+            x = n * lh[k]
+            x = x if x > -700.0 else -700.0
+            kk = np.floor(x * 1.4426950408889634 + 0.5)
+            r = (x - kk * LN2_HI) - kk * LN2_LO
+            q = 1.0 / 6227020800.0
+            q = q * r + 1.0 / 479001600.0
+            q = q * r + 1.0 / 39916800.0
+            q = q * r + 1.0 / 3628800.0
+            q = q * r + 1.0 / 362880.0
+            q = q * r + 1.0 / 40320.0
+            q = q * r + 1.0 / 5040.0
+            q = q * r + 1.0 / 720.0
+            q = q * r + 1.0 / 120.0
+            q = q * r + 1.0 / 24.0
+            q = q * r + 1.0 / 6.0
+            q = q * r + 0.5
+            q = q * r + 1.0
+            q = q * r + 1.0
+            s[k] = q
+            mb[k] = kk
+        for k in range(K):
+            ib[k] = (np.int64(mb[k]) + 1023) << 52
+        for k in range(K):
+            s[k] = s[k] * mf[k] if h[k] > 0.0 else 0.0
 
     @njit(cache=True, fastmath=_FM)
-    def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb):
+    def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
         """Basis rows and derivatives into ``Fb`` (nF, K), the layout of ``_kernel.features``:
         d, [s], dd_j (m), [ds_j (m), ds/dlog n]."""
         K = Lx.shape[0]
@@ -415,23 +195,21 @@ if AVAILABLE:
                 Fb[nb + 1, k] = (Ly[k] - c * Ne1) * inv if lit else 0.0
         if use_lobe:
             n = np.exp(th[m])
+            hb = wb[0]
+            lhb = wb[1]
+            sb = wb[2]
             for k in range(K):
-                hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
-                if hk > 0.0:
-                    lh = np.log(hk)
-                    sv = np.exp(n * lh)
-                    nsh = n * sv / hk
-                    Fb[1, k] = sv
-                    Fb[nb + m, k] = nsh * (Xx[k] * e0x + Xy[k] * e0y - hk * Ne0) * inv
-                    if m == 2:
-                        Fb[nb + m + 1, k] = nsh * (Xy[k] - hk * Ne1) * inv
-                    Fb[nb + 2 * m, k] = n * lh * sv
-                else:
-                    Fb[1, k] = 0.0
-                    Fb[nb + m, k] = 0.0
-                    if m == 2:
-                        Fb[nb + m + 1, k] = 0.0
-                    Fb[nb + 2 * m, k] = 0.0
+                hb[k] = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+            _powlog(hb, n, sb, lhb, wi, wb[3], wb[4])
+            for k in range(K):
+                hk = hb[k]
+                sv = sb[k]
+                nsh = n * sv / hk if hk > 0.0 else 0.0
+                Fb[1, k] = sv
+                Fb[nb + m, k] = nsh * (Xx[k] * e0x + Xy[k] * e0y - hk * Ne0) * inv
+                if m == 2:
+                    Fb[nb + m + 1, k] = nsh * (Xy[k] - hk * Ne1) * inv
+                Fb[nb + 2 * m, k] = n * lhb[k] * sv
 
     @njit(cache=True, fastmath=_FM)
     def _gram(Fb, nF, wsh, wy, G, R):
@@ -449,173 +227,6 @@ if AVAILABLE:
                 for k in range(K):
                     acc += wy[c, k] * Fb[i, k]
                 R[c, i] = acc
-
-    @njit(cache=True, fastmath=_FM)
-    def _colours_gram(G, R, Syy, use_lobe, alpha, beta):
-        """Closed-form non-negative colours and the cost from the moments (shared weights)."""
-        C = R.shape[0]
-        cost = Syy
-        Sdd = G[0, 0]
-        for c in range(C):
-            Rd = R[c, 0]
-            if use_lobe:
-                Sds = G[0, 1]
-                Sss = G[1, 1]
-                Rs = R[c, 1]
-                a, b = _nnls2(Sdd, Sds, Sss, Rd, Rs)
-                cost += a * a * Sdd + 2 * a * b * Sds + b * b * Sss - 2 * (a * Rd + b * Rs)
-            else:
-                a = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
-                b = 0.0
-                cost += a * a * Sdd - 2 * a * Rd
-            alpha[c] = a
-            beta[c] = b
-        return max(cost, 0.0)
-
-    @njit(cache=True, fastmath=_FM)
-    def _step_gram(G, R, alpha, beta, m, M, use_lobe, lam, mss, mls, out, S, T, GT, rr):
-        """``_step`` from the moments ``G``, ``R`` (weights shared by the channels: the naive
-        stage). Same Schur complement, bounds handling, damping and trust region."""
-        C = R.shape[0]
-        nb = 2 if use_lobe else 1
-        nF = nb + m + (m + 1 if use_lobe else 0)
-        for i in range(M):
-            out[i] = 0.0
-            for j in range(M):
-                S[i, j] = 0.0
-        for c in range(C):
-            a = alpha[c]
-            bb = beta[c]
-            for i in range(nF):
-                for j in range(M):
-                    T[i, j] = 0.0
-            for j in range(m):
-                T[nb + j, j] = a
-                if use_lobe:
-                    T[nb + m + j, j] = bb
-            if use_lobe:
-                T[nb + 2 * m, m] = bb
-            # GT = G T, residual moments rr = R_c - a G[0] - b G[1]
-            for i in range(nF):
-                rr[i] = R[c, i] - a * G[0, i] - (bb * G[1, i] if use_lobe else 0.0)
-                for j in range(M):
-                    acc = 0.0
-                    for l2 in range(nF):
-                        acc += G[i, l2] * T[l2, j]
-                    GT[i, j] = acc
-            # D += T^T G T ; f += T^T rr
-            for j in range(M):
-                accf = 0.0
-                for i in range(nF):
-                    accf += T[i, j] * rr[i]
-                out[j] += accf
-                for l2 in range(M):
-                    acc = 0.0
-                    for i in range(nF):
-                        acc += T[i, j] * GT[i, l2]
-                    S[j, l2] += acc
-            fa = 1.0 if a > 0 else 0.0
-            if use_lobe:
-                fb = 1.0 if bb > 0 else 0.0
-                a00 = G[0, 0] * fa + (1.0 - fa)
-                a11 = G[1, 1] * fb + (1.0 - fb)
-                a01 = G[0, 1] * fa * fb
-                ridge = 1e-9 * (a00 + a11)
-                a00 += ridge
-                a11 += ridge
-                det = a00 * a11 - a01 * a01
-                if abs(det) < 1e-300:
-                    det = 1e-300
-                i00 = a11 / det
-                i11 = a00 / det
-                i01 = -a01 / det
-                e0 = rr[0] * fa
-                e1 = rr[1] * fb
-                for j in range(M):
-                    B0j = GT[0, j] * fa
-                    B1j = GT[1, j] * fb
-                    AiB0 = i00 * B0j + i01 * B1j
-                    AiB1 = i01 * B0j + i11 * B1j
-                    out[j] -= AiB0 * e0 + AiB1 * e1
-                    for l2 in range(M):
-                        S[l2, j] -= GT[0, l2] * fa * AiB0 + GT[1, l2] * fb * AiB1
-            else:
-                a00 = G[0, 0] * fa + (1.0 - fa)
-                if a00 < 1e-300:
-                    a00 = 1e-300
-                e0 = rr[0] * fa
-                for j in range(M):
-                    AiB0 = GT[0, j] * fa / a00
-                    out[j] -= AiB0 * e0
-                    for l2 in range(M):
-                        S[l2, j] -= GT[0, l2] * fa * AiB0
-        dmax = 0.0
-        for j in range(M):
-            dmax = max(dmax, abs(S[j, j]))
-        floor = 1e-6 * dmax + 1e-12
-        for j in range(M):
-            S[j, j] += lam * (max(S[j, j], 0.0) + floor)
-        _solve(S, out, M)
-        scale = 1.0
-        for j in range(M):
-            if not np.isfinite(out[j]):
-                out[j] = 0.0
-            lim = mls if (use_lobe and j == m) else mss
-            scale = max(scale, abs(out[j]) / lim)
-        for j in range(M):
-            out[j] = out[j] / scale
-
-    @njit(cache=True, fastmath=_FM)
-    def _lm_naive(
-        th, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, iters, max_slope, lo, hi,
-        alpha, beta, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T, GT, rr, tol, mss, mls, cnt,
-    ):
-        """LM of the naive stage (weights = shadow mask, shared by the channels) on moments:
-        each iteration is one feature evaluation and one weighted Gram matrix; the colours, the
-        cost and the step are small algebra on it. The same iteration as ``_lm`` (``censor_on``
-        False), in fewer operations. Returns (cost, converged); ``th``, ``alpha``, ``beta`` out."""
-        C = wy.shape[0]
-        M = th.shape[0]
-        nb = 2 if use_lobe else 1
-        nF = nb + m + (m + 1 if use_lobe else 0)
-        _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa)
-        _gram(Fa, nF, wsh, wy, G, R)
-        cost = _colours_gram(G, R, Syy, use_lobe, alpha, beta)
-        lam = 1e-3
-        conv = False
-        for _ in range(iters):
-            cnt[0] += 1
-            _step_gram(G, R, alpha, beta, m, M, use_lobe, lam, mss, mls, step, S, T, GT, rr)
-            moved = 0.0
-            for j in range(M):
-                thn[j] = th[j] + step[j]
-            _clip(thn, m, use_lobe, max_slope, lo, hi)
-            for j in range(M):
-                moved = max(moved, abs(thn[j] - th[j]))
-            _rows(thn, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fn)
-            _gram(Fn, nF, wsh, wy, Gn, Rn)
-            cn = _colours_gram(Gn, Rn, Syy, use_lobe, an, bn)
-            acc = cn < cost
-            small = abs(cost - cn) <= tol * cost + 1e-14 or moved < 1e-7
-            if acc:
-                lam = max(lam / 3.0, 1e-7)
-                for j in range(M):
-                    th[j] = thn[j]
-                for c in range(C):
-                    alpha[c] = an[c]
-                    beta[c] = bn[c]
-                for i in range(nF):
-                    for j in range(nF):
-                        G[i, j] = Gn[i, j]
-                    for c in range(C):
-                        R[c, i] = Rn[c, i]
-                cost = cn
-            else:
-                lam = min(lam * 8.0, 1e8)
-            if small or lam >= 1e8:
-                conv = True
-                break
-        return cost, conv
 
     @njit(cache=True, fastmath=_FM)
     def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe, alpha, beta):
@@ -669,6 +280,7 @@ if AVAILABLE:
                 if use_lobe:
                     q += 2 * a * b * G[0, 1] + b * b * G[1, 1] - 2 * b * R[c, 1]
                 cost += q
+            same = True
             for i in range(nss):
                 c = sc[i]
                 k = sk[i]
@@ -677,12 +289,17 @@ if AVAILABLE:
                 dnew[i] = dn
                 if dn:
                     cost -= r * r
+                if dn != drop[i]:
+                    same = False
             for i in range(nss):
                 drop[i] = dnew[i]
+            if same:
+                # the set is stable: a further pass would repeat this one exactly
+                break
         return max(cost, 0.0)
 
     @njit(cache=True, fastmath=_FM)
-    def _step_mom(G, R, Fb, y, sc, sk, nss, drop, alpha, beta, m, M, use_lobe, lam, mss, mls, out, S, T, GT, rr, Gc):
+    def _step_mom(G, R, Fb, y, sc, sk, nss, drop, alpha, beta, m, M, use_lobe, lam, mss, mls, out, S, T, GT, rr, Gc, S0, g0):
         """``_step`` from the moments: channel c's Gram matrix is the shared one downdated by
         the censored samples of c; the same Schur complement, damping and trust region."""
         C = R.shape[0]
@@ -772,6 +389,9 @@ if AVAILABLE:
         dmax = 0.0
         for j in range(M):
             dmax = max(dmax, abs(S[j, j]))
+            g0[j] = out[j]
+            for l2 in range(M):
+                S0[j, l2] = S[j, l2]
         floor = 1e-6 * dmax + 1e-12
         for j in range(M):
             S[j, j] += lam * (max(S[j, j], 0.0) + floor)
@@ -782,14 +402,21 @@ if AVAILABLE:
                 out[j] = 0.0
             lim = mls if (use_lobe and j == m) else mss
             scale = max(scale, abs(out[j]) / lim)
+        pred = 0.0
         for j in range(M):
             out[j] = out[j] / scale
+        # the Gauss-Newton model's cost reduction: 2 step.rhs - step^T S step
+        for j in range(M):
+            pred += 2.0 * out[j] * g0[j]
+            for l2 in range(M):
+                pred -= out[j] * S0[j, l2] * out[l2]
+        return pred
 
     @njit(cache=True, fastmath=_FM)
     def _lm_mom(
         th, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, censor_on, iters, max_slope, lo,
         hi, alpha, beta, sc, sk, nss, drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T,
-        GT, rr, Gc, tol, mss, mls, cnt,
+        GT, rr, Gc, S0, g0, wb, wi, tol, ptol, mss, mls, cnt,
     ):
         """``_lm`` on moments: per iteration one feature evaluation and one shadow-weighted Gram
         matrix (vectorised over lights); colours, cost and step are small algebra on it, the
@@ -800,7 +427,7 @@ if AVAILABLE:
         M = th.shape[0]
         nb = 2 if use_lobe else 1
         nF = nb + m + (m + 1 if use_lobe else 0)
-        _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa)
+        _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
         _gram(Fa, nF, wsh, wy, G, R)
         for i in range(nss):
             drop[i] = False
@@ -809,14 +436,21 @@ if AVAILABLE:
         conv = False
         for _ in range(iters):
             cnt[0] += 1
-            _step_mom(G, R, Fa, y, sc, sk, nss, drop, alpha, beta, m, M, use_lobe, lam, mss, mls, step, S, T, GT, rr, Gc)
+            pred = _step_mom(
+                G, R, Fa, y, sc, sk, nss, drop, alpha, beta, m, M, use_lobe, lam, mss, mls, step, S, T, GT, rr,
+                Gc, S0, g0,
+            )
+            if pred <= ptol * tol * cost + 1e-14:
+                # the model predicts a change below the tolerance: converged, trial skipped
+                conv = True
+                break
             moved = 0.0
             for j in range(M):
                 thn[j] = th[j] + step[j]
             _clip(thn, m, use_lobe, max_slope, lo, hi)
             for j in range(M):
                 moved = max(moved, abs(thn[j] - th[j]))
-            _rows(thn, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fn)
+            _rows(thn, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fn, wb, wi)
             _gram(Fn, nF, wsh, wy, Gn, Rn)
             for i in range(nss):
                 dtr[i] = drop[i]
@@ -912,6 +546,7 @@ if AVAILABLE:
         h,
         wd,
         Rdc,
+        Rsc,
         th,
         t0,
         t1,
@@ -930,6 +565,7 @@ if AVAILABLE:
         bc0 = 1e300
         bc1 = 1e300
         n_ng = n_grid.shape[0] if use_lobe else 1
+        lgrid = np.log(n_grid)
         for ci in range(ncand):
             Nx0 = cands[ci, 0]
             Ny0 = cands[ci, 1]
@@ -962,9 +598,10 @@ if AVAILABLE:
                 for k in range(K):
                     acc += wy[c, k] * d[k]
                 Rdc[c] = acc
+            iSdd = 1.0 / Sdd if Sdd > 0 else 0.0
             for gi in range(n_ng):
                 if use_lobe:
-                    th[m] = np.log(n_grid[gi])
+                    th[m] = lgrid[gi]
                     code = chain[gi]
                     if code == 0:
                         for k in range(K):
@@ -981,20 +618,64 @@ if AVAILABLE:
                             s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
                     Sds = 0.0
                     Sss = 0.0
-                    for k in range(K):
-                        Sds += wd[k] * s[k]
-                        Sss += wsh[k] * s[k] * s[k]
+                    if C == 3:
+                        # one pass for every lobe moment (the common RGB case)
+                        r0 = 0.0
+                        r1 = 0.0
+                        r2 = 0.0
+                        for k in range(K):
+                            sv = s[k]
+                            Sds += wd[k] * sv
+                            Sss += wsh[k] * sv * sv
+                            r0 += wy[0, k] * sv
+                            r1 += wy[1, k] * sv
+                            r2 += wy[2, k] * sv
+                        Rsc[0] = r0
+                        Rsc[1] = r1
+                        Rsc[2] = r2
+                    else:
+                        for k in range(K):
+                            Sds += wd[k] * s[k]
+                            Sss += wsh[k] * s[k] * s[k]
+                        for c in range(C):
+                            acc = 0.0
+                            for k in range(K):
+                                acc += wy[c, k] * s[k]
+                            Rsc[c] = acc
                 tot = Syy
+                if use_lobe:
+                    # the 2 x 2 matrix is shared by the channels: its inverses once per node
+                    det = Sdd * Sss - Sds * Sds
+                    okdet = det > 1e-9 * max(Sdd * Sss, 1e-300)
+                    idet = 1.0 / det if okdet else 0.0
+                    iSss = 1.0 / Sss if Sss > 0 else 0.0
                 for c in range(C):
                     Rd = Rdc[c]
                     if use_lobe:
-                        Rs = 0.0
-                        for k in range(K):
-                            Rs += wy[c, k] * s[k]
-                        aa, bv = _nnls2(Sdd, Sds, Sss, Rd, Rs)
+                        Rs = Rsc[c]
+                        # _nnls2 with the shared reciprocals (same active-set enumeration)
+                        a2 = (Sss * Rd - Sds * Rs) * idet
+                        b2 = (Sdd * Rs - Sds * Rd) * idet
+                        if okdet and a2 >= 0.0 and b2 >= 0.0:
+                            aa = a2
+                            bv = b2
+                        else:
+                            rd = max(Rd, 0.0)
+                            rs = max(Rs, 0.0)
+                            ad = rd * iSdd
+                            bs = rs * iSss
+                            if -ad * rd <= -bs * rs:
+                                aa = ad
+                                bv = 0.0
+                            else:
+                                aa = 0.0
+                                bv = bs
+                        if bv > KS_MAX:
+                            bv = KS_MAX
+                            aa = max(Rd - KS_MAX * Sds, 0.0) * iSdd
                         tot += aa * aa * Sdd + 2 * aa * bv * Sds + bv * bv * Sss - 2 * (aa * Rd + bv * Rs)
                     else:
-                        aa = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
+                        aa = max(Rd, 0.0) * iSdd
                         tot += aa * aa * Sdd - 2 * aa * Rd
                 if use_lobe and n_grid[gi] > n_split:
                     if tot < bc1:
@@ -1016,11 +697,12 @@ if AVAILABLE:
         return bc0, bc1
 
     @njit(cache=True, fastmath=_FM)
-    def _prepare(y, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0):
-        """Initial normal and cast shadows of one pixel (``initial_normals`` + ``detect_shadows``).
+    def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0):
+        """Initial normal and cast shadows of one pixel (``initial_normals`` + ``detect_shadows``)
+        on its first ``K`` lights (the buffers may be padded).
 
         Returns the number of flagged samples; ``sh`` holds the flags, ``N0`` the normal."""
-        C, K = y.shape
+        C = y.shape[0]
         for k in range(K):
             acc = 0.0
             for c in range(C):
@@ -1162,6 +844,7 @@ if AVAILABLE:
         iters_naive,
         iters_censored,
         tol,
+        ptol,
         mss,
         mls,
         n_split,
@@ -1204,37 +887,40 @@ if AVAILABLE:
         nsh_d = np.zeros(P, dtype=np.int32)
         nsat = np.zeros(P, dtype=np.int32)
         n_iter = np.zeros(P, dtype=np.int32)
+        alt_ratio = np.zeros(P)
         per_L = Lall.shape[0] > 1
         per_V = Vall.shape[0] > 1
         nseg = segment.shape[0]
-        n_chunks = min(P, 256)
+        # contiguous chunks (the inputs stream through the caches in order), many more than
+        # threads: the caller asks for dynamic scheduling so saturated regions do not pile up
+        n_chunks = max(min(P // 64, 4096), 1)
+        Kp = ((K + 15) // 16) * 16
         for ch in prange(n_chunks):
-            y = np.zeros((C, K))
-            wy = np.zeros((C, K))
+            # lights padded to a multiple of 16 with zero weight: the vectorised loops over
+            # lights then have no scalar remainder (43 lights would leave 11 of 43 scalar)
+            y = np.zeros((C, Kp))
+            wy = np.zeros((C, Kp))
             sb = np.zeros((C, K), dtype=np.bool_)
             satk = np.zeros(K, dtype=np.bool_)
-            Lx = np.zeros(K)
-            Ly = np.zeros(K)
-            Lz = np.zeros(K)
-            Xx = np.zeros(K)
-            Xy = np.zeros(K)
-            Xz = np.zeros(K)
+            Lx = np.zeros(Kp)
+            Ly = np.zeros(Kp)
+            Lz = np.zeros(Kp)
+            Xx = np.zeros(Kp)
+            Xy = np.zeros(Kp)
+            Xz = np.zeros(Kp)
             g = np.zeros(K)
             gs = np.zeros(K)
             use = np.zeros(K, dtype=np.bool_)
             sh = np.zeros(K, dtype=np.bool_)
-            wsh = np.zeros(K)
+            wsh = np.zeros(Kp)
             N0 = np.zeros(3)
             cands = np.zeros((max(nseg, 1), 3))
-            d = np.zeros(K)
-            s = np.zeros(K)
-            h = np.zeros(K)
-            wd = np.zeros(K)
+            d = np.zeros(Kp)
+            s = np.zeros(Kp)
+            h = np.zeros(Kp)
+            wd = np.zeros(Kp)
             Rdc = np.zeros(C)
-            Dd = np.zeros((max(m, 1), K))
-            Ds = np.zeros((m + 1, K))
-            W = np.zeros((C, K))
-            Wb = np.zeros((C, K))
+            Rsc = np.zeros(C)
             a = np.zeros(C)
             b = np.zeros(C)
             ab = np.zeros(C)
@@ -1248,8 +934,8 @@ if AVAILABLE:
             t1 = np.zeros(Ml)
             cnt = np.zeros(1, dtype=np.int64)
             nFx = 2 * m + 3
-            Fa = np.zeros((nFx, K))
-            Fn = np.zeros((nFx, K))
+            Fa = np.zeros((nFx, Kp))
+            Fn = np.zeros((nFx, Kp))
             G = np.zeros((nFx, nFx))
             Gn = np.zeros((nFx, nFx))
             R = np.zeros((C, nFx))
@@ -1263,13 +949,19 @@ if AVAILABLE:
             GT = np.zeros((nFx, Ml))
             rr = np.zeros(nFx)
             Gc = np.zeros((nFx, nFx))
+            S0 = np.zeros((Ml, Ml))
+            wb = np.zeros((5, Kp))
+            wi = np.zeros(Kp, dtype=np.int64)
+            g0 = np.zeros(Ml)
             sc = np.zeros(C * K, dtype=np.int64)
             sk = np.zeros(C * K, dtype=np.int64)
             drop = np.zeros(C * K, dtype=np.bool_)
             dropb = np.zeros(C * K, dtype=np.bool_)
             dn = np.zeros(C * K, dtype=np.bool_)
             dtr = np.zeros(C * K, dtype=np.bool_)
-            wk = np.zeros(2 * Ml + 2 * C + C * K + 2 * K + (max(m, 1) + m + 1) * K + Ml * Ml + 4 * Ml + 8)
+            for k in range(K, Kp):
+                Lz[k] = 1.0
+                Xz[k] = 1.0
             for p in range(ch, P, n_chunks):
                 q = p if per_L else 0
                 qv = p if per_V else 0
@@ -1319,7 +1011,7 @@ if AVAILABLE:
                                 sk[nss] = k
                                 nss += 1
                 n_flag = _prepare(
-                    y, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
+                    y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
                 )
                 cnt[0] = 0
                 for fitk in range(2):
@@ -1381,7 +1073,7 @@ if AVAILABLE:
                         ncand = 1
                     best, alt = _grid_fast(
                         cands, ncand, y, wy, wsh, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe,
-                        n_grid, chain, max_slope, d, s, h, wd, Rdc, thv, t0[:M], t1[:M], thbv, th2v,
+                        n_grid, chain, max_slope, d, s, h, wd, Rdc, Rsc, thv, t0[:M], t1[:M], thbv, th2v,
                         n_split,
                     )
                     for j in range(M):
@@ -1391,8 +1083,10 @@ if AVAILABLE:
                         thv, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, False,
                         iters_naive, max_slope, lo, hi, a, b, sc, sk, 0, drop, dn, dtr, Fa, Fn,
                         G, R, Gn, Rn, an, bn, thn[:M], step[:M], S[:M, :M], T[:, :M], GT[:, :M], rr,
-                        Gc, tol, mss, mls, cnt,
+                        Gc, S0, g0, wb, wi, tol, ptol, mss, mls, cnt,
                     )
+                    if use_lobe:
+                        alt_ratio[p] = alt / max(cst, 1e-300)
                     if use_lobe and alt < second * cst:
                         # second start: the best node of the other shininess region
                         _clip(th2v, m, use_lobe, max_slope, lo, hi)
@@ -1400,7 +1094,7 @@ if AVAILABLE:
                             th2v, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, False,
                             iters_naive, max_slope, lo, hi, a2, b2, sc, sk, 0, drop, dn, dtr, Fa, Fn,
                             G, R, Gn, Rn, an, bn, thn[:M], step[:M], S[:M, :M], T[:, :M], GT[:, :M], rr,
-                            Gc, tol, mss, mls, cnt,
+                            Gc, S0, g0, wb, wi, tol, ptol, mss, mls, cnt,
                         )
                         if c2 < cst:
                             cst, cv = c2, cv2
@@ -1413,7 +1107,7 @@ if AVAILABLE:
                         # censored cost of the naive answer (the same colour solve as numpy's)
                         for j in range(M):
                             thbv[j] = thv[j]
-                        _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa)
+                        _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
                         _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
                         for i in range(nss):
                             dropb[i] = False
@@ -1428,7 +1122,7 @@ if AVAILABLE:
                             thv, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, True,
                             iters_censored, max_slope, lo, hi, a, b, sc, sk, nss, drop, dn, dtr, Fa, Fn,
                             G, R, Gn, Rn, an, bn, thn[:M], step[:M], S[:M, :M], T[:, :M], GT[:, :M], rr,
-                            Gc, tol, mss, mls, cnt,
+                            Gc, S0, g0, wb, wi, tol, ptol, mss, mls, cnt,
                         )
                         if cs <= c_naive:
                             cst, cv = cs, cvs
@@ -1473,8 +1167,18 @@ if AVAILABLE:
                         actd[p] = act
                         nsh_d[p] = nfl
                 n_iter[p] = cnt[0]
-        return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter
+        return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter, alt_ratio
 
+
+
+def run_parallel(fn, *args):
+    """``fn(*args)`` with dynamic scheduling of its ``prange`` chunks (one chunk at a time per
+    thread), restoring the caller's setting."""
+    old = numba.set_parallel_chunksize(1)
+    try:
+        return fn(*args)
+    finally:
+        numba.set_parallel_chunksize(old)
 
 
 def threads() -> int:

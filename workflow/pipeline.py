@@ -21,7 +21,8 @@ Stages, per capture
    :class:`paintlight.residual.PixelSample` merge exactly, in any order).
 3. **finalize** (client, small): residual basis; number of components (``--components K`` or the
    smallest count meeting ``--target-rms`` on the pixel sample); quantisation scale and bias from
-   the sample's coefficients, so no extra pass over the painting is needed.
+   coefficient bounds that the PCA sums carry (``paintlight.quantize.scale_bias_from_bounds``), so
+   no extra pass over the painting is needed and no coefficient is clamped.
 4. **project** (per tile): residual tile -> coefficients -> 8/16-bit planes, and the parameter tile,
    written into the catalog's staging version (one tile = one zarr chunk: workers never share one).
 5. **publish**: ``Catalog.publish`` seals the version and makes it visible in one transaction.
@@ -190,7 +191,15 @@ class CaptureInfo:
         from workflow.capture import open_capture
 
         path = Path(path).resolve()
-        a = open_capture(path).attrs
+        store = open_capture(path)
+        a = store.attrs
+        if tuple(store.images.shape) != (a["height"], a["width"], len(a["lights"]), a["channels"]):
+            raise InputError(
+                f"capture store images have shape {tuple(store.images.shape)}, but its attrs say "
+                f"{a['height']} x {a['width']} pixels, {len(a['lights'])} lights, {a['channels']} channels; "
+                "re-ingest it",
+                path=str(path),
+            )
         cam = a.get("camera_mm")
         return cls(
             id=str(a["id"]),
@@ -898,7 +907,7 @@ def _grey_rms(pred: np.ndarray, obs: np.ndarray, colorspace: str) -> float:
 
 def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings) -> Finalized:
     """Stage 3: basis, component count, quantisation range, and the asset's RMS on the pixel sample."""
-    from paintlight.quantize import quantize, scale_bias_from_sample
+    from paintlight.quantize import quantize, scale_bias_from_bounds
     from paintlight.residual import choose_components, project, reconstruct, reconstruction_curve
 
     F = capture.n_lights * capture.channels
@@ -919,7 +928,10 @@ def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings) -> Fi
     scale = bias = None
     coeffs = project(R, basis, k)
     if k:
-        scale, bias = scale_bias_from_sample(coeffs, settings.coeff_bits)
+        # bounds that hold for every pixel (from the PCA sums' per-feature min / max): nothing is
+        # clamped, and they are known without another pass (paintlight.quantize explains why a
+        # clamp learnt from a sample costs more)
+        scale, bias = scale_bias_from_bounds(basis.coeff_lo, basis.coeff_hi, settings.coeff_bits)
         coeffs = quantize(coeffs, settings.coeff_bits, scale, bias).dequantize()
     # the asset as stored: model + residual mean + k dequantised components
     model_pred = obs - res
