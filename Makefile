@@ -37,10 +37,12 @@ demo: $(STAMP)  ## sample collection -> ingest -> run (2 workers) -> query -> re
 	$(BIN)/catalog list --home $(HOME_DIR)
 	$(BIN)/catalog query --home $(HOME_DIR) --where medium = oil
 	mkdir -p $(DEMO_OUT)
-	$(BIN)/catalog render oil --home $(HOME_DIR) --light 0.5,0.3,0.81 -o $(DEMO_OUT)/oil-relit.png
+	# lights in each capture's own convention: the oil's arc rig gives positions in mm, the dome directions
+	$(BIN)/catalog render oil --home $(HOME_DIR) --light 350,120,900 -o $(DEMO_OUT)/oil-relit.png
+	$(BIN)/catalog render dome --home $(HOME_DIR) --light 0.5,0.3,0.81 -o $(DEMO_OUT)/dome-relit.png
 	$(BIN)/workflow evaluate demo-collection --quick -o $(DEMO_OUT)/evaluation
 	cp $(DEMO_OUT)/evaluation/psnr_vs_bytes.png $(DEMO_OUT)/chart.png
-	@echo "demo done: $(DEMO_OUT)/oil-relit.png, $(DEMO_OUT)/chart.png; 'catalog list --home $(HOME_DIR)' shows the assets"
+	@echo "demo done: $(DEMO_OUT)/oil-relit.png, $(DEMO_OUT)/dome-relit.png, $(DEMO_OUT)/chart.png; 'catalog list --home $(HOME_DIR)' shows the assets"
 
 ingest: $(STAMP)  ## validate and tile a collection into zarr: make ingest COLLECTION=path
 	$(BIN)/workflow ingest $(COLLECTION) --home $(HOME_DIR)

@@ -70,8 +70,8 @@ def run(out_dir, quick: bool = False) -> dict:
         "models": {},
     }
     # warm the numba cache (compilation is not fitting)
-    get_model("paper").fit(stack[:64], L[:64], V=None if V is None else V[:64], saturated=sat[:64])
-    get_model("diffuse").fit(stack[:64], L[:64], V=None if V is None else V[:64], saturated=sat[:64])
+    for name in ("paper", "diffuse", "auto", "ptm"):
+        get_model(name).fit(stack[:64], L[:64], V=None if V is None else V[:64], saturated=sat[:64])
     fits = {}
     runs = [
         ("paper", {}),
@@ -117,6 +117,33 @@ def run(out_dir, quick: bool = False) -> dict:
     )
     c_np = censored_cost(model, fit_np.params, stack[sl], L[sl], None if V is None else V[sl], sat[sl])
     rec["engines_agree_fraction"] = float(np.mean(np.abs(c_nb / np.maximum(c_np, 1e-15) - 1) < 1e-3))
+    ang = np.degrees(
+        np.arccos(np.clip(np.sum(fit.params["normal"][sl] * fit_np.params["normal"], axis=1), -1.0, 1.0))
+    )
+    rec["engines_normal_within_0.1deg_fraction"] = float(np.mean(ang < 0.1))
+    # the linear baselines: numba normal equations against the numpy ones, same pixels
+    if _kernel_numba.AVAILABLE:
+        lin = {}
+        for name in ("ptm", "hsh2", "hsh3"):
+            m_lin, f_lin = fits[name]
+            _kernel_numba.AVAILABLE = False
+            try:
+                f_ref, wall_ref, _ = _timed(
+                    lambda m_lin=m_lin: m_lin.fit(stack[sl], L[sl], saturated=sat[sl])
+                )
+            finally:
+                _kernel_numba.AVAILABLE = True
+            ref = f_ref.params["coef"]
+            lin[name] = {
+                "max_coef_diff_relative": float(
+                    np.abs(f_lin.params["coef"][sl] - ref).max() / max(np.abs(ref).max(), 1e-12)
+                ),
+                "max_fit_rms_diff": float(
+                    np.abs(f_lin.diagnostics["fit_rms"][sl] - f_ref.diagnostics["fit_rms"]).max()
+                ),
+                "numpy_pixels_per_s": n_np / wall_ref,
+            }
+        rec["linear_engines_agree"] = lin
 
     # scipy per pixel on a sample, same objective (shadow flags as the kernel found none/any)
     rng = np.random.default_rng(0)

@@ -249,9 +249,11 @@ def _pipeline_run(home: Path, n_workers: int, settings) -> dict:
             now = time.perf_counter()
             stages.setdefault(stage.split(": ")[-1], [now, now])[1] = now
 
+        load_before = os.getloadavg()[0]
         t0 = time.perf_counter()
         results = run_home(home, settings, DaskExecutor(client), progress)
         wall = time.perf_counter() - t0
+        load_after = os.getloadavg()[0]
         peaks = client.run(_rss_sampler_peak)
     finally:
         client.close()
@@ -271,6 +273,8 @@ def _pipeline_run(home: Path, n_workers: int, settings) -> dict:
         "bytes_per_pixel": r.bytes_per_pixel,
         "worker_peak_rss_mb": sorted(v / 2**20 for v in peaks.values()),
         "worker_idle_rss_mb": sorted(v / 2**20 for v in base.values()),
+        # the machine is shared: the 1-minute load average says how much of it the run had
+        "load_average_before_after": [load_before, load_after],
     }
 
 

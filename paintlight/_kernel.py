@@ -25,7 +25,7 @@ Fitting, all vectorised over pixels (no Python loop over pixels):
    search over candidate normals (five points on the segment from ``N0`` to the normal that puts
    the lobe's peak on the brightest sample: broad lobes pull photometric stereo past the true
    normal, and the brightest sample sits short of the peak) times a grid of ``n`` (1.5 to 384 in
-   doubling steps plus a half-octave chain 2.1 to 17, so that ``s(2n) = s(n)^2`` costs no exp),
+   doubling steps plus an interleaved chain 2.25 to 18, so that ``s(2n) = s(n)^2`` costs no exp),
    with closed-form colours at each node; then vectorised Levenberg-Marquardt on ``theta``. The
    best node of the other shininess region (``n <= 9`` versus ``n > 9``) is a second start where
    its cost is within 2x of the first result: a broad lobe traded against the diffuse term is a
@@ -351,7 +351,8 @@ def lm_step(ev: Eval, lam, M: int, m: int, use_lobe: bool):
 MAX_SLOPE_STEP = 0.15
 #: LM stops when an accepted step changes the cost by less than this fraction
 LM_TOL = 1e-5
-#: ... or, before trying it, when the step's predicted change is below PRED_TOL * LM_TOL
+#: ... or (naive stage), before trying it, when the step's predicted change is below
+#: PRED_TOL * LM_TOL relative
 PRED_TOL = 0.5
 #: shininess regions of the coarse search (broad lobes: n <= N_SPLIT); the best node of the
 #: other region is a second LM start where its cost is below SECOND_START x the first result
@@ -561,7 +562,8 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
         old = cost[act]
         # converged without trying the step when the model predicts a change below the
         # tolerance (the trial would only confirm it: one evaluation saved per start)
-        done = pred <= PRED_TOL * tol * old + 1e-14
+        # (naive stage only: under censoring the active set can change, the model cannot see it)
+        done = (pred <= PRED_TOL * tol * old + 1e-14) & (not censor)
         acc = (ev_new.cost < old) & ~done
         moved = np.max(np.abs(th_new - th_old), axis=1)
         small = (np.abs(old - ev_new.cost) <= tol * old + 1e-14) | (moved < 1e-7) | done
@@ -728,8 +730,7 @@ def fit_pixels_numba(
     L3 = L if L.ndim == 3 else L[None]
     V2 = np.asarray(V, np.float64).reshape(-1, 3)
     lo_r, hi_r = int(np.floor(0.15 * K)), max(int(np.ceil(0.8 * K)) - 1, 0)
-    out = nb.run_parallel(
-        nb.fit_fused,
+    out = nb.fit_fused(
         np.ascontiguousarray(stack, dtype=np.float32),
         np.ascontiguousarray(sat, dtype=bool),
         np.ascontiguousarray(L3, dtype=np.float32),
@@ -761,13 +762,28 @@ def fit_pixels_numba(
         min(K // 2, max(K - n_params_diffuse, 0)),
         lo_r,
         hi_r,
+        nb.chunk_order(P),
     )
-    th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter, alt_ratio = out
+    th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter = out
     res_l = res_d = None
     if do_lobe:
-        res_l = {"theta": th_l, "alpha": al, "beta": bl, "cost": cl, "converged": vl, "active": actl,
-                 "n_shadow": nsh_l, "alt_ratio": alt_ratio}
+        res_l = {
+            "theta": th_l,
+            "alpha": al,
+            "beta": bl,
+            "cost": cl,
+            "converged": vl,
+            "active": actl,
+            "n_shadow": nsh_l,
+        }
     if do_diffuse:
-        res_d = {"theta": th_d, "alpha": ad, "beta": np.zeros_like(ad), "cost": cd, "converged": vd,
-                 "active": actd, "n_shadow": nsh_d}
+        res_d = {
+            "theta": th_d,
+            "alpha": ad,
+            "beta": np.zeros_like(ad),
+            "cost": cd,
+            "converged": vd,
+            "active": actd,
+            "n_shadow": nsh_d,
+        }
     return res_l, res_d, nsat, n_iter

@@ -1,13 +1,30 @@
-"""Optional numba engine for the paper-family fit: the same algorithm as ``paintlight._kernel``.
+"""Optional numba engine for the paper family and the linear baselines (``paintlight._kernel``).
 
-Per pixel (parallel over pixels with ``numba.prange``; the thread count follows numba's own
-``NUMBA_NUM_THREADS``): the same candidate normals, the same ``n`` grid with closed-form
-non-negative colours, the same damped Gauss-Newton step with the colours eliminated by a Schur
-complement, the same trust region, bounds, acceptance and stopping rules, the same naive then
-censored stages. It differs from the numpy engine only in rounding (sums here are float64), so the
-two give the same answers to within the optimiser's tolerance (tested).
+``fit_fused`` runs, per pixel and in parallel over pixels (``numba.prange``; the thread count
+follows numba's own ``NUMBA_NUM_THREADS``), the algorithm of ``_kernel.fit_block``: lobe
+vectors, initial normal by photometric stereo, cast shadows, the same candidate normals and ``n``
+grid with closed-form non-negative colours, the same damped Gauss-Newton step with the colours
+eliminated by a Schur complement, the same trust region, bounds, acceptance and stopping rules,
+the same naive then censored stages. It reads the model's ``(P, K, C)`` stack and ``(P, K, 3)``
+lights in place (no transposed copies, no ``(P, K, grid)`` temporaries) and ``auto`` shares the
+preparation between its two fits. It is faster by arithmetic, not by a different answer:
+
+- every LM evaluation is one feature pass and one shadow-weighted Gram matrix ``F W F^T`` (a few
+  vectorised sums over the lights); the colours, the cost and the step are small algebra on
+  it. Censored samples (only saturated samples can be censored, and they are few) enter as
+  downdates of that matrix, and the active-set passes stop once the set is stable;
+- the lobe ``h^n`` and ``log h`` come from a vectorisable exp/log (``_powlog``), the grid's
+  chains from square roots and squares only;
+- the lights are padded to a multiple of 16 with zero weight (no scalar loop remainders);
+- the ``prange`` body is a plain function (``_fused_range``): numba compiled the same code
+  inside the parallel gufunc about 4x slower.
+
+Results differ from the numpy engine only by rounding (tested: costs within 1e-3 relative and
+normals within 0.1 degree on 99% of pixels). ``fit_linear`` solves the per-pixel normal
+equations of PTM / HSH with per-pixel lights (Cholesky).
 
 Import is guarded: ``AVAILABLE`` is False when numba is missing or ``PAINTLIGHT_NUMBA=0``.
+Every function is compiled with ``cache=True`` (once per machine, not once per process).
 """
 
 from __future__ import annotations
@@ -242,7 +259,7 @@ if AVAILABLE:
         C = R.shape[0]
         passes = 3 if censor_on else 1
         cost = Syy
-        for it in range(passes):
+        for _ in range(passes):
             cost = Syy
             for c in range(C):
                 Sdd = G[0, 0]
@@ -299,7 +316,32 @@ if AVAILABLE:
         return max(cost, 0.0)
 
     @njit(cache=True, fastmath=_FM)
-    def _step_mom(G, R, Fb, y, sc, sk, nss, drop, alpha, beta, m, M, use_lobe, lam, mss, mls, out, S, T, GT, rr, Gc, S0, g0):
+    def _step_mom(
+        G,
+        R,
+        Fb,
+        y,
+        sc,
+        sk,
+        nss,
+        drop,
+        alpha,
+        beta,
+        m,
+        M,
+        use_lobe,
+        lam,
+        mss,
+        mls,
+        out,
+        S,
+        T,
+        GT,
+        rr,
+        Gc,
+        S0,
+        g0,
+    ):
         """``_step`` from the moments: channel c's Gram matrix is the shared one downdated by
         the censored samples of c; the same Schur complement, damping and trust region."""
         C = R.shape[0]
@@ -414,9 +456,58 @@ if AVAILABLE:
 
     @njit(cache=True, fastmath=_FM)
     def _lm_mom(
-        th, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, censor_on, iters, max_slope, lo,
-        hi, alpha, beta, sc, sk, nss, drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T,
-        GT, rr, Gc, S0, g0, wb, wi, tol, ptol, mss, mls, cnt,
+        th,
+        y,
+        wsh,
+        wy,
+        Syy,
+        Lx,
+        Ly,
+        Lz,
+        Xx,
+        Xy,
+        Xz,
+        m,
+        ux,
+        uy,
+        use_lobe,
+        censor_on,
+        iters,
+        max_slope,
+        lo,
+        hi,
+        alpha,
+        beta,
+        sc,
+        sk,
+        nss,
+        drop,
+        dn,
+        dtr,
+        Fa,
+        Fn,
+        G,
+        R,
+        Gn,
+        Rn,
+        an,
+        bn,
+        thn,
+        step,
+        S,
+        T,
+        GT,
+        rr,
+        Gc,
+        S0,
+        g0,
+        wb,
+        wi,
+        tol,
+        ptol,
+        mss,
+        mls,
+        cnt,
     ):
         """``_lm`` on moments: per iteration one feature evaluation and one shadow-weighted Gram
         matrix (vectorised over lights); colours, cost and step are small algebra on it, the
@@ -437,11 +528,34 @@ if AVAILABLE:
         for _ in range(iters):
             cnt[0] += 1
             pred = _step_mom(
-                G, R, Fa, y, sc, sk, nss, drop, alpha, beta, m, M, use_lobe, lam, mss, mls, step, S, T, GT, rr,
-                Gc, S0, g0,
+                G,
+                R,
+                Fa,
+                y,
+                sc,
+                sk,
+                nss,
+                drop,
+                alpha,
+                beta,
+                m,
+                M,
+                use_lobe,
+                lam,
+                mss,
+                mls,
+                step,
+                S,
+                T,
+                GT,
+                rr,
+                Gc,
+                S0,
+                g0,
             )
-            if pred <= ptol * tol * cost + 1e-14:
+            if not censor_on and pred <= ptol * tol * cost + 1e-14:
                 # the model predicts a change below the tolerance: converged, trial skipped
+                # (naive stage only: under censoring the active set can change, the model not)
                 conv = True
                 break
             moved = 0.0
@@ -483,7 +597,34 @@ if AVAILABLE:
         return cost, conv
 
     @njit(cache=True, fastmath=_FM)
-    def _rescan_mom(th, m, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, y, wsh, wy, Syy, n_grid, chain, sc, sk, nss, drop, dn, Fr, G, R, a, b):
+    def _rescan_mom(
+        th,
+        m,
+        ux,
+        uy,
+        Lx,
+        Ly,
+        Lz,
+        Xx,
+        Xy,
+        Xz,
+        y,
+        wsh,
+        wy,
+        Syy,
+        n_grid,
+        chain,
+        sc,
+        sk,
+        nss,
+        drop,
+        dn,
+        Fr,
+        G,
+        R,
+        a,
+        b,
+    ):
         """Best ``log n`` on the grid at the normal of ``th`` under the censored loss (stage 2's
         re-scan); the lobe per node by the grid's chains (``Fr`` rows: d, s, h)."""
         K = Lx.shape[0]
@@ -822,7 +963,534 @@ if AVAILABLE:
                 n_sh += 1
         return n_sh
 
-    @njit(cache=True, parallel=True, fastmath=_FM)
+    @njit(cache=True, fastmath=_FM)
+    def _fused_range(
+        p0,
+        p1,
+        stack,
+        satm,
+        Lall,
+        Vall,
+        half,
+        m,
+        ux,
+        uy,
+        do_lobe,
+        do_diffuse,
+        censor,
+        n_grid,
+        chain,
+        segment,
+        max_slope,
+        lo,
+        hi,
+        iters_naive,
+        iters_censored,
+        tol,
+        ptol,
+        mss,
+        mls,
+        n_split,
+        second,
+        fraction,
+        floor,
+        max_flag_l,
+        max_flag_d,
+        rank_lo,
+        rank_hi,
+        th_l,
+        al,
+        bl,
+        cl,
+        vl,
+        actl,
+        th_d,
+        ad,
+        cd,
+        vd,
+        actd,
+        nsh_l,
+        nsh_d,
+        nsat,
+        n_iter,
+        P,
+        K,
+        C,
+        Ml,
+        per_L,
+        per_V,
+        nseg,
+        Kp,
+    ):
+        """Pixels ``p0 .. p1`` of ``fit_fused`` (its loop body, in a plain function: numba
+        compiles a ``prange`` body as a parallel gufunc, measured 4x slower for this code)."""
+        # lights padded to a multiple of 16 with zero weight: the vectorised loops over
+        # lights then have no scalar remainder (43 lights would leave 11 of 43 scalar)
+        y = np.zeros((C, Kp))
+        wy = np.zeros((C, Kp))
+        sb = np.zeros((C, K), dtype=np.bool_)
+        satk = np.zeros(K, dtype=np.bool_)
+        Lx = np.zeros(Kp)
+        Ly = np.zeros(Kp)
+        Lz = np.zeros(Kp)
+        Xx = np.zeros(Kp)
+        Xy = np.zeros(Kp)
+        Xz = np.zeros(Kp)
+        g = np.zeros(K)
+        gs = np.zeros(K)
+        use = np.zeros(K, dtype=np.bool_)
+        sh = np.zeros(K, dtype=np.bool_)
+        wsh = np.zeros(Kp)
+        N0 = np.zeros(3)
+        cands = np.zeros((max(nseg, 1), 3))
+        d = np.zeros(Kp)
+        s = np.zeros(Kp)
+        h = np.zeros(Kp)
+        wd = np.zeros(Kp)
+        Rdc = np.zeros(C)
+        Rsc = np.zeros(C)
+        a = np.zeros(C)
+        b = np.zeros(C)
+        ab = np.zeros(C)
+        bbv = np.zeros(C)
+        a2 = np.zeros(C)
+        b2 = np.zeros(C)
+        th = np.zeros(Ml)
+        thb = np.zeros(Ml)
+        th2 = np.zeros(Ml)
+        t0 = np.zeros(Ml)
+        t1 = np.zeros(Ml)
+        cnt = np.zeros(1, dtype=np.int64)
+        nFx = 2 * m + 3
+        Fa = np.zeros((nFx, Kp))
+        Fn = np.zeros((nFx, Kp))
+        G = np.zeros((nFx, nFx))
+        Gn = np.zeros((nFx, nFx))
+        R = np.zeros((C, nFx))
+        Rn = np.zeros((C, nFx))
+        an = np.zeros(C)
+        bn = np.zeros(C)
+        thn = np.zeros(Ml)
+        step = np.zeros(Ml)
+        S = np.zeros((Ml, Ml))
+        T = np.zeros((nFx, Ml))
+        GT = np.zeros((nFx, Ml))
+        rr = np.zeros(nFx)
+        Gc = np.zeros((nFx, nFx))
+        S0 = np.zeros((Ml, Ml))
+        wb = np.zeros((5, Kp))
+        wi = np.zeros(Kp, dtype=np.int64)
+        g0 = np.zeros(Ml)
+        sc = np.zeros(C * K, dtype=np.int64)
+        sk = np.zeros(C * K, dtype=np.int64)
+        drop = np.zeros(C * K, dtype=np.bool_)
+        dropb = np.zeros(C * K, dtype=np.bool_)
+        dn = np.zeros(C * K, dtype=np.bool_)
+        dtr = np.zeros(C * K, dtype=np.bool_)
+        for k in range(K, Kp):
+            Lz[k] = 1.0
+            Xz[k] = 1.0
+        for p in range(p0, p1):
+            q = p if per_L else 0
+            qv = p if per_V else 0
+            ns = 0
+            for k in range(K):
+                lx = np.float64(Lall[q, k, 0])
+                ly = np.float64(Lall[q, k, 1])
+                lz = np.float64(Lall[q, k, 2])
+                Lx[k] = lx
+                Ly[k] = ly
+                Lz[k] = lz
+                if half:
+                    hx = lx + Vall[qv, 0]
+                    hy = ly + Vall[qv, 1]
+                    hz = lz + Vall[qv, 2]
+                    hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+                    if hn > 1e-6:
+                        Xx[k] = hx / hn
+                        Xy[k] = hy / hn
+                        Xz[k] = hz / hn
+                    else:  # L = -V: no half vector (see paper.lobe_vectors)
+                        Xx[k] = 0.0
+                        Xy[k] = 0.0
+                        Xz[k] = 1.0
+                else:
+                    Xx[k] = lx
+                    Xy[k] = ly
+                    Xz[k] = lz
+                anys = False
+                for c in range(C):
+                    y[c, k] = stack[p, k, c]
+                    sv = satm[p, k, c]
+                    sb[c, k] = sv
+                    anys = anys or sv
+                satk[k] = anys
+                if anys:
+                    ns += 1
+            nsat[p] = ns
+            has_sat = ns > 0
+            # the saturated samples: the only ones the censoring can take out
+            nss = 0
+            if has_sat:
+                for k in range(K):
+                    for c in range(C):
+                        if sb[c, k]:
+                            sc[nss] = c
+                            sk[nss] = k
+                            nss += 1
+            n_flag = _prepare(
+                y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
+            )
+            cnt[0] = 0
+            for fitk in range(2):
+                use_lobe = fitk == 0
+                if use_lobe and not do_lobe:
+                    continue
+                if (not use_lobe) and not do_diffuse:
+                    continue
+                max_flag = max_flag_l if use_lobe else max_flag_d
+                keep_sh = n_flag <= max_flag
+                nfl = 0
+                for k in range(K):
+                    if keep_sh and sh[k]:
+                        wsh[k] = 0.0
+                        nfl += 1
+                    else:
+                        wsh[k] = 1.0
+                Syy = 0.0
+                for c in range(C):
+                    for k in range(K):
+                        wy[c, k] = wsh[k] * y[c, k]
+                        Syy += wy[c, k] * y[c, k]
+                M = m + 1 if use_lobe else m
+                thv = th[:M]
+                thbv = thb[:M]
+                th2v = th2[:M]
+                if use_lobe:
+                    # peak normal: the lobe's peak on the brightest unshadowed sample
+                    kmax = 0
+                    gmax = -1e300
+                    for k in range(K):
+                        acc = 0.0
+                        for c in range(C):
+                            acc += y[c, k] * wsh[k]
+                        if acc > gmax:
+                            gmax = acc
+                            kmax = k
+                    px = Xx[kmax]
+                    py = Xy[kmax]
+                    pz = Xz[kmax]
+                    pn = max(np.sqrt(px * px + py * py + pz * pz), 1e-12)
+                    px /= pn
+                    py /= pn
+                    pz /= pn
+                    for i in range(nseg):
+                        f = segment[i]
+                        cx = (1.0 - f) * N0[0] + f * px
+                        cy = (1.0 - f) * N0[1] + f * py
+                        cz = (1.0 - f) * N0[2] + f * pz
+                        cn = max(np.sqrt(cx * cx + cy * cy + cz * cz), 1e-12)
+                        cands[i, 0] = cx / cn
+                        cands[i, 1] = cy / cn
+                        cands[i, 2] = cz / cn
+                    ncand = nseg
+                else:
+                    cands[0, 0] = N0[0]
+                    cands[0, 1] = N0[1]
+                    cands[0, 2] = N0[2]
+                    ncand = 1
+                best, alt = _grid_fast(
+                    cands,
+                    ncand,
+                    y,
+                    wy,
+                    wsh,
+                    Syy,
+                    Lx,
+                    Ly,
+                    Lz,
+                    Xx,
+                    Xy,
+                    Xz,
+                    m,
+                    ux,
+                    uy,
+                    use_lobe,
+                    n_grid,
+                    chain,
+                    max_slope,
+                    d,
+                    s,
+                    h,
+                    wd,
+                    Rdc,
+                    Rsc,
+                    thv,
+                    t0[:M],
+                    t1[:M],
+                    thbv,
+                    th2v,
+                    n_split,
+                )
+                for j in range(M):
+                    thv[j] = thbv[j]
+                _clip(thv, m, use_lobe, max_slope, lo, hi)
+                cst, cv = _lm_mom(
+                    thv,
+                    y,
+                    wsh,
+                    wy,
+                    Syy,
+                    Lx,
+                    Ly,
+                    Lz,
+                    Xx,
+                    Xy,
+                    Xz,
+                    m,
+                    ux,
+                    uy,
+                    use_lobe,
+                    False,
+                    iters_naive,
+                    max_slope,
+                    lo,
+                    hi,
+                    a,
+                    b,
+                    sc,
+                    sk,
+                    0,
+                    drop,
+                    dn,
+                    dtr,
+                    Fa,
+                    Fn,
+                    G,
+                    R,
+                    Gn,
+                    Rn,
+                    an,
+                    bn,
+                    thn[:M],
+                    step[:M],
+                    S[:M, :M],
+                    T[:, :M],
+                    GT[:, :M],
+                    rr,
+                    Gc,
+                    S0,
+                    g0,
+                    wb,
+                    wi,
+                    tol,
+                    ptol,
+                    mss,
+                    mls,
+                    cnt,
+                )
+                if use_lobe and alt < second * cst:
+                    # second start: the best node of the other shininess region
+                    _clip(th2v, m, use_lobe, max_slope, lo, hi)
+                    c2, cv2 = _lm_mom(
+                        th2v,
+                        y,
+                        wsh,
+                        wy,
+                        Syy,
+                        Lx,
+                        Ly,
+                        Lz,
+                        Xx,
+                        Xy,
+                        Xz,
+                        m,
+                        ux,
+                        uy,
+                        use_lobe,
+                        False,
+                        iters_naive,
+                        max_slope,
+                        lo,
+                        hi,
+                        a2,
+                        b2,
+                        sc,
+                        sk,
+                        0,
+                        drop,
+                        dn,
+                        dtr,
+                        Fa,
+                        Fn,
+                        G,
+                        R,
+                        Gn,
+                        Rn,
+                        an,
+                        bn,
+                        thn[:M],
+                        step[:M],
+                        S[:M, :M],
+                        T[:, :M],
+                        GT[:, :M],
+                        rr,
+                        Gc,
+                        S0,
+                        g0,
+                        wb,
+                        wi,
+                        tol,
+                        ptol,
+                        mss,
+                        mls,
+                        cnt,
+                    )
+                    if c2 < cst:
+                        cst, cv = c2, cv2
+                        for j in range(M):
+                            thv[j] = th2v[j]
+                        for c in range(C):
+                            a[c] = a2[c]
+                            b[c] = b2[c]
+                if censor and has_sat:
+                    # censored cost of the naive answer (the same colour solve as numpy's)
+                    for j in range(M):
+                        thbv[j] = thv[j]
+                    _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
+                    _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
+                    for i in range(nss):
+                        dropb[i] = False
+                    c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
+                    if use_lobe:
+                        # stage 2: re-scan n under censoring at the naive normal, then LM
+                        thv[m] = _rescan_mom(
+                            thv,
+                            m,
+                            ux,
+                            uy,
+                            Lx,
+                            Ly,
+                            Lz,
+                            Xx,
+                            Xy,
+                            Xz,
+                            y,
+                            wsh,
+                            wy,
+                            Syy,
+                            n_grid,
+                            chain,
+                            sc,
+                            sk,
+                            nss,
+                            drop,
+                            dn,
+                            Fn,
+                            G,
+                            R,
+                            a,
+                            b,
+                        )
+                    cs, cvs = _lm_mom(
+                        thv,
+                        y,
+                        wsh,
+                        wy,
+                        Syy,
+                        Lx,
+                        Ly,
+                        Lz,
+                        Xx,
+                        Xy,
+                        Xz,
+                        m,
+                        ux,
+                        uy,
+                        use_lobe,
+                        True,
+                        iters_censored,
+                        max_slope,
+                        lo,
+                        hi,
+                        a,
+                        b,
+                        sc,
+                        sk,
+                        nss,
+                        drop,
+                        dn,
+                        dtr,
+                        Fa,
+                        Fn,
+                        G,
+                        R,
+                        Gn,
+                        Rn,
+                        an,
+                        bn,
+                        thn[:M],
+                        step[:M],
+                        S[:M, :M],
+                        T[:, :M],
+                        GT[:, :M],
+                        rr,
+                        Gc,
+                        S0,
+                        g0,
+                        wb,
+                        wi,
+                        tol,
+                        ptol,
+                        mss,
+                        mls,
+                        cnt,
+                    )
+                    if cs <= c_naive:
+                        cst, cv = cs, cvs
+                    else:
+                        for j in range(M):
+                            thv[j] = thbv[j]
+                        for c in range(C):
+                            a[c] = ab[c]
+                            b[c] = bbv[c]
+                        for i in range(nss):
+                            drop[i] = dropb[i]
+                        cst, cv = c_naive, False
+                    act = 0.0
+                    for k in range(K):
+                        act += wsh[k]
+                    act *= C
+                    for i in range(nss):
+                        if drop[i]:
+                            act -= 1.0
+                else:
+                    act = 0.0
+                    for k in range(K):
+                        act += wsh[k]
+                    act *= C
+                if use_lobe:
+                    for j in range(M):
+                        th_l[p, j] = thv[j]
+                    for c in range(C):
+                        al[p, c] = a[c]
+                        bl[p, c] = b[c]
+                    cl[p] = cst
+                    vl[p] = cv
+                    actl[p] = act
+                    nsh_l[p] = nfl
+                else:
+                    for j in range(M):
+                        th_d[p, j] = thv[j]
+                    for c in range(C):
+                        ad[p, c] = a[c]
+                    cd[p] = cst
+                    vd[p] = cv
+                    actd[p] = act
+                    nsh_d[p] = nfl
+            n_iter[p] = cnt[0]
+
+    @njit(cache=True, parallel=True)
     def fit_fused(
         stack,
         satm,
@@ -855,6 +1523,7 @@ if AVAILABLE:
         max_flag_d,
         rank_lo,
         rank_hi,
+        order,
     ):
         """The whole fit of the paper family, one pixel per iteration, parallel over pixels.
 
@@ -887,298 +1556,195 @@ if AVAILABLE:
         nsh_d = np.zeros(P, dtype=np.int32)
         nsat = np.zeros(P, dtype=np.int32)
         n_iter = np.zeros(P, dtype=np.int32)
-        alt_ratio = np.zeros(P)
         per_L = Lall.shape[0] > 1
         per_V = Vall.shape[0] > 1
         nseg = segment.shape[0]
-        # contiguous chunks (the inputs stream through the caches in order), many more than
-        # threads: the caller asks for dynamic scheduling so saturated regions do not pile up
-        n_chunks = max(min(P // 64, 4096), 1)
+        # contiguous chunks (the inputs stream through the caches in order), visited in the
+        # scrambled ``order``: numba's static schedule gives each thread a run of iterations, so
+        # this spreads every thread over the whole tile and saturated regions do not pile up on one
+        n_chunks = order.shape[0]
         Kp = ((K + 15) // 16) * 16
-        for ch in prange(n_chunks):
-            # lights padded to a multiple of 16 with zero weight: the vectorised loops over
-            # lights then have no scalar remainder (43 lights would leave 11 of 43 scalar)
-            y = np.zeros((C, Kp))
-            wy = np.zeros((C, Kp))
-            sb = np.zeros((C, K), dtype=np.bool_)
-            satk = np.zeros(K, dtype=np.bool_)
-            Lx = np.zeros(Kp)
-            Ly = np.zeros(Kp)
-            Lz = np.zeros(Kp)
-            Xx = np.zeros(Kp)
-            Xy = np.zeros(Kp)
-            Xz = np.zeros(Kp)
-            g = np.zeros(K)
-            gs = np.zeros(K)
-            use = np.zeros(K, dtype=np.bool_)
-            sh = np.zeros(K, dtype=np.bool_)
-            wsh = np.zeros(Kp)
-            N0 = np.zeros(3)
-            cands = np.zeros((max(nseg, 1), 3))
-            d = np.zeros(Kp)
-            s = np.zeros(Kp)
-            h = np.zeros(Kp)
-            wd = np.zeros(Kp)
-            Rdc = np.zeros(C)
-            Rsc = np.zeros(C)
-            a = np.zeros(C)
-            b = np.zeros(C)
-            ab = np.zeros(C)
-            bbv = np.zeros(C)
-            a2 = np.zeros(C)
-            b2 = np.zeros(C)
-            th = np.zeros(Ml)
-            thb = np.zeros(Ml)
-            th2 = np.zeros(Ml)
-            t0 = np.zeros(Ml)
-            t1 = np.zeros(Ml)
-            cnt = np.zeros(1, dtype=np.int64)
-            nFx = 2 * m + 3
-            Fa = np.zeros((nFx, Kp))
-            Fn = np.zeros((nFx, Kp))
-            G = np.zeros((nFx, nFx))
-            Gn = np.zeros((nFx, nFx))
-            R = np.zeros((C, nFx))
-            Rn = np.zeros((C, nFx))
-            an = np.zeros(C)
-            bn = np.zeros(C)
-            thn = np.zeros(Ml)
-            step = np.zeros(Ml)
-            S = np.zeros((Ml, Ml))
-            T = np.zeros((nFx, Ml))
-            GT = np.zeros((nFx, Ml))
-            rr = np.zeros(nFx)
-            Gc = np.zeros((nFx, nFx))
-            S0 = np.zeros((Ml, Ml))
-            wb = np.zeros((5, Kp))
-            wi = np.zeros(Kp, dtype=np.int64)
-            g0 = np.zeros(Ml)
-            sc = np.zeros(C * K, dtype=np.int64)
-            sk = np.zeros(C * K, dtype=np.int64)
-            drop = np.zeros(C * K, dtype=np.bool_)
-            dropb = np.zeros(C * K, dtype=np.bool_)
-            dn = np.zeros(C * K, dtype=np.bool_)
-            dtr = np.zeros(C * K, dtype=np.bool_)
-            for k in range(K, Kp):
-                Lz[k] = 1.0
-                Xz[k] = 1.0
-            for p in range(ch, P, n_chunks):
-                q = p if per_L else 0
-                qv = p if per_V else 0
-                ns = 0
-                for k in range(K):
-                    lx = np.float64(Lall[q, k, 0])
-                    ly = np.float64(Lall[q, k, 1])
-                    lz = np.float64(Lall[q, k, 2])
-                    Lx[k] = lx
-                    Ly[k] = ly
-                    Lz[k] = lz
-                    if half:
-                        hx = lx + Vall[qv, 0]
-                        hy = ly + Vall[qv, 1]
-                        hz = lz + Vall[qv, 2]
-                        hn = np.sqrt(hx * hx + hy * hy + hz * hz)
-                        if hn > 1e-6:
-                            Xx[k] = hx / hn
-                            Xy[k] = hy / hn
-                            Xz[k] = hz / hn
-                        else:  # L = -V: no half vector (see paper.lobe_vectors)
-                            Xx[k] = 0.0
-                            Xy[k] = 0.0
-                            Xz[k] = 1.0
-                    else:
-                        Xx[k] = lx
-                        Xy[k] = ly
-                        Xz[k] = lz
-                    anys = False
-                    for c in range(C):
-                        y[c, k] = stack[p, k, c]
-                        sv = satm[p, k, c]
-                        sb[c, k] = sv
-                        anys = anys or sv
-                    satk[k] = anys
-                    if anys:
-                        ns += 1
-                nsat[p] = ns
-                has_sat = ns > 0
-                # the saturated samples: the only ones the censoring can take out
-                nss = 0
-                if has_sat:
+        for i in prange(n_chunks):
+            ch = order[i]
+            _fused_range(
+                ch * P // n_chunks,
+                (ch + 1) * P // n_chunks,
+                stack,
+                satm,
+                Lall,
+                Vall,
+                half,
+                m,
+                ux,
+                uy,
+                do_lobe,
+                do_diffuse,
+                censor,
+                n_grid,
+                chain,
+                segment,
+                max_slope,
+                lo,
+                hi,
+                iters_naive,
+                iters_censored,
+                tol,
+                ptol,
+                mss,
+                mls,
+                n_split,
+                second,
+                fraction,
+                floor,
+                max_flag_l,
+                max_flag_d,
+                rank_lo,
+                rank_hi,
+                th_l,
+                al,
+                bl,
+                cl,
+                vl,
+                actl,
+                th_d,
+                ad,
+                cd,
+                vd,
+                actd,
+                nsh_l,
+                nsh_d,
+                nsat,
+                n_iter,
+                P,
+                K,
+                C,
+                Ml,
+                per_L,
+                per_V,
+                nseg,
+                Kp,
+            )
+        return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter
+
+    @njit(cache=True, fastmath=_FM)
+    def _basis_row(kind, lx, ly, lz, out):
+        """One light's basis values (``models.linear.ptm_basis`` / ``hsh_basis``) into ``out``."""
+        if kind == 0:
+            out[0] = lx * lx
+            out[1] = ly * ly
+            out[2] = lx * ly
+            out[3] = lx
+            out[4] = ly
+            out[5] = 1.0
+            return
+        t = min(max(lz, 0.0), 1.0)
+        rxy = np.sqrt(lx * lx + ly * ly)
+        if rxy > 0.0:
+            cp = lx / rxy
+            sp = ly / rxy
+        else:  # atan2(0, 0) = 0
+            cp = 1.0
+            sp = 0.0
+        w = np.sqrt(max(t - t * t, 0.0))
+        out[0] = 1.0 / np.sqrt(2 * np.pi)
+        out[1] = np.sqrt(6 / np.pi) * cp * w
+        out[2] = np.sqrt(3 / (2 * np.pi)) * (2 * t - 1)
+        out[3] = np.sqrt(6 / np.pi) * sp * w
+        if kind == 3:
+            c2 = cp * cp - sp * sp
+            s2 = 2.0 * sp * cp
+            out[4] = np.sqrt(30 / np.pi) * c2 * (t * t - t)
+            out[5] = np.sqrt(30 / np.pi) * cp * (2 * t - 1) * w
+            out[6] = np.sqrt(5 / (2 * np.pi)) * (1 - 6 * t + 6 * t * t)
+            out[7] = np.sqrt(30 / np.pi) * sp * (2 * t - 1) * w
+            out[8] = np.sqrt(30 / np.pi) * s2 * (t * t - t)
+
+    @njit(cache=True, fastmath=_FM)
+    def _linear_range(p0, p1, stack, L, kind, M, ridge, coef, rms):
+        """Pixels ``p0 .. p1`` of ``fit_linear`` (a plain function: see ``_fused_range``)."""
+        P, K, C = stack.shape
+        B = np.zeros((K, M))
+        G = np.zeros((M, M))
+        Lc = np.zeros((M, M))
+        rhs = np.zeros((M, C))
+        row = np.zeros(M)
+        for p in range(p0, p1):
+            for k in range(K):
+                _basis_row(kind, np.float64(L[p, k, 0]), np.float64(L[p, k, 1]), np.float64(L[p, k, 2]), row)
+                for i in range(M):
+                    B[k, i] = row[i]
+            tr = 0.0
+            for i in range(M):
+                for j in range(i + 1):
+                    acc = 0.0
                     for k in range(K):
-                        for c in range(C):
-                            if sb[c, k]:
-                                sc[nss] = c
-                                sk[nss] = k
-                                nss += 1
-                n_flag = _prepare(
-                    y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
-                )
-                cnt[0] = 0
-                for fitk in range(2):
-                    use_lobe = fitk == 0
-                    if use_lobe and not do_lobe:
-                        continue
-                    if (not use_lobe) and not do_diffuse:
-                        continue
-                    max_flag = max_flag_l if use_lobe else max_flag_d
-                    keep_sh = n_flag <= max_flag
-                    nfl = 0
+                        acc += B[k, i] * B[k, j]
+                    G[i, j] = acc
+                tr += G[i, i]
+                for c in range(C):
+                    acc = 0.0
                     for k in range(K):
-                        if keep_sh and sh[k]:
-                            wsh[k] = 0.0
-                            nfl += 1
-                        else:
-                            wsh[k] = 1.0
-                    Syy = 0.0
-                    for c in range(C):
-                        for k in range(K):
-                            wy[c, k] = wsh[k] * y[c, k]
-                            Syy += wy[c, k] * y[c, k]
-                    M = m + 1 if use_lobe else m
-                    thv = th[:M]
-                    thbv = thb[:M]
-                    th2v = th2[:M]
-                    if use_lobe:
-                        # peak normal: the lobe's peak on the brightest unshadowed sample
-                        kmax = 0
-                        gmax = -1e300
-                        for k in range(K):
-                            acc = 0.0
-                            for c in range(C):
-                                acc += y[c, k] * wsh[k]
-                            if acc > gmax:
-                                gmax = acc
-                                kmax = k
-                        px = Xx[kmax]
-                        py = Xy[kmax]
-                        pz = Xz[kmax]
-                        pn = max(np.sqrt(px * px + py * py + pz * pz), 1e-12)
-                        px /= pn
-                        py /= pn
-                        pz /= pn
-                        for i in range(nseg):
-                            f = segment[i]
-                            cx = (1.0 - f) * N0[0] + f * px
-                            cy = (1.0 - f) * N0[1] + f * py
-                            cz = (1.0 - f) * N0[2] + f * pz
-                            cn = max(np.sqrt(cx * cx + cy * cy + cz * cz), 1e-12)
-                            cands[i, 0] = cx / cn
-                            cands[i, 1] = cy / cn
-                            cands[i, 2] = cz / cn
-                        ncand = nseg
+                        acc += B[k, i] * stack[p, k, c]
+                    rhs[i, c] = acc
+            rg = ridge * tr + 1e-12
+            # Cholesky G = Lc Lc^T (lower), then two triangular solves per channel
+            for i in range(M):
+                for j in range(i + 1):
+                    acc = G[i, j] + (rg if i == j else 0.0)
+                    for l2 in range(j):
+                        acc -= Lc[i, l2] * Lc[j, l2]
+                    if i == j:
+                        Lc[i, i] = np.sqrt(acc) if acc > 1e-300 else 1e-150
                     else:
-                        cands[0, 0] = N0[0]
-                        cands[0, 1] = N0[1]
-                        cands[0, 2] = N0[2]
-                        ncand = 1
-                    best, alt = _grid_fast(
-                        cands, ncand, y, wy, wsh, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe,
-                        n_grid, chain, max_slope, d, s, h, wd, Rdc, Rsc, thv, t0[:M], t1[:M], thbv, th2v,
-                        n_split,
-                    )
-                    for j in range(M):
-                        thv[j] = thbv[j]
-                    _clip(thv, m, use_lobe, max_slope, lo, hi)
-                    cst, cv = _lm_mom(
-                        thv, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, False,
-                        iters_naive, max_slope, lo, hi, a, b, sc, sk, 0, drop, dn, dtr, Fa, Fn,
-                        G, R, Gn, Rn, an, bn, thn[:M], step[:M], S[:M, :M], T[:, :M], GT[:, :M], rr,
-                        Gc, S0, g0, wb, wi, tol, ptol, mss, mls, cnt,
-                    )
-                    if use_lobe:
-                        alt_ratio[p] = alt / max(cst, 1e-300)
-                    if use_lobe and alt < second * cst:
-                        # second start: the best node of the other shininess region
-                        _clip(th2v, m, use_lobe, max_slope, lo, hi)
-                        c2, cv2 = _lm_mom(
-                            th2v, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, False,
-                            iters_naive, max_slope, lo, hi, a2, b2, sc, sk, 0, drop, dn, dtr, Fa, Fn,
-                            G, R, Gn, Rn, an, bn, thn[:M], step[:M], S[:M, :M], T[:, :M], GT[:, :M], rr,
-                            Gc, S0, g0, wb, wi, tol, ptol, mss, mls, cnt,
-                        )
-                        if c2 < cst:
-                            cst, cv = c2, cv2
-                            for j in range(M):
-                                thv[j] = th2v[j]
-                            for c in range(C):
-                                a[c] = a2[c]
-                                b[c] = b2[c]
-                    if censor and has_sat:
-                        # censored cost of the naive answer (the same colour solve as numpy's)
-                        for j in range(M):
-                            thbv[j] = thv[j]
-                        _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
-                        _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
-                        for i in range(nss):
-                            dropb[i] = False
-                        c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
-                        if use_lobe:
-                            # stage 2: re-scan n under censoring at the naive normal, then LM
-                            thv[m] = _rescan_mom(
-                                thv, m, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, y, wsh, wy, Syy, n_grid, chain, sc, sk,
-                                nss, drop, dn, Fn, G, R, a, b,
-                            )
-                        cs, cvs = _lm_mom(
-                            thv, y, wsh, wy, Syy, Lx, Ly, Lz, Xx, Xy, Xz, m, ux, uy, use_lobe, True,
-                            iters_censored, max_slope, lo, hi, a, b, sc, sk, nss, drop, dn, dtr, Fa, Fn,
-                            G, R, Gn, Rn, an, bn, thn[:M], step[:M], S[:M, :M], T[:, :M], GT[:, :M], rr,
-                            Gc, S0, g0, wb, wi, tol, ptol, mss, mls, cnt,
-                        )
-                        if cs <= c_naive:
-                            cst, cv = cs, cvs
-                        else:
-                            for j in range(M):
-                                thv[j] = thbv[j]
-                            for c in range(C):
-                                a[c] = ab[c]
-                                b[c] = bbv[c]
-                            for i in range(nss):
-                                drop[i] = dropb[i]
-                            cst, cv = c_naive, False
-                        act = 0.0
-                        for k in range(K):
-                            act += wsh[k]
-                        act *= C
-                        for i in range(nss):
-                            if drop[i]:
-                                act -= 1.0
-                    else:
-                        act = 0.0
-                        for k in range(K):
-                            act += wsh[k]
-                        act *= C
-                    if use_lobe:
-                        for j in range(M):
-                            th_l[p, j] = thv[j]
-                        for c in range(C):
-                            al[p, c] = a[c]
-                            bl[p, c] = b[c]
-                        cl[p] = cst
-                        vl[p] = cv
-                        actl[p] = act
-                        nsh_l[p] = nfl
-                    else:
-                        for j in range(M):
-                            th_d[p, j] = thv[j]
-                        for c in range(C):
-                            ad[p, c] = a[c]
-                        cd[p] = cst
-                        vd[p] = cv
-                        actd[p] = act
-                        nsh_d[p] = nfl
-                n_iter[p] = cnt[0]
-        return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter, alt_ratio
+                        Lc[i, j] = acc / Lc[j, j]
+            for c in range(C):
+                for i in range(M):
+                    acc = rhs[i, c]
+                    for l2 in range(i):
+                        acc -= Lc[i, l2] * rhs[l2, c]
+                    rhs[i, c] = acc / Lc[i, i]
+                for i in range(M - 1, -1, -1):
+                    acc = rhs[i, c]
+                    for l2 in range(i + 1, M):
+                        acc -= Lc[l2, i] * rhs[l2, c]
+                    rhs[i, c] = acc / Lc[i, i]
+            ss = 0.0
+            for k in range(K):
+                for c in range(C):
+                    pr = 0.0
+                    for i in range(M):
+                        pr += B[k, i] * rhs[i, c]
+                    r = stack[p, k, c] - pr
+                    ss += r * r
+            rms[p] = np.sqrt(ss / (K * C))
+            for i in range(M):
+                for c in range(C):
+                    v = rhs[i, c]
+                    coef[p, i, c] = v if np.isfinite(v) else 0.0
+
+    @njit(cache=True, parallel=True)
+    def fit_linear(stack, L, kind, M, ridge, order):
+        """Per-pixel least squares of a linear basis model with per-pixel lights ``L`` (P, K, 3).
+
+        Per pixel: the basis ``B`` (K, M), the normal equations ``(B^T B + (ridge tr + 1e-12) I)
+        x_c = B^T y_c`` for every channel at once, solved by Cholesky (the matrix is symmetric
+        positive definite after the ridge), and the RMS residual. Returns ``coef`` (P, M, C)
+        float64 and ``rms`` (P,)."""
+        P, K, C = stack.shape
+        coef = np.zeros((P, M, C))
+        rms = np.zeros(P)
+        n_chunks = order.shape[0]
+        for i in prange(n_chunks):
+            ch = order[i]
+            _linear_range(ch * P // n_chunks, (ch + 1) * P // n_chunks, stack, L, kind, M, ridge, coef, rms)
+        return coef, rms
 
 
-
-def run_parallel(fn, *args):
-    """``fn(*args)`` with dynamic scheduling of its ``prange`` chunks (one chunk at a time per
-    thread), restoring the caller's setting."""
-    old = numba.set_parallel_chunksize(1)
-    try:
-        return fn(*args)
-    finally:
-        numba.set_parallel_chunksize(old)
+def chunk_order(P: int) -> np.ndarray:
+    """Chunks of at least 64 pixels (at most 4096 chunks) in a scrambled order for ``prange``:
+    chunk ``i`` visited at position ``i * 0.618... mod 1`` (a low-discrepancy permutation)."""
+    n = max(min(P // 64, 4096), 1)
+    return np.argsort((np.arange(n) * 0.6180339887498949) % 1.0, kind="stable").astype(np.int64)
 
 
 def threads() -> int:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from paintlight import _kernel_numba
 from paintlight.models.base import FitResult, Model
 from paintlight.models.common import check_lights, check_stack, require_lights
 
@@ -96,6 +97,12 @@ class LinearBasisModel(Model):
         P, K, C = stack.shape
         M = self.n_basis
         require_lights(K, M, self.name)
+        if L.ndim == 3 and _kernel_numba.AVAILABLE and not (self.censor and sat.any()):
+            # per-pixel lights: the same normal equations, one fused parallel pass (numba)
+            coef, rms = _kernel_numba.fit_linear(
+                stack, np.ascontiguousarray(L), self.kind, M, self.ridge, _kernel_numba.chunk_order(P)
+            )
+            return self._result(coef, rms, sat)
         B = self.basis(L)  # (K, M) or (P, K, M)
         Y = stack.astype(np.float64)
         Bp = np.broadcast_to(B, (P, K, M)) if B.ndim == 2 else B
@@ -120,6 +127,10 @@ class LinearBasisModel(Model):
         pred = np.einsum("km,pmc->pkc", B, coef) if B.ndim == 2 else np.matmul(B, coef)
         r = (Y - pred) * W
         rms = np.sqrt(np.einsum("pkc,pkc->p", r, r) / np.maximum(W.sum(axis=(1, 2)), 1))
+        return self._result(coef, rms, sat)
+
+    def _result(self, coef, rms, sat) -> FitResult:
+        P = coef.shape[0]
         coef = np.nan_to_num(coef, nan=0.0, posinf=0.0, neginf=0.0)
         diag = {
             "fit_rms": np.nan_to_num(rms, nan=0.0, posinf=0.0).astype(np.float32),
@@ -144,6 +155,7 @@ class PTMModel(LinearBasisModel):
 
     name = "ptm"
     n_basis = 6
+    kind = 0  # the numba kernel's basis code
 
     def basis(self, L):
         return ptm_basis(L)
@@ -157,6 +169,7 @@ class HSHModel(LinearBasisModel):
         self.order = int(order)
         self.n_basis = self.order**2
         self.name = f"hsh{self.order}"
+        self.kind = self.order  # the numba kernel's basis code
 
     def basis(self, L):
         return hsh_basis(L, self.order)

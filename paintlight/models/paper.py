@@ -108,10 +108,11 @@ class PaperModel(Model):
     noise_floor : float
         Noise standard deviation floor of the BIC (``auto``), linear units (default 2e-3).
     block : int
-        Pixels per vectorised block (memory / cache trade-off; default 4096).
+        Pixels per vectorised block of the numpy engine (memory / cache trade-off; default
+        4096). The numba engine fits every pixel in one fused parallel pass.
     engine : {"auto", "numpy", "numba"}
-        ``auto`` uses numba when it is installed (same algorithm and answers, several times
-        faster; threads follow ``NUMBA_NUM_THREADS``), else numpy.
+        ``auto`` uses numba when it is installed (same algorithm and answers to rounding, about
+        5x faster per core; threads follow ``NUMBA_NUM_THREADS``), else numpy.
     """
 
     def __init__(
@@ -194,16 +195,25 @@ class PaperModel(Model):
         )
         do_lobe, do_diffuse = self.mode in ("paper", "auto"), self.mode in ("diffuse", "auto")
 
+        counted = {}  # the numba pass counts the saturated lights itself
+
         def blocks():
             """(slice, lobe result, diffuse result) per block of the fit."""
             if self.engine == "numba":
                 # one fused parallel pass over every pixel: no per-block copies
                 rl, rd, nsat, _ = _kernel.fit_pixels_numba(
-                    stack, sat, L, V, geo, do_lobe=do_lobe, do_diffuse=do_diffuse,
+                    stack,
+                    sat,
+                    L,
+                    V,
+                    geo,
+                    do_lobe=do_lobe,
+                    do_diffuse=do_diffuse,
                     n_params_lobe=2 * C + m + 1,
-                    n_params_diffuse=C + m, **kw,
+                    n_params_diffuse=C + m,
+                    **kw,
                 )
-                blocks.n_sat = nsat
+                counted["n_sat"] = nsat
                 yield slice(0, P), rl, rd
                 return
             X = lobe_vectors(L, V, self.lobe)
@@ -219,7 +229,6 @@ class PaperModel(Model):
                     rd = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=False, n_params=C + m, **kw)
                 yield sl, rl, rd
 
-        blocks.n_sat = None
         for sl, rl, rd in blocks():
             Pb = sl.stop - sl.start
             if self.mode == "auto":
@@ -255,8 +264,8 @@ class PaperModel(Model):
             rms[sl] = np.sqrt(np.maximum(cost, 0.0) / np.maximum(act, 1))
             conv[sl] = cv
             n_sh[sl] = nsh
-        if blocks.n_sat is not None:
-            n_sat = np.minimum(blocks.n_sat, np.iinfo(np.int16).max).astype(np.int16)
+        if "n_sat" in counted:
+            n_sat = np.minimum(counted["n_sat"], np.iinfo(np.int16).max).astype(np.int16)
         else:
             n_sat = np.minimum(sat.any(axis=2).sum(axis=1), np.iinfo(np.int16).max).astype(np.int16)
         params = {"kd": kd, "ks": ks, "normal": normal, "shininess": shin, "lobe": lobe}
