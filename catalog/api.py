@@ -2,7 +2,9 @@
 
 Publishing protocol (why a version is never lost or half-visible)
 ----------------------------------------------------------------
-1. Workers write the version's tiles into ``assets/.staging/<id>-<uuid>.zarr``.
+1. Workers write the version's tiles into ``assets/.staging/<id>-<uuid>.<pid>.zarr`` (the pid of
+   the process that created it; :meth:`Catalog.create_staging` first removes the folders of
+   processes that died).
 2. :meth:`Catalog.publish` seals it (meta, fsync, ``complete``), outside any lock.
 3. In one ``BEGIN IMMEDIATE`` transaction: read the asset's highest version N, reserve N + 1,
    insert the painting / capture revision / version rows, ``os.rename`` the staging folder to
@@ -357,8 +359,13 @@ class Catalog:
 
     # ------------------------------------------------------------------ writing
     def create_staging(self, asset_id: str, **kwargs) -> Path:
-        """A fresh staging version folder (see :func:`catalog.store.create_staging` for kwargs)."""
+        """A fresh staging version folder (see :func:`catalog.store.create_staging` for kwargs).
+
+        Staging folders left by dead processes (:func:`catalog.store.clean_dead_stagings`) are
+        removed first: they can never be published.
+        """
         check_id(asset_id)
+        store.clean_dead_stagings(self.staging_dir)
         return store.create_staging(self.staging_dir, asset_id, **kwargs)
 
     def tag(self, asset_id: str, version, name: str, *, force: bool = False) -> int:

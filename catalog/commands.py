@@ -108,6 +108,12 @@ def list_cmd(as_json, home):
     )
 
 
+#: ``--version V`` of the commands that read one version of an asset
+version_option = click.option(
+    "--version", "version", default=None, metavar="V", help="Version number, vN, or tag."
+)
+
+
 @click.command("show")
 @click.argument("asset_id")
 @click.option(
@@ -329,7 +335,7 @@ def _renderer():
     metavar="X,Y,Z",
     help="Light in the capture's convention: a direction, or a position in mm.",
 )
-@click.option("--version", "version", default=None, metavar="V", help="Version number, vN, or tag.")
+@version_option
 @click.option(
     "-o",
     "--output",
@@ -418,7 +424,7 @@ def _head_on_light(asset) -> np.ndarray:
     type=click.Choice(["exr", "png", "ptm"]),
     help="exr: one file of named float channels; png: a folder of 8-bit previews; ptm: a PTM file.",
 )
-@click.option("--version", "version", default=None, metavar="V", help="Version number, vN, or tag.")
+@version_option
 @click.option(
     "-o",
     "--output",

@@ -20,7 +20,9 @@ attrs                ``schema_version``, ``uuid`` (matches the catalog row), ``a
 
 A version is written under ``assets/.staging/`` (:func:`create_staging`, then workers write tiles
 through :func:`open_staging`), sealed by :func:`finish_staging` (meta, fsync, ``complete``), and only
-then renamed into place by ``catalog.api.Catalog.publish``.
+then renamed into place by ``catalog.api.Catalog.publish``. A staging folder is named
+``<asset_id>-<uuid>.<pid>.zarr`` after the process that created it (and publishes it), so the
+folders of writers that died can be removed (:func:`clean_dead_stagings`).
 
 Storage dtypes
 --------------
@@ -37,10 +39,11 @@ keep their dtype.
 
 Bytes per pixel
 ---------------
-:func:`bytes_per_pixel` is the *uncompressed* size of the per-pixel arrays at their stored dtypes,
-divided by the pixel count: :math:`\sum_{maps} \text{itemsize} \cdot \prod \text{trailing} +
-M \cdot \text{itemsize(coeffs)}`. Per-painting arrays (residual basis and mean, lights) are excluded:
-they do not grow with the image (a 43-light RGB basis of 13 components is 6.7 kB in total).
+:func:`bytes_per_pixel` (:func:`paintlight.quantize.per_pixel_bytes` at storage dtypes) is the
+*uncompressed* size of the per-pixel arrays at their stored dtypes, divided by the pixel count:
+:math:`\sum_{maps} \text{itemsize} \cdot \prod \text{trailing} + M \cdot \text{itemsize(coeffs)}`.
+Per-painting arrays (residual basis and mean, lights) are excluded: they do not grow with the image
+(a 43-light RGB basis of 13 components is 6.7 kB in total).
 The paper model with 8-bit coefficients and M components: 2*(3+3+3) + 4 + 1 + M = 23 + M bytes.
 """
 
@@ -48,6 +51,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import uuid as uuidlib
 from pathlib import Path
@@ -56,6 +60,7 @@ import numpy as np
 
 from paintlight.asset import ASSET_SCHEMA_VERSION, Asset, QuantizedPlanes
 from paintlight.errors import CatalogError
+from paintlight.quantize import per_pixel_bytes
 
 FLOAT16_PARAMS = frozenset({"kd", "ks", "normal"})
 COEFF_DTYPES = {8: np.uint8, 16: np.uint16, 32: np.float32}
@@ -88,6 +93,31 @@ def storage_dtype(name: str, dtype=np.float32) -> np.dtype:
     return np.dtype(np.float32)
 
 
+def as_stored(name: str, values: np.ndarray) -> np.ndarray:
+    """Map ``name`` rounded to its storage dtype (:func:`storage_dtype`), as a version holds it."""
+    values = np.asarray(values)
+    return values.astype(storage_dtype(name, values.dtype), copy=False)
+
+
+def as_loaded(params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    r"""Stored maps as :func:`load_asset` gives them back: floats as float32, ``normal`` unit length.
+
+    A normal rounded to float16 is off unit length by up to :math:`2^{-11}`; it is renormalised,
+    :math:`n / \lVert n \rVert`, where :math:`\lVert n \rVert > 0` (a zero normal stays zero).
+    ``as_loaded({n: as_stored(n, v)})`` is what a renderer of the stored asset sees.
+    """
+    out = {}
+    for name, v in params.items():
+        v = np.asarray(v)
+        if v.dtype.kind == "f":
+            v = v.astype(np.float32)
+            if name == "normal" and v.shape[-1] == 3:
+                norm = np.linalg.norm(v, axis=-1, keepdims=True)
+                v = np.where(norm > 0, v / np.where(norm > 0, norm, 1), v).astype(np.float32)
+        out[name] = v
+    return out
+
+
 def planned_bytes_per_pixel(
     param_shapes: dict[str, tuple[int, ...]],
     n_components: int,
@@ -96,13 +126,55 @@ def planned_bytes_per_pixel(
 ) -> float:
     """Bytes per pixel an asset with these maps will take (same definition as :func:`bytes_per_pixel`)."""
     param_dtypes = param_dtypes or {}
-    total = 0
-    for name, trailing in param_shapes.items():
-        dt = storage_dtype(name, param_dtypes.get(name, np.float32))
-        total += dt.itemsize * int(np.prod(trailing, dtype=np.int64))
+    layout = [
+        (trailing, storage_dtype(name, param_dtypes.get(name, np.float32)))
+        for name, trailing in param_shapes.items()
+    ]
     if n_components:
-        total += np.dtype(COEFF_DTYPES[coeff_bits or 32]).itemsize * int(n_components)
-    return float(total)
+        layout.append(((int(n_components),), COEFF_DTYPES[coeff_bits or 32]))
+    return float(per_pixel_bytes(layout))
+
+
+# ``<asset_id>-<uuid hex>.<pid>.zarr``; folders named before the pid was recorded (``<id>-<uuid>.zarr``)
+# do not match, and are never removed as dead
+_STAGING_NAME = re.compile(r"(?P<asset_id>.+)-(?P<token>[0-9a-f]{32})\.(?P<pid>[0-9]{1,10})\.zarr")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this machine (signal 0 probes without signalling)."""
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by another user
+        return True
+    except OverflowError:  # beyond any pid
+        return False
+    return True
+
+
+def staging_writer_pid(path: str | Path) -> int | None:
+    """The pid recorded in a staging folder's name, or None (not a name :func:`create_staging` gives)."""
+    m = _STAGING_NAME.fullmatch(Path(path).name)
+    return int(m["pid"]) if m else None
+
+
+def clean_dead_stagings(staging_root: str | Path) -> list[Path]:
+    """Remove the staging folders whose creating process no longer exists; returns them.
+
+    A live writer's folder, and any folder whose name records no pid, is kept. The pid is checked
+    on this machine only (a staging root shared by several hosts is not supported).
+    """
+    root = Path(staging_root)
+    if not root.is_dir():
+        return []
+    removed = []
+    for p in root.iterdir():
+        pid = staging_writer_pid(p)
+        if pid is not None and not pid_alive(pid):
+            discard(p)
+            removed.append(p)
+    return removed
 
 
 def _open_group(path: Path, mode: str):
@@ -174,7 +246,7 @@ def create_staging(
     staging_root = Path(staging_root)
     staging_root.mkdir(parents=True, exist_ok=True)
     token = uuidlib.uuid4().hex
-    path = staging_root / f"{asset_id}-{token}.zarr"
+    path = staging_root / f"{asset_id}-{token}.{os.getpid()}.zarr"
     param_dtypes = param_dtypes or {}
     th, tw = min(tile, H), min(tile, W)
     params_meta = {}
@@ -324,13 +396,10 @@ def finish_staging(path: str | Path, meta: dict) -> dict:
 
 def bytes_per_pixel(group) -> float:
     """Uncompressed bytes per pixel of the per-pixel arrays at their stored dtypes (module docstring)."""
-    total = 0
-    for _, arr in group["params"].arrays():
-        total += arr.dtype.itemsize * int(np.prod(arr.shape[2:], dtype=np.int64))
+    arrays = [arr for _, arr in group["params"].arrays()]
     if "coeffs" in group:
-        arr = group["coeffs"]
-        total += arr.dtype.itemsize * int(np.prod(arr.shape[2:], dtype=np.int64))
-    return float(total)
+        arrays.append(group["coeffs"])
+    return float(per_pixel_bytes((arr.shape[2:], arr.dtype) for arr in arrays))
 
 
 def asset_meta(asset: Asset) -> dict:
@@ -437,15 +506,7 @@ def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
             "asset version data does not match the catalog record (uuid differs): not serving it",
             path=str(path),
         )
-    params = {}
-    for name, arr in group["params"].arrays():
-        value = arr[...]
-        if value.dtype.kind == "f":
-            value = value.astype(np.float32)
-            if name == "normal" and value.shape[-1] == 3:
-                norm = np.linalg.norm(value, axis=-1, keepdims=True)
-                value = np.where(norm > 0, value / np.where(norm > 0, norm, 1), value).astype(np.float32)
-        params[name] = value
+    params = as_loaded({name: arr[...] for name, arr in group["params"].arrays()})
     params = {k: params[k] for k in attrs["params"] if k in params}  # creation order
     M = int(attrs["n_components"])
     coeffs = None

@@ -99,12 +99,17 @@ def light_directions(lights, light_kind: str, pixel_xy_mm=None) -> np.ndarray:
         raise InputError(f"light_kind must be 'directions' or 'positions', got {light_kind!r}")
     if pixel_xy_mm is None:
         return _normalize(lw, "light position (same as the painting's centre)").astype(np.float32)
+    p3 = _on_plane(pixel_xy_mm)
+    d = lw[None, :, :] - p3[:, None, :]
+    return _normalize(d, "light position (on the painting plane)").astype(np.float32)
+
+
+def _on_plane(pixel_xy_mm) -> np.ndarray:
+    """Pixel positions ``(P, 2)`` in mm as points ``(x, y, 0)`` of the painting plane, ``(P, 3)``."""
     p = np.asarray(pixel_xy_mm, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 2:
         raise InputError(f"pixel_xy_mm must be (P, 2), got shape {p.shape}")
-    p3 = np.concatenate([p, np.zeros((p.shape[0], 1))], axis=1)
-    d = lw[None, :, :] - p3[:, None, :]
-    return _normalize(d, "light position (on the painting plane)").astype(np.float32)
+    return np.concatenate([p, np.zeros((p.shape[0], 1))], axis=1)
 
 
 def view_directions(camera_mm, pixel_xy_mm=None) -> np.ndarray:
@@ -130,10 +135,7 @@ def view_directions(camera_mm, pixel_xy_mm=None) -> np.ndarray:
         )
     if pixel_xy_mm is None:
         return _normalize(c, "camera position").astype(np.float32)
-    p = np.asarray(pixel_xy_mm, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 2:
-        raise InputError(f"pixel_xy_mm must be (P, 2), got shape {p.shape}")
-    p3 = np.concatenate([p, np.zeros((p.shape[0], 1))], axis=1)
+    p3 = _on_plane(pixel_xy_mm)
     return _normalize(c[None, :] - p3, "camera position").astype(np.float32)
 
 

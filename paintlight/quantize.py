@@ -243,28 +243,40 @@ def compact_params(
     return out
 
 
+def per_pixel_bytes(layout) -> int:
+    r"""Uncompressed bytes one pixel takes in arrays of shape ``(H, W, *trailing)``.
+
+    :math:`\sum_a \text{itemsize}(a) \cdot \prod \text{trailing}(a)`: the one definition of
+    bytes per pixel (``catalog.store`` uses it at storage dtypes, :func:`bytes_per_pixel` at the
+    in-memory dtypes).
+
+    Parameters
+    ----------
+    layout : iterable of (trailing, dtype)
+        One entry per per-pixel array (parameter maps, coefficient planes ``(M,)``).
+    """
+    return sum(np.dtype(dt).itemsize * int(np.prod(trailing, dtype=np.int64)) for trailing, dt in layout)
+
+
 def bytes_per_pixel(asset: Asset, include_shared: bool = True) -> float:
     """Storage of an asset per pixel: parameter maps + coefficient planes (+ shared arrays / P).
 
-    Counts uncompressed in-memory bytes: per-pixel maps at their dtype, and, when
-    ``include_shared``, the residual mean and basis and the per-plane scale and bias spread over
-    the painting's pixels (negligible for real paintings; visible for thumbnails).
+    Counts uncompressed in-memory bytes: per-pixel maps at their dtype (:func:`per_pixel_bytes`),
+    and, when ``include_shared``, the residual mean and basis and the per-plane scale and bias
+    spread over the painting's pixels (negligible for real paintings; visible for thumbnails).
     """
     H, W = asset.shape
     P = max(H * W, 1)
-    per_pixel = 0.0
-    for a in asset.params.values():
-        a = np.asarray(a)
-        per_pixel += a.dtype.itemsize * int(np.prod(a.shape[2:], dtype=np.int64))
+    layout = [(np.shape(a)[2:], np.asarray(a).dtype) for a in asset.params.values()]
     shared = 0
     c = asset.coeffs
     if isinstance(c, QuantizedPlanes):
-        per_pixel += c.q.dtype.itemsize * int(np.prod(c.q.shape[2:], dtype=np.int64))
+        layout.append((c.q.shape[2:], c.q.dtype))
         shared += c.scale.nbytes + c.bias.nbytes
     elif c is not None:
         c = np.asarray(c)
-        per_pixel += c.dtype.itemsize * int(np.prod(c.shape[2:], dtype=np.int64))
+        layout.append((c.shape[2:], c.dtype))
     for a in (asset.residual_mean, asset.residual_basis):
         if a is not None:
             shared += np.asarray(a).nbytes
-    return float(per_pixel + (shared / P if include_shared else 0.0))
+    return float(per_pixel_bytes(layout) + (shared / P if include_shared else 0.0))

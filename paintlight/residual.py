@@ -66,6 +66,15 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _check_keys(d, required: set, optional: set, what: str) -> None:
+    keys = set(d)
+    if not required <= keys or not keys <= required | optional:
+        raise InputError(
+            f"{what} arrays have keys {sorted(keys)}; expected {sorted(required)}"
+            + (f" and optionally {sorted(optional)}" if optional else "")
+        )
+
+
 def to_features(residual: np.ndarray) -> np.ndarray:
     """Residual stack ``(P, K, C)`` as the PCA's feature matrix ``(P, K * C)`` (C order, a view)."""
     r = np.asarray(residual)
@@ -281,6 +290,33 @@ class PCAState:
         xmax = _frozen(np.maximum(self.xmax, other.xmax))
         return PCAState(self.n + other.n, a, _frozen(s1), _frozen(s2), xmin, xmax)
 
+    _ARRAY_KEYS = ("n", "s1", "s2", "xmin", "xmax")
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The state as a flat dict of arrays (for ``np.savez``; :meth:`from_arrays` inverts it).
+
+        Keys ``n``, ``s1``, ``s2``, ``xmin``, ``xmax``, and ``shift`` unless the shift is None.
+        """
+        out = {"n": np.asarray(self.n, dtype=np.int64)}
+        out.update({k: getattr(self, k) for k in self._ARRAY_KEYS[1:]})
+        if self.shift is not None:
+            out["shift"] = self.shift
+        return out
+
+    @classmethod
+    def from_arrays(cls, d) -> PCAState:
+        """The state :meth:`to_arrays` gave ``d`` (bit-exact).
+
+        Raises
+        ------
+        InputError
+            ``d`` has other keys or misses one (e.g. written by another version of the code).
+        """
+        _check_keys(d, set(cls._ARRAY_KEYS), {"shift"}, "PCA state")
+        arrays = {k: _frozen(np.asarray(d[k], dtype=np.float64)) for k in cls._ARRAY_KEYS[1:]}
+        shift = _frozen(np.asarray(d["shift"], dtype=np.float64)) if "shift" in d else None
+        return cls(int(d["n"]), shift, **arrays)
+
     def finalize(self, max_components: int | None = None) -> ResidualBasis:
         """Diagonalise the covariance: the mean and the leading ``max_components`` components."""
         if self.n < 1:
@@ -416,6 +452,38 @@ class PixelSample:
         if other.capacity != self.capacity or other.seed != self.seed:
             raise InputError("cannot merge pixel samples with different capacity or seed")
         return self._combine(other.index, other.keys, other.arrays)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The sample as a flat dict of arrays (for ``np.savez``; :meth:`from_arrays` inverts it).
+
+        Keys ``capacity``, ``seed``, ``index``, ``keys``, and ``array.<name>`` per data array.
+        """
+        out = {
+            "capacity": np.asarray(self.capacity, dtype=np.int64),
+            "seed": np.asarray(self.seed, dtype=np.int64),
+            "index": self.index,
+            "keys": self.keys,
+        }
+        out.update({f"array.{name}": a for name, a in self.arrays.items()})
+        return out
+
+    @classmethod
+    def from_arrays(cls, d) -> PixelSample:
+        """The sample :meth:`to_arrays` gave ``d`` (bit-exact).
+
+        Raises
+        ------
+        InputError
+            ``d`` has other keys, misses one, or a data array's length differs from the index's.
+        """
+        names = [k for k in d if k.startswith("array.")]
+        _check_keys(d, {"capacity", "seed", "index", "keys"}, set(names), "pixel sample")
+        index = np.asarray(d["index"], dtype=np.int64)
+        arrays = {k[len("array."):]: np.asarray(d[k]) for k in names}
+        for name, a in arrays.items():
+            if a.shape[:1] != index.shape:
+                raise InputError(f"sample array {name!r} has {a.shape[:1]} rows for {index.shape[0]} pixels")
+        return cls(int(d["capacity"]), int(d["seed"]), index, np.asarray(d["keys"], dtype=np.uint64), arrays)
 
     def _combine(self, index, keys, arrays) -> PixelSample:
         if len(self) == 0 and not self.arrays:

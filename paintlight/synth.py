@@ -368,6 +368,18 @@ def render_truth(
     return (out, shad) if return_shadow else out
 
 
+def _truth(kd, ks, shin, hgt, px: float) -> dict:
+    """The truth maps of a Blinn-Phong painting with height field ``hgt`` (mm) at ``px`` mm/pixel."""
+    return {
+        "kd": kd,
+        "ks": ks,
+        "shininess": shin,
+        "normal": _normals(hgt, px),
+        "height": hgt,
+        "pixel_mm": np.float64(px),
+    }
+
+
 def _finish(
     cid,
     seed,
@@ -508,14 +520,7 @@ def make_oil(
     ks = np.repeat(ksg[..., None], 3, axis=-1)
     shin = (20.0 + 180.0 * _lowfreq(_rng(seed, 6), H, W, 4)).astype(np.float32)
     _gild(_rng(seed, 7), kd, ks, shin, metallic, H, W)
-    truth = {
-        "kd": np.clip(kd, 0, 1),
-        "ks": ks,
-        "shininess": shin,
-        "normal": _normals(hgt, px),
-        "height": hgt,
-        "pixel_mm": np.float64(px),
-    }
+    truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
     lights = arc_positions(n_lights, spread_deg, 1000.0)
     clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
     meta = {
@@ -582,14 +587,7 @@ def make_watercolour(
     ks = np.zeros((H, W, 3), np.float32)
     shin = np.ones((H, W), np.float32)
     _gild(_rng(seed, 22), kd, ks, shin, metallic, H, W)
-    truth = {
-        "kd": kd,
-        "ks": ks,
-        "shininess": shin,
-        "normal": _normals(hgt, px),
-        "height": hgt,
-        "pixel_mm": np.float64(px),
-    }
+    truth = _truth(kd, ks, shin, hgt, px)
     lights = dome_positions(n_lights, spread_deg, 900.0, n_rings=3)
     clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
     meta = {
@@ -662,14 +660,7 @@ def make_dome(
     ks = np.repeat(ksg[..., None], 3, axis=-1)
     shin = (10.0 + 30.0 * _lowfreq(_rng(seed, 34), H, W, 4)).astype(np.float32)
     _gild(_rng(seed, 35), kd, ks, shin, metallic, H, W)
-    truth = {
-        "kd": np.clip(kd, 0, 1),
-        "ks": ks,
-        "shininess": shin,
-        "normal": _normals(hgt, px),
-        "height": hgt,
-        "pixel_mm": np.float64(px),
-    }
+    truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
     lights = dome_directions(n_lights, spread_deg, 4)
     clean, shad = render_truth(truth, lights, light_kind="directions", return_shadow=True)
     meta = {

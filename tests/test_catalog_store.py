@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -137,6 +139,30 @@ def test_float16_storage_costs_under_one_grey_level():
     # measured 0.019 RMS and 0.73 worst: invisible next to fit errors of several grey levels
     assert rms < 0.05 and worst < 1.0, (rms, worst)
     assert rms > 0.001  # the maps really went through float16
+
+
+def test_new_staging_removes_the_folders_of_dead_writers_only(tmp_path):
+    cat = Catalog(tmp_path)
+    args = store.staging_args(make_asset(seed=7))
+    mine = cat.create_staging("oil.v2-b", **args)
+    assert store.staging_writer_pid(mine) == os.getpid()
+    dead = cat.create_staging("oil.v2-b", **args)
+    # the same folder as a writer that died would have left it (ids may hold '.' and '-')
+    dead = dead.rename(dead.with_name(dead.name.replace(f".{os.getpid()}.zarr", ".999999999.zarr")))
+    other_live = dead.with_name(f"water-{'ab' * 16}.{os.getppid()}.zarr")
+    other_live.mkdir()
+    unnamed = dead.with_name(f"tempera-{'cd' * 16}.zarr")  # named before pids were recorded
+    unnamed.mkdir()
+    assert store.staging_writer_pid(dead) == 999999999 and store.staging_writer_pid(unnamed) is None
+    new = cat.create_staging("oil.v2-b", **args)
+    assert sorted(p.name for p in cat.staging_dir.iterdir()) == sorted(
+        p.name for p in (mine, other_live, unnamed, new)
+    )
+    assert not dead.exists()
+    # the live folder is still publishable
+    a = make_asset(seed=7)
+    store.write_arrays(store.open_staging(mine), a)
+    assert cat.publish("oil.v2-b", mine, store.asset_meta(a), record()) == 1
 
 
 def test_staging_checks(tmp_path):

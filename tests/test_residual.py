@@ -241,3 +241,38 @@ def test_choose_components_smallest_count_meeting_target():
     assert choose_components(clean, 0.5, clean_obs, clean_res) == 0
     with pytest.raises(InputError, match="sample"):
         choose_components(basis, 2.0)
+
+
+def test_state_and_sample_round_trip_through_arrays_bit_exactly(tmp_path):
+    rng = np.random.default_rng(9)
+    X = rng.normal(size=(50, 6)) * 1e-3 + 0.2
+    state = PCAState.empty(6).update(X[:20]).merge(PCAState.empty(6).update(X[20:]))
+    obs = X.astype(np.float32)
+    sample = PixelSample.empty(10, seed=3).update(np.arange(50), observed=obs, k=X[:, 0] > 0.2)
+    # through np.savez and back, as the pipeline stores tile partials
+    np.savez(tmp_path / "p.npz", **{f"pca.{k}": v for k, v in state.to_arrays().items()},
+             **{f"s.{k}": v for k, v in sample.to_arrays().items()})
+    with np.load(tmp_path / "p.npz") as z:
+        s2 = PCAState.from_arrays({k[4:]: z[k] for k in z.files if k.startswith("pca.")})
+        p2 = PixelSample.from_arrays({k[2:]: z[k] for k in z.files if k.startswith("s.")})
+    assert s2.n == 50 and isinstance(s2.n, int)
+    for f in ("shift", "s1", "s2", "xmin", "xmax"):
+        np.testing.assert_array_equal(getattr(s2, f), getattr(state, f))
+        assert getattr(s2, f).dtype == np.float64
+    np.testing.assert_array_equal(s2.finalize().components, state.finalize().components)
+    assert (p2.capacity, p2.seed, len(p2)) == (10, 3, 10)
+    np.testing.assert_array_equal(p2.index, sample.index)
+    np.testing.assert_array_equal(p2.keys, sample.keys)
+    assert sorted(p2.arrays) == ["k", "observed"]
+    np.testing.assert_array_equal(p2.arrays["observed"], X[p2.index].astype(np.float32))
+    np.testing.assert_array_equal(p2.arrays["k"], X[p2.index, 0] > 0.2)
+    # an empty state has no shift: it survives as None, and merging the copy still works
+    empty = PCAState.from_arrays(PCAState.empty(6).to_arrays())
+    assert empty.shift is None and empty.merge(state).n == 50
+    # the old per-field layout (or any stray key) is refused, so a stale partial is refitted
+    with pytest.raises(InputError, match="keys"):
+        PCAState.from_arrays({**state.to_arrays(), "shift.none": np.zeros(0)})
+    with pytest.raises(InputError, match="keys"):
+        PixelSample.from_arrays({**sample.to_arrays(), "arrays.dict": np.zeros(0)})
+    with pytest.raises(InputError, match="rows"):
+        PixelSample.from_arrays({**sample.to_arrays(), "array.observed": np.zeros((3, 6))})

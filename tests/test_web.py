@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from catalog import bundle
-from tests.test_web_helpers import grey_rms, make_asset
+from tests.test_web_helpers import grey_rms, make_asset, publish_via_catalog
 
 CHROMIUM = "/usr/bin/chromium"
 # WebGL 2 without a GPU: ANGLE on SwiftShader (checked here: --use-angle=swiftshader with
@@ -282,20 +282,12 @@ def test_published_from_the_catalog_matches_catalog_render_png(browser, tmp_path
     from click.testing import CliRunner
     from PIL import Image
 
-    from catalog.api import Catalog
     from catalog.cli import main
 
     home = tmp_path / "home"
     asset = make_asset(H=36, W=52, rig="arc", light_kind="positions", M=3, seed=12)
-    with Catalog(home) as cat:
-        cat.write_asset("oil", asset, {"settings": {"model": "paper"}, "settings_hash": "h",
-                                       "capture_revision": None,
-                                       "metrics": {"fit_rms": 1.0, "bytes_per_pixel": 3.0,
-                                                   "fit_seconds": 0.1}})
     runner = CliRunner()
-    r = runner.invoke(main, ["publish", "oil", "--home", str(home)])
-    assert r.exit_code == 0, r.output
-    out = home / "published" / "oil"
+    out = publish_via_catalog(home, asset, runner)
     pg = Page(browser, out.as_uri() + "/").open((out / "index.html").as_uri())
     try:
         for light in [(250.0, 0.0, 545.0), (-80.0, 10.0, 590.0)]:

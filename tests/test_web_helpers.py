@@ -14,6 +14,22 @@ from paintlight.asset import Asset, QuantizedPlanes
 from paintlight.color import encode
 
 
+def publish_via_catalog(home, asset, runner):
+    """Write ``asset`` into the catalog at ``home`` as ``oil`` v1 (fit_rms 1.0), then run
+    ``catalog publish oil`` with ``runner`` (a click ``CliRunner``); returns the bundle folder."""
+    from catalog.api import Catalog
+    from catalog.cli import main
+
+    with Catalog(home) as cat:
+        cat.write_asset("oil", asset, {"settings": {"model": "paper"}, "settings_hash": "h",
+                                       "capture_revision": None,
+                                       "metrics": {"fit_rms": 1.0, "bytes_per_pixel": 3.0,
+                                                   "fit_seconds": 0.1}})
+    r = runner.invoke(main, ["publish", "oil", "--home", str(home)])
+    assert r.exit_code == 0, r.output
+    return home / "published" / "oil"
+
+
 def dome_dirs(rings=((15, 6), (35, 10), (55, 14), (72, 12))) -> np.ndarray:
     out = [[0.0, 0.0, 1.0]]
     for j, (polar, n) in enumerate(rings):

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from catalog import bundle
 from catalog.web_commands import list_bundles, resolve_request, serve_in_thread
-from tests.test_web_helpers import make_asset
+from tests.test_web_helpers import make_asset, publish_via_catalog
 
 
 @pytest.fixture(scope="module")
@@ -133,20 +133,12 @@ def test_list_bundles_and_resolve_request_directly(site):
 
 def test_publish_and_serve_commands(tmp_path, monkeypatch):
     pytest.importorskip("catalog.api")
-    from catalog.api import Catalog
     from catalog.cli import main
 
     home = tmp_path / "home"
     asset = make_asset(H=20, W=24, M=2)
-    with Catalog(home) as cat:
-        cat.write_asset("oil", asset, {"settings": {"model": "paper"}, "settings_hash": "h",
-                                       "capture_revision": None,
-                                       "metrics": {"fit_rms": 1.0, "bytes_per_pixel": 3.0,
-                                                   "fit_seconds": 0.1}})
     runner = CliRunner()
-    r = runner.invoke(main, ["publish", "oil", "--home", str(home)])
-    assert r.exit_code == 0, r.output
-    out = home / "published" / "oil"
+    out = publish_via_catalog(home, asset, runner)
     man = bundle.read_manifest(out)
     assert man["id"] == "oil" and man["asset_version"] == 1 and (out / "index.html").is_file()
     assert man["metrics"]["fit_rms"] == 1.0

@@ -197,19 +197,29 @@ def from_synth(sc, colorspace: str | None = None) -> EvalCapture:
         sat = images >= 1.0
     if colorspace is None:
         colorspace = "linear" if getattr(sc, "file_format", "png8") == "exr" else "srgb"
-    cam = None if sc.camera_mm is None else np.asarray(sc.camera_mm, dtype=np.float64)
+    return _capture_of(sc, images, sat, colorspace, "synthetic")
+
+
+def _capture_of(src, images: np.ndarray, saturated: np.ndarray, colorspace: str, source: str) -> EvalCapture:
+    """An :class:`EvalCapture` of these images with ``src``'s id, lights, geometry and metadata.
+
+    ``src`` is a ``paintlight.synth.SynthCapture`` or a ``workflow.capture.CaptureSpec`` (both
+    have ``id``, ``lights``, ``light_kind``, ``width_mm``, ``height_mm``, ``camera_mm``,
+    ``metadata``).
+    """
+    cam = None if src.camera_mm is None else np.asarray(src.camera_mm, dtype=np.float64)
     return EvalCapture(
-        id=sc.id,
+        id=src.id,
         images=images,
-        saturated=sat,
-        lights=np.asarray(sc.lights, dtype=np.float64),
-        light_kind=sc.light_kind,
-        width_mm=sc.width_mm,
-        height_mm=sc.height_mm,
+        saturated=saturated,
+        lights=np.asarray(src.lights, dtype=np.float64),
+        light_kind=src.light_kind,
+        width_mm=src.width_mm,
+        height_mm=src.height_mm,
         camera_mm=cam,
         colorspace=colorspace,
-        metadata=dict(sc.metadata),
-        source="synthetic",
+        metadata=dict(src.metadata or {}),
+        source=source,
     )
 
 
@@ -235,20 +245,7 @@ def load_folder(folder: Path, source: str = "real", *, drop_below_horizon: bool 
         a = imageio.read_image(path)[0]
         sat[i] = a >= level
         images[i] = decode(np.minimum(a.astype(np.float32) / level, 1.0), spec.colorspace)
-    cam = None if spec.camera_mm is None else np.asarray(spec.camera_mm, dtype=np.float64)
-    cap = EvalCapture(
-        id=spec.id,
-        images=images,
-        saturated=sat,
-        lights=np.asarray(spec.lights, dtype=np.float64),
-        light_kind=spec.light_kind,
-        width_mm=spec.width_mm,
-        height_mm=spec.height_mm,
-        camera_mm=cam,
-        colorspace=spec.colorspace,
-        metadata=dict(spec.metadata or {}),
-        source=source,
-    )
+    cap = _capture_of(spec, images, sat, spec.colorspace, source)
     if spec.dropped_lights:
         cap.note = "left out below the horizon: " + ", ".join(spec.dropped_lights)
     return cap
@@ -354,7 +351,7 @@ def bytes_per_pixel(params: dict[str, np.ndarray], n_components: int, coeff_bits
 
 
 def at_stored_precision(params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Parameter maps as a stored asset gives them back (``workflow.pipeline.as_stored`` then
+    """Parameter maps as a stored asset gives them back (``catalog.store.as_stored`` then
     ``as_loaded``: ``kd``, ``ks``, ``normal`` rounded to float16, normals renormalised).
 
     The residual is computed against these, and the held-out renders are made from them, exactly
@@ -366,8 +363,7 @@ def at_stored_precision(params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         A map that does not fit its storage dtype (the catalog refuses to store it, so the method
         has no asset): the message names the map, the number of pixels and the largest value.
     """
-    from catalog.store import storage_dtype
-    from workflow.pipeline import as_loaded, as_stored
+    from catalog.store import as_loaded, as_stored, storage_dtype
 
     for n, v in params.items():
         v = np.asarray(v)
@@ -1062,6 +1058,14 @@ def _plt():
     return plt
 
 
+def save_figure(fig, path: Path, rect=(0, 0, 1, 1)) -> Path:
+    """Lay out ``fig`` within ``rect`` (figure fraction), write it at 110 dpi, close it; ``path``."""
+    fig.tight_layout(rect=rect)
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return Path(path)
+
+
 _COLOURS = {
     "ptm": "tab:gray",
     "hsh2": "tab:olive",
@@ -1144,10 +1148,7 @@ def chart_psnr_vs(
     if title:
         colours = ", ".join(f"{m} {c[4:]}" for m, c in _COLOURS.items())
         fig.suptitle(f"{title}\ncolours: {colours}", fontsize=9)
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, rect=(0, 0.04, 1, 1))
 
 
 def chart_fig12(fig12: Sequence[dict], path: Path, *, target: float | None = None) -> Path:
@@ -1184,10 +1185,7 @@ def chart_fig12(fig12: Sequence[dict], path: Path, *, target: float | None = Non
         "star = selected)",
         fontsize=9,
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def write_outputs(result: dict, out: Path) -> dict[str, Path]:

@@ -125,9 +125,9 @@ def exposure_for_saturation(
     return math.exp(0.5 * (lo + hi))
 
 
-def _condition_rows(
-    sweep: Sweep, value, x, cap, specs, clean: dict, holdout_every: int, clean_cap
-) -> list[dict]:
+def _stress_rows(cap, specs, holdout_every: int, test_capture=None) -> list[dict]:
+    """``evaluate_capture`` rows as every stress condition is scored (errors kept as rows, no
+    figure 12, 5000 sampled pixels, every method run even when two coincide)."""
     rows, _ = ev.evaluate_capture(
         cap,
         specs,
@@ -136,8 +136,15 @@ def _condition_rows(
         record_errors=True,
         sample_pixels=5000,
         dedupe=False,
-        test_capture=clean_cap if sweep.test_on_clean else None,
+        test_capture=test_capture,
     )
+    return rows
+
+
+def _condition_rows(
+    sweep: Sweep, value, x, cap, specs, clean: dict, holdout_every: int, clean_cap
+) -> list[dict]:
+    rows = _stress_rows(cap, specs, holdout_every, clean_cap if sweep.test_on_clean else None)
     sat_frac = float(np.mean(cap.saturated))
     shadowed = cap.metadata.get("_shadowed_frac")
     out = []
@@ -217,15 +224,7 @@ def run_stress(
     """
     chosen = [s for s in SWEEPS if sweeps is None or s.name in sweeps]
     clean_cap = _capture(base, width, height, seed)
-    clean_rows, _ = ev.evaluate_capture(
-        clean_cap,
-        specs,
-        holdout_every=holdout_every,
-        fig12_model=None,
-        record_errors=True,
-        sample_pixels=5000,
-        dedupe=False,
-    )
+    clean_rows = _stress_rows(clean_cap, specs, holdout_every)
     ok = [r for r in clean_rows if r["heldout_psnr"] is not None]
     clean = {_rule_name(r): r["heldout_psnr"] for r in ok}
     clean_lookup = {}
@@ -327,10 +326,7 @@ def chart_sweep(result: dict, sweep: str, path: Path) -> Path:
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return ev.save_figure(fig, path)
 
 
 def write_stress(result: dict, out: Path) -> dict[str, Path]:

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from catalog.store import pid_alive
 from paintlight.errors import InputError
 from workflow.capture import (
     STORE_SCHEMA_VERSION,
@@ -160,16 +161,6 @@ def _release_memory() -> None:
 _malloc_trim = None
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _clean_stale_staging(staging_root: Path, capture_id: str) -> None:
     """Remove staging folders for this capture left by processes that no longer exist."""
     if not staging_root.is_dir():
@@ -177,7 +168,7 @@ def _clean_stale_staging(staging_root: Path, capture_id: str) -> None:
     for p in staging_root.iterdir():
         head, _, rest = p.name.rpartition(".")  # <id>.<pid>.<token>
         cid, _, pid = head.rpartition(".")
-        if cid == capture_id and pid.isdigit() and not _pid_alive(int(pid)):
+        if cid == capture_id and pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(p, ignore_errors=True)
 
 

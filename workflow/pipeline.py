@@ -64,6 +64,7 @@ from pathlib import Path
 
 import numpy as np
 
+from catalog.store import as_loaded, as_stored, storage_dtype
 from paintlight.errors import InputError
 from workflow.tiles import Tile, TreeAccumulator, reduction_tree, tile_grid
 
@@ -430,31 +431,6 @@ def tile_geometry(capture: CaptureInfo, tile: Tile):
     return L, V
 
 
-def as_stored(name: str, values: np.ndarray) -> np.ndarray:
-    """A parameter map rounded to the catalog's storage dtype (``catalog.store.storage_dtype``)."""
-    from catalog.store import storage_dtype
-
-    values = np.asarray(values)
-    return values.astype(storage_dtype(name, values.dtype), copy=False)
-
-
-def as_loaded(params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Parameters as ``catalog.store.load_asset`` gives them back: floats as float32, normals unit.
-
-    Residuals are computed against these, so the stored residual is relative to the parameters the
-    renderer actually uses.
-    """
-    out = {}
-    for name, v in params.items():
-        if v.dtype.kind == "f":
-            v = v.astype(np.float32)
-            if name == "normal" and v.shape[-1] == 3:
-                n = np.linalg.norm(v, axis=-1, keepdims=True)
-                v = np.where(n > 0, v / np.where(n > 0, n, 1), v).astype(np.float32)
-        out[name] = v
-    return out
-
-
 def get_model(name: str, capture: CaptureInfo):
     """The model for a capture (``paintlight.models.get_model``).
 
@@ -475,47 +451,19 @@ def _marker_paths(job: TileJob, tile: Tile) -> tuple[str, str]:
     return base + ".npz", base + ".done"
 
 
-def _dataclass_arrays(prefix: str, obj) -> dict[str, np.ndarray]:
-    """The fields of a dataclass of arrays / scalars / None / dicts of arrays, as npz entries."""
-    import dataclasses
-
-    out = {}
-    for f in dataclasses.fields(obj):
-        v = getattr(obj, f.name)
-        if v is None:
-            out[f"{prefix}{f.name}.none"] = np.zeros(0)
-        elif isinstance(v, dict):
-            out[f"{prefix}{f.name}.dict"] = np.zeros(0)
-            for k, a in v.items():
-                out[f"{prefix}{f.name}.dict.{k}"] = np.asarray(a)
-        else:
-            out[f"{prefix}{f.name}"] = np.asarray(v)
-    return out
+def _prefixed(prefix: str, arrays: dict) -> dict[str, np.ndarray]:
+    return {prefix + k: v for k, v in arrays.items()}
 
 
-def _dataclass_from(cls, prefix: str, z) -> object:
-    """Inverse of :func:`_dataclass_arrays` for class ``cls``."""
-    import dataclasses
-
-    kw = {}
-    for f in dataclasses.fields(cls):
-        key = prefix + f.name
-        if key + ".none" in z.files:
-            kw[f.name] = None
-        elif key + ".dict" in z.files:
-            head = key + ".dict."
-            kw[f.name] = {k[len(head):]: z[k] for k in z.files if k.startswith(head)}
-        else:
-            v = z[key]
-            kw[f.name] = v.item() if v.ndim == 0 else v
-    return cls(**kw)
+def _unprefixed(prefix: str, z) -> dict[str, np.ndarray]:
+    return {k[len(prefix):]: z[k] for k in z.files if k.startswith(prefix)}
 
 
 def _save_partial(job: TileJob, tile: Tile, part: TilePartial) -> None:
     npz, done = _marker_paths(job, tile)
     arrays = {
-        **_dataclass_arrays("pca.", part.pca),
-        **_dataclass_arrays("sample.", part.sample),
+        **_prefixed("pca.", part.pca.to_arrays()),
+        **_prefixed("sample.", part.sample.to_arrays()),
         "counts": np.array([getattr(part, k) for k in _COUNTS], dtype=np.int64),
         "seconds": np.array([getattr(part, k) for k in _SECONDS], dtype=np.float64),
     }
@@ -535,8 +483,8 @@ def _load_partial(job: TileJob, tile: Tile) -> TilePartial | None:
         return None
     try:
         with np.load(npz, allow_pickle=False) as z:
-            pca = _dataclass_from(PCAState, "pca.", z)
-            sample = _dataclass_from(PixelSample, "sample.", z)
+            pca = PCAState.from_arrays(_unprefixed("pca.", z))
+            sample = PixelSample.from_arrays(_unprefixed("sample.", z))
             counts = dict(zip(_COUNTS, (int(v) for v in z["counts"]), strict=True))
             seconds = dict(zip(_SECONDS, (float(v) for v in z["seconds"]), strict=True))
     except (OSError, ValueError, KeyError, TypeError):
@@ -579,6 +527,7 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     tk = time.perf_counter()
     fit = model.fit(stack, L, V=V, saturated=saturated)
     kernel_seconds = time.perf_counter() - tk
+    # residuals against the parameters the renderer of the stored asset uses
     stored = {name: as_stored(name, v) for name, v in fit.params.items()}
     params = as_loaded(stored)
     res = residuals(model, params, stack, L, V, saturated)
@@ -848,7 +797,7 @@ def prepare_work(plan_args: dict, work: Path) -> None:
     g = zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
     pg = g.require_group("params")
     for name, trailing in plan_args["param_shapes"].items():
-        dt = as_stored(name, np.zeros(0, dtype=np.dtype(plan_args["param_dtypes"][name]))).dtype
+        dt = storage_dtype(name, plan_args["param_dtypes"][name])
         pg.create_array(name, shape=(H, W, *trailing), dtype=dt, chunks=(th, tw, *trailing), fill_value=0)
     g.create_array(
         "residual",
