@@ -411,3 +411,49 @@ def test_rich_progress_draws_a_bar_per_stage():
     assert "oil: published version 1" in text
     assert isinstance(make_progress(silent=True), NullProgress)
     assert isinstance(make_progress(stream=io.StringIO()), LogProgress)  # not a terminal
+
+
+# ------------------------------------------------------------------------------ concurrent publishing
+
+
+def test_two_workflow_runs_publishing_at_once_lose_nothing(oil, dome, tmp_path):
+    """Issue 6, concurrency: real ``workflow run`` processes publish at once while readers query.
+
+    Two runs with the same settings on the same home must publish each capture exactly once (the
+    work-area lock plus the re-check under it); two runs with different settings of the same
+    capture must both land, as versions 1 and 2. ``catalog list --json`` polled throughout never
+    fails and never shows a version whose data cannot be loaded.
+    """
+    home = make_home(tmp_path / "home", oil, dome)
+    Catalog(home).close()  # an empty catalog: `catalog list` on no catalog at all is a usage error
+    wf, cat_bin = str(BIN / "workflow"), str(BIN / "catalog")
+    base = ["run", "--serial", "--silent", "--json", "--home", str(home), "--model", "diffuse"]
+    same = [subprocess.Popen([wf, *base, "--components", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            for _ in range(2)]
+    reads, failures = 0, []
+    while any(p.poll() is None for p in same):
+        r = subprocess.run([cat_bin, "list", "--json", "--home", str(home)], capture_output=True, text=True)
+        reads += 1
+        if r.returncode != 0:
+            failures.append(r.stderr)
+            continue
+        for row in json.loads(r.stdout):
+            with Catalog(home) as cat:
+                cat.load_asset(row["id"], row["version"])  # visible means completely written
+    outs = [p.communicate() for p in same]
+    assert all(p.returncode == 0 for p in same), [o[1] for o in outs]
+    assert failures == [] and reads >= 1
+    published = [c for o in outs for c in json.loads(o[0])["captures"] if c["status"] == "published"]
+    assert sorted(c["id"] for c in published) == ["dome", "oil"]  # each exactly once, by either run
+    with Catalog(home) as cat:
+        assert cat.versions("oil") == [1] and cat.versions("dome") == [1]
+
+    # different settings at once: both versions land, numbered without gaps
+    diff = [subprocess.Popen([wf, *base, "--components", str(k)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE) for k in (2, 3)]
+    outs = [p.communicate() for p in diff]
+    assert all(p.returncode == 0 for p in diff), [o[1] for o in outs]
+    with Catalog(home) as cat:
+        assert cat.versions("oil") == [1, 2, 3] and cat.versions("dome") == [1, 2, 3]
+        assert sorted(cat.get("oil", v).components for v in (2, 3)) == [2, 3]
+        assert cat.integrity_check() == "ok"
