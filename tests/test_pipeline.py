@@ -311,7 +311,7 @@ def test_kill_9_of_workflow_then_rerun_reuses_tiles_and_publishes_once(tmp_path)
         assert proc.poll() is None, "the run finished before it could be killed"
         os.kill(proc.pid, signal.SIGKILL)
     finally:
-        proc.wait()
+        proc.communicate()  # reap it and close its pipes
     assert proc.returncode == -signal.SIGKILL
     with Catalog(home) as cat:
         assert cat.ids() == []  # nothing half-published is visible

@@ -7,6 +7,8 @@ of 6-byte pixels stored bottom row first, decodes ``a = (q - bias) * scale`` and
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -19,7 +21,7 @@ from paintlight import render  # noqa: E402
 
 
 def read_ptm(path):
-    raw = open(path, "rb").read()
+    raw = Path(path).read_bytes()
     pos = 0
     lines = []
     while len(lines) < 6:
@@ -108,7 +110,7 @@ def test_orientation_bottom_row_first(tmp_path):
     assert grey_rms(img, np.clip(np.rint(coef.astype(np.float64) @ _basis([0, 0, 1])), 0, 255)) < 1.0
     assert img[0].mean() > img[-1].mean() + 100  # top row (row 0) is the bright one
     # the raw file: the first pixel of the green block is the bottom-left pixel of the image
-    raw = open(tmp_path / "g.ptm", "rb").read()
+    raw = (tmp_path / "g.ptm").read_bytes()
     body = raw[len(raw) - 3 * 24 * 30 * 6:]
     first_green = np.frombuffer(body, np.uint8)[24 * 30 * 6: 24 * 30 * 6 + 6]
     a5 = (first_green[5] - ptm["bias"][5]) * ptm["scale"][5]
