@@ -31,6 +31,10 @@ home_option = click.option(
     help="paintlight home (default $PAINTLIGHT_HOME or ./paintlight-data).",
 )
 
+version_option = click.option(
+    "--version", "version", default=None, metavar="V", help="Version number, vN, latest, or tag."
+)
+
 
 class LazyGroup(click.Group):
     """A click group whose subcommands are imported only when invoked (``--help`` stays instant).

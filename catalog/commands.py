@@ -35,7 +35,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from catalog.cliutil import home_option, resolve_home
+from catalog.cliutil import home_option, resolve_home, version_option
 from paintlight.errors import CatalogError, InputError
 
 
@@ -109,11 +109,6 @@ def list_cmd(as_json, home):
 
 
 #: ``--version V`` of the commands that read one version of an asset
-version_option = click.option(
-    "--version", "version", default=None, metavar="V", help="Version number, vN, or tag."
-)
-
-
 @click.command("show")
 @click.argument("asset_id")
 @click.option(

@@ -32,7 +32,7 @@ from urllib.parse import unquote, urlsplit
 
 import click
 
-from catalog.cliutil import home_option, resolve_home
+from catalog.cliutil import home_option, resolve_home, version_option
 from paintlight.errors import InputError
 
 PUBLISHED = "published"
@@ -53,7 +53,7 @@ def published_dir(home) -> Path:
 
 @click.command("publish")
 @click.argument("asset_id")
-@click.option("--version", "version", default=None, metavar="V", help="Version number, vN, or tag.")
+@version_option
 @click.option("-o", "--output", "output", default=None, type=click.Path(file_okay=False, path_type=Path),
               help="Bundle folder (default: <home>/published/<ID>, which `catalog serve` serves).")
 @click.option("--tile", default=512, show_default=True, type=int, help="Tile edge in pixels (power of two).")
