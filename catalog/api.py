@@ -518,7 +518,9 @@ class Catalog:
                     n,
                     now,
                     attrs["model"],
-                    int(attrs["n_components"]),
+                    # light-basis versions: their coefficient planes are what "components" counts
+                    int(attrs["params"]["planes"]["trailing"][0]) if attrs.get("light_model")
+                    else int(attrs["n_components"]),
                     canonical_json(rec["settings"]),
                     rec["settings_hash"],
                     rec["capture_revision"],

@@ -80,6 +80,9 @@ META_KEYS = (
     "coeff_scale",
     "coeff_bias",
     "metadata",
+    "light_model",
+    "light_mean",
+    "light_components",
 )
 
 
@@ -363,6 +366,7 @@ def finish_staging(path: str | Path, meta: dict) -> dict:
                 arrays[key] = _as_f32(meta[key], key, (M,))
     elif meta.get("residual_basis") is not None and np.asarray(meta["residual_basis"]).size:
         raise CatalogError("meta has a residual_basis but the staging version was created with 0 components")
+    light_model = _check_light_model(meta, attrs, C, arrays)
     # everything validated: only now write (overwrite: a failed earlier attempt may have left some)
     for name, data in arrays.items():
         group.create_array(name, data=data, overwrite=True)
@@ -383,6 +387,7 @@ def finish_staging(path: str | Path, meta: dict) -> dict:
             "camera_mm": camera,
             "colorspace": str(meta.get("colorspace", "srgb")),
             "metadata": json_safe(meta.get("metadata") or {}),
+            "light_model": light_model,
             "bytes_per_pixel": bytes_per_pixel(group),
         }
     )
@@ -392,6 +397,38 @@ def finish_staging(path: str | Path, meta: dict) -> dict:
     _fsync_file(path / "zarr.json")
     _fsync_dir(path)
     return dict(group.attrs)
+
+
+def _check_light_model(meta: dict, attrs: dict, C: int, arrays: dict) -> dict | None:
+    """Validate a light-basis representation's meta (``paintlight.asset.Asset.light_model``).
+
+    Adds ``light_mean`` and ``light_components`` to ``arrays`` and returns the JSON attrs.
+    """
+    lm = meta.get("light_model")
+    if lm is None:
+        return None
+    from paintlight.errors import InputError
+    from paintlight.lightbasis import representation_from_meta
+
+    planes = attrs["params"].get("planes")
+    if planes is None or len(planes["trailing"]) != 1:
+        raise CatalogError("a light-basis asset stores exactly one per-pixel map, planes (H, W, M)")
+    M = int(planes["trailing"][0])
+    mean = np.asarray(meta.get("light_mean"), dtype=np.float32)
+    comps = np.asarray(meta.get("light_components"), dtype=np.float32)
+    try:
+        rep = representation_from_meta(lm, mean, comps)
+    except InputError as exc:
+        raise CatalogError(str(exc)) from None
+    nb = rep.basis.size
+    _as_f32(mean, "light_mean", (nb, C))
+    _as_f32(comps, "light_components", (M, nb, C))
+    scale = _as_f32(lm.get("scale"), "light_model scale", (M,))
+    bias = _as_f32(lm.get("bias"), "light_model bias", (M,))
+    if np.any(scale <= 0):
+        raise CatalogError("light_model scale must be positive")
+    arrays["light_mean"], arrays["light_components"] = mean, comps
+    return {**rep.describe(), "scale": scale.tolist(), "bias": bias.tolist()}
 
 
 def bytes_per_pixel(group) -> float:
@@ -417,6 +454,9 @@ def asset_meta(asset: Asset) -> dict:
         "residual_mean": asset.residual_mean,
         "residual_basis": asset.residual_basis if asset.n_components else None,
         "metadata": asset.metadata,
+        "light_model": asset.light_model,
+        "light_mean": asset.light_mean,
+        "light_components": asset.light_components,
     }
     if isinstance(asset.coeffs, QuantizedPlanes):
         meta["coeff_scale"] = asset.coeffs.scale
@@ -519,6 +559,11 @@ def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
         else:
             coeffs = q.astype(np.float32)
     mean = group["residual_mean"][...].astype(np.float32) if "residual_mean" in group else None
+    light_model = attrs.get("light_model")
+    light_mean = light_comps = None
+    if light_model is not None:
+        light_mean = group["light_mean"][...].astype(np.float32)
+        light_comps = group["light_components"][...].astype(np.float32)
 
     def _opt_array(v):
         return None if v is None else np.asarray(v, dtype=np.float32)
@@ -538,6 +583,9 @@ def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
         residual_basis=basis,
         coeffs=coeffs,
         metadata=dict(attrs.get("metadata") or {}),
+        light_model=light_model,
+        light_mean=light_mean,
+        light_components=light_comps,
     )
 
 

@@ -67,6 +67,15 @@ class Asset:
         Per-pixel residual coefficients (H, W, M), quantised or float32.
     metadata : dict
         ``capture.toml`` metadata (title, artist, medium, ...), for information only.
+    light_model : dict or None
+        For the light-basis family (``paintlight.lightbasis``: ``lightpca``, ``rbf``, ``ptm``,
+        ``hsh2``, ``hsh3``): ``family``, ``basis`` (``LightBasis.to_dict``), ``ridge`` and the
+        plane dequantisation ``scale`` and ``bias`` (M values each). ``params`` then holds one map,
+        ``planes`` (H, W, M) uint8, and no residual is kept. None for reflectance models.
+    light_mean : ndarray or None, float32, (n_b, C)
+        The representation's mean coefficients :math:`c_0`.
+    light_components : ndarray or None, float32, (M, n_b, C)
+        The representation's components :math:`V`.
     """
 
     model: str
@@ -83,6 +92,9 @@ class Asset:
     residual_basis: np.ndarray | None = None
     coeffs: QuantizedPlanes | np.ndarray | None = None
     metadata: dict = field(default_factory=dict)
+    light_model: dict | None = None
+    light_mean: np.ndarray | None = None
+    light_components: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:

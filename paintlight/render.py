@@ -283,14 +283,25 @@ def _check_residual(asset: Asset, k: int, H: int, W: int) -> None:
         )
 
 
+def model_for(asset: Asset):
+    """The model that evaluates ``asset``'s parameter maps: a reflectance model by name, or the
+    asset's own light-basis representation (``paintlight.lightbasis.LightBasisModel``)."""
+    if asset.light_model is not None:
+        from paintlight.lightbasis import LightBasisModel, representation_from_meta
+
+        rep = representation_from_meta(asset.light_model, asset.light_mean, asset.light_components)
+        return LightBasisModel(rep, asset.light_model["scale"], asset.light_model["bias"], asset.colorspace)
+    from paintlight.models import get_model
+
+    return get_model(asset.model)
+
+
 class _Prepared:
     """What every block of a render needs: the model, the lights and the residual at them."""
 
     def __init__(self, asset: Asset, lights: np.ndarray, components, model, fade_deg, method):
         if model is None:
-            from paintlight.models import get_model
-
-            model = get_model(asset.model)
+            model = model_for(asset)
         self.asset = asset
         self.model = model
         lights = np.asarray(lights, dtype=np.float64)
@@ -327,9 +338,9 @@ class _Prepared:
                     basis = np.asarray(asset.residual_basis, np.float32)[: self.k]  # (k, K, C)
                     self.basis_at = np.einsum("nk,mkc->mnc", self.weights, basis)  # (k, N, C)
         self.H, self.W = H, W
-        self.needs_xy = self.positions or (
+        self.needs_xy = not getattr(model, "nominal_lights", False) and (self.positions or (
             asset.camera_mm is not None and asset.width_mm is not None and asset.height_mm is not None
-        )
+        ))
         self.unit_lights = nominal.astype(np.float32)
 
     def geometry(self, rs, cs):
@@ -342,7 +353,8 @@ class _Prepared:
         r = np.arange(rs.start, rs.stop) if isinstance(rs, slice) else rs
         c = np.arange(cs.start, cs.stop) if isinstance(cs, slice) else cs
         xy = geometry.pixel_positions_mm(r[:, None], c[None, :], self.H, self.W, a.width_mm, a.height_mm)
-        L = geometry.light_directions(self.lights, "positions", xy) if self.positions else self.unit_lights
+        per_pixel = self.positions and not getattr(self.model, "nominal_lights", False)
+        L = geometry.light_directions(self.lights, "positions", xy) if per_pixel else self.unit_lights
         V = None if a.camera_mm is None else geometry.view_directions(a.camera_mm, xy)
         return L, V
 

@@ -337,8 +337,9 @@ def render_truth(
 
     Notes
     -----
-    :math:`I = v [k_d \\max(N \\cdot L, 0) + k_s \\max(N \\cdot H, 0)^n [N \\cdot L > 0]]` with
-    :math:`H = (L + V)/\\lVert L + V \\rVert` and cast-shadow visibility :math:`v`.
+    :math:`I = v [k_d\\, d(N, L, V) + k_s\\, s(N, L, V)]` with cast-shadow visibility :math:`v`;
+    :func:`_shade` gives the diffuse term :math:`d` and the specular lobe :math:`s` for the
+    truth's ``specular`` (``"blinn"`` or ``"ggx"``) and ``diffuse_roughness``.
     """
     kd, ks = truth["kd"], truth["ks"]
     N, n = truth["normal"], truth["shininess"]
@@ -356,16 +357,75 @@ def render_truth(
     shad = np.zeros((len(lights), H, W), bool)
     for k, light in enumerate(lights):
         L = _light_field(light, light_kind, H, W, px)
-        ndl = np.einsum("hwc,hwc->hw", N, L)
-        Hv = _unit(L + Vf)
-        ndh = np.maximum(np.einsum("hwc,hwc->hw", N, Hv), 0.0)
-        lobe = np.where(ndl > 0, ndh**n, 0.0).astype(np.float32)
-        img = kd * np.maximum(ndl, 0)[..., None] + ks * lobe[..., None]
+        img = _shade(truth, N, L, Vf)
         if shadows:
             shad[k] = _cast_shadow(hgt, px, L)
             img[shad[k]] = 0.0
         out[k] = img
     return (out, shad) if return_shadow else out
+
+
+def _shade(truth: dict, N: np.ndarray, L: np.ndarray, V: np.ndarray) -> np.ndarray:
+    r"""One light's noiseless image ``(H, W, 3)`` before shadows: diffuse plus specular.
+
+    Notes
+    -----
+    With :math:`H = (L + V) / \lVert L + V\rVert`:
+
+    - ``specular = "blinn"`` (default): :math:`s = \max(N \cdot H, 0)^n [N \cdot L > 0]`, the
+      lobe paintlight's paper model fits.
+    - ``specular = "ggx"``: a microfacet lobe that is *not* the fitted model: the GGX distribution
+      with :math:`\alpha = \sqrt{2 / (n + 2)}` (the Blinn-Phong equivalent width), Smith
+      shadowing-masking :math:`G_1(x) = 2x / (x + \sqrt{\alpha^2 + (1 - \alpha^2) x^2})` and
+      Schlick's Fresnel with :math:`F_0 = 0.04`,
+      :math:`s = \frac{D(N \cdot H)}{D(1)} G_1(N \cdot L) G_1(N \cdot V) \frac{F(L \cdot H)}{F_0}
+      \frac{1}{4 N \cdot V}`, so that :math:`k_s` is about the lobe's peak at normal incidence and the
+      tails are long and brighten at grazing angles.
+    - ``diffuse_roughness`` :math:`\sigma > 0` (radians): Oren-Nayar diffuse,
+      :math:`d = N \cdot L\, (A + B \max(0, \cos(\phi_i - \phi_r)) \sin a \tan b)`,
+      :math:`A = 1 - 0.5\sigma^2 / (\sigma^2 + 0.33)`, :math:`B = 0.45 \sigma^2 / (\sigma^2 + 0.09)`,
+      :math:`a = \max(\theta_i, \theta_r)`, :math:`b = \min(\theta_i, \theta_r)`; Lambert
+      (:math:`d = \max(N \cdot L, 0)`) when 0.
+    """
+    kd, ks, n = truth["kd"], truth["ks"], truth["shininess"]
+    V = np.broadcast_to(V, N.shape)
+    ndl = np.einsum("hwc,hwc->hw", N, L)
+    ndv = np.clip(np.einsum("hwc,hwc->hw", N, V), 1e-3, 1.0)
+    Hv = _unit(L + V)
+    ndh = np.maximum(np.einsum("hwc,hwc->hw", N, Hv), 0.0)
+    lit = ndl > 0
+    if str(truth.get("specular", "blinn")) == "ggx":
+        a2 = 2.0 / (n + 2.0)
+        denom = ndh * ndh * (a2 - 1.0) + 1.0
+        d_rel = (a2 * a2) / np.maximum(denom * denom, 1e-12)
+        x = np.clip(ndl, 1e-4, 1.0)
+
+        def g1(c):
+            return 2.0 * c / (c + np.sqrt(a2 + (1.0 - a2) * c * c))
+
+        ldh = np.clip(np.einsum("hwc,hwc->hw", L, Hv), 0.0, 1.0)
+        f_rel = (0.04 + 0.96 * (1.0 - ldh) ** 5) / 0.04
+        lobe = d_rel * g1(x) * g1(ndv) * f_rel / (4.0 * ndv)
+        # a floor at grazing Fresnel: the lobe stays a lobe, not a glare over the whole painting
+        lobe = np.where(lit, np.minimum(lobe, 4.0), 0.0)
+    else:
+        lobe = np.where(lit, ndh**n, 0.0)
+    sigma = float(truth.get("diffuse_roughness", 0.0))
+    if sigma > 0:
+        s2 = sigma * sigma
+        A = 1.0 - 0.5 * s2 / (s2 + 0.33)
+        B = 0.45 * s2 / (s2 + 0.09)
+        ti = np.arccos(np.clip(ndl, -1.0, 1.0))
+        tr = np.arccos(ndv)
+        pl = L - N * ndl[..., None]
+        pv = V - N * ndv[..., None]
+        cphi = np.einsum("hwc,hwc->hw", pl, pv) / np.maximum(
+            np.linalg.norm(pl, axis=-1) * np.linalg.norm(pv, axis=-1), 1e-9)
+        a, b = np.maximum(ti, tr), np.minimum(ti, tr)
+        diffuse = np.maximum(ndl, 0.0) * (A + B * np.maximum(cphi, 0.0) * np.sin(a) * np.tan(b))
+    else:
+        diffuse = np.maximum(ndl, 0.0)
+    return (kd * diffuse[..., None] + ks * lobe.astype(np.float32)[..., None]).astype(np.float32)
 
 
 def _truth(kd, ks, shin, hgt, px: float) -> dict:

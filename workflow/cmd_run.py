@@ -19,7 +19,8 @@ import click
 from catalog.cliutil import home_option, resolve_home
 from paintlight.errors import InputError
 
-MODEL_CHOICES = ("auto", "paper", "diffuse", "ptm", "hsh2", "hsh3")
+from workflow.pipeline import DEFAULT_MAX_BYTES
+from workflow.pipeline import MODELS as MODEL_CHOICES
 
 
 @contextlib.contextmanager
@@ -77,6 +78,8 @@ def summary_rows(results) -> list[list[str]]:
             r.status,
             f"{r.pixels:,}",
             _fmt(r.seconds if r.status == "published" else None, ".1f"),
+            _fmt(r.pixels_per_second, ",.0f"),
+            _fmt(r.heldout_rms, ".2f"),
             _fmt(r.fit_rms, ".2f"),
             _fmt(r.bytes_per_pixel, ".1f"),
             _fmt(r.components, "d"),
@@ -87,15 +90,16 @@ def summary_rows(results) -> list[list[str]]:
     return rows
 
 
-HEADERS = ["capture", "status", "pixels", "seconds", "fit RMS", "bytes/px", "components", "version",
-           "tiles fitted"]
+HEADERS = ["capture", "status", "pixels", "seconds", "pixels/s", "held-out RMS", "fit RMS", "bytes/px",
+           "planes", "version", "tiles fitted"]
 
 
 def print_summary(results, seconds: float, tty: bool) -> None:
     rows = summary_rows(results)
     published = sum(r.status == "published" for r in results)
     pixels = sum(r.pixels for r in results if r.status == "published")
-    foot = f"{len(results)} captures, {published} published, {pixels:,} pixels fitted in {seconds:.1f} s"
+    rate = f" ({pixels / seconds:,.0f} pixels/s)" if pixels and seconds > 0 else ""
+    foot = f"{len(results)} captures, {published} published, {pixels:,} pixels fitted in {seconds:.1f} s{rate}"
     if tty:
         from rich.console import Console
         from rich.table import Table
@@ -122,18 +126,22 @@ def print_summary(results, seconds: float, tty: bool) -> None:
               help="use an existing Dask cluster (tcp://host:port) instead of a local one")
 @click.option("--serial", is_flag=True, help="run the same stages in this process, without Dask")
 @click.option("--model", type=click.Choice(MODEL_CHOICES), default="auto", show_default=True,
-              help="reflectance model")
+              help="representation: auto chooses per painting by held-out validation (README, 'Models')")
 @click.option("--components", type=click.IntRange(0, 4096), default=None,
-              help="keep exactly K residual components")
+              help="exactly K coefficient planes (auto, lightpca, rbf) or residual components (paper, diffuse)")
 @click.option("--target-rms", type=float, default=None, metavar="X",
-              help="keep the fewest components that reach X grey levels RMS (default 2.0)")
+              help="the fewest bytes whose held-out RMS (grey levels, validated on training lights) is <= X; "
+                   "paper/diffuse: training-light RMS of the residual (default 2.0)")
+@click.option("--max-bytes-per-pixel", type=float, default=DEFAULT_MAX_BYTES, show_default=True, metavar="B",
+              help="the byte budget auto and lightpca choose within")
 @click.option("--tile", type=click.IntRange(8, 8192), default=None,
               help="tile edge in pixels (default: the capture's chunk size)")
 @click.option("--coeff-bits", type=click.Choice(["8", "16"]), default="8", show_default=True,
               help="precision of the residual coefficient planes")
 @click.option("--silent", is_flag=True, help="no progress or notes (the summary still prints)")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON on stdout")
-def run(home, workers, scheduler, serial, model, components, target_rms, tile, coeff_bits, silent, as_json):
+def run(home, workers, scheduler, serial, model, components, target_rms, max_bytes_per_pixel, tile, coeff_bits,
+        silent, as_json):
     """Fit every ingested capture whose inputs or settings changed, and publish its asset.
 
     Captures whose capture revision and settings are already published are skipped (and said so).
@@ -149,7 +157,7 @@ def run(home, workers, scheduler, serial, model, components, target_rms, tile, c
     t0 = time.perf_counter()
     home = resolve_home(home).resolve()
     settings = Settings(model=model, components=components, target_rms=target_rms, tile=tile,
-                        coeff_bits=int(coeff_bits))
+                        coeff_bits=int(coeff_bits), max_bytes_per_pixel=float(max_bytes_per_pixel))
     captures = find_captures(home)
     if not captures:
         raise InputError(
@@ -176,7 +184,7 @@ def run(home, workers, scheduler, serial, model, components, target_rms, tile, c
             "published": sum(r.status == "published" for r in results),
             "up_to_date": sum(r.status == "up to date" for r in results),
             "busy": sum(r.status == "busy" for r in results),
-            "captures": [r.to_dict() for r in results],
+            "captures": [{**r.to_dict(), "pixels_per_second": r.pixels_per_second} for r in results],
         }, indent=2))
     else:
         print_summary(results, seconds, sys.stdout.isatty())

@@ -66,13 +66,16 @@ import numpy as np
 
 from catalog.store import as_loaded, as_stored, storage_dtype
 from paintlight.errors import InputError
+from workflow.lightstages import LightProjection, encode_tile, finalize_light, light_meta, observe_tile
 from workflow.tiles import Tile, TreeAccumulator, reduction_tree, tile_grid
 
 #: bump when the work-area layout or the stage semantics change (part of the run key)
 PIPELINE_SCHEMA = 1
 #: work-area subfolder of ``$PAINTLIGHT_HOME``
 WORK_DIR = "work"
-MODELS = ("auto", "paper", "diffuse", "ptm", "hsh2", "hsh3")
+MODELS = ("auto", "lightpca", "rbf", "ptm", "hsh2", "hsh3", "paper", "diffuse")
+#: ``--max-bytes-per-pixel`` default: the budget ``auto`` chooses within
+DEFAULT_MAX_BYTES = 16.0
 
 
 # ------------------------------------------------------------------------------------------ settings
@@ -85,12 +88,18 @@ class Settings:
     Attributes
     ----------
     model : str
-        ``--model``: one of :data:`MODELS`.
+        ``--model``: one of :data:`MODELS`. ``auto`` (the default), ``lightpca``, ``rbf``, ``ptm``,
+        ``hsh2`` and ``hsh3`` are light-basis representations (``workflow.lightstages``); ``paper``
+        and ``diffuse`` the paper's reflectance model plus residual PCA.
     components : int or None
-        ``--components K``: keep exactly K residual components (capped at what the basis has).
+        ``--components K``: light-basis family: exactly K planes (``lightpca``/``auto``/``rbf``);
+        paper family: exactly K residual components (capped at what the basis has).
     target_rms : float or None
-        ``--target-rms X``: the fewest components whose asset RMS (grey levels, training lights,
-        on the pixel sample) is at most X. If neither is given, ``paintlight.residual.DEFAULT_TARGET_RMS``.
+        ``--target-rms X``: light-basis family: the fewest bytes whose *held-out* validation RMS
+        (grey levels) is at most X; paper family: the fewest components whose asset RMS on the
+        training lights is at most X (default ``paintlight.residual.DEFAULT_TARGET_RMS``).
+    max_bytes_per_pixel : float
+        ``--max-bytes-per-pixel B``: the budget ``auto`` and ``lightpca`` choose within.
     max_components : int
         Cap for the target rule.
     coeff_bits : {8, 16}
@@ -108,6 +117,7 @@ class Settings:
     model: str = "auto"
     components: int | None = None
     target_rms: float | None = None
+    max_bytes_per_pixel: float = DEFAULT_MAX_BYTES
     max_components: int = 16
     coeff_bits: int = 8
     residual_dtype: str = "float16"
@@ -123,6 +133,8 @@ class Settings:
             raise InputError(f"--components must be a whole number >= 0, got {self.components!r}")
         if self.target_rms is not None and not (np.isfinite(self.target_rms) and self.target_rms >= 0):
             raise InputError(f"--target-rms must be a number of grey levels >= 0, got {self.target_rms!r}")
+        if not (np.isfinite(self.max_bytes_per_pixel) and self.max_bytes_per_pixel >= 1):
+            raise InputError(f"--max-bytes-per-pixel must be a number >= 1, got {self.max_bytes_per_pixel!r}")
         if self.coeff_bits not in (8, 16):
             raise InputError(f"coefficient bits must be 8 or 16, got {self.coeff_bits!r}")
         if self.residual_dtype not in ("float16", "float32"):
@@ -132,9 +144,18 @@ class Settings:
         if not (isinstance(self.sample_size, int) and self.sample_size >= 1):
             raise InputError(f"sample size must be >= 1, got {self.sample_size!r}")
 
+    @property
+    def light_family(self) -> bool:
+        """True for the light-basis representations (``workflow.lightstages``)."""
+        from workflow.lightstages import is_light_model
+
+        return is_light_model(self.model)
+
     def effective_target(self) -> float | None:
         if self.components is not None:
             return None
+        if self.light_family:
+            return None if self.target_rms is None else float(self.target_rms)
         if self.target_rms is not None:
             return float(self.target_rms)
         from paintlight.residual import DEFAULT_TARGET_RMS
@@ -147,6 +168,7 @@ class Settings:
             "model": self.model,
             "components": self.components,
             "target_rms": self.effective_target(),
+            "max_bytes_per_pixel": float(self.max_bytes_per_pixel),
             "max_components": self.max_components,
             "coeff_bits": self.coeff_bits,
             "residual_dtype": self.residual_dtype,
@@ -771,7 +793,12 @@ def clean_dead_runs(home: Path, capture_id: str, keep: str, catalog) -> list[str
 
 
 def _probe_params(capture: CaptureInfo, settings: Settings) -> tuple[dict, dict]:
-    """Parameter shapes and dtypes the model produces, from a fit of a 2 x 2 corner of the capture."""
+    """Parameter shapes and dtypes the model produces, from a fit of a 2 x 2 corner of the capture.
+
+    The light-basis family has no per-pixel fit: its one map (``planes``) is sized at the choose stage.
+    """
+    if settings.light_family:
+        return {}, {}
     h, w = min(2, capture.height), min(2, capture.width)
     corner = Tile(0, 0, 0, 0, h, 0, w)
     stack, sat = read_tile(capture, corner)
@@ -789,6 +816,12 @@ def prepare_work(plan_args: dict, work: Path) -> None:
     if (work / "work.zarr" / "zarr.json").exists() and (work / "run.json").exists():
         return
     cap, T = plan_args["capture"], plan_args["tile_size"]
+    if plan_args["settings"].light_family:
+        # nothing per pixel survives the observe stage: only the tile markers and partial states
+        shutil.rmtree(work / "tiles", ignore_errors=True)
+        (work / "tiles").mkdir(parents=True, exist_ok=True)
+        zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
+        return
     H, W, K, C = cap.height, cap.width, cap.n_lights, cap.channels
     th, tw = min(T, H), min(T, W)
     # markers vouch for chunks of the work zarr: a new work zarr starts with none
@@ -918,6 +951,14 @@ class CaptureResult:
     kernel_seconds: float = 0.0
     tile_seconds: float = 0.0
     run_key: str | None = None
+    heldout_rms: float | None = None
+    representation: str | None = None
+    target_reached: bool | None = None
+
+    @property
+    def pixels_per_second(self) -> float | None:
+        """End-to-end throughput of a published run (pixels / wall seconds)."""
+        return self.pixels / self.seconds if self.status == "published" and self.seconds > 0 else None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -987,40 +1028,56 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
                 "tile": job.tile_size, "stagings": []}
         _write_run_json(work, meta)
 
-        # 1-2: fit every tile, reduce the partial states on the cluster
+        light = job.settings.light_family
+        # 1-2: fit (or observe) every tile, reduce the partial states on the cluster
         stage = f"{cap.id}: fit"
         if on_stage:
             on_stage("fit")
-        total: TilePartial = executor.map_reduce(stage, fit_tile, (job,), list(plan.tiles), merge_partials,
+        tile_fn = observe_tile if light else fit_tile
+        total: TilePartial = executor.map_reduce(stage, tile_fn, (job,), list(plan.tiles), merge_partials,
                                                  progress)
 
-        # 3: basis, components, plane mapping
+        # 3: the representation (light family) or residual basis (paper family), plane mapping
         if on_stage:
             on_stage("finalize")
-        fin = finalize(total, cap, job.settings)
         K, C = cap.n_lights, cap.channels
-        staging = catalog.create_staging(
-            cap.id, shape=(cap.height, cap.width), model=job.settings.model,
-            param_shapes=job.param_shapes, channels=C, n_lights=K, n_components=fin.k,
-            coeff_bits=job.settings.coeff_bits, tile=job.tile_size,
-            param_dtypes={k: np.dtype(v) for k, v in job.param_dtypes.items()},
-        )
+        if light:
+            fin = finalize_light(total, cap, job.settings)
+            planes_dtype = np.dtype(np.uint8 if job.settings.coeff_bits == 8 else np.uint16)
+            staging = catalog.create_staging(
+                cap.id, shape=(cap.height, cap.width), model=job.settings.model,
+                param_shapes={"planes": (fin.n_planes,)}, channels=C, n_lights=K, n_components=0,
+                coeff_bits=job.settings.coeff_bits, tile=job.tile_size, param_dtypes={"planes": planes_dtype},
+            )
+        else:
+            fin = finalize(total, cap, job.settings)
+            staging = catalog.create_staging(
+                cap.id, shape=(cap.height, cap.width), model=job.settings.model,
+                param_shapes=job.param_shapes, channels=C, n_lights=K, n_components=fin.k,
+                coeff_bits=job.settings.coeff_bits, tile=job.tile_size,
+                param_dtypes={k: np.dtype(v) for k, v in job.param_dtypes.items()},
+            )
         meta["stagings"].append(str(Path(staging).resolve()))
         _write_run_json(work, meta)
 
-        # 4: project
+        # 4: project (encode)
         stage = f"{cap.id}: project"
         if on_stage:
             on_stage("project")
-        proj = Projection(basis=fin.basis, k=fin.k, bits=job.settings.coeff_bits, scale=fin.scale,
-                          bias=fin.bias, staging_url=str(Path(staging).resolve()))
-        executor.map_reduce(stage, project_tile, (job, proj), list(plan.tiles), merge_project, progress)
+        staging_url = str(Path(staging).resolve())
+        if light:
+            lproj = LightProjection(encoder=fin.encoder, bits=job.settings.coeff_bits, scale=fin.scale,
+                                    bias=fin.bias, staging_url=staging_url)
+            executor.map_reduce(stage, encode_tile, (job, lproj), list(plan.tiles), merge_project, progress)
+        else:
+            proj = Projection(basis=fin.basis, k=fin.k, bits=job.settings.coeff_bits, scale=fin.scale,
+                              bias=fin.bias, staging_url=staging_url)
+            executor.map_reduce(stage, project_tile, (job, proj), list(plan.tiles), merge_project, progress)
 
         # 5: publish
         if on_stage:
             on_stage("publish")
         seconds = time.perf_counter() - t0
-        res_mean, res_basis = fin.basis.for_asset(K, C, fin.k)
         light_dirs = cap.nominal_dirs()
         from paintlight.geometry import rig_kind
 
@@ -1034,33 +1091,45 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
             "height_mm": cap.height_mm,
             "camera_mm": None if cap.camera_mm is None else np.asarray(cap.camera_mm),
             "colorspace": cap.colorspace,
-            "residual_mean": res_mean,
-            "residual_basis": res_basis if fin.k else None,
-            "coeff_scale": fin.scale,
-            "coeff_bias": fin.bias,
             "metadata": cap.metadata,
         }
+        metrics = {
+            "fit_rms": fin.fit_rms,
+            "fit_seconds": seconds,
+            "kernel_seconds": total.kernel_seconds,
+            "tile_seconds": total.tile_seconds,
+            "pixels": cap.n_pixels,
+            "pixels_per_second": cap.n_pixels / max(seconds, 1e-9),
+            "converged_fraction": total.n_converged / max(total.n_pixels, 1),
+            "saturated_fraction": total.n_saturated / max(total.n_pixels * K * C, 1),
+            "tiles": total.n_tiles,
+            "tiles_fitted": total.n_fitted,
+            "tiles_reused": total.n_reused,
+            "sample_pixels": len(total.sample),
+        }
+        if light:
+            asset_meta.update(light_meta(fin))
+            metrics.update(heldout_rms=fin.heldout_rms,
+                           heldout_psnr=float(20 * np.log10(255.0 / max(fin.heldout_rms, 1e-9))),
+                           representation=fin.choice["representation"], planes=fin.n_planes,
+                           target_reached=fin.choice["target_reached"],
+                           validation_pixels=fin.choice["validation_pixels"])
+            n_components = fin.n_planes
+            model_rms = None
+        else:
+            res_mean, res_basis = fin.basis.for_asset(K, C, fin.k)
+            asset_meta.update(residual_mean=res_mean, residual_basis=res_basis if fin.k else None,
+                              coeff_scale=fin.scale, coeff_bias=fin.bias)
+            metrics.update(model_rms=fin.model_rms, rms_by_components=fin.curve)
+            n_components = fin.k
+            model_rms = fin.model_rms
         record = {
             "settings": job.settings.record(),
             "settings_hash": plan.settings_hash,
             "capture_revision": cap.revision,
             "inputs": dict(cap.inputs),
             "metadata": cap.metadata,
-            "metrics": {
-                "fit_rms": fin.fit_rms,
-                "model_rms": fin.model_rms,
-                "fit_seconds": seconds,
-                "kernel_seconds": total.kernel_seconds,
-                "tile_seconds": total.tile_seconds,
-                "pixels": cap.n_pixels,
-                "converged_fraction": total.n_converged / max(total.n_pixels, 1),
-                "saturated_fraction": total.n_saturated / max(total.n_pixels * K * C, 1),
-                "rms_by_components": fin.curve,
-                "tiles": total.n_tiles,
-                "tiles_fitted": total.n_fitted,
-                "tiles_reused": total.n_reused,
-                "sample_pixels": len(total.sample),
-            },
+            "metrics": metrics,
             "provenance": _provenance(cap, plan, executor),
         }
         version = catalog.publish(cap.id, staging, asset_meta, record)
@@ -1071,10 +1140,13 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
             work.parent.rmdir()
         return CaptureResult(
             cap.id, "published", version=version, pixels=cap.n_pixels, seconds=seconds, fit_rms=fin.fit_rms,
-            model_rms=fin.model_rms, bytes_per_pixel=bpp, components=fin.k, tiles=total.n_tiles,
+            model_rms=model_rms, bytes_per_pixel=bpp, components=n_components, tiles=total.n_tiles,
             tiles_fitted=total.n_fitted, tiles_reused=total.n_reused, kernel_seconds=total.kernel_seconds,
             tile_seconds=total.tile_seconds,
             run_key=plan.run_key,
+            heldout_rms=metrics.get("heldout_rms"),
+            representation=metrics.get("representation", job.settings.model),
+            target_reached=metrics.get("target_reached"),
         )
     finally:
         lock.release()
@@ -1159,8 +1231,17 @@ def run_home(home, settings: Settings, executor, progress, *, captures=None, not
                 extra = ""
                 if r.tiles_reused:
                     extra = f", {r.tiles_reused} of {r.tiles} tiles reused from an interrupted run"
-                note(f"{cap.id}: published version {r.version} ({r.components} components, "
-                     f"fit RMS {r.fit_rms:.2f} grey levels{extra})")
+                if r.heldout_rms is not None:
+                    note(f"{cap.id}: published version {r.version} ({r.representation}, {r.components} planes, "
+                         f"{r.bytes_per_pixel:g} B/px, held-out RMS {r.heldout_rms:.2f} grey levels "
+                         f"(validation){extra})")
+                else:
+                    note(f"{cap.id}: published version {r.version} ({r.components} components, "
+                         f"fit RMS {r.fit_rms:.2f} grey levels{extra})")
+                if r.target_reached is False:
+                    note(f"{cap.id}: the target RMS {settings.target_rms:g} was not reached within "
+                         f"{settings.max_bytes_per_pixel:g} bytes per pixel; kept the most accurate "
+                         f"representation found (held-out RMS {r.heldout_rms:.2f})")
             results.append(r)
     order = {c.id: i for i, c in enumerate(sorted(todo + [c for c, _ in done], key=lambda c: c.id))}
     return sorted(results, key=lambda r: order.get(r.id, 0))

@@ -1,0 +1,216 @@
+"""Pipeline stages of the light-basis family (``paintlight.lightbasis``): observe, choose, encode.
+
+The light-basis representations are linear in the photographs, so a run needs no per-pixel fit:
+
+1. **observe** (per tile, :func:`observe_tile`): the tile's display values ``y`` (the stored
+   photograph values scaled to [0, 1]: what the RTI tools fit and what the grey-level score
+   compares) update the painting's mean and covariance (:class:`paintlight.residual.PCAState` over
+   the ``K * C`` values of a pixel) and a uniform pixel sample. Nothing per pixel is written.
+2. **choose** (client, :func:`finalize_light`): the representation from those statistics. A fixed
+   family (``ptm``, ``hsh2``, ``hsh3``, ``rbf``) is built as its own tools build it; ``auto`` and
+   ``lightpca`` validate every candidate basis, ridge and plane count on training lights held out
+   of the fit (``paintlight.lightbasis.validation_table``), pick the fewest bytes that reach
+   ``--target-rms`` (or the best within ``--max-bytes-per-pixel``) and refit on all lights. The
+   validation error of the choice is the asset's ``heldout_rms``.
+3. **encode** (per tile, :func:`encode_tile`): ``q = T (y - mu)``, 8-bit planes, into the staging
+   version, one tile per chunk.
+
+The stage functions follow ``workflow.pipeline``'s contract: pure functions of a picklable job and
+a tile, idempotent, silent, with the same ``.done`` markers for resumed runs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from paintlight.errors import InputError
+
+#: families this module runs (``--model`` names)
+LIGHT_MODELS = ("auto", "lightpca", "ptm", "hsh2", "hsh3", "rbf")
+#: pixels of the sample used for validation (a subset of the run's sample: validation cost grows with it)
+VALIDATION_PIXELS = 6000
+
+
+def is_light_model(name: str) -> bool:
+    return name in LIGHT_MODELS
+
+
+def read_display_tile(capture, tile) -> np.ndarray:
+    """Display values ``(P, K, C)`` float32 in [0, 1] of a tile: ``clip(raw / saturation, 0, 1)``.
+
+    For 8/16-bit sRGB captures these are the stored values the RTI tools fit; for linear (EXR)
+    captures, linear values clipped at the clip level, as the grey-level metric encodes them.
+    """
+    import zarr
+
+    images = zarr.open_group(store=capture.url, mode="r")["images"]
+    rows, cols = tile.slices
+    raw = images[rows, cols]
+    h, w = tile.shape
+    raw = raw.reshape(h * w, capture.n_lights, capture.channels)
+    if raw.dtype in (np.uint8, np.uint16):
+        lut = _display_lut(raw.dtype, capture.saturation)
+        return lut[raw]
+    return np.clip(raw.astype(np.float32) / np.float32(capture.saturation), 0.0, 1.0)
+
+
+_LUTS: dict = {}
+
+
+def _display_lut(dtype, saturation: float) -> np.ndarray:
+    key = (np.dtype(dtype).str, float(saturation))
+    if key not in _LUTS:
+        levels = np.arange(np.iinfo(dtype).max + 1, dtype=np.float32)
+        _LUTS[key] = np.clip(levels / np.float32(saturation), 0.0, 1.0).astype(np.float32)
+    return _LUTS[key]
+
+
+def observe_tile(job, tile):
+    """Stage 1 of the light-basis family: statistics and sample of a tile's display values."""
+    from paintlight.residual import PCAState, PixelSample
+    from workflow.pipeline import TilePartial, _load_partial, _save_partial
+
+    reused = _load_partial(job, tile)
+    if reused is not None:
+        return reused
+    t0 = time.perf_counter()
+    cap = job.capture
+    h, w = tile.shape
+    K, C = cap.n_lights, cap.channels
+    Y = read_display_tile(cap, tile)
+    tk = time.perf_counter()
+    X = Y.reshape(h * w, K * C)
+    pca = PCAState.empty(K * C).update(X)
+    kernel_seconds = time.perf_counter() - tk
+    gi = ((tile.r0 + np.arange(h))[:, None] * cap.width + (tile.c0 + np.arange(w))[None, :]).ravel()
+    pick = np.nonzero(gi % job.sample_stride == 0)[0]
+    sample = PixelSample.empty(job.settings.sample_size, seed=0).update(gi[pick], display=Y[pick])
+    part = TilePartial(
+        pca=pca, sample=sample, n_tiles=1, n_fitted=1, n_reused=0, n_pixels=h * w, n_converged=h * w,
+        n_saturated=int(np.count_nonzero(Y >= 1.0)), n_shadowed=0,
+        kernel_seconds=kernel_seconds, tile_seconds=time.perf_counter() - t0,
+    )
+    _save_partial(job, tile, part)
+    return part
+
+
+@dataclass(frozen=True)
+class LightFinal:
+    """Stage 2's result: the representation, its encoder and plane mapping, and what was measured."""
+
+    rep: object  # paintlight.lightbasis.Representation
+    encoder: object  # paintlight.lightbasis.Encoder
+    scale: np.ndarray
+    bias: np.ndarray
+    heldout_rms: float
+    fit_rms: float
+    choice: dict
+
+    @property
+    def n_planes(self) -> int:
+        return self.rep.n_planes
+
+
+def _budget_planes(settings) -> int:
+    """Planes that fit in ``--max-bytes-per-pixel`` at ``--coeff-bits`` (one byte a plane at 8 bits)."""
+    return max(1, int(np.floor(settings.max_bytes_per_pixel / (settings.coeff_bits // 8) + 1e-9)))
+
+
+def finalize_light(total, capture, settings) -> LightFinal:
+    """Stage 2: choose and build the representation; plane range and metrics from the pixel sample."""
+    from paintlight import lightbasis as lb
+    from paintlight.quantize import quantize, scale_bias_from_sample
+
+    K, C = capture.n_lights, capture.channels
+    L = capture.nominal_dirs()
+    mean, cov = lb.moments(total.pca)
+    sample = np.asarray(total.sample.arrays["display"], dtype=np.float32)
+    val = sample[: VALIDATION_PIXELS]  # the sample is in random order: a prefix is uniform too
+    family = settings.model
+    budget = _budget_planes(settings)
+    target = settings.target_rms
+    if family in ("auto", "lightpca"):
+        cands = lb.candidates(L)
+        if family == "auto":
+            cands += [lb.Candidate(f) for f in lb.CLASSIC + ("rbf",)]
+        max_planes = budget if settings.components is None else int(settings.components)
+        table = lb.validation_table(cands, mean, cov, val, L, C, max_planes)
+        if settings.components is not None:
+            table = [r for r in table if int(settings.components) in r["planes"]]
+            for r in table:
+                i = r["planes"].index(int(settings.components))
+                r["planes"], r["typical"], r["rms"] = [r["planes"][i]], [r["typical"][i]], [r["rms"][i]]
+        if not table:
+            raise InputError(
+                f"no representation fits {max_planes} bytes per pixel with {K} lights", path=capture.url
+            )
+        choice = lb.choose(table, max_planes, target)
+        cand = choice["candidate"]
+        if cand.family == "lightpca":
+            basis = cand.basis
+            if basis.kind == "kernel":
+                basis = lb.kernel_basis(L, basis.sigma / lb.median_spacing(L))
+            rep, enc = lb.build("lightpca", mean, cov, L, C, basis=basis, ridge=cand.ridge,
+                                n_planes=choice["planes"])
+        else:
+            rep, enc = lb.build(cand.family, mean, cov, L, C)
+    else:
+        n = settings.components if family == "rbf" else None
+        rep, enc = lb.build(family, mean, cov, L, C, n_planes=n)
+        table = lb.validation_table([lb.Candidate(family)], mean, cov, val, L, C, rep.n_planes)
+        if not table:
+            raise InputError(f"{family} cannot be validated with {K} lights", path=capture.url)
+        row = table[0]
+        choice = {"candidate": row["candidate"], "planes": rep.n_planes, "heldout_rms": row["typical"][-1],
+                  "reached": None if target is None else row["typical"][-1] <= target,
+                  "best_rms": row["typical"][-1]}
+    codes = enc.encode(sample)
+    scale, bias = scale_bias_from_sample(codes, settings.coeff_bits)
+    deq = quantize(codes, settings.coeff_bits, scale, bias).dequantize()
+    pred = lb.predict(rep, deq, L)
+    d = 255.0 * (np.clip(pred, 0.0, 1.0) - sample)
+    fit_rms = float(np.sqrt(np.mean(np.square(d, dtype=np.float64)))) if d.size else float("nan")
+    cand = choice["candidate"]
+    return LightFinal(rep=rep, encoder=enc, scale=scale, bias=bias, heldout_rms=float(choice["heldout_rms"]),
+                      fit_rms=fit_rms,
+                      choice={"representation": cand.label, "planes": int(rep.n_planes),
+                              "target_reached": choice["reached"], "validation_pixels": int(len(val))})
+
+
+@dataclass(frozen=True)
+class LightProjection:
+    """What the encode stage needs: the encoder, the plane mapping, the staging path."""
+
+    encoder: object
+    bits: int
+    scale: np.ndarray
+    bias: np.ndarray
+    staging_url: str
+
+
+def encode_tile(job, proj: LightProjection, tile):
+    """Stage 3 of the light-basis family: a tile's planes into the staging version (idempotent)."""
+    from catalog.store import open_staging, write_param_tile
+    from paintlight.quantize import quantize
+    from workflow.pipeline import ProjectPartial
+
+    t0 = time.perf_counter()
+    h, w = tile.shape
+    rows, cols = tile.slices
+    Y = read_display_tile(job.capture, tile)
+    q = quantize(proj.encoder.encode(Y), proj.bits, proj.scale, proj.bias).q
+    write_param_tile(open_staging(proj.staging_url), "planes", rows, cols, q.reshape(h, w, -1))
+    return ProjectPartial(1, h * w, time.perf_counter() - t0)
+
+
+def light_meta(fin: LightFinal) -> dict:
+    """The asset meta fields of a light-basis version (``catalog.store.finish_staging``)."""
+    return {
+        "light_model": {**fin.rep.describe(), "scale": np.asarray(fin.scale).tolist(),
+                        "bias": np.asarray(fin.bias).tolist()},
+        "light_mean": fin.rep.mean,
+        "light_components": fin.rep.components,
+    }
