@@ -525,6 +525,8 @@ def make_oil(
     n_lights=43,
     spread_deg=52.5,
     metallic=0.0,
+    specular="blinn",
+    diffuse_roughness=0.0,
 ) -> SynthCapture:
     """An oil painting with impasto, lit from the paper's arc (positions in mm).
 
@@ -549,6 +551,11 @@ def make_oil(
         The arc: number of lights, and the largest angle from the view axis.
     metallic : float
         Fraction of the area covered with gold leaf (coloured specular, no diffuse).
+    specular : {"blinn", "ggx"}
+        The specular lobe of the ground truth (:func:`_shade`): ``"ggx"`` renders a microfacet
+        lobe that no paintlight model fits, for tests of which representation predicts better.
+    diffuse_roughness : float
+        Oren-Nayar roughness in radians (0: Lambert), also a reflectance no model here assumes.
     """
     W, H = _check_size(width, height)
     width_mm = 400.0
@@ -581,6 +588,7 @@ def make_oil(
     shin = (20.0 + 180.0 * _lowfreq(_rng(seed, 6), H, W, 4)).astype(np.float32)
     _gild(_rng(seed, 7), kd, ks, shin, metallic, H, W)
     truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
+    truth.update(specular=str(specular), diffuse_roughness=float(diffuse_roughness))
     lights = arc_positions(n_lights, spread_deg, 1000.0)
     clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
     meta = {
@@ -618,6 +626,8 @@ def make_watercolour(
     n_lights=36,
     spread_deg=65.0,
     metallic=0.0,
+    specular="blinn",
+    diffuse_roughness=0.0,
 ) -> SynthCapture:
     """A watercolour: transparent washes on cold-pressed paper; no specular (``ks = 0``).
 
@@ -648,6 +658,7 @@ def make_watercolour(
     shin = np.ones((H, W), np.float32)
     _gild(_rng(seed, 22), kd, ks, shin, metallic, H, W)
     truth = _truth(kd, ks, shin, hgt, px)
+    truth.update(specular=str(specular), diffuse_roughness=float(diffuse_roughness))
     lights = dome_positions(n_lights, spread_deg, 900.0, n_rings=3)
     clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
     meta = {
@@ -686,6 +697,8 @@ def make_dome(
     n_lights=48,
     spread_deg=75.0,
     metallic=0.15,
+    specular="blinn",
+    diffuse_roughness=0.0,
 ) -> SynthCapture:
     """A tempera panel with gold leaf, lit from a dome: unit directions on four rings.
 
@@ -721,6 +734,7 @@ def make_dome(
     shin = (10.0 + 30.0 * _lowfreq(_rng(seed, 34), H, W, 4)).astype(np.float32)
     _gild(_rng(seed, 35), kd, ks, shin, metallic, H, W)
     truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
+    truth.update(specular=str(specular), diffuse_roughness=float(diffuse_roughness))
     lights = dome_directions(n_lights, spread_deg, 4)
     clean, shad = render_truth(truth, lights, light_kind="directions", return_shadow=True)
     meta = {
