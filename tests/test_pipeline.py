@@ -278,7 +278,7 @@ def test_rerun_does_nothing_and_new_settings_make_a_new_version(oil, tmp_path):
     assert first["published"] == 1 and first["captures"][0]["version"] == 1
     res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--serial", "--components", "2"])
     assert res.exit_code == 0
-    assert "up to date" in res.stderr and "nothing to do" in res.stderr
+    assert "up to date" in res.stderr and "nothing to fit" in res.stderr
     again = run_cli(home, "--components", "2")
     assert again["published"] == 0 and again["up_to_date"] == 1
     changed = run_cli(home, "--components", "3")
@@ -286,9 +286,15 @@ def test_rerun_does_nothing_and_new_settings_make_a_new_version(oil, tmp_path):
     with Catalog(home) as cat:
         assert cat.versions("oil") == [1, 2]
         assert cat.get("oil", 2).components == 3
-    # back to the first settings: the latest version no longer has them, so they are fitted again
+    # back to the first settings: version 1 has them, so nothing is fitted and the run names it
     back = run_cli(home, "--components", "2")
-    assert back["published"] == 1 and back["captures"][0]["version"] == 3
+    assert back["published"] == 0 and back["matches_older"] == 1
+    assert back["captures"][0]["status"] == "matches older" and back["captures"][0]["version"] == 1
+    with Catalog(home) as cat:
+        assert cat.versions("oil") == [1, 2]
+    # --refit publishes the copy as the latest version
+    refit = run_cli(home, "--components", "2", "--refit")
+    assert refit["published"] == 1 and refit["captures"][0]["version"] == 3
     assert run_cli(home, "--components", "2")["up_to_date"] == 1
     assert not (home / "work" / "oil").exists()  # the work area is removed after publishing
 
@@ -383,7 +389,7 @@ def test_bad_usage_exits_2_with_one_line(tmp_path, oil):
     home = make_home(tmp_path / "home", oil)
     res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--components", "2",
                                              "--target-rms", "3"])
-    assert res.exit_code == 2 and "not both" in res.stderr
+    assert res.exit_code == 2 and "--components and --target-rms exclude each other" in res.stderr
     import dask
 
     with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):

@@ -114,7 +114,47 @@ def print_summary(results, seconds: float, tty: bool) -> None:
     click.echo(foot)
 
 
+def check_flag_conflicts(ctx, serial: bool, scheduler, components, target_rms) -> None:
+    """Refuse flag combinations where one flag would silently override the other.
+
+    ``--workers`` has a default, so only a ``--workers`` typed on the command line (or set
+    through click's default map) counts as given.
+    """
+    workers_given = ctx.get_parameter_source("workers") not in (
+        click.core.ParameterSource.DEFAULT, None)
+    if serial and scheduler:
+        raise InputError("--serial and --scheduler exclude each other: --serial runs without Dask")
+    if serial and workers_given:
+        raise InputError("--serial and --workers exclude each other: --serial runs in this process, "
+                         "without worker processes")
+    if scheduler and workers_given:
+        raise InputError("--scheduler and --workers exclude each other: the existing cluster at "
+                         f"{scheduler} already has its workers")
+    if components is not None and target_rms is not None:
+        raise InputError("--components and --target-rms exclude each other: --components K keeps "
+                         "exactly K components, --target-rms X chooses how many")
+
+
+def set_aside_older_matches(catalog, captures, settings, note):
+    """Drop the captures an older version already fitted with these settings; their summary rows.
+
+    Returns ``(captures to pass on, results for the dropped ones)``.
+    """
+    from workflow.pipeline import CaptureResult, older_matches
+
+    matches = older_matches(catalog, captures, settings)
+    dropped = {cap.id for cap, _, _ in matches}
+    rows = []
+    for cap, v, latest in matches:
+        note(f"{cap.id}: version {v} already has this capture revision and these settings (the latest, "
+             f"version {latest}, has others): nothing fitted; use `--version {v}` to read it, or "
+             f"`workflow run --refit {cap.id}` to publish it again as the latest")
+        rows.append(CaptureResult(cap.id, "matches older", version=v, pixels=cap.n_pixels))
+    return [c for c in captures if c.id not in dropped], rows
+
+
 @click.command("run")
+@click.argument("ids", nargs=-1, metavar="[ID]...")
 @home_option
 @click.option("--workers", type=click.IntRange(1, 1024), default=2, show_default=True,
               help="worker processes of the local Dask cluster (one thread each)")
@@ -133,24 +173,27 @@ def print_summary(results, seconds: float, tty: bool) -> None:
               help="precision of the residual coefficient planes")
 @click.option("--silent", is_flag=True, help="no progress or notes (the summary still prints)")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON on stdout")
-def run(home, workers, scheduler, serial, model, components, target_rms, tile, coeff_bits, silent, as_json):
-    """Fit every ingested capture whose inputs or settings changed, and publish its asset.
+@click.option("--refit", is_flag=True,
+              help="fit again a capture whose older version has these settings, as a new latest version")
+@click.pass_context
+def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rms, tile, coeff_bits, silent,
+        as_json, refit):
+    """Fit the ingested captures ID... (default: all) whose inputs or settings changed; publish each.
 
-    Captures whose capture revision and settings are already published are skipped (and said so).
+    A capture whose latest version has its capture revision and these settings is up to date and
+    not fitted. One whose older version has them is not fitted either (that would duplicate the
+    older version): the run names that version, and --refit publishes the copy as the latest.
     A run killed part way reuses the tiles it finished when run again, and publishes once.
     """
     from workflow.pipeline import Settings, find_captures, pending, run_home
     from workflow.progress import make_progress
 
-    if serial and scheduler:
-        raise InputError("--serial and --scheduler exclude each other")
-    if components is not None and target_rms is not None:
-        raise InputError("give --components or --target-rms, not both")
+    check_flag_conflicts(ctx, serial, scheduler, components, target_rms)
     t0 = time.perf_counter()
     home = resolve_home(home).resolve()
     settings = Settings(model=model, components=components, target_rms=target_rms, tile=tile,
                         coeff_bits=int(coeff_bits))
-    captures = find_captures(home)
+    captures = find_captures(home, ids)
     if not captures:
         raise InputError(
             "no ingested captures here: run `workflow ingest COLLECTION --home DIR` first",
@@ -161,13 +204,17 @@ def run(home, workers, scheduler, serial, model, components, target_rms, tile, c
     from catalog.api import Catalog
 
     with Catalog(home) as catalog:
+        set_aside = []
+        if not refit:
+            captures, set_aside = set_aside_older_matches(catalog, captures, settings, reporter.note)
         todo, done = pending(home, settings, catalog, captures)
     if not todo:
         results = run_home(home, settings, None, reporter, captures=captures, note=reporter.note)
-        reporter.note(f"nothing to do: all {len(done)} captures are up to date")
+        reporter.note(f"nothing to fit: {len(done)} up to date, {len(set_aside)} matching an older version")
     else:
         with make_executor(serial, workers, scheduler) as executor, reporter:
             results = run_home(home, settings, executor, reporter, captures=captures, note=reporter.note)
+    results = sorted(results + set_aside, key=lambda r: r.id)
     seconds = time.perf_counter() - t0
     if as_json:
         click.echo(json.dumps({
@@ -176,6 +223,7 @@ def run(home, workers, scheduler, serial, model, components, target_rms, tile, c
             "published": sum(r.status == "published" for r in results),
             "up_to_date": sum(r.status == "up to date" for r in results),
             "busy": sum(r.status == "busy" for r in results),
+            "matches_older": sum(r.status == "matches older" for r in results),
             "captures": [r.to_dict() for r in results],
         }, indent=2))
     else:

@@ -1122,6 +1122,23 @@ def pending(home: Path, settings: Settings, catalog, captures=None) -> tuple[lis
     return todo, done
 
 
+def older_matches(catalog, captures, settings: Settings) -> list[tuple[CaptureInfo, int, int]]:
+    """The captures whose inputs and settings equal an older version's, not the latest one's.
+
+    Returns ``(capture, matching version, latest version)`` for each. ``workflow run`` does not
+    fit these again (that would publish a copy of the matching version under a new number); it
+    names the matching version instead, unless ``--refit`` asks for the copy to become the latest.
+    """
+    h = settings.hash()
+    out = []
+    for cap in captures:
+        versions = catalog.versions(cap.id)
+        v = catalog.find_version(cap.id, cap.revision, h) if versions else None
+        if v is not None and v != versions[-1]:
+            out.append((cap, v, versions[-1]))
+    return out
+
+
 def run_home(home, settings: Settings, executor, progress, *, captures=None, note=None,
              on_stage=None) -> list[CaptureResult]:
     """Fit and publish every capture of ``home`` that changed; the library entry point of ``workflow run``.
