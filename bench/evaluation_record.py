@@ -17,12 +17,14 @@ Usage: ``python -m bench.evaluation_record [--quick] [--max-pixels N] [--no-real
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-REALRTI = REPO / ".." / "shared" / "data" / "realrti"
+# the real captures: $PAINTLIGHT_REALRTI, else ../shared/data/realrti next to the repository
+REALRTI = Path(os.environ.get("PAINTLIGHT_REALRTI") or REPO / ".." / "shared" / "data" / "realrti")
 #: what the RealRTI folders hold (from its SOURCE.md; the folders carry no capture.toml)
 REAL_TITLES = {
     "item5": ("canvas painting (fattori), handheld light", "oil on canvas"),

@@ -289,6 +289,39 @@ def _atomic_dir(out: Path):
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+@contextlib.contextmanager
+def _atomic_siblings(folder: Path):
+    """Yield a temporary folder; on success move each file in it into ``folder`` (none may exist)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError("the output folder does not exist", path=str(folder))
+    tmp = folder / f".export.tmp-{uuidlib.uuid4().hex[:12]}"
+    tmp.mkdir()
+    try:
+        yield tmp
+        names = sorted(p.name for p in tmp.iterdir())
+        clash = [n for n in names if (folder / n).exists()]
+        if clash:
+            raise InputError(f"would overwrite {len(clash)} existing file(s); remove them or choose "
+                             "another name", path=str(folder / clash[0]))
+        for n in names:
+            os.replace(tmp / n, folder / n)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def png_export_layout(output: Path) -> tuple[bool, str]:
+    """How ``export --format png -o OUTPUT`` names its files: ``(into a folder?, file prefix)``.
+
+    ``-o DIR`` (no ``.png`` suffix) makes the folder DIR holding ``<map>.png``; ``-o NAME.png``
+    writes ``NAME.<map>.png`` (and ``NAME.index.json``) next to it, since a folder named
+    ``NAME.png`` is never what was meant.
+    """
+    if Path(output).suffix.lower() == ".png":
+        return False, f"{Path(output).stem}."
+    return True, ""
+
+
 def _write_png(path: Path, image_u8: np.ndarray) -> None:
     from PIL import Image
 
@@ -322,6 +355,16 @@ def _renderer():
     return render
 
 
+def check_light(asset_id: str, asset, light: np.ndarray) -> None:
+    """Refuse a light that cannot light the asset (exit 2); one warning line for a far one."""
+    from paintlight.lightcheck import check_render_light
+
+    warning = check_render_light(light, asset.light_kind, asset.light_dirs, asset.light_positions_mm,
+                                 asset_id=asset_id)
+    if warning:
+        click.echo(f"warning: {warning}", err=True)
+
+
 @click.command("render")
 @click.argument("asset_id")
 @click.option(
@@ -350,6 +393,7 @@ def render(asset_id, light, version, output, home):
     with _catalog(home) as cat:
         n = cat.resolve_version(asset_id, version)
         asset = cat.load_asset(asset_id, n)
+    check_light(asset_id, asset, L)
     with _atomic_file(output) as tmp:
         if suffix == ".png":
             _write_png(tmp, rmod.render_display(asset, L))
@@ -426,7 +470,7 @@ def _head_on_light(asset) -> np.ndarray:
     "output",
     required=True,
     type=click.Path(path_type=Path),
-    help="OUT.exr, OUT.ptm, or a new (or empty) folder for png.",
+    help="OUT.exr, OUT.ptm; for png a new (or empty) folder DIR, or NAME.png for NAME.<map>.png files.",
 )
 @home_option
 def export(asset_id, fmt, version, output, home):
@@ -434,9 +478,11 @@ def export(asset_id, fmt, version, output, home):
 
     \b
     exr channels: kd.R kd.G kd.B ks.R ks.G ks.B normal.X normal.Y normal.Z shininess lobe
-    (paper-family models; other models: <map>[.<i>].R/G/B, see catalog.exr); header attributes
+    (paper-family models; other models: <map>.<i>.R/G/B ...); header attributes
     paintlight_model, paintlight_colorspace, paintlight_asset, paintlight_version.
-    png: <map>.png per map, relit.png (lit from the camera axis) and index.json (how each is scaled).
+    png: <map>.png per map, relit.png (lit from the camera axis) and index.json (how each is
+    scaled), in the folder DIR; with -o NAME.png, NAME.<map>.png ... next to NAME.png instead.
+    The formats are described in docs/catalog.md, section Exports.
     """
     with _catalog(home) as cat:
         n = cat.resolve_version(asset_id, version)
@@ -456,20 +502,23 @@ def export(asset_id, fmt, version, output, home):
                 },
             )
     elif fmt == "png":
-        with _atomic_dir(output) as tmp:
+        into_folder, prefix = png_export_layout(output)
+        with (_atomic_dir(output) if into_folder else _atomic_siblings(output.parent)) as tmp:
             index = {"id": asset_id, "version": n, "model": asset.model, "files": {}}
             for stem, (img, how) in _preview_images(asset).items():
-                _write_png(tmp / f"{stem}.png", img)
-                index["files"][f"{stem}.png"] = how
+                _write_png(tmp / f"{prefix}{stem}.png", img)
+                index["files"][f"{prefix}{stem}.png"] = how
             try:
                 rmod = _renderer()
             except CatalogError:
                 rmod = None
             if rmod is not None and hasattr(rmod, "render_display"):
                 L = _head_on_light(asset)
-                _write_png(tmp / "relit.png", rmod.render_display(asset, L))
-                index["files"]["relit.png"] = f"render_display at light {L.tolist()}"
-            (tmp / "index.json").write_text(json.dumps(index, indent=2))
+                _write_png(tmp / f"{prefix}relit.png", rmod.render_display(asset, L))
+                index["files"][f"{prefix}relit.png"] = f"render_display at light {L.tolist()}"
+            (tmp / f"{prefix}index.json").write_text(json.dumps(index, indent=2))
+        if not into_folder:
+            output = output.parent / f"{prefix}<map>.png"
     else:
         try:
             from catalog.ptm import export_ptm

@@ -16,7 +16,9 @@ from workflow.capture import capture_store_path, list_captures, open_capture
 from workflow.cli import main
 from workflow.imageio import read_image, write_image
 
-REALRTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "realrti"
+# the real captures: $PAINTLIGHT_REALRTI, else ../shared/data/realrti next to the repository
+REALRTI = Path(os.environ.get("PAINTLIGHT_REALRTI")
+               or Path(__file__).resolve().parents[2] / "shared" / "data" / "realrti")
 
 
 def listing(home: Path):
@@ -366,7 +368,7 @@ def test_bad_tile_and_limit_are_usage_errors(tmp_path):
 @pytest.mark.realdata
 def test_real_captures(tmp_path):
     if not REALRTI.is_dir():
-        pytest.skip(f"real captures not found at {REALRTI} (../shared/data/realrti)")
+        pytest.skip(f"real captures not found at {REALRTI} (set PAINTLIGHT_REALRTI)")
     from workflow.ingest import ingest_collection
 
     results = {r.id: r for r in ingest_collection(REALRTI, tmp_path / "home")}
@@ -420,7 +422,7 @@ def test_synth_collection_ingests_whole(tmp_path):
 @pytest.mark.realdata
 def test_real_item7_ingests_with_horizon_lights_dropped(tmp_path):
     if not (REALRTI / "item7").is_dir():
-        pytest.skip(f"real capture item7 not found at {REALRTI / 'item7'} (../shared/data/realrti)")
+        pytest.skip(f"real capture item7 not found at {REALRTI / 'item7'} (set PAINTLIGHT_REALRTI)")
     home = tmp_path / "home"
     r = run_ingest(REALRTI / "item7", home, "--drop-below-horizon")
     assert r.exit_code == 0, r.stderr

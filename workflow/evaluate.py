@@ -1083,6 +1083,19 @@ def _grid(n: int):
     return rws, cols
 
 
+def labelled_points(rs: Sequence[dict], xkey: str, pareto: bool) -> set[int]:
+    """Indices of the points a PSNR chart names: the Pareto front, or every point without one.
+
+    Points at the same spot are named once (the first), so no two labels print over each other there.
+    """
+    if pareto:
+        return set(pareto_front([(r[xkey], r["heldout_psnr"]) for r in rs]))
+    first: dict[tuple, int] = {}
+    for i, r in enumerate(rs):
+        first.setdefault((r[xkey], r["heldout_psnr"]), i)
+    return set(first.values())
+
+
 def chart_psnr_vs(
     rows: Sequence[dict],
     xkey: str,
@@ -1096,7 +1109,8 @@ def chart_psnr_vs(
     """One panel per capture: held-out PSNR against ``xkey``, one point per method.
 
     With ``pareto`` the non-dominated methods (fewer ``xkey``, higher PSNR) are joined by a step
-    line and ringed.
+    line, ringed, and alone named (:func:`labelled_points`): the dominated ones crowd together,
+    often on the same spot ("auto" choosing "paper"), and their names would overprint.
     """
     plt = _plt()
     caps = list(dict.fromkeys(r["capture"] for r in rows))
@@ -1110,7 +1124,8 @@ def chart_psnr_vs(
             for r in rows
             if r["capture"] == cap and r.get(xkey) is not None and r.get("heldout_psnr") is not None
         ]
-        for r in rs:
+        named = labelled_points(rs, xkey, pareto)
+        for i, r in enumerate(rs):
             kind = 0 if r["components"] == 0 else (2 if r["selected"] else 1)
             ax.scatter(
                 r[xkey],
@@ -1120,6 +1135,8 @@ def chart_psnr_vs(
                 s=30,
                 zorder=3,
             )
+            if i not in named:
+                continue
             ax.annotate(
                 r["method"],
                 (r[xkey], r["heldout_psnr"]),
