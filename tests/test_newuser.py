@@ -27,7 +27,7 @@ from paintlight.lightcheck import FAR_ANGLE_DEG
 from paintlight.synth import make_dome, make_oil
 from tests.test_catalog_support import make_asset, record
 from workflow.cli import main as workflow_main
-from workflow.evaluate import labelled_points
+from workflow.evaluate import chart_psnr_vs, point_labels
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -230,7 +230,8 @@ def test_export_png_to_a_png_name_writes_prefixed_files_beside_it(lights_home, t
                      "item6.normal.png", "item6.relit.png", "item6.shininess.png"]
     index = json.loads((out_dir / "item6.index.json").read_text())
     assert sorted(index["files"]) == [n for n in names if n.endswith(".png")]
-    assert np.asarray(Image.open(out_dir / "item6.kd.png")).shape == (6, 9, 3)
+    with Image.open(out_dir / "item6.kd.png") as im:
+        assert np.asarray(im).shape == (6, 9, 3)
     # again: every name exists, so nothing is written and the files are untouched
     before = {p.name: p.stat().st_mtime_ns for p in out_dir.iterdir()}
     one_line_error(CliRunner().invoke(catalog_main, args), "would overwrite 7 existing file(s)")
@@ -330,7 +331,7 @@ def test_real_capture_tests_read_paintlight_realrti(tmp_path):
 # ------------------------------------------------------------------------------ 10: chart labels
 
 
-def test_psnr_chart_names_only_the_pareto_front():
+def test_psnr_chart_names_only_the_pareto_front(tmp_path):
     rows = [
         {"method": "ptm", "bytes_per_pixel": 18.0, "heldout_psnr": 30.0},
         {"method": "paper", "bytes_per_pixel": 25.0, "heldout_psnr": 36.0},
@@ -338,5 +339,11 @@ def test_psnr_chart_names_only_the_pareto_front():
         {"method": "paper+k16", "bytes_per_pixel": 41.0, "heldout_psnr": 35.5},  # dominated
         {"method": "hsh3", "bytes_per_pixel": 27.0, "heldout_psnr": 31.0},  # dominated
     ]
-    assert labelled_points(rows, "bytes_per_pixel", pareto=True) == {0, 1}
-    assert labelled_points(rows, "bytes_per_pixel", pareto=False) == {0, 1, 3, 4}
+    assert point_labels(rows, "bytes_per_pixel", pareto=True) == {0: "ptm", 1: "paper = auto"}
+    assert point_labels(rows, "bytes_per_pixel", pareto=False) == {
+        0: "ptm", 1: "paper = auto", 3: "paper+k16", 4: "hsh3"}
+    rows = [{**r, "capture": "c", "components": 0, "selected": False, "model": r["method"].split("+")[0]}
+            for r in rows]
+    out = chart_psnr_vs(rows, "bytes_per_pixel", "bytes per pixel", tmp_path / "c.png")
+    with Image.open(out) as im:
+        assert im.size[0] > 300

@@ -1083,17 +1083,22 @@ def _grid(n: int):
     return rws, cols
 
 
-def labelled_points(rs: Sequence[dict], xkey: str, pareto: bool) -> set[int]:
-    """Indices of the points a PSNR chart names: the Pareto front, or every point without one.
+def point_labels(rs: Sequence[dict], xkey: str, pareto: bool) -> dict[int, str]:
+    """The names a PSNR chart prints: ``{index into rs: label}``, the Pareto front or every point.
 
-    Points at the same spot are named once (the first), so no two labels print over each other there.
+    Methods at the same spot (``auto`` choosing ``paper``) share one label, ``"paper = auto"``,
+    so no two names print over each other there.
     """
-    if pareto:
-        return set(pareto_front([(r[xkey], r["heldout_psnr"]) for r in rs]))
-    first: dict[tuple, int] = {}
+    spots: dict[tuple, list[int]] = {}
     for i, r in enumerate(rs):
-        first.setdefault((r[xkey], r["heldout_psnr"]), i)
-    return set(first.values())
+        spots.setdefault((r[xkey], r["heldout_psnr"]), []).append(i)
+    keep = set(pareto_front([(r[xkey], r["heldout_psnr"]) for r in rs])) if pareto else None
+    out = {}
+    for members in spots.values():
+        shown = [i for i in members if keep is None or i in keep]
+        if shown:
+            out[shown[0]] = " = ".join(rs[i]["method"] for i in members)
+    return out
 
 
 def chart_psnr_vs(
@@ -1109,8 +1114,8 @@ def chart_psnr_vs(
     """One panel per capture: held-out PSNR against ``xkey``, one point per method.
 
     With ``pareto`` the non-dominated methods (fewer ``xkey``, higher PSNR) are joined by a step
-    line, ringed, and alone named (:func:`labelled_points`): the dominated ones crowd together,
-    often on the same spot ("auto" choosing "paper"), and their names would overprint.
+    line, ringed, and alone named (:func:`point_labels`), by a number at the point and its name in
+    the panel's key: the dominated ones crowd together and their names would overprint.
     """
     plt = _plt()
     caps = list(dict.fromkeys(r["capture"] for r in rows))
@@ -1124,7 +1129,11 @@ def chart_psnr_vs(
             for r in rows
             if r["capture"] == cap and r.get(xkey) is not None and r.get("heldout_psnr") is not None
         ]
-        named = labelled_points(rs, xkey, pareto)
+        named = point_labels(rs, xkey, pareto)
+        # each named point gets a number beside it and its names in the panel's key: names next
+        # to the points collide when the front's points are close
+        order = sorted(named, key=lambda i: (rs[i][xkey], rs[i]["heldout_psnr"]))
+        number = {i: n for n, i in enumerate(order, 1)}
         for i, r in enumerate(rs):
             kind = 0 if r["components"] == 0 else (2 if r["selected"] else 1)
             ax.scatter(
@@ -1138,11 +1147,19 @@ def chart_psnr_vs(
             if i not in named:
                 continue
             ax.annotate(
-                r["method"],
+                str(number[i]),
                 (r[xkey], r["heldout_psnr"]),
-                fontsize=6,
-                xytext=(3, 2),
+                fontsize=7,
+                xytext=(5, 3),
                 textcoords="offset points",
+            )
+        if order:
+            from matplotlib.lines import Line2D
+
+            ax.legend(
+                [Line2D([], [], ls="none") for _ in order],
+                [f"{number[i]}  {named[i]}" for i in order],
+                loc="best", fontsize=6, handlelength=0, handletextpad=0, framealpha=0.85,
             )
         for kind, label in ((0, "no residual"), (1, "fixed k"), (2, "selected k")):
             ax.scatter([], [], color="0.5", marker=_MARKERS[kind], s=20, label=label)
