@@ -147,8 +147,8 @@ def set_aside_older_matches(catalog, captures, settings, note):
     rows = []
     for cap, v, latest in matches:
         note(f"{cap.id}: version {v} already has this capture revision and these settings (the latest, "
-             f"version {latest}, has others): nothing fitted; use `--version {v}` to read it, or "
-             f"`workflow run --refit {cap.id}` to publish it again as the latest")
+             f"version {latest}, has others): nothing fitted; `catalog show {cap.id} --version {v}` reads "
+             f"it, `workflow run --refit {cap.id}` publishes it again as the latest")
         rows.append(CaptureResult(cap.id, "matches older", version=v, pixels=cap.n_pixels))
     return [c for c in captures if c.id not in dropped], rows
 
