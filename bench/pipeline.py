@@ -237,7 +237,7 @@ def _pipeline_run(home: Path, n_workers: int, settings) -> dict:
             shutil.rmtree(p)
         elif p.exists():
             p.unlink()
-    cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
     client = Client(cluster)
     try:

@@ -165,7 +165,7 @@ def test_dask_local_cluster_equals_serial(serial_reference, oil, dome, tmp_path)
     from distributed import Client, LocalCluster
 
     home = make_home(tmp_path / "home", oil, dome)
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
         results = run_home(home, SETTINGS, DaskExecutor(client), NullProgress())
     assert [r.status for r in results] == ["published", "published"]
@@ -182,7 +182,7 @@ def test_worker_killed_mid_run_still_gives_the_clean_asset(serial_reference, oil
 
     home = make_home(tmp_path / "home", oil)
     killed = []
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
         pids = sorted(client.run(os.getpid).values())
 

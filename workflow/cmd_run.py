@@ -53,7 +53,9 @@ def make_executor(serial: bool, workers: int, scheduler: str | None):
         n_workers=workers,
         threads_per_worker=1,
         processes=True,
-        dashboard_address=None,
+        # any free port: None does not turn distributed's HTTP server off, it takes 8787, and on a
+        # shared machine where another cluster holds 8787 that is a warning on every run
+        dashboard_address=":0",
         # one thread per worker for numba too (distributed pins the BLAS pools, not numba's)
         env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
     )
