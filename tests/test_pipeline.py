@@ -358,9 +358,12 @@ def test_plain_progress_lines_and_silent(oil, tmp_path):
     assert row[0] == "oil" and row[1] == "published" and row[2] == "7,000"
     with Catalog(home) as cat:
         rec = cat.get("oil")
-    assert float(row[4]) == pytest.approx(rec.metrics.fit_rms, abs=0.006)
-    assert float(row[5]) == pytest.approx(rec.metrics.bytes_per_pixel, abs=0.06)
-    assert row[7] == "1"
+    head = rows[0]
+    assert float(row[4].replace(",", "")) == pytest.approx(7000 / rec.metrics.fit_seconds, rel=0.05)
+    assert float(row[5]) == pytest.approx(rec.metrics.heldout_rms, abs=0.006)
+    assert float(row[6]) == pytest.approx(rec.metrics.fit_rms, abs=0.006)
+    assert float(row[7]) == pytest.approx(rec.metrics.bytes_per_pixel, abs=0.06)
+    assert row[9] == "1" and head[-2:] == ["tiles", "fitted"]
 
     res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--serial", "--silent",
                                              "--components", "1"])
