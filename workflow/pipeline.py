@@ -74,6 +74,8 @@ PIPELINE_SCHEMA = 1
 #: work-area subfolder of ``$PAINTLIGHT_HOME``
 WORK_DIR = "work"
 MODELS = ("auto", "lightpca", "rbf", "ptm", "hsh2", "hsh3", "paper", "diffuse")
+#: the paper model's cap on a lobe's peak, relative to the pixel's brightest photograph
+PEAK_MARGIN = 1.25
 #: ``--max-bytes-per-pixel`` default: the budget ``auto`` chooses within
 DEFAULT_MAX_BYTES = 16.0
 
@@ -454,17 +456,23 @@ def tile_geometry(capture: CaptureInfo, tile: Tile):
 
 
 def get_model(name: str, capture: CaptureInfo):
-    """The model for a capture (``paintlight.models.get_model``).
+    """The reflectance model for a capture (``paintlight.models.get_model``).
 
     The paper family is told the capture's rig (arc or dome, from the nominal light directions):
     left to itself it would decide per tile, from that tile's mean per-pixel directions, and two
-    tiles of one painting could be fitted with different orientation models.
+    tiles of one painting could be fitted with different orientation models. ``paper`` is the
+    paper's model with the lobe where it pays (per-pixel BIC, ``PaperModel(mode="auto")``) and its
+    peak capped at 1.25 x the brightest photograph of the pixel, so that no light between the
+    captured ones makes a pixel flare brighter than every photograph of it.
     """
     from paintlight.geometry import rig_kind
     from paintlight.models import get_model as _get
 
-    if name in ("paper", "diffuse", "auto"):
-        return _get(name, rig=rig_kind(capture.nominal_dirs()))
+    rig = rig_kind(capture.nominal_dirs())
+    if name == "paper":
+        return _get("auto", rig=rig, peak_margin=PEAK_MARGIN)
+    if name == "diffuse":
+        return _get("diffuse", rig=rig)
     return _get(name)
 
 

@@ -107,6 +107,17 @@ class PaperModel(Model):
         first-pass diffuse prediction and darker than it by ``shadow_floor`` (0.02, linear).
     noise_floor : float
         Noise standard deviation floor of the BIC (``auto``), linear units (default 2e-3).
+    min_lobe_shininess : float
+        ``auto`` keeps a pixel's lobe only when its shininess is at least this (default 10). A
+        broader lobe is not a highlight: :math:`(N \cdot H)^n` with :math:`n < 10` is about as wide
+        as the cosine of Lambert's law, and the fit trades diffuse colour for it (a matte
+        watercolour fitted without this rule lost more than half its ``kd`` to such lobes).
+    peak_margin : float or None
+        Cap on the specular colour: :math:`C_s \le` ``peak_margin`` :math:`\times \max_k I_k` per
+        pixel and channel, the brightest photograph of that pixel. A lobe's peak is :math:`C_s`;
+        a narrow lobe whose peak falls between the captured lights is otherwise free to be far
+        brighter than anything photographed, and flares at lights no photograph constrains.
+        Default None (no cap: the plain least-squares fit); the pipeline uses 1.25.
     block : int
         Pixels per vectorised block of the numpy engine (memory / cache trade-off; default
         4096). The numba engine fits every pixel in one fused parallel pass.
@@ -127,6 +138,8 @@ class PaperModel(Model):
         shadow_fraction: float = 0.35,
         shadow_floor: float = 0.02,
         noise_floor: float = noise_floor_default,
+        min_lobe_shininess: float = 10.0,
+        peak_margin: float | None = None,
         block: int = 4096,
         iters_naive: int = 25,
         iters_censored: int = 25,
@@ -152,6 +165,10 @@ class PaperModel(Model):
         self.n_min, self.n_max, self.max_tilt = float(n_min), float(n_max), float(max_tilt)
         self.shadow_fraction, self.shadow_floor = float(shadow_fraction), float(shadow_floor)
         self.noise_floor, self.block = float(noise_floor), max(int(block), 1)
+        self.min_lobe_shininess = float(min_lobe_shininess)
+        if peak_margin is not None and not peak_margin > 0:
+            raise InputError(f"peak_margin must be positive, got {peak_margin}")
+        self.peak_margin = None if peak_margin is None else float(peak_margin)
         self.iters_naive, self.iters_censored = int(iters_naive), int(iters_censored)
 
     # ---------------------------------------------------------------------------------------
@@ -234,7 +251,7 @@ class PaperModel(Model):
             if self.mode == "auto":
                 b_l = bic(rl["cost"], rl["active"], 2 * C + m + 1, self.noise_floor)
                 b_d = bic(rd["cost"], rl["active"], C + m, self.noise_floor)
-                keep = b_l < b_d
+                keep = (b_l < b_d) & (rl["theta"][:, m] >= np.log(self.min_lobe_shininess))
             else:
                 keep = np.full(Pb, self.mode == "paper")
             pick = rl if rd is None else (rd if rl is None else None)
@@ -268,6 +285,8 @@ class PaperModel(Model):
             n_sat = np.minimum(counted["n_sat"], np.iinfo(np.int16).max).astype(np.int16)
         else:
             n_sat = np.minimum(sat.any(axis=2).sum(axis=1), np.iinfo(np.int16).max).astype(np.int16)
+        if self.peak_margin is not None:
+            np.minimum(ks, self.peak_margin * stack.max(axis=1), out=ks)
         params = {"kd": kd, "ks": ks, "normal": normal, "shininess": shin, "lobe": lobe}
         for v in params.values():
             np.nan_to_num(v, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
