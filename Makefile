@@ -26,6 +26,8 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test,fast]'
+	# compile the numba kernels now (cached on disk), not at the first `workflow run --model paper`
+	$(BIN)/python -m paintlight.warm
 	touch $(STAMP)
 
 install: $(STAMP)  ## create .venv from nothing and install paintlight with test extras

@@ -749,3 +749,19 @@ def representation_from_meta(light_model: dict, mean: np.ndarray, components: np
                               float(light_model.get("ridge", 0.0)))
     except (KeyError, TypeError) as exc:
         raise InputError(f"bad light model description: {exc}") from None
+
+
+def surface_maps(model: LightBasisModel, planes: np.ndarray, L: np.ndarray,
+                 L_pixel: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Normal ``(P, 3)`` and diffuse albedo ``(P, C)`` maps of light-basis pixels (``paintlight.maps``).
+
+    Lambertian photometric stereo on the representation's own linear predictions at the captured
+    lights' nominal directions ``L`` (K, 3): the maps follow from the stored asset alone. For lights
+    given as positions, ``L_pixel`` (P, K, 3) are the same lights' directions as each pixel sees them
+    (paper eq. 1): the prediction is indexed by the nominal direction, the surface is lit from these.
+    """
+    from paintlight.maps import photometric_stereo
+
+    L = np.asarray(L, dtype=np.float64).reshape(-1, 3)
+    lin = model.evaluate({"planes": planes}, L)
+    return photometric_stereo(lin, L if L_pixel is None else L_pixel)

@@ -884,6 +884,52 @@ class Finalized:
     fit_rms: float
     model_rms: float
     curve: list
+    heldout_rms: float | None = None
+
+
+def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels: int = 3000) -> float | None:
+    """Validation estimate of a paper-family asset's error at lights it was not fitted on (grey levels).
+
+    The reflectance model is fitted to a prefix of the pixel sample (uniform) on the held-in lights of
+    each of ``paintlight.lightbasis.inner_folds`` and scored at its held-out lights, as the light-basis
+    family is validated; the per-light errors are summarised the same way (the error of a typical
+    held-out light). Only the model term is scored: the residual components are known at captured
+    lights only and add little between them, so the estimate errs high.
+    """
+    from paintlight import geometry
+    from paintlight.color import encode
+    from paintlight.lightbasis import inner_folds
+    from paintlight.models import get_model as _get
+
+    obs = np.asarray(sample.arrays["observed"], dtype=np.float32)[:n_pixels]
+    if len(obs) == 0:
+        return None
+    idx = np.asarray(sample.index[:n_pixels])
+    rows, cols = idx // capture.width, idx % capture.width
+    xy = None
+    if capture.light_kind == "positions" or capture.camera_mm is not None:
+        if capture.width_mm is None or capture.height_mm is None:
+            return None
+        xy = geometry.pixel_positions_mm(rows, cols, capture.height, capture.width,
+                                         capture.width_mm, capture.height_mm)
+    lights = np.asarray(capture.lights, dtype=np.float64)
+    Lall = geometry.light_directions(lights, capture.light_kind, xy if capture.light_kind == "positions" else None)
+    V = None if capture.camera_mm is None else geometry.view_directions(np.asarray(capture.camera_mm), xy)
+    model = get_model(settings.model, capture)
+    target = encode(obs, capture.colorspace)
+    logs = []
+    for tr, te in inner_folds(capture.nominal_dirs()):
+        Ltr = Lall[..., tr, :]
+        try:
+            fit = model.fit(obs[:, tr], Ltr, V=V, saturated=obs[:, tr] >= 1.0)
+        except InputError:
+            return None
+        pred = model.evaluate(fit.params, Lall[..., te, :], V)
+        d = 255.0 * (encode(np.clip(pred, 0.0, 1.0), capture.colorspace) - target[:, te])
+        logs.append(np.log(np.maximum(np.mean(np.square(d, dtype=np.float64), axis=(0, 2)), 1e-12)))
+    if not logs:
+        return None
+    return float(np.sqrt(np.exp(np.concatenate(logs).mean())))
 
 
 def _grey_rms(pred: np.ndarray, obs: np.ndarray, colorspace: str) -> float:
@@ -934,6 +980,7 @@ def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings) -> Fi
         fit_rms=_grey_rms(pred, obs, capture.colorspace),
         model_rms=_grey_rms(model_pred, obs, capture.colorspace),
         curve=[float(v) for v in np.asarray(curve)],
+        heldout_rms=paper_heldout_rms(total.sample, capture, settings),
     )
 
 
@@ -1129,6 +1176,9 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
             asset_meta.update(residual_mean=res_mean, residual_basis=res_basis if fin.k else None,
                               coeff_scale=fin.scale, coeff_bias=fin.bias)
             metrics.update(model_rms=fin.model_rms, rms_by_components=fin.curve)
+            if fin.heldout_rms is not None:
+                metrics.update(heldout_rms=fin.heldout_rms,
+                               heldout_psnr=float(20 * np.log10(255.0 / max(fin.heldout_rms, 1e-9))))
             n_components = fin.k
             model_rms = fin.model_rms
         record = {

@@ -109,11 +109,11 @@ class PaperModel(Model):
         Noise standard deviation floor of the BIC (``auto``), linear units (default 2e-3).
     min_lobe_shininess : float
         ``auto`` keeps a pixel's lobe only when its shininess is at least this (default 10). A
-        broader lobe is not a highlight: :math:`(N \cdot H)^n` with :math:`n < 10` is about as wide
+        broader lobe is not a highlight: XXX H)^n` with :math:`n < 10` is about as wide
         as the cosine of Lambert's law, and the fit trades diffuse colour for it (a matte
         watercolour fitted without this rule lost more than half its ``kd`` to such lobes).
     peak_margin : float or None
-        Cap on the specular colour: :math:`C_s \le` ``peak_margin`` :math:`\times \max_k I_k` per
+        Cap on the specular colour: :math:`C_s \\le` ``peak_margin`` :math:`\\times \\max_k I_k` per
         pixel and channel, the brightest photograph of that pixel. A lobe's peak is :math:`C_s`;
         a narrow lobe whose peak falls between the captured lights is otherwise free to be far
         brighter than anything photographed, and flares at lights no photograph constrains.
