@@ -53,14 +53,18 @@ def write_capture_store(
     camera_mm=None,
     metadata: dict | None = None,
     revision: str | None = None,
+    checksums: bool = True,
 ) -> Path:
     """Write ``home/captures/<id>.zarr`` as ``workflow ingest`` does (docs/architecture.md), directly.
 
     ``fill(r0, r1, c0, c1) -> (h, w, K, C)`` gives the raw pixels of one tile, so any size is
     written with one tile in memory. The revision is a hash of ``revision`` (default: the id and
-    the sizes), standing in for the input-file hashes.
+    the sizes), standing in for the input-file hashes. ``checksums=False`` writes a store as
+    before checksums existed (no crc32c codec, no chunk list): what ``bench/integrity.py`` compares.
     """
     import zarr
+
+    from catalog import integrity
 
     from workflow.capture import STORE_SCHEMA_VERSION, capture_store_path
 
@@ -85,11 +89,14 @@ def write_capture_store(
     images = group.create_array(
         "images", shape=(height, width, K, channels), dtype=dtype,
         chunks=(min(tile, height), min(tile, width), K, channels), fill_value=0,
+        compressors=integrity.with_checksum() if checksums else "auto",
     )
     for r0 in range(0, height, tile):
         for c0 in range(0, width, tile):
             r1, c1 = min(r0 + tile, height), min(c0 + tile, width)
             images[r0:r1, c0:c1] = fill(r0, r1, c0, c1)
+    if checksums:
+        group.attrs[integrity.INTEGRITY_ATTR] = integrity.build_manifest(dest)
     group.attrs["complete"] = True
     return dest
 

@@ -27,7 +27,7 @@ import sqlite3
 import uuid as uuidlib
 from pathlib import Path
 
-from catalog import db, store
+from catalog import db, integrity, store
 from catalog.query import compile_where
 from catalog.records import METRIC_COLUMNS, RECORD_SCHEMA_VERSION, VersionRecord, canonical_json, json_safe
 from paintlight.asset import Asset
@@ -60,8 +60,8 @@ INSERT OR IGNORE INTO capture_revisions (painting_id, revision, inputs_json, cre
 _INSERT_VERSION = """
 INSERT INTO asset_versions (painting_id, version, created, model, components, settings_json, settings_hash,
     capture_revision, fit_rms, heldout_rms, heldout_psnr, heldout_ssim, bytes_per_pixel, fit_seconds,
-    metrics_json, provenance_json, metadata_json, record_schema, path, data_uuid)
-VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+    metrics_json, provenance_json, metadata_json, record_schema, path, data_uuid, content_hash)
+VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
 """
 _LATEST = "v.version = (SELECT MAX(w.version) FROM asset_versions w WHERE w.painting_id = v.painting_id)"
 
@@ -294,17 +294,26 @@ class Catalog:
             "AND settings_hash = ?",
             (asset_id, capture_revision, settings_hash),
         )
-        return None if rows[0][0] is None else int(rows[0][0])
+        if rows[0][0] is None:
+            return None
+        n = int(rows[0][0])
+        # a damaged version does not count as done: the run publishes a new one from the capture
+        if self.damage(asset_id, n) is not None:
+            return None
+        problem = self.quick_check(asset_id, n)
+        if problem is not None:
+            self.record_damage(asset_id, n, problem)
+            return None
+        return n
 
     def version_path(self, asset_id: str, version=None) -> Path:
         """The zarr folder of a registered version."""
         return self.home / self.get(asset_id, version).path
 
-    def load_asset(self, asset_id: str, version=None) -> Asset:
-        """The asset of a version (``None`` = latest, an int, ``"v3"`` or a tag name)."""
-        n = self.resolve_version(asset_id, version)
+    def _version_row(self, asset_id: str, n: int):
         row = self._rows(
-            "SELECT path, data_uuid FROM asset_versions WHERE painting_id = ? AND version = ?", (asset_id, n)
+            "SELECT path, data_uuid, content_hash FROM asset_versions WHERE painting_id = ? AND version = ?",
+            (asset_id, n),
         )[0]
         expected = f"assets/{asset_id}/v{n}.zarr"
         if row["path"] != expected:
@@ -313,7 +322,99 @@ class Catalog:
                 f"corrupt catalog row: {asset_id} v{n} points at {row['path']!r}, not {expected!r}",
                 path=str(self.db_path),
             )
-        return store.load_asset(self.home / expected, expect_uuid=row["data_uuid"])
+        return row
+
+    def open_version(self, asset_id: str, version=None) -> store.VersionReader:
+        """A registered version opened for checked, window-by-window reading.
+
+        Every array read through it refuses damaged or missing chunks
+        (:class:`catalog.integrity.DamagedError`); a version whose folder is gone, or whose metadata
+        no longer matches the content hash recorded at publish, is refused here. Damage found is
+        recorded (:meth:`damage`), so ``catalog show`` marks the version.
+        """
+        n = self.resolve_version(asset_id, version)
+        row = self._version_row(asset_id, n)
+        path = self.home / row["path"]
+        try:
+            reader = store.open_version(path, expect_uuid=row["data_uuid"])
+            if row["content_hash"] is not None and integrity.content_hash(path) != row["content_hash"]:
+                raise integrity.DamagedError(
+                    f"asset {asset_id} v{n}: its metadata differs from what was published (content hash); "
+                    "nothing is served from it: re-run `workflow run` to publish a new version from its "
+                    "capture (or restore the folder from a backup)",
+                    path=str(path),
+                    asset_id=asset_id,
+                    version=n,
+                )
+        except CatalogError as exc:
+            if isinstance(exc, integrity.DamagedError) or not path.is_dir():
+                self.record_damage(asset_id, n, exc.message.split(": ", 1)[-1])
+            raise
+        return _RecordingReader(self, asset_id, n, reader)
+
+    def load_asset(self, asset_id: str, version=None) -> Asset:
+        """The asset of a version (``None`` = latest, an int, ``"v3"`` or a tag name), every chunk checked."""
+        n = self.resolve_version(asset_id, version)
+        self.open_version(asset_id, n)  # folder, uuid and content hash
+        row = self._version_row(asset_id, n)
+        try:
+            return store.load_asset(self.home / row["path"], expect_uuid=row["data_uuid"])
+        except integrity.DamagedError as exc:
+            self.record_damage(asset_id, n, exc.problems[0].describe() if exc.problems else exc.message)
+            raise
+
+    # ------------------------------------------------------------------ integrity
+    def damage(self, asset_id: str, version: int) -> dict | None:
+        """``{"found": time, "detail": str}`` if damage was recorded for this version, else None."""
+        rows = self._rows(
+            "SELECT found, detail FROM damaged_versions WHERE painting_id = ? AND version = ?",
+            (asset_id, int(version)),
+        )
+        return None if not rows else {"found": rows[0]["found"], "detail": rows[0]["detail"]}
+
+    def damaged(self) -> dict[tuple[str, int], dict]:
+        """Every recorded damage: ``{(asset_id, version): {"found", "detail"}}``."""
+        rows = self._rows("SELECT painting_id, version, found, detail FROM damaged_versions")
+        return {(r[0], r[1]): {"found": r[2], "detail": r[3]} for r in rows}
+
+    def record_damage(self, asset_id: str, version: int, detail: str) -> None:
+        """Mark a version damaged (the first finding is kept). Never fails the caller's refusal."""
+        try:
+            with db.write_transaction(self.conn, self.db_path):
+                self.conn.execute(
+                    "INSERT OR IGNORE INTO damaged_versions (painting_id, version, found, detail) "
+                    "VALUES (?, ?, ?, ?)",
+                    (asset_id, int(version), utc_now(), str(detail)),
+                )
+        except (CatalogError, sqlite3.Error):
+            pass  # a read-only or locked database: the read is refused all the same
+
+    def clear_damage(self, asset_id: str, version: int) -> None:
+        """Forget recorded damage (a verification found the version whole again, e.g. restored)."""
+        with db.write_transaction(self.conn, self.db_path):
+            self.conn.execute(
+                "DELETE FROM damaged_versions WHERE painting_id = ? AND version = ?", (asset_id, int(version))
+            )
+
+    def quick_check(self, asset_id: str, version: int) -> str | None:
+        """What is wrong with a version without reading its chunks (folder, metadata, chunk sizes)."""
+        row = self._version_row(asset_id, int(version))
+        path = self.home / row["path"]
+        if not path.is_dir():
+            return "the version folder is missing"
+        if row["content_hash"] is not None and integrity.content_hash(path) != row["content_hash"]:
+            return "its metadata differs from what was published (content hash)"
+        try:
+            attrs = store.read_attrs(path)
+        except CatalogError as exc:
+            return exc.message
+        manifest = attrs.get(integrity.INTEGRITY_ATTR) or {}
+        for name, chunks in manifest.get("arrays", {}).items():
+            for key, (size, crc) in chunks.items():
+                bad = integrity.check_chunk(path / name / key, size, crc, read=False)
+                if bad is not None:
+                    return integrity.Problem(name, key, *bad).describe()
+        return None
 
     def diff(self, asset_id: str, v1, v2) -> dict:
         """What changed from version ``v1`` to ``v2``: settings, metrics, inputs, model.
@@ -469,6 +570,8 @@ class Catalog:
             attrs = store.finish_staging(staging, meta)
         rec = self._normalise_record(record, attrs)
         md = rec["metadata"]
+        # sealed: the folder never changes again; its hash binds every chunk's size and crc32c
+        chash = integrity.content_hash(staging)
         asset_dir = self.assets_dir / asset_id
         asset_dir.mkdir(exist_ok=True)
         renamed: list[Path] = []
@@ -529,6 +632,7 @@ class Catalog:
                     RECORD_SCHEMA_VERSION,
                     f"assets/{asset_id}/v{n}.zarr",
                     attrs["uuid"],
+                    chash,
                 ),
             )
             os.rename(staging, target)
@@ -553,3 +657,32 @@ class Catalog:
     def to_json(self, records) -> str:
         """Records as the stable JSON list (``--json`` of list, history, query)."""
         return json.dumps([r.to_dict() for r in records], indent=2)
+
+
+class _RecordingReader:
+    """A :class:`catalog.store.VersionReader` that records damage in the catalog when a read is refused."""
+
+    def __init__(self, cat: Catalog, asset_id: str, version: int, reader: store.VersionReader):
+        self._cat, self._id, self._n, self._reader = cat, asset_id, version, reader
+
+    def __getattr__(self, name):
+        return getattr(self._reader, name)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._reader
+
+    def array(self, name: str):
+        cat, asset_id, n = self._cat, self._id, self._n
+        inner = self._reader.array(name)
+
+        class _Recording:
+            shape, dtype, chunks = inner.shape, inner.dtype, inner.chunks
+
+            def __getitem__(self, selection):
+                try:
+                    return inner[selection]
+                except integrity.DamagedError as exc:
+                    cat.record_damage(asset_id, n, exc.problems[0].describe() if exc.problems else exc.message)
+                    raise
+
+        return _Recording()

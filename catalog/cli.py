@@ -1,4 +1,4 @@
-"""The ``catalog`` command: list, show, history, diff, query, tag, render, export, publish, serve."""
+"""The ``catalog`` command: list, show, history, diff, query, tag, render, export, publish, serve, verify."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from catalog.cliutil import LazyGroup
         "export": ("catalog.commands:export", "Export parameter maps (exr, png) or a PTM file."),
         "publish": ("catalog.web_commands:publish", "Write a static web viewer bundle for an asset."),
         "serve": ("catalog.web_commands:serve", "Serve the published bundles on 127.0.0.1."),
+        "verify": ("catalog.verify:verify", "Check every chunk of every version and the database."),
     },
 )
 @click.version_option(package_name="paintlight")

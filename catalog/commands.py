@@ -123,18 +123,25 @@ def show(asset_id, version, as_json, home):
     --json fields: schema_version, id, version, created, model, components,
     metrics {fit_rms, bytes_per_pixel, fit_seconds, heldout_rms, heldout_psnr, heldout_ssim
     (held-out only when measured)}, inputs, capture_revision, settings, settings_hash,
-    provenance, metadata, tags, path.
+    provenance, metadata, tags, path, damaged (null, or {found, detail} when
+    `catalog verify` or a refused read found the version's data damaged).
     """
     with _catalog(home) as cat:
         rec = cat.get(asset_id, version)
+        damage = cat.damage(rec.id, rec.version)
     d = rec.to_dict()
     if as_json:
-        _echo_json(d)
+        _echo_json({**d, "damaged": damage})
         return
     click.echo(
         f"{rec.id} v{rec.version}  created {rec.created}"
         + (f"  tags: {', '.join(d['tags'])}" if d["tags"] else "")
     )
+    if damage is not None:
+        click.echo(
+            f"  DAMAGED (found {damage['found']}): {damage['detail']}; not served: re-run `workflow run` "
+            "to publish a new version from the capture"
+        )
     click.echo(f"  model {rec.model}, {rec.components} residual components, data {rec.path}")
     for section in ("metadata", "metrics", "settings"):
         click.echo(f"  {section}:")

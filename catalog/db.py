@@ -18,6 +18,8 @@ Schema
                       metadata as it was when published, the zarr folder relative to the home and
                       the uuid written into that folder's attrs (checked on load).
 ``tags``              (painting, name) -> version; ``created`` [v2].
+``damaged_versions``  [v3] (painting, version) -> when damage was found and what (one line);
+                      ``asset_versions.content_hash`` [v3] is the sha256 recorded at publish.
 
 Migrations
 ----------
@@ -116,8 +118,24 @@ UPDATE tags SET created = (
 );
 """
 
+# v3: integrity. Each version records at publish time the sha256 of its folder's metadata, which
+# holds every chunk's size and crc32c (catalog.integrity.content_hash); NULL for older versions.
+# Damage found later (by `catalog verify` or a refused read) goes in its own table: the version
+# rows stay immutable, and a version restored from a backup can be cleared by verifying it again.
+V3_SQL = """
+ALTER TABLE asset_versions ADD COLUMN content_hash TEXT;
+CREATE TABLE damaged_versions (
+    painting_id TEXT NOT NULL,
+    version     INTEGER NOT NULL,
+    found       TEXT NOT NULL,
+    detail      TEXT NOT NULL,
+    PRIMARY KEY (painting_id, version),
+    FOREIGN KEY (painting_id, version) REFERENCES asset_versions(painting_id, version)
+);
+"""
+
 #: MIGRATIONS[n] brings a version n-1 schema to version n (MIGRATIONS[1] creates the v1 schema).
-MIGRATIONS: dict[int, str] = {1: V1_DDL, 2: V2_SQL}
+MIGRATIONS: dict[int, str] = {1: V1_DDL, 2: V2_SQL, 3: V3_SQL}
 SCHEMA_VERSION = max(MIGRATIONS)
 
 

@@ -58,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
+from catalog import integrity
 from paintlight.asset import ASSET_SCHEMA_VERSION, Asset, QuantizedPlanes
 from paintlight.errors import CatalogError
 from paintlight.quantize import per_pixel_bytes
@@ -255,7 +256,14 @@ def create_staging(
     for name, trailing in param_shapes.items():
         trailing = tuple(int(t) for t in trailing)
         dt = storage_dtype(name, param_dtypes.get(name, np.float32))
-        pg.create_array(name, shape=(H, W, *trailing), dtype=dt, chunks=(th, tw, *trailing), fill_value=0)
+        pg.create_array(
+            name,
+            shape=(H, W, *trailing),
+            dtype=dt,
+            chunks=(th, tw, *trailing),
+            fill_value=0,
+            compressors=integrity.with_checksum(),
+        )
         params_meta[name] = {"trailing": list(trailing), "dtype": dt.name}
     if n_components:
         cdt = np.dtype(COEFF_DTYPES[coeff_bits or 32])
@@ -265,6 +273,7 @@ def create_staging(
             dtype=cdt,
             chunks=(th, tw, int(n_components)),
             fill_value=0,
+            compressors=integrity.with_checksum(),
         )
     group.update_attributes(
         {
@@ -365,7 +374,7 @@ def finish_staging(path: str | Path, meta: dict) -> dict:
         raise CatalogError("meta has a residual_basis but the staging version was created with 0 components")
     # everything validated: only now write (overwrite: a failed earlier attempt may have left some)
     for name, data in arrays.items():
-        group.create_array(name, data=data, overwrite=True)
+        group.create_array(name, data=data, overwrite=True, compressors=integrity.with_checksum())
 
     from catalog.records import json_safe
 
@@ -386,6 +395,8 @@ def finish_staging(path: str | Path, meta: dict) -> dict:
             "bytes_per_pixel": bytes_per_pixel(group),
         }
     )
+    # the chunk list of every array, so that a chunk lost later is found rather than read as zeros
+    group.update_attributes({integrity.INTEGRITY_ATTR: integrity.build_manifest(path)})
     fsync_tree(path)
     # ``complete`` last, then fsync its zarr.json: a reader that sees it sees everything before it
     group.update_attributes({"complete": True})
@@ -476,11 +487,52 @@ def write_arrays(group, asset: Asset) -> None:
         group["coeffs"][...] = q
 
 
-def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
-    """Read a sealed version group into an in-memory :class:`paintlight.asset.Asset`.
+def version_label(path: str | Path, attrs: dict) -> integrity.StoreLabel:
+    """How damage in the version folder ``assets/<id>/v<N>.zarr`` is named and repaired."""
+    path = Path(path)
+    asset_id = str(attrs.get("asset_id") or path.parent.name)
+    stem = path.name[: -len(".zarr")] if path.name.endswith(".zarr") else path.name
+    version = int(stem[1:]) if stem[:1] == "v" and stem[1:].isdigit() else None
+    what = f"asset {asset_id} " + (f"v{version}" if version is not None else path.name)
+    return integrity.StoreLabel(
+        what=what,
+        repair=(
+            f"nothing is served from it: re-run `workflow run` to publish a new version of {asset_id} "
+            "from its capture (or restore the folder from a backup)"
+        ),
+        extra={"asset_id": asset_id, "version": version},
+    )
 
-    Float maps come back as float32 (``normal`` renormalised to unit length: it was rounded to
-    float16); quantised coefficients as :class:`~paintlight.asset.QuantizedPlanes`.
+
+class VersionReader:
+    """A sealed version folder opened for reading: every array read is checked chunk by chunk.
+
+    ``attrs`` are the group attrs; :meth:`array` gives a :class:`catalog.integrity.CheckedArray`
+    that raises :class:`catalog.integrity.DamagedError` (naming the asset, version, array and
+    chunk) instead of returning data from a damaged, truncated or missing chunk. Readers that go
+    window by window use ``reader.array("params/kd")[rows, cols]``.
+    """
+
+    def __init__(self, path: Path, group, attrs: dict):
+        self.path = path
+        self.group = group
+        self.attrs = attrs
+        self.label = version_label(path, attrs)
+        self.checksummed = bool(attrs.get(integrity.INTEGRITY_ATTR))
+
+    def array(self, name: str) -> integrity.CheckedArray:
+        return integrity.checked(self.group, self.path, name, self.label)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.group
+
+    def param_names(self) -> list[str]:
+        """The parameter maps, in creation order."""
+        return list(self.attrs["params"])
+
+
+def open_version(path: str | Path, expect_uuid: str | None = None) -> VersionReader:
+    """Open a sealed version group for checked reading (see :class:`VersionReader`).
 
     Raises
     ------
@@ -490,7 +542,11 @@ def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
     """
     path = Path(path)
     if not path.is_dir():
-        raise CatalogError("asset version data is missing", path=str(path))
+        raise CatalogError(
+            "asset version data is missing (its folder is gone): re-run `workflow run` to publish a "
+            "new version from the capture, or restore the folder from a backup",
+            path=str(path),
+        )
     group = _open_group(path, "r")
     attrs = dict(group.attrs)
     if not attrs.get("complete"):
@@ -506,19 +562,39 @@ def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
             "asset version data does not match the catalog record (uuid differs): not serving it",
             path=str(path),
         )
-    params = as_loaded({name: arr[...] for name, arr in group["params"].arrays()})
-    params = {k: params[k] for k in attrs["params"] if k in params}  # creation order
+    return VersionReader(path, group, attrs)
+
+
+def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
+    """Read a sealed version group into an in-memory :class:`paintlight.asset.Asset`.
+
+    Float maps come back as float32 (``normal`` renormalised to unit length: it was rounded to
+    float16); quantised coefficients as :class:`~paintlight.asset.QuantizedPlanes`. Every chunk is
+    checked (:func:`open_version`).
+
+    Raises
+    ------
+    CatalogError
+        As :func:`open_version`.
+    catalog.integrity.DamagedError
+        A chunk is damaged, truncated or missing.
+    """
+    reader = open_version(path, expect_uuid)
+    attrs = reader.attrs
+    params = as_loaded({name: reader.array(f"params/{name}")[...] for name in reader.param_names()})
     M = int(attrs["n_components"])
     coeffs = None
     basis = None
     if M:
-        basis = group["residual_basis"][...].astype(np.float32)
-        q = group["coeffs"][...]
+        basis = reader.array("residual_basis")[...].astype(np.float32)
+        q = reader.array("coeffs")[...]
         if q.dtype.kind == "u":
-            coeffs = QuantizedPlanes(q=q, scale=group["coeff_scale"][...], bias=group["coeff_bias"][...])
+            coeffs = QuantizedPlanes(
+                q=q, scale=reader.array("coeff_scale")[...], bias=reader.array("coeff_bias")[...]
+            )
         else:
             coeffs = q.astype(np.float32)
-    mean = group["residual_mean"][...].astype(np.float32) if "residual_mean" in group else None
+    mean = reader.array("residual_mean")[...].astype(np.float32) if "residual_mean" in reader else None
 
     def _opt_array(v):
         return None if v is None else np.asarray(v, dtype=np.float32)

@@ -63,7 +63,7 @@ def test_opens_a_catalog_written_by_the_previous_schema(tmp_path):
     conn.close()
 
     cat = Catalog(home)
-    assert db.schema_version(cat.conn) == db.SCHEMA_VERSION == 2
+    assert db.schema_version(cat.conn) == db.SCHEMA_VERSION == 3
     assert "heldout_ssim" in _columns(cat.conn, "asset_versions")
     # the migration dated the old tag by the version it names
     assert cat.conn.execute("SELECT created FROM tags").fetchone()[0] == "2026-03-01T10:00:00.000000Z"
@@ -78,7 +78,7 @@ def test_opens_a_catalog_written_by_the_previous_schema(tmp_path):
     assert cat.integrity_check() == "ok"
     cat.close()
     # opening again applies nothing (idempotent)
-    assert db.schema_version(Catalog(home).conn) == 2
+    assert db.schema_version(Catalog(home).conn) == 3
 
 
 def test_migrations_are_ordered_and_complete():

@@ -540,6 +540,20 @@ def nominal_directions(lights, light_kind: str) -> np.ndarray:
     return (L / n).astype(np.float32)
 
 
+def capture_label(capture_id: str):
+    """How damage in a capture store is named, and how to repair it (re-ingest)."""
+    from catalog.integrity import DamagedCaptureError, StoreLabel
+
+    return StoreLabel(
+        what=f"capture {capture_id}",
+        repair=(
+            f"nothing is fitted from it: re-ingest the capture (`workflow ingest COLLECTION` with the "
+            f"collection holding {capture_id}/) to rewrite its store"
+        ),
+        error=DamagedCaptureError,
+    )
+
+
 class CaptureStore:
     """An ingested capture, opened read-only.
 
@@ -548,15 +562,23 @@ class CaptureStore:
     path : Path
     attrs : dict
         The group attributes (docs/architecture.md, "Capture store").
-    images : zarr.Array
-        ``(H, W, K, C)`` in the file's own dtype, chunked ``(T, T, K, C)``.
+    images : catalog.integrity.CheckedArray
+        ``(H, W, K, C)`` in the file's own dtype, chunked ``(T, T, K, C)``. Every read checks the
+        chunks it touches against the store's chunk list and checksums, and raises
+        :class:`catalog.integrity.DamagedCaptureError` (an ``InputError``) naming the capture,
+        array and chunk rather than return damaged or filled-in pixels.
+    checksummed : bool
+        False for a store ingested before checksums existed (read unchecked).
     """
 
     def __init__(self, path: Path, group):
+        from catalog.integrity import INTEGRITY_ATTR, checked
+
         self.path = path
         self.group = group
         self.attrs = dict(group.attrs)
-        self.images = group["images"]
+        self.checksummed = bool(self.attrs.get(INTEGRITY_ATTR))
+        self.images = checked(group, path, "images", capture_label(str(self.attrs.get("id", path.stem))))
 
     @property
     def id(self) -> str:
@@ -583,7 +605,7 @@ class CaptureStore:
         ]
 
     def read_tile(self, rows: slice, cols: slice) -> np.ndarray:
-        """The raw pixels of one tile, ``(h, w, K, C)`` in the store's dtype."""
+        """The raw pixels of one tile, ``(h, w, K, C)`` in the store's dtype (checked chunks only)."""
         return self.images[rows, cols]
 
 

@@ -1,4 +1,4 @@
-"""The ``workflow`` command: synth, ingest, run, evaluate."""
+"""The ``workflow`` command: synth, ingest, run, evaluate, verify."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from catalog.cliutil import LazyGroup
         "ingest": ("workflow.cmd_ingest:ingest", "Validate every capture and tile it into zarr."),
         "run": ("workflow.cmd_run:run", "Fit every ingested capture that changed and publish assets."),
         "evaluate": ("workflow.cmd_evaluate:evaluate", "Held-out accuracy, speed, stress sweeps, charts."),
+        "verify": ("workflow.cmd_verify:verify", "Check every chunk of every ingested capture store."),
     },
 )
 @click.version_option(package_name="paintlight")

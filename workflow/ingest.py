@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from catalog import integrity
 from catalog.store import pid_alive
 from paintlight.errors import InputError
 from workflow.capture import (
@@ -56,6 +57,7 @@ class IngestResult:
     """What happened to one capture.
 
     ``status`` is ``"written"`` (new), ``"replaced"`` (new revision), ``"unchanged"`` (no-op),
+    ``"repaired"`` (same input, but the store was damaged or had no checksums: rewritten),
     ``"retiled"`` (same revision, new tile size), or ``"error"`` (nothing written; see ``error``).
     """
 
@@ -136,7 +138,8 @@ def _compressors(dtype: str, fast: bool):
     shuffle = "noshuffle" if dtype == "uint8" else "shuffle"
     if fast:
         return [BloscCodec(cname="lz4", clevel=1, shuffle=shuffle)]
-    return [BloscCodec(cname="zstd", clevel=3, shuffle=shuffle)]
+    # the store's chunks end with a crc32c (catalog.integrity): damage is found, never fitted
+    return list(integrity.with_checksum([BloscCodec(cname="zstd", clevel=3, shuffle=shuffle)]))
 
 
 def _release_memory() -> None:
@@ -239,6 +242,8 @@ def write_store(
             del block
         _release_memory()
     shutil.rmtree(tmp_path)
+    # the chunk list (sizes and crc32c of every chunk), so that a lost chunk is found, not zero-filled
+    group.attrs[integrity.INTEGRITY_ATTR] = integrity.build_manifest(dest)
     group.attrs["complete"] = True  # last: a store without it is never read
 
 
@@ -290,11 +295,22 @@ def ingest_capture(
     revision = capture_revision(spec, inputs)
     final = capture_store_path(home, spec.id)
     old = _existing(final) if final.exists() else None
+    damage = None
     if old is not None and old.attrs.get("revision") == revision and old.attrs.get("tile") == tile:
-        return IngestResult(
-            spec.id, "unchanged", f"unchanged (revision {revision[:12]}), nothing to do", revision, path=final
+        # same input: keep the store only if every chunk is whole (re-ingesting is the repair)
+        check = integrity.verify_store(final)
+        if check.ok and check.checksummed:
+            return IngestResult(
+                spec.id, "unchanged", f"unchanged (revision {revision[:12]}), nothing to do", revision, path=final
+            )
+        damage = (
+            f"{len(check.problems)} damaged chunk(s), first {check.problems[0].describe()}"
+            if check.problems
+            else "it had no checksums"
         )
-    if old is not None and old.attrs.get("revision") == revision:
+    if damage is not None:
+        status = "repaired"
+    elif old is not None and old.attrs.get("revision") == revision:
         status = "retiled"
     else:
         status = "replaced" if final.exists() else "written"
@@ -322,7 +338,12 @@ def ingest_capture(
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     n_tiles = -(-spec.height // tile) * -(-spec.width // tile)
-    verb = {"written": "written", "replaced": "new revision", "retiled": "re-tiled"}[status]
+    verb = {
+        "written": "written",
+        "replaced": "new revision",
+        "retiled": "re-tiled",
+        "repaired": f"rewritten ({damage})",
+    }[status]
     return IngestResult(
         spec.id,
         status,

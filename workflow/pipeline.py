@@ -390,13 +390,12 @@ def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]
     8- and 16-bit data); a sample is saturated where ``raw >= saturation`` (the sensor clipped:
     censored in the fit).
     """
-    import zarr
-
     from paintlight.color import decode
+    from workflow.capture import open_capture
 
-    images = zarr.open_group(store=capture.url, mode="r")["images"]
+    # the checked reader: a damaged or missing chunk is an error naming it, never fitted pixels
     rows, cols = tile.slices
-    raw = images[rows, cols]
+    raw = open_capture(capture.url).read_tile(rows, cols)
     h, w = tile.shape
     raw = raw.reshape(h * w, capture.n_lights, capture.channels)
     saturated = raw >= capture.saturation
