@@ -65,7 +65,6 @@ def write_capture_store(
     import zarr
 
     from catalog import integrity
-
     from workflow.capture import STORE_SCHEMA_VERSION, capture_store_path
 
     lights = np.asarray(lights, dtype=np.float64)

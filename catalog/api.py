@@ -682,7 +682,8 @@ class _RecordingReader:
                 try:
                     return inner[selection]
                 except integrity.DamagedError as exc:
-                    cat.record_damage(asset_id, n, exc.problems[0].describe() if exc.problems else exc.message)
+                    detail = exc.problems[0].describe() if exc.problems else exc.message
+                    cat.record_damage(asset_id, n, detail)
                     raise
 
         return _Recording()

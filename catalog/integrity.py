@@ -274,7 +274,9 @@ def verify_store(root: str | Path, progress: Callable[[int], None] | None = None
         for key, _p in _chunk_files(root, name):
             if key not in sealed:
                 report.problems.append(
-                    Problem(name, key, "unexpected", "a chunk file that was not there when the store was sealed")
+                    Problem(
+                        name, key, "unexpected", "a chunk file that was not there when the store was sealed"
+                    )
                 )
     return report
 

@@ -83,6 +83,8 @@ def test_every_chunk_is_checksummed_and_listed(home):
     assert code == 0 and rep["ok"] and rep["database"]["ok"]
     assert [(v["version"], v["status"]) for v in rep["versions"]] == [(1, "ok"), (2, "ok")]
     assert rep["summary"]["chunks"] == sum(len(c) for c in manifest["arrays"].values()) * 2
+    res = cat_cli(home, "verify", "--progress")
+    assert res.exit_code == 0 and "(100%)" in res.stderr and "2 version(s), 0 damaged" in res.stdout
 
 
 def test_window_reads_refuse_only_the_damaged_chunk(home):
@@ -104,7 +106,9 @@ def test_flipped_bytes_refuse_render_and_are_reported(home, tmp_path):
     flip_two_bytes(chunk(home))
     out = tmp_path / "out.png"
     res = cat_cli(home, "render", "oil", "--light", "0,0,1", "--version", "1", "-o", str(out))
-    assert_refused(res, "asset oil v1", "array params/ks chunk (1, 2, 0)", "checksum mismatch", "workflow run")
+    assert_refused(
+        res, "asset oil v1", "array params/ks chunk (1, 2, 0)", "checksum mismatch", "workflow run"
+    )
     assert not out.exists()
     # the other version is whole and still renders
     assert cat_cli(home, "render", "oil", "--light", "0,0,1", "-o", str(out)).exit_code == 0
@@ -112,7 +116,9 @@ def test_flipped_bytes_refuse_render_and_are_reported(home, tmp_path):
     assert code == 1 and not rep["ok"]
     (v1,) = [v for v in rep["versions"] if v["version"] == 1]
     assert v1["status"] == "damaged"
-    assert [(p["array"], p["chunk"], p["kind"]) for p in v1["problems"]] == [("params/ks", [1, 2, 0], "checksum")]
+    assert [(p["array"], p["chunk"], p["kind"]) for p in v1["problems"]] == [
+        ("params/ks", [1, 2, 0], "checksum")
+    ]
     show = cat_cli(home, "show", "oil", "--version", "1")
     assert "DAMAGED" in show.stdout and "params/ks chunk (1, 2, 0)" in show.stdout
     shown = json.loads(cat_cli(home, "show", "oil", "--version", "1", "--json").stdout)
@@ -126,7 +132,9 @@ def test_truncated_chunk_refuses_export(home, tmp_path):
     f.write_bytes(f.read_bytes()[: size // 2])
     out = tmp_path / "maps.exr"
     res = cat_cli(home, "export", "oil", "--version", "1", "--format", "exr", "-o", str(out))
-    assert_refused(res, "asset oil v1", "array params/normal chunk (0, 1, 0)", f"truncated ({size // 2} of {size}")
+    assert_refused(
+        res, "asset oil v1", "array params/normal chunk (0, 1, 0)", f"truncated ({size // 2} of {size}"
+    )
     assert not out.exists()
     code, rep = verify_json(home, "oil", "--version", "1")
     assert code == 1 and [v["version"] for v in rep["versions"]] == [1]
@@ -233,7 +241,9 @@ def test_damaged_capture_is_not_fitted_and_reingest_repairs_it(tmp_path):
     rep = json.loads(res.stdout)
     assert res.exit_code == 1 and not rep["ok"]
     (oil,) = [c for c in rep["captures"] if c["id"] == "oil"]
-    assert [(p["array"], p["chunk"], p["kind"]) for p in oil["problems"]] == [("images", [1, 2, 0, 0], "checksum")]
+    assert [(p["array"], p["chunk"], p["kind"]) for p in oil["problems"]] == [
+        ("images", [1, 2, 0, 0], "checksum")
+    ]
     assert {c["status"] for c in rep["captures"] if c["id"] != "oil"} == {"ok"}
     res = wf_cli(home, "run", "--serial", "--model", "diffuse", "--components", "0", "--silent")
     assert_refused(res, "capture oil", "array images chunk (1, 2, 0, 0)", "re-ingest")
@@ -259,7 +269,9 @@ def test_deleted_and_truncated_capture_chunks(captured):
 
     cap = open_capture(capture_store_path(captured, "oil"))
     assert cap.read_tile(slice(0, 16), slice(0, 16)).shape[:2] == (16, 16)
-    with pytest.raises(integrity.DamagedCaptureError, match=r"chunk \(0, 1, 0, 0\): the chunk file is missing"):
+    with pytest.raises(
+        integrity.DamagedCaptureError, match=r"chunk \(0, 1, 0, 0\): the chunk file is missing"
+    ):
         cap.read_tile(slice(0, 16), slice(16, 32))
 
 

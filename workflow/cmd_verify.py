@@ -38,7 +38,8 @@ def verify_captures(home, ids=(), progress: bool = False) -> dict:
         missing = sorted(set(ids) - set(stores))
         if missing:
             raise InputError(
-                f"no capture store {', '.join(missing)} (stores: {', '.join(stores) or 'none'})", path=str(root)
+                f"no capture store {', '.join(missing)} (stores: {', '.join(stores) or 'none'})",
+                path=str(root),
             )
         stores = {k: v for k, v in stores.items() if k in set(ids)}
     bar = Progress(sum(integrity.store_size(p) for p in stores.values()), progress)
@@ -53,7 +54,13 @@ def verify_captures(home, ids=(), progress: bool = False) -> dict:
             pass  # reported by verify_store
         if (path / "zarr.json").exists() and attrs.get("complete") is not True:
             problems.append(
-                {"array": "", "chunk": None, "key": None, "kind": "incomplete", "detail": "the store was never completed"}
+                {
+                    "array": "",
+                    "chunk": None,
+                    "key": None,
+                    "kind": "incomplete",
+                    "detail": "the store was never completed",
+                }
             )
         status = "damaged" if problems else ("ok" if report.checksummed else "unchecked")
         out.append(
@@ -90,7 +97,9 @@ def verify_captures(home, ids=(), progress: bool = False) -> dict:
 @click.argument("capture_ids", nargs=-1)
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option(
-    "--progress/--no-progress", default=None, help="Progress on standard error (default: when it is a terminal)."
+    "--progress/--no-progress",
+    default=None,
+    help="Progress on standard error (default: when it is a terminal).",
 )
 @home_option
 def verify(capture_ids, as_json, progress, home):
@@ -112,7 +121,9 @@ def verify(capture_ids, as_json, progress, home):
             if c["status"] == "ok":
                 click.echo(f"capture {c['id']}: ok ({c['chunks']} chunks)")
             elif c["status"] == "unchecked":
-                click.echo(f"capture {c['id']}: no checksums (ingested before checksums existed); not checked")
+                click.echo(
+                    f"capture {c['id']}: no checksums (ingested before checksums existed); not checked"
+                )
             else:
                 click.echo(f"capture {c['id']}: DAMAGED (re-ingest it to repair)")
                 print_problem_lines(f"capture {c['id']}", c["problems"])

@@ -300,9 +300,8 @@ def ingest_capture(
         # same input: keep the store only if every chunk is whole (re-ingesting is the repair)
         check = integrity.verify_store(final)
         if check.ok and check.checksummed:
-            return IngestResult(
-                spec.id, "unchanged", f"unchanged (revision {revision[:12]}), nothing to do", revision, path=final
-            )
+            msg = f"unchanged (revision {revision[:12]}), nothing to do"
+            return IngestResult(spec.id, "unchanged", msg, revision, path=final)
         damage = (
             f"{len(check.problems)} damaged chunk(s), first {check.problems[0].describe()}"
             if check.problems
