@@ -1,6 +1,6 @@
 """What chunk checksums cost, and how fast ``verify`` reads: ``integrity.json``.
 
-Three measurements on one synthetic capture (the paper's 43-light arc, 8-bit sRGB, tile 256):
+Measurements on one synthetic capture (the paper's 43-light arc, 8-bit sRGB, tile 256):
 
 - ``workflow run`` time with and without checksums (after one uncounted warm-up run). Both fit
   the same capture serially in this process, so that "without" applies to the capture store *and*
@@ -8,6 +8,8 @@ Three measurements on one synthetic capture (the paper's 43-light arc, 8-bit sRG
   were written before. Runs alternate with/without, ``repeats`` times each, and the medians of
   wall time and of this process's CPU time are compared: the machine is shared, and CPU time is
   the steadier of the two when others load it.
+- The same cost timed directly: each piece of work checksums add (crc32c of every chunk, the
+  chunk lists, the content hash, the checks before reads), alone, as a fraction of the run.
 - Store size with and without: the capture store and the published asset version, in bytes on
   disk (file sizes).
 - ``verify`` throughput: :func:`catalog.integrity.verify_store` over the capture store and
@@ -82,6 +84,48 @@ def _one_run(home: Path, settings) -> dict:
     }
 
 
+def _direct_costs(home: Path, capture_store: Path) -> dict:
+    """Seconds of each piece of work checksums add to a run, timed alone on the run's own stores.
+
+    The crc32c is paid once per chunk written (the capture at ingest, the version at publish)
+    and once per chunk read (each capture tile is read once by the fit); the chunk lists, the
+    content hash and the per-read size checks once per run. Steadier than the difference of two
+    noisy run times.
+    """
+    from catalog import integrity
+    from catalog.api import Catalog
+    from workflow.capture import open_capture
+
+    (version,) = (home / "assets").glob("*/v1.zarr")
+    chunks = [
+        p.read_bytes()
+        for root in (capture_store, version)
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != "zarr.json"
+    ]
+    out = {"chunk_mb": sum(len(c) for c in chunks) / 1e6}
+    t0 = time.perf_counter()
+    for data in chunks:
+        integrity.crc32c(memoryview(data)[:-4])
+    out["crc32c_seconds"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    integrity.build_manifest(capture_store)
+    integrity.build_manifest(version)
+    out["chunk_list_seconds"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    integrity.content_hash(version)
+    out["content_hash_seconds"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cap = open_capture(capture_store)
+    for rows, cols in cap.tile_slices():
+        cap.images.check((rows, cols))
+    with Catalog(home) as cat:
+        cat.quick_check(cap.id, 1)
+    out["read_checks_seconds"] = time.perf_counter() - t0
+    out["total_seconds"] = sum(v for k, v in out.items() if k.endswith("_seconds"))
+    return out
+
+
 def run(
     out_dir, quick: bool = False, size: int | None = None, repeats: int | None = None, tile: int = 256
 ) -> dict:
@@ -139,6 +183,8 @@ def run(
         t_off = statistics.median(r["wall_seconds"] for r in runs[False])
         c_on = statistics.median(r["cpu_seconds"] for r in runs[True])
         c_off = statistics.median(r["cpu_seconds"] for r in runs[False])
+        direct = _direct_costs(*homes[True])
+        direct["fraction_of_run"] = direct["total_seconds"] / t_off
         cap_on, cap_off = tree_bytes(homes[True][1]), tree_bytes(homes[False][1])
         asset_on, asset_off = runs[True][-1]["asset_bytes"], runs[False][-1]["asset_bytes"]
         report["workflow_run"] = {
@@ -153,6 +199,7 @@ def run(
             "cpu_overhead_fraction": c_on / c_off - 1.0,
             "target_fraction": 0.03,
             "load_average_before_after": load,
+            "direct_cost": direct,
         }
         report["store_bytes"] = {
             "capture_with": cap_on,

@@ -141,6 +141,14 @@ def test_truncated_chunk_refuses_export(home, tmp_path):
     assert rep["versions"][0]["problems"][0]["kind"] == "truncated"
 
 
+def test_publish_refuses_a_damaged_version(home, tmp_path):
+    flip_two_bytes(chunk(home, array="params/kd", key="c/0/0/0"))
+    out = tmp_path / "bundle"
+    res = cat_cli(home, "publish", "oil", "--version", "1", "-o", str(out))
+    assert_refused(res, "asset oil v1", "array params/kd chunk (0, 0, 0)")
+    assert not out.exists()
+
+
 def test_deleted_chunk_is_missing_not_filled_with_zeros(home, tmp_path):
     chunk(home, array="coeffs", key="c/2/3/0").unlink()
     out = tmp_path / "out.png"
