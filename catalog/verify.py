@@ -91,7 +91,7 @@ def verify_catalog(home, ids=(), version=None, progress: bool = False) -> dict:
     dict
         The ``--json`` document.
     """
-    from catalog import db, store
+    from catalog import db
     from catalog.api import Catalog, check_id
 
     home = Path(home)
@@ -165,12 +165,14 @@ def verify_catalog(home, ids=(), version=None, progress: bool = False) -> dict:
             problems = list(report.problems)
             extra = []
             if row is not None:
+                # the root zarr.json read directly (verify_store has parsed it; zarr is not needed)
                 try:
-                    attrs = store.read_attrs(path)
+                    attrs = json.loads((path / "zarr.json").read_bytes()).get("attributes", {})
+                except (OSError, ValueError) as exc:
+                    extra.append(_problem("metadata", f"zarr.json is unreadable ({exc})"))
+                else:
                     if attrs.get("uuid") != row["data_uuid"]:
                         extra.append(_problem("uuid", "the folder's uuid differs from the catalog row"))
-                except CatalogError as exc:
-                    extra.append(_problem("metadata", exc.message))
                 if row["content_hash"] is not None and integrity.content_hash(path) != row["content_hash"]:
                     extra.append(_problem("content_hash", "its metadata differs from what was published"))
             status = "damaged" if problems or extra else ("ok" if report.checksummed else "unchecked")
