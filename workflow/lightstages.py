@@ -44,11 +44,11 @@ def read_display_tile(capture, tile) -> np.ndarray:
     For 8/16-bit sRGB captures these are the stored values the RTI tools fit; for linear (EXR)
     captures, linear values clipped at the clip level, as the grey-level metric encodes them.
     """
-    import zarr
+    from workflow.capture import open_capture
 
-    images = zarr.open_group(store=capture.url, mode="r")["images"]
     rows, cols = tile.slices
-    raw = images[rows, cols]
+    # the checked reader: a damaged or missing chunk is refused, never fitted (catalog.integrity)
+    raw = open_capture(capture.url).read_tile(rows, cols)
     h, w = tile.shape
     raw = raw.reshape(h * w, capture.n_lights, capture.channels)
     if raw.dtype in (np.uint8, np.uint16):
