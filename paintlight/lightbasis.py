@@ -134,6 +134,11 @@ def hsh_degrees(order: int) -> np.ndarray:
     return np.concatenate([np.full(2 * l + 1, l) for l in range(order)])
 
 
+_VALUES_CACHE: dict = {}
+_CACHE_ENTRIES = 512
+_CACHE_MAX_LIGHTS = 1024
+
+
 @dataclass(frozen=True)
 class LightBasis:
     """A set of :math:`n_b` functions of the light direction.
@@ -189,6 +194,19 @@ class LightBasis:
         L = np.asarray(L, dtype=np.float64)
         if L.shape[-1] != 3:
             raise InputError(f"light directions must have 3 components, got shape {L.shape}")
+        if L.size <= 3 * _CACHE_MAX_LIGHTS:
+            # validation evaluates the same few light sets for every candidate and fold
+            key = (self, L.shape, L.tobytes())
+            hit = _VALUES_CACHE.get(key)
+            if hit is None:
+                if len(_VALUES_CACHE) >= _CACHE_ENTRIES:
+                    _VALUES_CACHE.clear()
+                hit = _VALUES_CACHE[key] = self._values(L)
+                hit.flags.writeable = False
+            return hit
+        return self._values(L)
+
+    def _values(self, L: np.ndarray) -> np.ndarray:
         if self.kind == "ptm":
             from paintlight.models.linear import ptm_basis
 
@@ -504,14 +522,15 @@ def interior_lights(L: np.ndarray) -> np.ndarray:
             others = np.delete(t, j)
             inside[j] = others.min() < t[j] < others.max()
         return inside
-    from scipy.spatial import Delaunay, QhullError
+    from scipy.spatial import ConvexHull, QhullError
 
-    for j in range(K):
-        others = np.delete(g, j, axis=0)
-        try:
-            inside[j] = Delaunay(others).find_simplex(g[j][None])[0] >= 0
-        except QhullError:
-            inside[j] = False
+    # a point is outside the hull of the others exactly when it is a vertex of the hull of all
+    try:
+        hull = ConvexHull(g)
+    except QhullError:
+        return inside
+    inside[:] = True
+    inside[hull.vertices] = False
     return inside
 
 
@@ -616,11 +635,11 @@ def validation_table(cands: list[Candidate], mean: np.ndarray, cov: np.ndarray, 
     folds = inner_folds(L) if folds is None else folds
     sample = np.asarray(sample, dtype=np.float32)
     rows = []
+    fold_moments = [_sub_moments(mean, cov, tr, C) for tr, _ in folds]
     for cand in cands:
         per_fold = []
         ok = True
-        for tr, te in folds:
-            mu, cv = _sub_moments(mean, cov, tr, C)
+        for (tr, te), (mu, cv) in zip(folds, fold_moments, strict=True):
             try:
                 if cand.family == "lightpca":
                     basis = cand.basis

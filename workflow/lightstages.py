@@ -122,11 +122,22 @@ def _budget_planes(settings) -> int:
 def finalize_light(total, capture, settings) -> LightFinal:
     """Stage 2: choose and build the representation; plane range and metrics from the pixel sample."""
     from paintlight import lightbasis as lb
-    from paintlight.quantize import quantize, scale_bias_from_sample
 
     K, C = capture.n_lights, capture.channels
     L = capture.nominal_dirs()
     mean, cov = lb.moments(total.pca)
+    from threadpoolctl import threadpool_limits
+
+    # validation is hundreds of small (<= 200 x 200) eigenproblems: threaded BLAS only adds
+    # synchronisation there, and on a loaded machine it is several times slower than one thread
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _finalize_light(total, capture, settings, mean, cov, L, K, C)
+
+
+def _finalize_light(total, capture, settings, mean, cov, L, K, C) -> LightFinal:
+    from paintlight import lightbasis as lb
+    from paintlight.quantize import quantize, scale_bias_from_sample
+
     sample = np.asarray(total.sample.arrays["display"], dtype=np.float32)
     val = sample[: VALIDATION_PIXELS]  # the sample is in random order: a prefix is uniform too
     family = settings.model
