@@ -48,6 +48,8 @@ __all__ = [
     "arc_positions",
     "dome_directions",
     "dome_positions",
+    "render_sphere",
+    "make_sphere_capture",
 ]
 
 
@@ -694,3 +696,192 @@ def make_collection(width=384, height=288, seed=0) -> list[SynthCapture]:
         make_watercolour(width, height, seed),
         make_dome(width, height, seed),
     ]
+
+
+# ------------------------------------------------------------------------------ calibration spheres
+
+
+def render_sphere(
+    lights,
+    light_kind: str,
+    circle: tuple[float, float, float],
+    image_hw: tuple[int, int],
+    *,
+    kd: float,
+    ks: float,
+    shininess: float,
+    width_mm: float | None = None,
+    supersample: int = 4,
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """A sphere seen by a distant camera, lit by each light: shading and coverage of its window.
+
+    Parameters
+    ----------
+    lights : array_like, (K, 3)
+        Unit directions, or positions in mm (``light_kind="positions"``: then ``width_mm``).
+    circle : (x, y, r)
+        The silhouette in pixels (pixel centres at integer coordinates, x = column).
+    image_hw : (H, W)
+        The whole image's size (the window is clipped to it).
+    kd, ks, shininess : float
+        Grey Lambert albedo, Blinn-Phong strength and exponent, in the image's final units.
+    width_mm : float, optional
+        The width the image covers; for positions the sphere's centre is at the painting-plane
+        point under its image centre and at its radius above the plane (resting on it).
+    supersample : int
+        Sub-pixel samples per axis: the silhouette and the highlight are area-averaged.
+
+    Returns
+    -------
+    shading : ndarray, float32, (K, h, w)
+        The sphere's radiance averaged over each pixel's inside part (0 where no sample is inside).
+    coverage : ndarray, float32, (h, w)
+        Fraction of each pixel the sphere covers.
+    origin : (row0, col0)
+        The window's top-left pixel.
+
+    Notes
+    -----
+    ``I = kd max(N.L, 0) + ks max(N.H, 0)^n [N.L > 0]``, ``H = (L + V) / |L + V|``,
+    ``V = (0, 0, 1)``, with the normal ``N`` of :mod:`paintlight.sphere`. No inter-reflection,
+    no shadow of the sphere on the painting.
+    """
+    H, W = image_hw
+    cx, cy, r = (float(v) for v in circle)
+    r0, r1 = max(int(np.floor(cy - r)) - 1, 0), min(int(np.ceil(cy + r)) + 2, H)
+    c0, c1 = max(int(np.floor(cx - r)) - 1, 0), min(int(np.ceil(cx + r)) + 2, W)
+    s = int(supersample)
+    sub = (np.arange(s) + 0.5) / s - 0.5
+    yy = (np.arange(r0, r1)[:, None] + sub[None, :]).ravel()
+    xx = (np.arange(c0, c1)[:, None] + sub[None, :]).ravel()
+    u = (xx[None, :] - cx) / r
+    v = -(yy[:, None] - cy) / r
+    u, v = np.broadcast_arrays(u, v)
+    rho2 = u * u + v * v
+    inside = rho2 < 1.0
+    h, w = r1 - r0, c1 - c0
+    # which output pixel each inside sample falls in
+    pix = np.arange(h)[:, None, None, None] * w + np.arange(w)[None, None, :, None]
+    pix = np.broadcast_to(pix, (h, s, w, s)).reshape(h * s, w * s)[inside]
+    counts = np.bincount(pix, minlength=h * w).astype(np.float64)
+    cover = (counts / (s * s)).reshape(h, w).astype(np.float32)
+    N = np.stack([u[inside], v[inside], np.sqrt(1 - rho2[inside])], axis=-1)
+    lights = np.asarray(lights, np.float64).reshape(-1, 3)
+    shading = np.zeros((len(lights), h, w), np.float32)
+    if light_kind == "positions":
+        if width_mm is None:
+            raise ValueError("lights as positions need width_mm")
+        px = float(width_mm) / W
+        centre = np.array([((cx + 0.5) / W - 0.5) * width_mm, (0.5 - (cy + 0.5) / H) * (H * px), r * px])
+        P = centre + (r * px) * N
+    V = np.array([0.0, 0.0, 1.0])
+    for k, light in enumerate(lights):
+        if light_kind == "positions":
+            L = _unit(light - P)
+            ndl = np.einsum("ic,ic->i", N, L)
+            ndh = np.maximum(np.einsum("ic,ic->i", N, _unit(L + V)), 0.0)
+        else:
+            Lk = _unit(np.asarray(light, np.float64))
+            ndl = N @ Lk
+            ndh = np.maximum(N @ _unit(Lk + V), 0.0)
+        val = kd * np.maximum(ndl, 0) + ks * np.where(ndl > 0, ndh**shininess, 0.0)
+        shading[k] = (np.bincount(pix, weights=val, minlength=h * w) / np.maximum(counts, 1)).reshape(h, w)
+    return shading, cover, (r0, c0)
+
+
+def make_sphere_capture(
+    width=480,
+    height=360,
+    seed=0,
+    *,
+    sphere_px=150.0,
+    light_kind="directions",
+    n_spheres=None,
+    matte=True,
+    noise=0.003,
+    n_lights=36,
+    spread_deg=70.0,
+    sphere_ks=4.0,
+    sphere_shininess=600.0,
+) -> SynthCapture:
+    """A handheld-flash capture: the tempera panel with calibration spheres in its corners.
+
+    A glossy black sphere (``kd`` 0.015, Blinn-Phong ``ks`` ``sphere_ks``, exponent
+    ``sphere_shininess``: the core of its highlight saturates, as a flash's does) sits in the
+    top-left corner, a second one in the top-right when ``n_spheres`` is 2 (the default for
+    ``light_kind="positions"``: a near light needs two), and a matte white one (``kd`` 0.75) in
+    the bottom-left when ``matte``. ``sphere_px`` is the glossy spheres' diameter.
+
+    Lights: ``n_lights`` dome directions (:func:`dome_directions`, elevations from
+    ``90 - spread_deg``), or positions on a 900 mm dome centred on the panel.
+
+    ``truth`` adds ``spheres`` (S, 3) ``(x, y, r)`` of the glossy spheres, ``matte_sphere`` (3,)
+    (NaN without one) and ``sphere_mask`` (H, W) bool: every pixel a sphere touches, dilated by
+    two pixels. The painting's truth maps are unchanged (under the spheres they describe the
+    hidden painting). Written as JPEG by ``workflow synth``, as handheld captures are.
+    """
+    W, H = _check_size(width, height)
+    n_spheres = (2 if light_kind == "positions" else 1) if n_spheres is None else int(n_spheres)
+    base = make_dome(W, H, seed, noise=0.0, n_lights=n_lights, spread_deg=spread_deg)
+    truth = dict(base.truth)
+    if light_kind == "positions":
+        lights = dome_positions(n_lights, spread_deg, 900.0, 4)
+    elif light_kind == "directions":
+        lights = base.lights
+    else:
+        raise ValueError(f"light_kind must be 'directions' or 'positions', got {light_kind!r}")
+    clean, shad = render_truth(truth, lights, light_kind=light_kind, return_shadow=True)
+    r = float(sphere_px) / 2.0
+    margin = 0.15 * r + 6.0
+    if 2 * (2 * r + margin) > min(W, H) + 2 * r:
+        raise ValueError(f"spheres of {sphere_px} px do not fit in {W} x {H}")
+    rng = _rng(seed, 60)
+    glossy = [(margin + r + rng.uniform(0, 3), margin + r + rng.uniform(0, 3), r)]
+    if n_spheres >= 2:
+        glossy.append((W - 1 - margin - r - rng.uniform(0, 3), margin + r + rng.uniform(0, 3), r))
+    if n_spheres > 2:
+        raise ValueError("at most two glossy spheres")
+    spheres = [(c, dict(kd=0.015, ks=float(sphere_ks), shininess=float(sphere_shininess))) for c in glossy]
+    matte_c = (margin + 0.8 * r, H - 1 - margin - 0.8 * r, 0.8 * r)
+    if matte:
+        spheres.append((matte_c, dict(kd=0.75, ks=0.0, shininess=1.0)))
+    mask = np.zeros((H, W), bool)
+    for circle, mat in spheres:
+        shading, cover, (r0, c0) = render_sphere(
+            lights, light_kind, circle, (H, W), width_mm=base.width_mm, **mat
+        )
+        h, w = cover.shape
+        win = clean[:, r0 : r0 + h, c0 : c0 + w, :]
+        win *= (1.0 - cover)[None, :, :, None]
+        win += (cover[None] * shading)[..., None]
+        mask[r0 : r0 + h, c0 : c0 + w] |= cover > 0
+    mask = _dilate(mask, 2)
+    images = clean
+    if noise > 0:
+        images += _rng(seed, 61).normal(0.0, noise, images.shape).astype(np.float32)
+    np.clip(images, 0.0, 1.0, out=images)
+    truth["saturated"] = images >= 1.0
+    truth["shadowed"] = shad
+    truth["spheres"] = np.array(glossy, np.float64)
+    truth["matte_sphere"] = np.array(matte_c if matte else (np.nan,) * 3, np.float64)
+    truth["sphere_mask"] = mask
+    meta = dict(base.metadata, title="Synthetic tempera panel with calibration spheres")
+    return SynthCapture(
+        id="spheres",
+        images=images,
+        lights=np.asarray(lights, np.float64),
+        light_kind=light_kind,
+        width_mm=base.width_mm,
+        height_mm=base.height_mm,
+        camera_mm=None,
+        metadata=meta,
+        truth=truth,
+        file_format="jpeg",
+    )
+
+
+def _dilate(mask: np.ndarray, pixels: int) -> np.ndarray:
+    """``mask`` grown by ``pixels`` (square neighbourhood)."""
+    from scipy.ndimage import binary_dilation
+
+    return binary_dilation(mask, iterations=int(pixels))

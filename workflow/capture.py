@@ -205,7 +205,34 @@ _TOML_KEYS: dict[str, tuple[str, object]] = {
     ),
     "colorspace": ('"srgb" or "linear"', lambda v: v in COLORSPACES),
     "saturation": ("a positive number", lambda v: _number(v) and math.isfinite(v) and v > 0),
+    # sphere calibration (workflow/calibrate.py)
+    "calibrate": ('"sphere" (light directions from a sphere in the frame)', lambda v: v == "sphere"),
+    "spheres": ("a list of [x, y, r] circles in pixels", lambda v: _circles(v)),
+    "exclude": (
+        "a list of photograph file names",
+        lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
+    ),
+    "calibration": ("a table written by 'workflow calibrate'", lambda v: _calibration_record(v)),
 }
+
+
+def _circles(v) -> bool:
+    return isinstance(v, list) and all(
+        isinstance(c, list) and len(c) == 3 and all(_number(x) and math.isfinite(x) for x in c) and c[2] > 0
+        for c in v
+    )
+
+
+_CALIBRATION_KEYS = {"source", "spheres", "image_size", "excluded", "lights_used", "lp", "from"}
+
+
+def _calibration_record(v) -> bool:
+    return (
+        isinstance(v, dict)
+        and set(v) <= _CALIBRATION_KEYS
+        and v.get("source") in ("sphere", "reused")
+        and _circles(v.get("spheres", []))
+    )
 TOML_KEYS = tuple(_TOML_KEYS)
 
 

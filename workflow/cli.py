@@ -1,4 +1,4 @@
-"""The ``workflow`` command: synth, ingest, run, evaluate."""
+"""The ``workflow`` command: synth, ingest, calibrate, run, evaluate."""
 
 from __future__ import annotations
 
@@ -12,6 +12,10 @@ from catalog.cliutil import LazyGroup
     lazy={
         "synth": ("workflow.cmd_synth:synth", "Write a sample collection with known ground truth."),
         "ingest": ("workflow.cmd_ingest:ingest", "Validate every capture and tile it into zarr."),
+        "calibrate": (
+            "workflow.cmd_calibrate:calibrate",
+            "Light directions from a reflective sphere in the frame.",
+        ),
         "run": ("workflow.cmd_run:run", "Fit every ingested capture that changed and publish assets."),
         "evaluate": ("workflow.cmd_evaluate:evaluate", "Held-out accuracy, speed, stress sweeps, charts."),
     },
