@@ -280,7 +280,9 @@ class CaptureSpec:
     ----------
     id : str
         The folder name.
-    folder, lp_path : Path
+    folder : Path
+    lp_path : Path or None
+        None when the lights come from a sphere calibration at ingest (``calibrate = "sphere"``).
     toml_path : Path or None
     image_files : list of str
         Names relative to ``folder`` (POSIX separators), in light order.
@@ -299,6 +301,14 @@ class CaptureSpec:
     headers : list of ImageInfo
     dropped_lights : list of str
         Lights left out by ``drop_below_horizon`` ("name (line N, z = ...)").
+    lights_source : str
+        ``"lp"`` (the ``.lp`` as given), ``"sphere"`` (calibrated from a sphere at ingest) or
+        ``"sphere-lp"`` (a ``.lp`` that ``workflow calibrate`` wrote, per ``[calibration]``).
+    calibration : dict or None
+        The calibration record (spheres, excluded photographs; per-photograph highlights when
+        calibrated at ingest).
+    mask : list of [x, y, r]
+        Circles (pixels) over the spheres: left out of the fit.
     """
 
     id: str
@@ -321,6 +331,9 @@ class CaptureSpec:
     metadata: dict = field(default_factory=dict)
     headers: list[ImageInfo] = field(default_factory=list)
     dropped_lights: list[str] = field(default_factory=list)
+    lights_source: str = "lp"
+    calibration: dict | None = None
+    mask: list = field(default_factory=list)
 
     @property
     def n_lights(self) -> int:
@@ -328,7 +341,7 @@ class CaptureSpec:
 
     def input_files(self) -> dict[str, Path]:
         """Every file the capture is made of, by name relative to the folder (what gets hashed)."""
-        files = {self.lp_path.name: self.lp_path}
+        files = {} if self.lp_path is None else {self.lp_path.name: self.lp_path}
         if self.toml_path is not None:
             files[self.toml_path.name] = self.toml_path
         files.update(zip(self.image_files, self.image_paths, strict=True))
@@ -337,9 +350,15 @@ class CaptureSpec:
     def describe(self) -> str:
         """One line for progress output."""
         dropped = ", ".join(self.dropped_lights)
+        lp_name = self.lp_path.name if self.lp_path else "-"
         return (
             f"{self.n_lights} images {self.width} x {self.height} x {self.channels} {self.dtype}, "
             f"lights as {self.light_kind}, {self.colorspace}"
+            + {
+                "lp": f", lights from {lp_name}",
+                "sphere": ", lights calibrated from the sphere now",
+                "sphere-lp": f", lights from {lp_name} (sphere calibration)",
+            }[self.lights_source]
             + (f"; left out below the horizon: {dropped}" if dropped else "")
         )
 
@@ -353,12 +372,29 @@ def _has_images(folder: Path) -> bool:
     return any(p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES for p in folder.iterdir())
 
 
-def discover_collection(root: str | Path) -> tuple[list[Path], list[InputError]]:
+def wants_sphere(folder: Path) -> bool:
+    """Whether ``capture.toml`` asks for sphere calibration (``calibrate = "sphere"``).
+
+    A ``capture.toml`` that does not parse counts as asking (its error is reported by
+    :func:`validate_capture`, naming its line, rather than hidden behind "no .lp").
+    """
+    p = folder / "capture.toml"
+    if not p.is_file():
+        return False
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8")).get("calibrate") == "sphere"
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return True
+
+
+def discover_collection(root: str | Path, *, calibrate: bool = False) -> tuple[list[Path], list[InputError]]:
     """The capture folders of a collection, and the folders that look like captures but are not.
 
-    Every direct subfolder holding a ``.lp`` is a capture (hidden folders are skipped). A subfolder
-    with images but no ``.lp`` is reported as a problem rather than silently skipped. A folder
-    that itself holds a ``.lp`` is taken as a collection of that one capture.
+    Every direct subfolder holding a ``.lp`` is a capture (hidden folders are skipped), and so is
+    one with images and ``calibrate = "sphere"`` in its ``capture.toml`` (or any folder with
+    images, with ``calibrate``). Another subfolder with images but no ``.lp`` is reported as a
+    problem rather than silently skipped. A folder that itself is a capture is taken as a
+    collection of that one capture.
 
     Raises
     ------
@@ -370,18 +406,25 @@ def discover_collection(root: str | Path) -> tuple[list[Path], list[InputError]]
         raise InputError("collection folder not found", path=str(root))
     if not root.is_dir():
         raise InputError("collection must be a folder of capture folders", path=str(root))
-    if find_lp(root):
+    def is_capture(folder: Path) -> bool:
+        return bool(find_lp(folder)) or (_has_images(folder) and (calibrate or wants_sphere(folder)))
+
+    if is_capture(root):
         return [root], []
     captures: list[Path] = []
     problems: list[InputError] = []
     for child in sorted(root.iterdir()):
         if child.name.startswith(".") or not child.is_dir():
             continue
-        if find_lp(child):
+        if is_capture(child):
             captures.append(child)
         elif _has_images(child):
             problems.append(
-                InputError("folder has images but no .lp light file, so it is not a capture", path=str(child))
+                InputError(
+                    "folder has images but no .lp light file, so it is not a capture (for lights from "
+                    "a sphere in the frame: workflow calibrate, or calibrate = \"sphere\" in capture.toml)",
+                    path=str(child),
+                )
             )
     if not captures and not problems:
         raise InputError(
@@ -404,12 +447,21 @@ def drop_lights_below_horizon(entries: list[LpEntry]) -> tuple[list[LpEntry], li
 
 
 def validate_capture(
-    folder: str | Path, max_pixels: int | None = None, *, drop_below_horizon: bool = False
+    folder: str | Path,
+    max_pixels: int | None = None,
+    *,
+    drop_below_horizon: bool = False,
+    calibrate: bool = False,
 ) -> CaptureSpec:
     """Check one capture folder completely without decoding its pixels; return its spec.
 
     With ``drop_below_horizon``, lights at or below the horizon are left out (listed in
     ``CaptureSpec.dropped_lights``) instead of being an error.
+
+    A folder without a ``.lp`` whose ``capture.toml`` says ``calibrate = "sphere"`` (or any
+    folder without one, with ``calibrate``) is calibrated from its sphere first
+    (:func:`workflow.calibrate.calibrate_capture`, which decodes the windows around the
+    spheres): see :func:`_sphere_spec`.
 
     Checks, in order: exactly one ``.lp``; ``capture.toml`` keys and types; the ``.lp`` syntax and
     count; every light finite, non-zero, with z > 0; at least :data:`MIN_LIGHTS` lights; every
@@ -423,6 +475,8 @@ def validate_capture(
     """
     folder = Path(folder)
     lps = find_lp(folder)
+    if not lps and _has_images(folder) and (calibrate or wants_sphere(folder)):
+        return _sphere_spec(folder, max_pixels)
     if len(lps) != 1:
         raise InputError(
             "no .lp light file"
@@ -443,6 +497,15 @@ def validate_capture(
     else:
         toml_path = None
     light_kind = meta.get("lights", "directions")
+    record = meta.get("calibration")
+    from_sphere = isinstance(record, dict) and record.get("lp") == lp_path.name
+    if meta.get("calibrate") == "sphere" and not from_sphere:
+        raise InputError(
+            f'capture.toml says calibrate = "sphere" but the folder also has the light file {lp_path.name}, '
+            "which workflow calibrate did not write; remove one of them",
+            path=str(toml_path),
+            line=_key_line(toml_path.read_text(encoding="utf-8"), "calibrate"),
+        )
 
     try:
         lp_text = lp_path.read_text(encoding="utf-8")
@@ -541,6 +604,65 @@ def validate_capture(
         metadata=dict(meta),
         headers=headers,
         dropped_lights=[f"{e.name} (line {e.line}, z = {e.xyz[2]:g})" for e in dropped],
+        lights_source="sphere-lp" if from_sphere else "lp",
+        calibration=dict(record) if from_sphere else None,
+        mask=_mask_from_record(record) if from_sphere else [],
+    )
+
+
+def _mask_from_record(record: dict) -> list:
+    from workflow.calibrate import MASK_MARGIN
+
+    return [[x, y, round(r * (1 + MASK_MARGIN) + 2.0, 3)] for x, y, r in record.get("spheres", [])]
+
+
+def _sphere_spec(folder: Path, max_pixels: int | None) -> CaptureSpec:
+    """The spec of a capture without a ``.lp``: its lights calibrated from the sphere(s) now.
+
+    Photographs listed in ``capture.toml``'s ``exclude`` are left out; a photograph whose
+    highlight is flagged, or fewer than :data:`MIN_LIGHTS` usable ones, is an error.
+    """
+    from workflow.calibrate import calibrate_capture, check_calibration, read_toml
+
+    meta = read_toml(folder)
+    toml_path = folder / "capture.toml"
+    cal = calibrate_capture(folder, exclude=list(meta.get("exclude", [])), meta=meta, max_pixels=max_pixels)
+    check_calibration(cal, how_to_exclude="exclude = [...] in capture.toml")
+    used = {p.name for p in cal.used}
+    headers = [h for h, n in zip(cal.headers, cal.image_files, strict=True) if n in used]
+    first = headers[0]
+    dtype_max = {"uint8": 255.0, "uint16": 65535.0, "float32": 1.0}[first.dtype]
+    width_mm, height_mm = meta.get("width_mm"), meta.get("height_mm")
+    if width_mm is not None and height_mm is None:
+        height_mm = width_mm * first.height / first.width
+    elif height_mm is not None and width_mm is None:
+        width_mm = height_mm * first.width / first.height
+    camera = meta.get("camera_mm")
+    record = cal.record(None)
+    record["photographs"] = [p.to_dict() for p in cal.photos]
+    return CaptureSpec(
+        id=Path(os.path.abspath(folder)).name,
+        folder=folder,
+        lp_path=None,
+        toml_path=toml_path if toml_path.is_file() else None,
+        image_files=[p.name for p in cal.used],
+        image_paths=[folder / p.name for p in cal.used],
+        lights=cal.lights(),
+        light_kind=cal.light_kind,
+        width_mm=None if width_mm is None else float(width_mm),
+        height_mm=None if height_mm is None else float(height_mm),
+        camera_mm=None if camera is None else [float(c) for c in camera],
+        colorspace=meta.get("colorspace", "linear" if first.dtype == "float32" else "srgb"),
+        saturation=float(meta.get("saturation", dtype_max)),
+        height=first.height,
+        width=first.width,
+        channels=first.channels,
+        dtype=first.dtype,
+        metadata=dict(meta),
+        headers=headers,
+        lights_source="sphere",
+        calibration=record,
+        mask=cal.mask_circles(),
     )
 
 

@@ -30,7 +30,12 @@ from catalog.cliutil import home_option, resolve_home
     is_flag=True,
     help="Leave out lights with z <= 0 (a dome's horizon ring) instead of refusing the capture.",
 )
-def ingest(collection, home, tile, max_pixels, drop_below_horizon):
+@click.option(
+    "--calibrate",
+    is_flag=True,
+    help="Calibrate captures without a .lp from the reflective sphere in their photographs first.",
+)
+def ingest(collection, home, tile, max_pixels, drop_below_horizon, calibrate):
     """Validate every capture of COLLECTION and tile it into $PAINTLIGHT_HOME/captures/<id>.zarr.
 
     Every capture is checked before anything is written; a bad capture gets one error line and no
@@ -52,7 +57,7 @@ def ingest(collection, home, tile, max_pixels, drop_below_horizon):
 
     results = ingest_collection(
         collection, home_dir, tile=tile, max_pixels=max_pixels, report=report,
-        drop_below_horizon=drop_below_horizon,
+        drop_below_horizon=drop_below_horizon, calibrate=calibrate,
     )
     bad = [r for r in results if not r.ok]
     good = len(results) - len(bad)

@@ -99,6 +99,11 @@ def capture_revision(spec: CaptureSpec, inputs: dict[str, str]) -> str:
         "saturation": spec.saturation,
         "metadata": spec.metadata,
     }
+    # Only when present, so that the revisions of captures with a plain .lp stay what they were.
+    if spec.lights_source != "lp":
+        doc["lights_source"] = spec.lights_source
+    if spec.mask:
+        doc["mask"] = spec.mask
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -124,6 +129,9 @@ def store_attrs(spec: CaptureSpec, inputs: dict[str, str], revision: str, tile: 
         "tile": tile,
         "metadata": spec.metadata,
         "dropped_lights": list(spec.dropped_lights),
+        "lights_source": spec.lights_source,
+        "calibration": spec.calibration,
+        "mask": {"circles": [list(c) for c in spec.mask]},
         "complete": False,
     }
 
@@ -346,6 +354,7 @@ def ingest_collection(
     max_pixels: int | None = None,
     report: Callable[[IngestResult], None] | None = None,
     drop_below_horizon: bool = False,
+    calibrate: bool = False,
 ) -> list[IngestResult]:
     """Validate every capture of a collection, then ingest the valid ones.
 
@@ -361,6 +370,9 @@ def ingest_collection(
         Decompression-bomb limit per image.
     drop_below_horizon : bool
         Leave out lights with z <= 0 instead of refusing the capture.
+    calibrate : bool
+        Calibrate every capture folder without a ``.lp`` from the sphere in its photographs
+        (as ``calibrate = "sphere"`` in its ``capture.toml`` does for one capture).
     report : callable, optional
         Called with each :class:`IngestResult` as it happens: first one ``"valid"`` or ``"error"``
         result per capture, then one per ingested capture.
@@ -373,7 +385,7 @@ def ingest_collection(
     check_tile(tile)
     home = Path(home)
     emit = report or (lambda r: None)
-    folders, problems = discover_collection(collection)
+    folders, problems = discover_collection(collection, calibrate=calibrate)
     results: dict[str, IngestResult] = {}
     for exc in problems:
         r = IngestResult(Path(exc.path).name, "error", exc.one_line(), error=exc)
@@ -383,7 +395,9 @@ def ingest_collection(
     for folder in folders:
         cid = Path(os.path.abspath(folder)).name
         try:
-            spec = validate_capture(folder, max_pixels, drop_below_horizon=drop_below_horizon)
+            spec = validate_capture(
+                folder, max_pixels, drop_below_horizon=drop_below_horizon, calibrate=calibrate
+            )
         except InputError as exc:
             r = IngestResult(cid, "error", exc.one_line(), error=exc)
             results[cid] = r

@@ -185,6 +185,10 @@ class CaptureInfo:
     tile: int
     inputs: dict = field(default_factory=dict, compare=False)
     metadata: dict = field(default_factory=dict, compare=False)
+    # sphere calibration (workflow/calibrate.py): where the lights came from, and circles
+    # (x, y, r pixels) over the spheres, whose pixels stay out of the residual basis and metrics
+    lights_source: str = "lp"
+    mask: tuple = ()
 
     @classmethod
     def open(cls, path: str | Path) -> CaptureInfo:
@@ -221,6 +225,8 @@ class CaptureInfo:
             tile=int(a["tile"]),
             inputs=dict(a.get("inputs") or {}),
             metadata=dict(a.get("metadata") or {}),
+            lights_source=str(a.get("lights_source") or "lp"),
+            mask=tuple(tuple(float(v) for v in c) for c in (a.get("mask") or {}).get("circles", [])),
         )
 
     @property
@@ -406,6 +412,19 @@ def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]
     return decode(values, capture.colorspace).astype(np.float32, copy=False), saturated
 
 
+def tile_unmasked(capture: CaptureInfo, tile: Tile) -> np.ndarray | None:
+    """``(P,)`` bool, False on the capture's masked circles (the calibration spheres); None if none."""
+    if not capture.mask:
+        return None
+    rows, cols = tile.slices
+    yy = np.arange(rows.start, rows.stop, dtype=np.float64)[:, None]
+    xx = np.arange(cols.start, cols.stop, dtype=np.float64)[None, :]
+    keep = np.ones((yy.size, xx.size), bool)
+    for x, y, r in capture.mask:
+        keep &= (xx - x) ** 2 + (yy - y) ** 2 > r * r
+    return keep.ravel()
+
+
 def tile_geometry(capture: CaptureInfo, tile: Tile):
     """Light directions ``(K, 3)`` or ``(P, K, 3)`` and view directions (None, ``(3,)`` or ``(P, 3)``)."""
     from paintlight import geometry
@@ -543,10 +562,14 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     work["residual"][rows, cols] = res_stored.reshape(h, w, K, C)
 
     X = res_stored.reshape(h * w, K * C).astype(np.float32)
-    pca = PCAState.empty(K * C).update(X)
+    # pixels of a calibration sphere are fitted (every pixel has parameters) but kept out of the
+    # residual basis and the metrics sample: a mirror's highlight is not the painting
+    unmasked = tile_unmasked(cap, tile)
+    pca = PCAState.empty(K * C).update(X if unmasked is None else X[unmasked])
     # global pixel indices of the tile, row-major over the whole image
     gi = ((tile.r0 + np.arange(h))[:, None] * cap.width + (tile.c0 + np.arange(w))[None, :]).ravel()
-    pick = np.nonzero(gi % job.sample_stride == 0)[0]
+    on_grid = gi % job.sample_stride == 0
+    pick = np.nonzero(on_grid if unmasked is None else on_grid & unmasked)[0]
     sample = PixelSample.empty(job.settings.sample_size, seed=0).update(
         gi[pick], observed=stack[pick], residual=X[pick].reshape(-1, K, C)
     )
@@ -939,6 +962,8 @@ def _provenance(capture: CaptureInfo, plan: CapturePlan, executor) -> dict:
         "run_key": plan.run_key,
         "tile": plan.job.tile_size,
         "capture_store": capture.url,
+        "lights_source": capture.lights_source,
+        "masked_circles": [list(c) for c in capture.mask],
         **executor.describe(),
     }
 
