@@ -809,8 +809,8 @@ def make_sphere_capture(
     A glossy black sphere (``kd`` 0.015, Blinn-Phong ``ks`` ``sphere_ks``, exponent
     ``sphere_shininess``: the core of its highlight saturates, as a flash's does) sits in the
     top-left corner, a second one in the top-right when ``n_spheres`` is 2 (the default for
-    ``light_kind="positions"``: a near light needs two), and a matte white one (``kd`` 0.75) in
-    the bottom-left when ``matte``. ``sphere_px`` is the glossy spheres' diameter.
+    ``light_kind="positions"``: a near light needs two), and a matte white one (``kd`` 0.75,
+    0.6 times as wide) in the bottom-left when ``matte``. ``sphere_px`` is the glossy spheres' diameter.
 
     Lights: ``n_lights`` dome directions (:func:`dome_directions`, elevations from
     ``90 - spread_deg``), or positions on a 900 mm dome centred on the panel.
@@ -842,8 +842,10 @@ def make_sphere_capture(
     if n_spheres > 2:
         raise ValueError("at most two glossy spheres")
     spheres = [(c, dict(kd=0.015, ks=float(sphere_ks), shininess=float(sphere_shininess))) for c in glossy]
-    matte_c = (margin + 0.8 * r, H - 1 - margin - 0.8 * r, 0.8 * r)
+    matte_c = (margin + 0.6 * r, H - 1 - margin - 0.6 * r, 0.6 * r)
     if matte:
+        if np.hypot(matte_c[0] - glossy[0][0], matte_c[1] - glossy[0][1]) < 1.6 * r + 4:
+            raise ValueError(f"the matte sphere does not fit below the glossy one in {W} x {H}")
         spheres.append((matte_c, dict(kd=0.75, ks=0.0, shininess=1.0)))
     mask = np.zeros((H, W), bool)
     for circle, mat in spheres:

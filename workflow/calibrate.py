@@ -271,7 +271,13 @@ def _detect(headers, saturation, colorspace, max_pixels, folder: Path) -> list[s
     # thresholds spread evenly in a perceptual scale separate a black sphere from dark paint
     # better than in linear light, where every dark value crowds near zero
     found = sph.find_dark_discs(encode(lum, "srgb"), min_radius=max(4.0, MIN_SPHERE_DIAMETER / 2 / scale))
-    good = [c for c in found if c.inliers * c.arc_deg / 360.0 >= 0.85]
+    # a whole outline, or (to say so rather than "no sphere") one cut by the frame edge
+    good = [
+        c
+        for c in found
+        if (c.inliers >= 0.7 and c.arc_deg >= 300)
+        or (c.touches_edge and c.inliers >= 0.8 and c.arc_deg >= 240)
+    ]
     if good:
         best = max(c.contrast for c in good)
         good = [c for c in good if c.contrast >= 0.5 * best]
