@@ -264,3 +264,20 @@ def test_two_spheres_place_near_lights(tmp_path):
     # lights 900 mm away, spheres 0.27 m apart: a few mm (under 1 % of the distance)
     assert np.median(dist) < 9.0 and np.max(dist) < 30.0
     assert np.max(_angle_deg(got, cap.lights)) < 0.5
+
+
+def test_large_spheres_in_jpeg_work_at_reduced_scale(capture, monkeypatch):
+    """A sphere twice the working radius is decoded at half size: the same answer, mapped back."""
+    import workflow.calibrate as wc
+
+    cap, folder = capture
+    monkeypatch.setattr(wc, "WORK_RADIUS", 30)  # the 75 px radius now counts as large
+    cal = wc.calibrate_capture(folder)
+    (c,) = cal.spheres
+    x, y, radius = cap.truth["spheres"][0]
+    assert abs(c.x - x) < 0.5 and abs(c.y - y) < 0.5 and abs(c.r - radius) < 0.5
+    err = _angle_deg(cal.lights(), cap.lights)
+    assert np.median(err) <= 0.5 and np.max(err) <= 2.0
+    # highlight positions are full-resolution pixels: on the sphere, where the normal says
+    h = cal.photos[0].highlights[0]
+    assert abs(h.x - (c.x + c.r * h.normal[0])) < 0.6 and abs(h.y - (c.y - c.r * h.normal[1])) < 0.6

@@ -23,7 +23,7 @@ import os
 import re
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,10 @@ DETECT_SIDE = 800
 """Long side, in pixels, of the reduced images searched for spheres."""
 MIN_SPHERE_DIAMETER = 40
 """Smallest sphere found without ``--sphere`` (full-resolution pixels across)."""
+WORK_RADIUS = 75
+"""Sphere radius (pixels) below which a JPEG is not decoded reduced for the sub-pixel work: the
+accuracy target is met from 150 px across, so a sphere 300 px or more across works at half size
+(and so on, to an eighth)."""
 WINDOW = 1.25
 """Half-side of the window read around a sphere, in radii (room for the silhouette's outside)."""
 MASK_MARGIN = 0.04
@@ -251,6 +255,13 @@ def _read_window(info: ImageInfo, rows: slice, cols: slice, max_pixels: int | No
     return arr[rows, cols]
 
 
+def _full_scale(h: sph.Highlight, s: int) -> sph.Highlight:
+    """A highlight found at reduced scale ``s``, in full-resolution pixel coordinates."""
+    if s == 1:
+        return h
+    return replace(h, x=(h.x + 0.5) * s - 0.5, y=(h.y + 0.5) * s - 0.5)
+
+
 def _workers() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
@@ -389,11 +400,20 @@ def calibrate_capture(
             path=str(folder),
         )
 
+    # JPEG cannot decode a region, but it decodes reduced (DCT scaling) several times faster:
+    # spheres much larger than needed are worked on at a reduced scale ``ws`` that keeps their
+    # radius at least WORK_RADIUS pixels (the accuracy is relative to the radius).
+    ws = 1
+    if info.format == "jpeg":
+        while ws < 8 and min(c.r for c in circles) / (2 * ws) >= WORK_RADIUS:
+            ws *= 2
+    work = [sph.Circle((c.x + 0.5) / ws - 0.5, (c.y + 0.5) / ws - 0.5, c.r / ws) for c in circles]
+    Hw, Ww = -(-H // ws), -(-W // ws)
     # one window per sphere, read from every photograph that is not excluded
     wins = []
-    for c in circles:
-        r0, r1 = max(int(c.y - WINDOW * c.r), 0), min(int(c.y + WINDOW * c.r) + 2, H)
-        c0, c1 = max(int(c.x - WINDOW * c.r), 0), min(int(c.x + WINDOW * c.r) + 2, W)
+    for c in work:
+        r0, r1 = max(int(c.y - WINDOW * c.r), 0), min(int(c.y + WINDOW * c.r) + 2, Hw)
+        c0, c1 = max(int(c.x - WINDOW * c.r), 0), min(int(c.x + WINDOW * c.r) + 2, Ww)
         wins.append((slice(r0, r1), slice(c0, c1)))
     keep = [i for i, n in enumerate(names) if n not in set(exclude)]
 
@@ -403,14 +423,14 @@ def calibrate_capture(
                 _luminance(_read_window(headers[i], rs, cs, max_pixels), saturation, colorspace)
                 for rs, cs in wins
             ]
-        full, _ = read_image(paths[i], max_pixels)
+        full = _read_reduced(headers[i], ws, max_pixels) if ws > 1 else read_image(paths[i], max_pixels)[0]
         return [_luminance(full[rs, cs], saturation, colorspace) for rs, cs in wins]
 
     with ThreadPoolExecutor(_workers()) as pool:
         crops = list(pool.map(windows, keep))
 
     refined = []
-    for s, (c, (rs, cs)) in enumerate(zip(circles, wins, strict=True)):
+    for s, (c, (rs, cs)) in enumerate(zip(work, wins, strict=True)):
         med = np.median(np.stack([cr[s] for cr in crops]), axis=0)
         local = sph.refine_circle(med, c.shifted(-cs.start, -rs.start))
         if (
@@ -420,6 +440,7 @@ def calibrate_capture(
             local = c.shifted(-cs.start, -rs.start)  # the edge was not found: keep the coarse circle
         refined.append(local.shifted(cs.start, rs.start))
 
+    full_circles = [c.scaled(ws) for c in refined]
     photos: list[PhotoResult] = []
     crop_of = dict(zip(keep, crops, strict=True))
     for i, name in enumerate(names):
@@ -427,7 +448,7 @@ def calibrate_capture(
             photos.append(PhotoResult(name, [], None, "excluded"))
             continue
         hls = [
-            sph.locate_highlight(crop_of[i][s], c, (rs.start, cs.start), saturation=1.0)
+            _full_scale(sph.locate_highlight(crop_of[i][s], c, (rs.start, cs.start), saturation=1.0), ws)
             for s, (c, (rs, cs)) in enumerate(zip(refined, wins, strict=True))
         ]
         bad = [h for h in hls if not h.ok]
@@ -442,7 +463,7 @@ def calibrate_capture(
             pts = np.stack(
                 [
                     sph.highlight_point_mm(c, h.normal, H, W, width_mm, height_mm, sphere_z_mm)
-                    for c, h in zip(refined, hls, strict=True)
+                    for c, h in zip(full_circles, hls, strict=True)
                 ]
             )[:, None]
             dirs = np.array([h.direction for h in hls])[:, None]
@@ -464,7 +485,7 @@ def calibrate_capture(
             d = np.einsum("s,sc->c", w, np.array([h.direction for h in hls]))
             d /= np.linalg.norm(d)
             photos.append(PhotoResult(name, hls, tuple(float(v) for v in d), "ok"))
-    return Calibration(folder, names, photos, refined, light_kind, W, H, headers=headers)
+    return Calibration(folder, names, photos, full_circles, light_kind, W, H, headers=headers)
 
 
 def check_calibration(cal: Calibration, how_to_exclude: str = "--exclude NAME") -> None:
