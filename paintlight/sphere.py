@@ -2,7 +2,7 @@
 
 A glossy black sphere in the frame mirrors the light: in every photograph its specular highlight
 sits where the sphere's normal bisects the light and the view. This module finds the sphere (a
-dark disc in the median of the photographs), fits its silhouette to a fraction of a pixel, finds
+dark disc in the photographs), fits its silhouette to a fraction of a pixel, finds
 the highlight in each photograph and turns it into a light direction; with two spheres it
 triangulates a light *position* (a near light).
 
@@ -159,8 +159,8 @@ def find_dark_discs(
     Parameters
     ----------
     image : ndarray, (H, W)
-        Brightness, best the per-pixel median of several photographs (the highlight moves from
-        photograph to photograph, so the median leaves the sphere dark).
+        Brightness, best a per-pixel median or upper quartile of several photographs (the
+        highlight moves from photograph to photograph, so it leaves the sphere dark).
     min_radius, max_radius : float
         Radius range in pixels (default maximum: half the shorter side).
     levels : int
@@ -173,8 +173,9 @@ def find_dark_discs(
 
     Notes
     -----
-    For each threshold ``t`` the pixels below ``t`` are split into connected regions; each
-    region's holes are filled (a highlight or a reflection inside the sphere) and a circle is fitted
+    For each threshold ``t`` the pixels below ``t`` are split into connected regions; regions
+    filling less than 45 % of their bounding box are passed over; each remaining region's holes
+    are filled (a highlight or a reflection inside the sphere) and a circle is fitted
     robustly to its boundary pixels, ignoring those on the frame edge. A region is a disc when
     at least 60 % of its boundary lies on the circle and that part covers at least 240 degrees
     (a sphere beside a dark area of the painting merges with it, but keeps most of its outline).
@@ -191,14 +192,19 @@ def find_dark_discs(
         if n == 0:
             continue
         areas = np.bincount(labels.ravel())
+        boxes = ndimage.find_objects(labels)
         for lab in np.nonzero(areas >= 0.5 * np.pi * min_radius**2)[0]:
             if lab == 0:
                 continue
-            sl = ndimage.find_objects((labels == lab).astype(np.int8))[0]
+            sl = boxes[lab - 1]
             sl = tuple(
                 slice(max(s.start - 1, 0), min(s.stop + 1, n_)) for s, n_ in zip(sl, (H, W), strict=True)
             )
             region = ndimage.binary_fill_holes(labels[sl] == lab)
+            # a disc fills pi/4 of its box (a disc cut by the frame about as much); a stroke or a
+            # tangle of dark paint far less: not worth a circle fit
+            if region.sum() < 0.45 * region.size:
+                continue
             edge = region & ~ndimage.binary_erosion(region, structure=structure, border_value=1)
             ry, rx = np.nonzero(edge)
             ry, rx = ry + sl[0].start, rx + sl[1].start
@@ -250,7 +256,7 @@ def refine_circle(image: np.ndarray, circle: Circle, *, n_rays: int = 720, passe
     Parameters
     ----------
     image : ndarray, (H, W)
-        Brightness around the sphere (the median of the photographs), the sphere dark.
+        Brightness around the sphere (e.g. a percentile of the photographs), the sphere dark.
     circle : Circle
         A starting circle within about 10 % of the radius, in ``image``'s pixel coordinates.
 
@@ -357,6 +363,9 @@ class Highlight:
         ``"ok"``, ``"missing"``, ``"doubled"`` or ``"saturated"``.
     detail : str
         Why it is flagged, with the numbers ("" when ok).
+    spread : float
+        The highlight region's share of the sphere's disc: small for a mirror (a point light's
+        image), large for a broad sheen (a flat gilded patch is not a sphere).
     """
 
     x: float
@@ -366,6 +375,7 @@ class Highlight:
     confidence: float
     status: str
     detail: str = ""
+    spread: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -491,6 +501,7 @@ def locate_highlight(
         float(conf),
         status,
         detail,
+        float(main.sum()) / float(disc.sum()),
     )
 
 

@@ -35,7 +35,13 @@ from workflow.capture import MIN_LIGHTS, parse_capture_toml, parse_lp_text
 from workflow.imageio import IMAGE_SUFFIXES, ImageInfo, check_complete, check_size, read_header, read_image
 
 DETECT_IMAGES = 9
-"""Photographs whose median is searched for spheres (the highlight moves, the sphere stays dark)."""
+"""Photographs whose median is searched for spheres (see :data:`BRIGHT`)."""
+BRIGHT = 75
+"""Percentile over the photographs of the picture the spheres are found and outlined in. A black
+sphere is dark in nearly every photograph (its highlight is a small spot that moves), dark paint
+is not: lit from some side it brightens. The upper quartile keeps the sphere dark and lifts the
+paint, better than the median; a highlight lands on a given point of the sphere in only a few
+photographs, so it is left out, unlike in the maximum."""
 DETECT_SIDE = 800
 """Long side, in pixels, of the reduced images searched for spheres."""
 MIN_SPHERE_DIAMETER = 40
@@ -46,6 +52,8 @@ accuracy target is met from 150 px across, so a sphere 300 px or more across wor
 (and so on, to an eighth)."""
 WINDOW = 1.25
 """Half-side of the window read around a sphere, in radii (room for the silhouette's outside)."""
+MAX_SPREAD = 0.05
+"""Largest share of a disc its highlight may cover for the disc to count as a mirror sphere."""
 MASK_MARGIN = 0.04
 """The mask over a sphere's pixels is its circle grown by this fraction of the radius plus 2 px."""
 
@@ -198,9 +206,15 @@ def _dtype_max(dtype: str) -> float:
 
 
 def _luminance(raw: np.ndarray, saturation: float, colorspace: str) -> np.ndarray:
-    """Linear luminance in [0, 1] (1 = clip level) of ``(h, w, C)`` raw values."""
-    v = np.clip(raw.astype(np.float32) / np.float32(saturation), 0.0, 1.0)
-    lin = decode(v, colorspace)
+    """Linear luminance in [0, 1] (1 = clip level) of ``(h, w, C)`` raw values.
+
+    8- and 16-bit values are linearised by table (one decode per possible value, not per pixel).
+    """
+    if raw.dtype in (np.uint8, np.uint16):
+        levels = np.arange(np.iinfo(raw.dtype).max + 1, dtype=np.float32)
+        lin = decode(np.clip(levels / np.float32(saturation), 0.0, 1.0), colorspace).astype(np.float32)[raw]
+    else:
+        lin = decode(np.clip(raw.astype(np.float32) / np.float32(saturation), 0.0, 1.0), colorspace)
     return lin[..., 0] if lin.shape[-1] == 1 else lin @ _LUMA
 
 
@@ -278,7 +292,8 @@ def _detect(headers, saturation, colorspace, max_pixels, folder: Path) -> list[s
     pick = np.unique(np.linspace(0, len(headers) - 1, min(DETECT_IMAGES, len(headers))).round().astype(int))
     with ThreadPoolExecutor(_workers()) as pool:
         small = list(pool.map(lambda i: _read_reduced(headers[i], scale, max_pixels), pick))
-    lum = np.median(np.stack([_luminance(a, saturation, colorspace) for a in small]), axis=0)
+    lums = [_luminance(a, saturation, colorspace) for a in small]
+    lum = np.percentile(np.stack(lums), BRIGHT, axis=0)
     # thresholds spread evenly in a perceptual scale separate a black sphere from dark paint
     # better than in linear light, where every dark value crowds near zero
     found = sph.find_dark_discs(encode(lum, "srgb"), min_radius=max(4.0, MIN_SPHERE_DIAMETER / 2 / scale))
@@ -289,13 +304,13 @@ def _detect(headers, saturation, colorspace, max_pixels, folder: Path) -> list[s
         if (c.inliers >= 0.7 and c.arc_deg >= 300)
         or (c.touches_edge and c.inliers >= 0.8 and c.arc_deg >= 240)
     ]
-    if good:
-        best = max(c.contrast for c in good)
-        good = [c for c in good if c.contrast >= 0.5 * best]
+    # a dark round patch of paint (gold leaf seen away from the mirror angle) is not a sphere:
+    # a mirror shows a small highlight in most photographs, a flat patch a broad sheen or none
+    good = [c for c in good if _mirror_like(c.circle, lums)]
     if not good:
         raise InputError(
             "no sphere found: no dark round region of at least "
-            f"{MIN_SPHERE_DIAMETER} px across in the median of {len(pick)} photographs "
+            f"{MIN_SPHERE_DIAMETER} px across in the upper quartile of {len(pick)} photographs "
             "(give it with --sphere X,Y,R)",
             path=str(folder),
         )
@@ -308,6 +323,31 @@ def _detect(headers, saturation, colorspace, max_pixels, folder: Path) -> list[s
                 path=str(folder),
             )
     return [c.circle.scaled(scale) for c in good]
+
+
+def _mirror_like(circle: sph.Circle, lums: list[np.ndarray]) -> bool:
+    """Whether a disc behaves as a mirror sphere in the detection photographs.
+
+    A mirror shows a compact highlight (under :data:`MAX_SPREAD` of the disc) in at least half of
+    them, and the highlight moves with the light (its positions scatter over more than a tenth of
+    the radius); a flat patch shows a broad sheen or none, and a bright fleck of paint on a dark
+    patch stays put. Too small to tell (under 6 px radius at the detection scale): taken on its
+    shape alone.
+    """
+    if circle.r < 6:
+        return True
+    spots = []
+    H, W = lums[0].shape
+    r0, c0 = max(int(circle.y - circle.r) - 1, 0), max(int(circle.x - circle.r) - 1, 0)
+    r1, c1 = min(int(circle.y + circle.r) + 2, H), min(int(circle.x + circle.r) + 2, W)
+    for lum in lums:
+        h = sph.locate_highlight(lum[r0:r1, c0:c1], circle, (r0, c0))
+        if h.status in ("ok", "saturated") and h.spread < MAX_SPREAD:
+            spots.append((h.x, h.y))
+    if len(spots) < max(2, len(lums) / 2):
+        return False
+    xy = np.array(spots)
+    return float(np.sqrt(np.mean(np.sum((xy - xy.mean(axis=0)) ** 2, axis=1)))) > 0.1 * circle.r
 
 
 def _check_given(circle: sph.Circle, W: int, H: int, folder: Path) -> None:
@@ -431,7 +471,7 @@ def calibrate_capture(
 
     refined = []
     for s, (c, (rs, cs)) in enumerate(zip(work, wins, strict=True)):
-        med = np.median(np.stack([cr[s] for cr in crops]), axis=0)
+        med = np.percentile(np.stack([cr[s] for cr in crops]), BRIGHT, axis=0)
         local = sph.refine_circle(med, c.shifted(-cs.start, -rs.start))
         if (
             abs(local.r - c.r) > 0.2 * c.r
