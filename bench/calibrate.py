@@ -9,7 +9,8 @@
   (the spheres' mask left out), once with the true lights and once with the calibrated ones: the
   held-out PSNR of both and their difference.
 * **Speed.** 50 JPEG photographs of 6000 x 4000 (a painting upsampled from a synthetic panel, a
-  sphere 400 px across composited at full resolution): wall-clock and CPU seconds of
+  sphere 400 px across composited at full resolution, grain over the frame so that the files are
+  the size of photographs): wall-clock and CPU seconds of
   ``calibrate_capture`` on this machine, with the load average at the start (machines are
   shared).
 
@@ -159,6 +160,9 @@ def _big_capture(folder: Path, n: int, W: int, H: int, diameter: float) -> np.nd
         win = win * (1 - cover)[..., None] + (cover * shading[k])[..., None]
         win = win + rng.normal(0, 0.005, win.shape).astype(np.float32)
         img[r0 : r0 + h, c0 : c0 + w] = np.clip(np.rint(encode(np.clip(win, 0, 1), "srgb") * 255), 0, 255)
+        # grain over the whole frame: an upsampled picture alone compresses (and decodes) far
+        # faster than a photograph; with it the files are about a photograph's size
+        img = np.clip(img + rng.integers(-3, 4, img.shape, dtype=np.int16), 0, 255).astype(np.uint8)
         write_image(folder / f"img{k:03d}.jpg", img, quality=90)
     return base.lights
 

@@ -20,12 +20,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("-o", "--out", default="bench-results", help="output folder")
     parser.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
-    parser.add_argument("--only", choices=["kernel", "pipeline"], help="run one benchmark")
+    parser.add_argument("--only", choices=["kernel", "pipeline", "calibrate"], help="run one benchmark")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    from bench import kernel, pipeline
+    from bench import calibrate, kernel, pipeline
 
     summary = {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
@@ -37,8 +37,10 @@ def main(argv=None) -> int:
         summary["kernel"] = kernel.run(out, quick=args.quick)
     if args.only in (None, "pipeline"):
         summary["pipeline"] = pipeline.run(out, quick=args.quick)
+    if args.only in (None, "calibrate"):
+        summary["calibrate"] = calibrate.run(out, quick=args.quick)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
-    print(f"bench: results in {out}/ (summary.json, kernel.json, pipeline.json, charts)")
+    print(f"bench: results in {out}/ (summary.json, kernel.json, pipeline.json, calibrate.json, charts)")
     return 0
 
 

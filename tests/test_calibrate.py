@@ -281,3 +281,45 @@ def test_large_spheres_in_jpeg_work_at_reduced_scale(capture, monkeypatch):
     # highlight positions are full-resolution pixels: on the sphere, where the normal says
     h = cal.photos[0].highlights[0]
     assert abs(h.x - (c.x + c.r * h.normal[0])) < 0.6 and abs(h.y - (c.y - c.r * h.normal[1])) < 0.6
+
+
+def test_relighting_with_calibrated_lights_matches_the_true_lights(made):
+    """End to end: held-out PSNR of the paper model within 0.3 dB of the same fit with true lights."""
+    from bench.calibrate import heldout_psnr
+    from paintlight.color import decode
+    from workflow.calibrate import calibrate_capture
+
+    cap, folder = made
+    cal = calibrate_capture(folder)
+    obs = np.stack(
+        [decode(read_image(folder / n)[0] / np.float32(255), "srgb") for n in cal.image_files]
+    )
+    keep = ~cap.truth["sphere_mask"]
+    keep[::2] = False  # every other row: a quarter of the painting is plenty, and quick
+    keep[:, ::2] = False
+    p_true = heldout_psnr(obs, cap.lights, keep)
+    p_cal = heldout_psnr(obs, cal.lights(), keep)
+    assert p_true > 25.0  # a real fit, not two equally broken ones
+    assert abs(p_true - p_cal) <= 0.3
+
+
+def test_calibrate_will_not_add_a_second_lp_and_toml_keys_are_checked(capture, tmp_path):
+    cap, folder = capture
+    (folder / "dome.lp").write_text("1\nspheres_00.jpg 0 0 1\n")
+    before = listing(folder)
+    r = cli("calibrate", folder)
+    assert r.exit_code == 2 and "already has a light file dome.lp" in r.stderr
+    assert listing(folder) == before
+    r = cli("calibrate", folder, "-o", folder / "dome.lp")  # named: replaced
+    assert r.exit_code == 0, r.output
+    assert len(_lp(folder / "dome.lp")) == cap.n_lights
+    assert tomllib.loads((folder / "capture.toml").read_text())["calibration"]["lp"] == "dome.lp"
+
+    with open(folder / "capture.toml", "a") as f:
+        f.write("colour = 1\n")  # lands in the [calibration] table: not a key it has
+    r = cli("ingest", folder.parent, "--home", tmp_path / "home")
+    assert r.exit_code == 2 and "capture.toml" in r.stderr and "calibration must be" in r.stderr
+    text = (folder / "capture.toml").read_text().replace("colour = 1\n", "")
+    (folder / "capture.toml").write_text(text.replace("[calibration]", 'spheres = "big"\n[calibration]'))
+    r = cli("ingest", folder.parent, "--home", tmp_path / "home")
+    assert r.exit_code == 2 and "spheres must be a list of [x, y, r]" in r.stderr
