@@ -323,3 +323,27 @@ def test_calibrate_will_not_add_a_second_lp_and_toml_keys_are_checked(capture, t
     (folder / "capture.toml").write_text(text.replace("[calibration]", 'spheres = "big"\n[calibration]'))
     r = cli("ingest", folder.parent, "--home", tmp_path / "home")
     assert r.exit_code == 2 and "spheres must be a list of [x, y, r]" in r.stderr
+
+
+def test_pipeline_reads_the_mask_and_leaves_the_sphere_out(capture, tmp_path):
+    from workflow.pipeline import CaptureInfo, tile_unmasked
+    from workflow.tiles import Tile
+
+    cap, folder = capture
+    home = tmp_path / "home"
+    assert cli("ingest", folder.parent, "--home", home, "--calibrate", "--tile", "64").exit_code == 0
+    info = CaptureInfo.open(capture_store_path(home, "panel"))
+    assert info.lights_source == "sphere"
+    ((mx, my, mr),) = info.mask
+    masked = 0
+    for r0 in range(0, 300, 64):
+        for c0 in range(0, 400, 64):
+            t = Tile(0, r0 // 64, c0 // 64, r0, min(r0 + 64, 300), c0, min(c0 + 64, 400))
+            keep = tile_unmasked(info, t)
+            assert keep.shape == ((t.r1 - t.r0) * (t.c1 - t.c0),)
+            masked += int(np.count_nonzero(~keep))
+    assert abs(masked - np.pi * mr**2) < 2 * np.pi * mr  # the disc's area, to a pixel ring
+    # every pixel the sphere touches is inside the mask
+    yy, xx = np.nonzero(cap.truth["sphere_mask"])
+    near = np.hypot(xx - cap.truth["spheres"][0][0], yy - cap.truth["spheres"][0][1]) < 90
+    assert np.all(np.hypot(xx[near] - mx, yy[near] - my) <= mr + 1.5)

@@ -22,6 +22,7 @@ import math
 import os
 import re
 import tomllib
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -225,9 +226,13 @@ def _read_reduced(info: ImageInfo, scale: int, max_pixels: int | None) -> np.nda
         from PIL import Image
 
         try:
-            with Image.open(path) as im:
-                im.draft(im.mode, (-(-info.width // scale), -(-info.height // scale)))
-                arr = np.asarray(im.convert("L" if info.channels == 1 else "RGB"))
+            with warnings.catch_warnings():
+                # the pixel limit was checked on the header (check_size); Pillow's own, lower
+                # bomb warning would only repeat it
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                with Image.open(path) as im:
+                    im.draft(im.mode, (-(-info.width // scale), -(-info.height // scale)))
+                    arr = np.asarray(im.convert("L" if info.channels == 1 else "RGB"))
         except Exception as exc:
             raise InputError(
                 f"corrupt JPEG image data ({type(exc).__name__}: {exc})", path=str(path)
@@ -703,13 +708,21 @@ def _atomic_write(path: Path, text: str) -> Path:
 def write_calibration(cal: Calibration, lp_path: str | Path | None = None) -> tuple[Path, Path | None]:
     """Write the ``.lp`` and record the calibration in the capture's ``capture.toml``.
 
-    The default ``.lp`` is ``<folder>/<folder name>.lp``. A capture has exactly one ``.lp``, so a
-    different ``.lp`` already in the folder is an error (name it with ``-o`` to replace it). The
-    record goes into ``capture.toml`` only when the ``.lp`` is the capture's own (in its folder).
+    The default ``.lp`` is the one the last calibration recorded, else
+    ``<folder>/<folder name>.lp``. A capture has exactly one ``.lp``, so a different ``.lp``
+    already in the folder is an error (name it with ``-o`` to replace it). The record goes into
+    ``capture.toml`` only when the ``.lp`` is the capture's own (in its folder).
     Both files are written to temporaries first and renamed into place.
     """
     folder = cal.folder
-    lp = Path(lp_path) if lp_path is not None else folder / f"{Path(os.path.abspath(folder)).name}.lp"
+    if lp_path is None:
+        # calibrating again: the light file the last calibration wrote, else <folder name>.lp
+        recorded = _read_toml_quiet(folder).get("calibration", {})
+        name = recorded.get("lp") if isinstance(recorded, dict) else None
+        lp_path = folder / (
+            name if isinstance(name, str) and "/" not in name else f"{Path(os.path.abspath(folder)).name}.lp"
+        )
+    lp = Path(lp_path)
     inside = lp.resolve().parent == folder.resolve()
     if inside:
         others = [
