@@ -9,10 +9,10 @@
   (the spheres' mask left out), once with the true lights and once with the calibrated ones: the
   held-out PSNR of both and their difference.
 * **Speed.** 50 JPEG photographs of 6000 x 4000 (a painting upsampled from a synthetic panel, a
-  sphere 400 px across composited at full resolution, grain over the frame so that the files are
-  the size of photographs): wall-clock and CPU seconds of
-  ``calibrate_capture`` on this machine, with the load average at the start (machines are
-  shared).
+  sphere 400 px across composited at full resolution, grain over the frame): wall-clock and CPU
+  seconds, once as it runs (the sphere is large enough to work at half size) and once decoding
+  every photograph at full resolution (what a sphere under 300 px across costs), on this
+  machine, with the load average at the start (machines are shared).
 
 Usage: ``python -m bench.calibrate -o DIR [--quick]`` (writes ``DIR/calibrate.json``).
 """
@@ -180,6 +180,17 @@ def speed(tmp: Path, n: int, W: int, H: int, diameter: float) -> dict:
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     check_calibration(cal)
     err = _angle_deg(cal.lights(), lights)
+    # the same files decoded at full resolution, as for a sphere under 300 px across
+    import workflow.calibrate as wc
+
+    saved = wc.WORK_RADIUS
+    wc.WORK_RADIUS = 10**9
+    try:
+        w1, c1 = time.perf_counter(), time.process_time()
+        calibrate_capture(folder)
+        full_wall, full_cpu = time.perf_counter() - w1, time.process_time() - c1
+    finally:
+        wc.WORK_RADIUS = saved
     size = sum(p.stat().st_size for p in folder.iterdir())
     shutil.rmtree(folder)
     return {
@@ -196,6 +207,8 @@ def speed(tmp: Path, n: int, W: int, H: int, diameter: float) -> dict:
         "cpus": os.cpu_count(),
         "median_error_deg": float(np.median(err)),
         "max_error_deg": float(np.max(err)),
+        "full_resolution_decode_wall_s": full_wall,
+        "full_resolution_decode_cpu_s": full_cpu,
         "making_the_files_s": make_s,
     }
 
