@@ -347,3 +347,22 @@ def test_pipeline_reads_the_mask_and_leaves_the_sphere_out(capture, tmp_path):
     yy, xx = np.nonzero(cap.truth["sphere_mask"])
     near = np.hypot(xx - cap.truth["spheres"][0][0], yy - cap.truth["spheres"][0][1]) < 90
     assert np.all(np.hypot(xx[near] - mx, yy[near] - my) <= mr + 1.5)
+
+
+def test_tiff_photographs_are_read_only_around_the_sphere(made, tmp_path, monkeypatch):
+    """16-bit TIFF: the windows come from region reads, never from a whole decoded image."""
+    import workflow.calibrate as wc
+
+    cap, _ = made
+    folder = tmp_path / "tiff" / "panel"
+    write_capture(cap, folder, "tiff16")
+    (folder / f"{cap.id}.lp").unlink()
+    whole = []
+    real = wc.read_image
+    monkeypatch.setattr(wc, "read_image", lambda p, m=None: whole.append(p) or real(p, m))
+    cal = wc.calibrate_capture(folder)
+    wc.check_calibration(cal)
+    # detection reads (whole, reduced) at most DETECT_IMAGES photographs; the rest are windows
+    assert len(whole) <= wc.DETECT_IMAGES
+    err = _angle_deg(cal.lights(), cap.lights)
+    assert np.median(err) <= 0.5 and np.max(err) <= 2.0
