@@ -71,7 +71,7 @@ def _display_lut(dtype, saturation: float) -> np.ndarray:
 def observe_tile(job, tile):
     """Stage 1 of the light-basis family: statistics and sample of a tile's display values."""
     from paintlight.residual import PCAState, PixelSample
-    from workflow.pipeline import TilePartial, _load_partial, _save_partial
+    from workflow.pipeline import TilePartial, _load_partial, _save_partial, tile_unmasked
 
     reused = _load_partial(job, tile)
     if reused is not None:
@@ -83,10 +83,14 @@ def observe_tile(job, tile):
     Y = read_display_tile(cap, tile)
     tk = time.perf_counter()
     X = Y.reshape(h * w, K * C)
-    pca = PCAState.empty(K * C).update(X)
+    # a calibration sphere's pixels are encoded like any others but stay out of the painting's
+    # statistics and sample: a mirror's highlight is not the painting
+    unmasked = tile_unmasked(cap, tile)
+    pca = PCAState.empty(K * C).update(X if unmasked is None else X[unmasked])
     kernel_seconds = time.perf_counter() - tk
     gi = ((tile.r0 + np.arange(h))[:, None] * cap.width + (tile.c0 + np.arange(w))[None, :]).ravel()
-    pick = np.nonzero(gi % job.sample_stride == 0)[0]
+    on_grid = gi % job.sample_stride == 0
+    pick = np.nonzero(on_grid if unmasked is None else on_grid & unmasked)[0]
     sample = PixelSample.empty(job.settings.sample_size, seed=0).update(gi[pick], display=Y[pick])
     part = TilePartial(
         pca=pca, sample=sample, n_tiles=1, n_fitted=1, n_reused=0, n_pixels=h * w, n_converged=h * w,
