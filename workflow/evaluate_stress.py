@@ -1,7 +1,8 @@
 """Stability where methods fail: synthetic sweeps that break methods on purpose.
 
-Each sweep turns one ``paintlight.synth`` knob away from the clean capture and scores every method
-on every condition with the held-out protocol of :mod:`workflow.evaluate`:
+Each sweep turns one ``paintlight.synth`` knob away from the clean capture, writes the capture as
+``workflow synth`` writes it, and scores every method on every condition on the path of
+:mod:`workflow.evaluate` (ingest, ``run_home``, render of the published asset):
 
 =============  ==============  ==========================================================
 sweep          knob            what it breaks
@@ -22,9 +23,9 @@ out from the narrow rig itself, a narrow-spread fit looks better, not worse (its
 lights are as close to the axis as its training lights).
 
 A method *fails* on a condition when its held-out render is not finite anywhere, when the
-fraction of its pixels that did not converge is more than :data:`workflow.evaluate.FAIL_NONCONVERGED`
+fraction of its pixels that did not converge is more than :data:`FAIL_NONCONVERGED`
 above that on the clean capture (the kernel flags a few pixels even on clean data), when its held-out
-PSNR is more than :data:`workflow.evaluate.FAIL_DROP_DB` below its PSNR on the clean capture, or
+PSNR is more than :data:`FAIL_DROP_DB` below its PSNR on the clean capture, or
 when it cannot be fitted at all. The failure rate of a method in a sweep is the fraction of the
 sweep's conditions it fails.
 """
@@ -39,6 +40,31 @@ from pathlib import Path
 import numpy as np
 
 from workflow import evaluate as ev
+
+FAIL_DROP_DB = 3.0
+FAIL_NONCONVERGED = 0.05
+
+STRESS_FIELDS = (
+    "sweep",  # saturation | shadows | noise | lights | spread | metallic
+    "knob",  # the paintlight.synth knob the sweep turns
+    "value",  # the knob's value
+    "x",  # what the chart's x axis shows (e.g. the measured saturated fraction)
+    "x_label",
+    "method",
+    "model",
+    "components",
+    "heldout_psnr",
+    "heldout_rms",
+    "clean_psnr",  # the same method on the clean capture
+    "psnr_drop_db",  # clean_psnr - heldout_psnr
+    "nonfinite_frac",
+    "nonconverged_frac",
+    "saturated_frac",  # fraction of samples at the clip level in the capture
+    "shadowed_frac",  # fraction of samples in cast shadow (synthetic truth)
+    "tested_on",  # "own" held-out lights, or the "clean" capture's (noise, lights, spread sweeps)
+    "failed",  # fit error, nonfinite > 0, nonconverged > clean + FAIL_NONCONVERGED, drop > FAIL_DROP_DB
+    "error",  # why the method has no asset (null when it has)
+)
 
 
 @dataclass(frozen=True)
@@ -125,84 +151,70 @@ def exposure_for_saturation(
     return math.exp(0.5 * (lo + hi))
 
 
-def _stress_rows(cap, specs, holdout_every: int, test_capture=None) -> list[dict]:
-    """``evaluate_capture`` rows as every stress condition is scored (errors kept as rows, no
-    figure 12, 5000 sampled pixels, every method run even when two coincide)."""
-    rows, _ = ev.evaluate_capture(
-        cap,
-        specs,
-        holdout_every=holdout_every,
-        fig12_model=None,
-        record_errors=True,
-        sample_pixels=5000,
-        dedupe=False,
-        test_capture=test_capture,
+def _stress_rows(src, methods, holdout_every: int, test_source=None) -> tuple[list[dict], dict]:
+    """The rows of one condition, as ``workflow.evaluate.evaluate_capture`` scores it (errors kept as
+    rows, no Figure 12, every pixel scored)."""
+    info, rows, _ = ev.evaluate_capture(
+        src, methods, holdout_every=holdout_every, sample_pixels=None, fig12_components=None,
+        record_errors=True, test_source=test_source,
     )
-    return rows
+    return rows, info
 
 
-def _condition_rows(
-    sweep: Sweep, value, x, cap, specs, clean: dict, holdout_every: int, clean_cap
-) -> list[dict]:
-    rows = _stress_rows(cap, specs, holdout_every, clean_cap if sweep.test_on_clean else None)
-    sat_frac = float(np.mean(cap.saturated))
-    shadowed = cap.metadata.get("_shadowed_frac")
+def _condition_rows(sweep: Sweep, value, x, src, methods, clean: dict, holdout_every: int, clean_src,
+                    saturated_frac: float) -> list[dict]:
+    rows, _ = _stress_rows(src, methods, holdout_every, clean_src if sweep.test_on_clean else None)
     out = []
     for r in rows:
         psnr = r["heldout_psnr"]
-        # a "+sel" method is compared with the same rule on the clean capture (the count it
-        # selects may differ under stress); a fixed method with itself
-        key = ("sel", r["model"]) if r["selected"] else ("fixed", r["method"])
-        c, c_nonconv = clean.get(key, (None, None))
+        c, c_nonconv = clean.get(r["method"], (None, None))
         drop = None if (psnr is None or c is None) else c - psnr
         # the kernel flags some pixels not converged even on clean data: what fails is a rise
         more_nonconv = (r["nonconverged_frac"] or 0.0) - (c_nonconv or 0.0)
         failed = (
             r["error"] is not None
             or (r["nonfinite_frac"] or 0.0) > 0.0
-            or more_nonconv > ev.FAIL_NONCONVERGED
-            or (drop is not None and drop > ev.FAIL_DROP_DB)
+            or more_nonconv > FAIL_NONCONVERGED
+            or (drop is not None and drop > FAIL_DROP_DB)
         )
-        out.append(
-            {
-                "sweep": sweep.name,
-                "knob": sweep.knob,
-                "value": value,
-                "x": x,
-                "x_label": sweep.x_label,
-                "method": r["method"],
-                "model": r["model"],
-                "components": r["components"],
-                "heldout_psnr": psnr,
-                "heldout_rms": r["heldout_rms"],
-                "clean_psnr": c,
-                "psnr_drop_db": drop,
-                "nonfinite_frac": r["nonfinite_frac"],
-                "nonconverged_frac": r["nonconverged_frac"],
-                "saturated_frac": sat_frac,
-                "shadowed_frac": shadowed,
-                "failed": bool(failed),
-                "error": r["error"],
-                "selected": r["selected"],
-                "tested_on": "clean" if sweep.test_on_clean else "own",
-            }
-        )
+        out.append({
+            "sweep": sweep.name,
+            "knob": sweep.knob,
+            "value": value,
+            "x": x,
+            "x_label": sweep.x_label,
+            "method": r["method"],
+            "model": r["model"],
+            "components": r["components"],
+            "heldout_psnr": psnr,
+            "heldout_rms": r["heldout_rms"],
+            "clean_psnr": c,
+            "psnr_drop_db": drop,
+            "nonfinite_frac": r["nonfinite_frac"],
+            "nonconverged_frac": r["nonconverged_frac"],
+            "saturated_frac": saturated_frac,
+            "shadowed_frac": src.info.get("shadowed_frac"),
+            "tested_on": "clean" if sweep.test_on_clean else "own",
+            "failed": bool(failed),
+            "error": r["error"],
+        })
     return out
 
 
-def _capture(base, width, height, seed, **knobs):
+def _condition_id(base: str, knobs: dict) -> str:
+    return f"{base}-" + ("-".join(f"{k}{v:g}" if isinstance(v, float) else f"{k}{v}" for k, v in knobs.items())
+                         or "clean")
+
+
+def _write(root: Path, base, width, height, seed, **knobs):
+    """A condition's capture written as ``workflow synth`` writes it; (source, saturated fraction)."""
     sc = _make(base, width, height, seed, **knobs)
-    cap = ev.from_synth(sc)
-    sh = sc.truth.get("shadowed") if isinstance(sc.truth, dict) else None
-    cap.metadata["_shadowed_frac"] = None if sh is None else float(np.mean(sh))
-    cap.id = f"{base}:" + (
-        ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in knobs.items()) or "clean"
-    )
-    return cap
+    src = ev.write_synthetic(sc, root, source="synthetic", capture_id=_condition_id(base, knobs))
+    return src, float(np.mean(sc.truth["saturated"]))
 
 
 def run_stress(
-    specs: Sequence[ev.MethodSpec],
+    methods: Sequence[ev.Method],
     *,
     base: str = "dome",
     width: int = 64,
@@ -213,49 +225,50 @@ def run_stress(
     holdout_every: int = 6,
     progress: ev.Progress = ev._noop,
 ) -> dict:
-    """Run the sweeps; the dict ``stress.json`` holds.
+    """Run the sweeps through the pipeline's path; the dict ``stress.json`` holds.
 
     Returns
     -------
     dict
-        ``conditions`` (one row per sweep x value x method, keys :data:`workflow.evaluate.STRESS_FIELDS`),
+        ``conditions`` (one row per sweep x value x method, keys :data:`STRESS_FIELDS`),
         ``clean`` (method -> PSNR on the clean capture), ``failure_rates`` (sweep -> method ->
         fraction of conditions failed), ``settings``.
     """
+    import tempfile
+
     chosen = [s for s in SWEEPS if sweeps is None or s.name in sweeps]
-    clean_cap = _capture(base, width, height, seed)
-    clean_rows = _stress_rows(clean_cap, specs, holdout_every)
-    ok = [r for r in clean_rows if r["heldout_psnr"] is not None]
-    clean = {_rule_name(r): r["heldout_psnr"] for r in ok}
-    clean_lookup = {}
-    for r in ok:
-        key = ("sel", r["model"]) if r["selected"] else ("fixed", r["method"])
-        clean_lookup[key] = (r["heldout_psnr"], r["nonconverged_frac"])
     rows: list[dict] = []
-    total = sum(len(QUICK_VALUES[s.name] if quick else s.values) for s in chosen)
-    done = 0
-    for sw in chosen:
-        values = QUICK_VALUES[sw.name] if quick else sw.values
-        for v in values:
-            progress(f"stress {sw.name} {sw.knob}={v}", done, total)
-            if sw.target_saturation:
-                e = exposure_for_saturation(float(v), base, width, height, seed)
-                cap = _capture(base, width, height, seed, exposure=float(e))
-                value, x = float(e), float(np.mean(cap.saturated))
-            else:
-                kn = {sw.knob: (int(v) if sw.knob == "n_lights" else float(v))}
-                cap = _capture(base, width, height, seed, **kn)
-                value, x = kn[sw.knob], kn[sw.knob]
-            rows.extend(_condition_rows(sw, value, x, cap, specs, clean_lookup, holdout_every, clean_cap))
-            done += 1
+    with tempfile.TemporaryDirectory(prefix="paintlight-stress-") as tmp:
+        root = Path(tmp)
+        clean_src, _ = _write(root, base, width, height, seed)
+        clean_rows, _ = _stress_rows(clean_src, methods, holdout_every)
+        ok = [r for r in clean_rows if r["heldout_psnr"] is not None]
+        clean = {r["method"]: r["heldout_psnr"] for r in ok}
+        clean_lookup = {r["method"]: (r["heldout_psnr"], r["nonconverged_frac"]) for r in ok}
+        total = sum(len(QUICK_VALUES[s.name] if quick else s.values) for s in chosen)
+        done = 0
+        for sw in chosen:
+            for v in QUICK_VALUES[sw.name] if quick else sw.values:
+                progress(f"stress {sw.name} {sw.knob}={v}", done, total)
+                if sw.target_saturation:
+                    e = float(exposure_for_saturation(float(v), base, width, height, seed))
+                    src, sat = _write(root, base, width, height, seed, exposure=e)
+                    value, x = e, sat
+                else:
+                    kn = {sw.knob: (int(v) if sw.knob == "n_lights" else float(v))}
+                    src, sat = _write(root, base, width, height, seed, **kn)
+                    value, x = kn[sw.knob], kn[sw.knob]
+                rows.extend(_condition_rows(sw, value, x, src, methods, clean_lookup, holdout_every, clean_src,
+                                            sat))
+                done += 1
     progress("stress done", total, total)
     rates: dict[str, dict[str, float]] = {}
     for sw in chosen:
         rs = [r for r in rows if r["sweep"] == sw.name]
-        rates[sw.name] = {}
-        for m in dict.fromkeys(_rule_name(r) for r in rs):
-            mine = [r for r in rs if _rule_name(r) == m]
-            rates[sw.name][m] = float(np.mean([r["failed"] for r in mine]))
+        rates[sw.name] = {
+            m: float(np.mean([r["failed"] for r in rs if r["method"] == m]))
+            for m in dict.fromkeys(r["method"] for r in rs)
+        }
     return {
         "schema_version": ev.SCHEMA_VERSION,
         "kind": "stress",
@@ -266,77 +279,33 @@ def run_stress(
             "seed": seed,
             "quick": quick,
             "holdout_every": holdout_every,
-            "fail_drop_db": ev.FAIL_DROP_DB,
-            "fail_nonconverged": ev.FAIL_NONCONVERGED,
+            "fail_drop_db": FAIL_DROP_DB,
+            "fail_nonconverged": FAIL_NONCONVERGED,
             "sweeps": {
-                s.name: {
-                    "knob": s.knob,
-                    "values": list(QUICK_VALUES[s.name] if quick else s.values),
-                    "x_label": s.x_label,
-                }
+                s.name: {"knob": s.knob, "values": list(QUICK_VALUES[s.name] if quick else s.values),
+                         "x_label": s.x_label}
                 for s in chosen
             },
         },
-        "fields": list(ev.STRESS_FIELDS),
+        "fields": list(STRESS_FIELDS),
         "clean": clean,
         "conditions": rows,
         "failure_rates": rates,
     }
 
 
-def _rule_name(r: dict) -> str:
-    """A method's name stable across conditions: ``paper+sel`` for the selected count."""
-    if r.get("selected"):
-        return f"{r['model']}+sel"
-    return r["method"]
-
-
-def chart_sweep(result: dict, sweep: str, path: Path) -> Path:
-    """Held-out PSNR against the sweep's knob, one line per method; failures marked with x."""
-    plt = ev._plt()
-    rs = [r for r in result["conditions"] if r["sweep"] == sweep]
-    fig, ax = plt.subplots(figsize=(6.0, 4.0))
-    for m in dict.fromkeys(_rule_name(r) for r in rs):
-        mine = sorted((r for r in rs if _rule_name(r) == m), key=lambda r: r["x"])
-        model = mine[0]["model"]
-        xs = [r["x"] for r in mine]
-        ys = [np.nan if r["heldout_psnr"] is None else r["heldout_psnr"] for r in mine]
-        ls = "-" if mine[0]["components"] == 0 and not mine[0].get("selected") else "--"
-        ax.plot(xs, ys, ls, marker="o", ms=3, color=ev._COLOURS.get(model, "k"), label=m)
-        fx = [r["x"] for r in mine if r["failed"]]
-        fy = [np.nan if r["heldout_psnr"] is None else r["heldout_psnr"] for r in mine if r["failed"]]
-        # a method that could not be fitted has no PSNR: mark it at the bottom of the axes
-        fy = [y if np.isfinite(y) else np.nan for y in fy]
-        ax.scatter(fx, fy, marker="x", s=50, color=ev._COLOURS.get(model, "k"), zorder=5)
-        for r in mine:
-            if r["heldout_psnr"] is None:
-                ax.annotate(
-                    "fit error",
-                    (r["x"], 0.02),
-                    xycoords=("data", "axes fraction"),
-                    fontsize=6,
-                    rotation=90,
-                    color=ev._COLOURS.get(model, "k"),
-                )
-    ax.set_xlabel(rs[0]["x_label"] if rs else sweep, fontsize=9)
-    ax.set_ylabel("held-out PSNR (dB)", fontsize=9)
-    ax.set_title(
-        f"stress: {sweep} (x = failed: non-finite, non-converged, or > {ev.FAIL_DROP_DB:g} dB drop)",
-        fontsize=8,
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, ncol=2)
-    return ev.save_figure(fig, path)
-
-
 def write_stress(result: dict, out: Path) -> dict[str, Path]:
     """stress.json, stress.csv and stress_<sweep>.png into ``out``."""
+    from workflow import evaluate_charts as ch
+    from workflow import evaluate_report as rep
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = {
-        "stress_json": ev.write_json(result, out / "stress.json"),
-        "stress_csv": ev.write_csv(result["conditions"], ev.STRESS_FIELDS + ("error",), out / "stress.csv"),
+        "stress_json": rep.write_json(result, out / "stress.json"),
+        "stress_csv": rep.write_csv(result["conditions"], STRESS_FIELDS, out / "stress.csv"),
     }
     for sweep in result["settings"]["sweeps"]:
-        files[f"stress_{sweep}"] = chart_sweep(result, sweep, out / f"stress_{sweep}.png")
+        files[f"stress_{sweep}"] = ch.chart_sweep(result["conditions"], sweep, out / f"stress_{sweep}.png",
+                                                  FAIL_DROP_DB)
     return files

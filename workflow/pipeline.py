@@ -381,29 +381,47 @@ def _decode_lut(dtype: np.dtype, saturation: float, colorspace: str) -> np.ndarr
     return _LUTS[key]
 
 
-def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]:
-    """Linear stack ``(P, K, C)`` float32 (1.0 = clip level) and saturated mask ``(P, K, C)`` of a tile.
+def decode_raw(raw: np.ndarray, saturation: float, colorspace: str) -> tuple[np.ndarray, np.ndarray]:
+    """The pipeline's one raw-to-linear rule: file values -> linear float32 (1.0 = clip level), saturated mask.
+
+    Parameters
+    ----------
+    raw : ndarray, any shape
+        Values as stored in the files (uint8, uint16 or float).
+    saturation : float
+        The capture's clip level in raw units.
+    colorspace : str
+        The files' encoding (``paintlight.color.decode``).
 
     Notes
     -----
-    ``values = clip(raw / saturation, 0, 1)`` then ``decode(values, colorspace)`` (by table for
-    8- and 16-bit data); a sample is saturated where ``raw >= saturation`` (the sensor clipped:
-    censored in the fit).
+    ``values = decode(clip(raw / saturation, 0, 1), colorspace)`` (by table for 8- and 16-bit
+    data); a sample is saturated where ``raw >= saturation`` (the sensor clipped: censored in the
+    fit). Negative float values clip to 0.
+    """
+    from paintlight.color import decode
+
+    raw = np.asarray(raw)
+    saturated = raw >= saturation
+    if raw.dtype in (np.uint8, np.uint16):
+        return _decode_lut(raw.dtype, saturation, colorspace)[raw], saturated
+    values = np.clip(raw.astype(np.float32) / np.float32(saturation), 0.0, 1.0)
+    return decode(values, colorspace).astype(np.float32, copy=False), saturated
+
+
+def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]:
+    """Linear stack ``(P, K, C)`` float32 (1.0 = clip level) and saturated mask ``(P, K, C)`` of a tile.
+
+    The raw values are converted by :func:`decode_raw`.
     """
     import zarr
-
-    from paintlight.color import decode
 
     images = zarr.open_group(store=capture.url, mode="r")["images"]
     rows, cols = tile.slices
     raw = images[rows, cols]
     h, w = tile.shape
     raw = raw.reshape(h * w, capture.n_lights, capture.channels)
-    saturated = raw >= capture.saturation
-    if raw.dtype in (np.uint8, np.uint16):
-        return _decode_lut(raw.dtype, capture.saturation, capture.colorspace)[raw], saturated
-    values = np.clip(raw.astype(np.float32) / np.float32(capture.saturation), 0.0, 1.0)
-    return decode(values, capture.colorspace).astype(np.float32, copy=False), saturated
+    return decode_raw(raw, capture.saturation, capture.colorspace)
 
 
 def tile_geometry(capture: CaptureInfo, tile: Tile):
