@@ -1,9 +1,10 @@
 """``make evaluate``: regenerate docs/evaluation.md, the evidence behind paintlight's claims.
 
-Runs the held-out evaluation (:mod:`workflow.evaluate`) on the synthetic collection
-(``paintlight.synth.make_collection``) and on the real captures in ``../shared/data/realrti``
-(results only: the photographs never enter the repository), then the stress sweeps
-(:mod:`workflow.evaluate_stress`), and writes
+Runs the held-out evaluation (:mod:`workflow.evaluate`, every method on the pipeline's own path:
+ingest, ``run_home``, render of the published asset) on the synthetic collection
+(``paintlight.synth.make_collection``, written as ``workflow synth`` writes it) and on the real
+captures in ``../shared/data/realrti`` (results only: the photographs never enter the
+repository), then the stress sweeps (:mod:`workflow.evaluate_stress`), and writes
 
 - ``docs/figures/evaluation/``: ``results.json``, ``results.csv``, ``stress.json``, ``stress.csv``,
   ``psnr_vs_bytes.png``, ``psnr_vs_time.png``, ``fig12_components.png``, ``stress_<sweep>.png``;
@@ -11,13 +12,16 @@ Runs the held-out evaluation (:mod:`workflow.evaluate`) on the synthetic collect
   numbers generated from them (every sentence that states a number or an ordering is computed
   from this run's results, so the page cannot drift from the data).
 
-Usage: ``python -m bench.evaluation_record [--quick] [--max-pixels N] [--no-real] [--no-stress]``
+Usage: ``python -m bench.evaluation_record [--quick] [--methods M,...] [--no-real] [--no-synthetic]
+[--no-stress] [--full-stress] [--sample-pixels N] [--synth-size W H] [--from-json]``
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -54,315 +58,162 @@ def _rows_of(result, capture):
     return [r for r in result["results"] if r["capture"] == capture]
 
 
-def _best(rows, pred=lambda r: True):
-    ok = [r for r in rows if r["heldout_psnr"] is not None and pred(r)]
-    return max(ok, key=lambda r: r["heldout_psnr"]) if ok else None
+def _row(rows, method):
+    return next((r for r in rows if r["method"] == method and r["heldout_psnr"] is not None), None)
 
 
-def reading(result: dict, stress: dict | None) -> list[str]:
-    """The honest reading: sentences computed from the numbers of this run."""
-    from workflow.evaluate import CLASSIC
-
-    out: list[str] = []
-    caps = result["captures"]
-    wins, losses = [], []
-    for c in caps:
-        rows = _rows_of(result, c["id"])
-        classic = _best(rows, lambda r: r["model"] in CLASSIC and r["components"] == 0)
-        if classic is None:
-            continue
-        ours = _best(
-            rows,
-            lambda r, b=classic["bytes_per_pixel"]: r["model"] not in CLASSIC and r["bytes_per_pixel"] <= b,
-        )
-        if ours is None:
-            continue
-        d = ours["heldout_psnr"] - classic["heldout_psnr"]
-        (wins if d > 0 else losses).append((c, ours, classic, d))
-    if wins:
-        out.append(
-            "**Where the paper's model family wins.** At no more bytes per pixel than the best classic "
-            "fit (PTM or HSH, no residual), a paper-family method (`paper`, `auto`, `diffuse`, with or "
-            "without residual components) is more accurate on held-out lights on "
-            + ", ".join(
-                f"`{c['id']}` ({o['method']} {d:+.2f} dB over {k['method']}, "
-                f"{o['bytes_per_pixel']:.0f} vs {k['bytes_per_pixel']:.0f} B/px)"
-                for c, o, k, d in wins
+def why_lose(rows: list[dict], default: dict, classic: dict, cap: dict) -> list[str]:
+    """Measured facts that explain a loss of the default against a classic method (no guesses)."""
+    facts = []
+    if default["train_rms"] is not None and classic["train_rms"] is not None:
+        if default["train_rms"] > classic["train_rms"]:
+            facts.append(
+                f"it fits even the captured lights worse ({default['train_rms']:.2f} against "
+                f"{classic['train_rms']:.2f} grey levels RMS on the training lights): the representation "
+                "lacks "
+                "the freedom this capture needs"
             )
-            + "."
-        )
-    if losses:
-        out.append(
-            "**Where it loses.** On "
-            + ", ".join(
-                f"`{c['id']}` ({o['method']} {d:+.2f} dB against {k['method']})" for c, o, k, d in losses
+        else:
+            gd = default["heldout_rms"] / max(default["train_rms"], 1e-9)
+            gc = classic["heldout_rms"] / max(classic["train_rms"], 1e-9)
+            facts.append(
+                f"it fits the captured lights as well or better ({default['train_rms']:.2f} against "
+                f"{classic['train_rms']:.2f} grey levels) but generalises worse to lights between them "
+                f"(held-out / training RMS {gd:.2f} against {gc:.2f})"
             )
-            + " the best paper-family method at no more bytes per pixel is *less* accurate than the "
-            "best classic fit."
+    paper, diffuse = _row(rows, "paper"), _row(rows, "diffuse")
+    if default.get("lobe_frac") and paper and diffuse and paper["heldout_psnr"] < diffuse["heldout_psnr"]:
+        facts.append(
+            f"the specular lobe (on {default['lobe_frac']:.0%} of the default's pixels) does not pay here: "
+            f"`paper` {paper['heldout_psnr']:.2f} dB is below `diffuse` {diffuse['heldout_psnr']:.2f} dB"
         )
-        for c, o, k, _d in losses:
-            why = _why_lose(result, c, o, k)
-            if why:
-                out.append(why)
-    out += _absolute(result)
-    out += _overfit(result)
-    errs = [r for r in result["results"] if r["error"]]
-    if errs:
-        out.append(
-            "**Fits that failed outright** (no asset, no score): "
-            + "; ".join(f"`{cap}` {', '.join(ms)}: {err}" for (cap, err), ms in _group_errors(errs).items())
-            + "."
-        )
-    # residual components on held-out lights
-    parts, poor = [], []
-    for e in result["fig12"]:
-        ks, held, train = e["components"], e["heldout_rms"], e["train_rms"]
-        if len(ks) < 2:
-            continue
-        j = ks.index(13) if 13 in ks else len(ks) - 1
-        gain_tr, gain_ho = train[0] - train[j], held[0] - held[j]
-        parts.append(
-            f"`{e['capture']}` training {train[0]:.2f} -> {train[j]:.2f}, held-out {held[0]:.2f} -> "
-            f"{held[j]:.2f} (selected {e['selected']})"
-        )
-        if gain_tr > 0 and gain_ho < 0.5 * gain_tr:
-            poor.append(f"`{e['capture']}`")
-    if parts:
-        out.append(
-            "**Residual components, 0 -> 13, paper model (RMS grey levels):** "
-            + "; ".join(parts)
-            + "."
-            + (
-                " On " + ", ".join(poor) + " less than half of what the residual gains at the captured "
-                "lights carries over to the held-out lights between them: the residual basis is known "
-                "only at the captured directions and is interpolated, so the paper's training-image "
-                "Figure 12 overstates what the residual buys for a light that was never captured."
-                if poor
-                else ""
-            )
-        )
-    under4_tr = [
-        e["capture"]
-        for e in result["fig12"]
-        if 13 in e["components"] and e["train_rms"][e["components"].index(13)] < 4
-    ]
-    under4_ho = [
-        e["capture"]
-        for e in result["fig12"]
-        if 13 in e["components"] and e["heldout_rms"][e["components"].index(13)] < 4
-    ]
-    if result["fig12"]:
-        out.append(
-            "**The paper's Figure 12 claim** (under 4 grey levels RMS with 13 components, on the images "
-            "fitted): met on the training lights of "
-            + (", ".join(f"`{c}`" for c in under4_tr) or "no capture")
-            + "; on held-out lights of "
-            + (", ".join(f"`{c}`" for c in under4_ho) or "no capture")
-            + "."
-        )
-    # cost
-    per_model = {}
-    for r in result["results"]:
-        if r["components"] == 0 and r.get("fit_cpu_seconds_per_mp") is not None:
-            per_model.setdefault(r["model"], []).append(r["fit_cpu_seconds_per_mp"])
-    if per_model:
-        import numpy as np
-
-        med = {m: float(np.median(v)) for m, v in per_model.items()}
-        order = sorted(med, key=med.get)
-        out.append(
-            "**What it costs.** Median fit CPU time per megapixel over the captures (model fit plus "
-            "residual PCA; CPU seconds of this process, which on a shared machine vary less than wall "
-            "time): " + ", ".join(f"`{m}` {med[m]:.0f} s" for m in order) + "."
-        )
-    if stress:
-        fr = stress["failure_rates"]
-        parts = []
-        for sweep, rates in fr.items():
-            bad = sorted(((m, r) for m, r in rates.items() if r > 0), key=lambda t: -t[1])
-            parts.append(
-                f"{sweep}: " + (", ".join(f"`{m}` {r:.0%}" for m, r in bad) if bad else "no failures")
-            )
-        out.append(
-            "**Stress (failure rate = share of a sweep's conditions failed).** " + "; ".join(parts) + "."
-        )
-        best_parts = []
-        for sweep in fr:
-            rs = [r for r in stress["conditions"] if r["sweep"] == sweep and r["heldout_psnr"] is not None]
-            xs = list(dict.fromkeys(r["x"] for r in stress["conditions"] if r["sweep"] == sweep))
-            winners = []
-            for x in xs:
-                b = _best([r for r in rs if r["x"] == x])
-                winners.append("fit error" if b is None else f"{b['method']} {b['heldout_psnr']:.1f}")
-            best_parts.append(f"{sweep}: " + ", ".join(winners))
-        out.append(
-            "A failure is a drop from the method's *own* clean score, so the most accurate method on the "
-            "clean capture has the most to lose. The best method at each condition of each sweep "
-            "(held-out PSNR dB, in the tables' order): " + "; ".join(best_parts) + "."
-        )
-    return out
+    if cap.get("heldout_saturated_frac", 0) > 0.01:
+        facts.append(f"{cap['heldout_saturated_frac']:.1%} of the held-out samples are clipped")
+    return facts
 
 
-def _group_errors(errs):
-    groups: dict = {}
-    for r in errs:
-        groups.setdefault((r["capture"], r["error"]), []).append(r["method"])
-    return groups
-
-
-def _why_lose(result, c, ours, classic) -> str | None:
-    """What the numbers say about a loss (the reasons we can measure, not guesses)."""
-    rows = _rows_of(result, c["id"])
-
-    def psnr(method):
-        r = next((r for r in rows if r["method"] == method and r["heldout_psnr"] is not None), None)
-        return None if r is None else r["heldout_psnr"]
-
-    got = {m: psnr(m) for m in ("paper", "auto", "diffuse", "ptm", "hsh2", "hsh3")}
-    facts = ", ".join(f"{m} {v:.2f}" for m, v in got.items() if v is not None)
-    note = ""
-    if got["paper"] is not None and got["diffuse"] is not None and got["paper"] < got["diffuse"]:
-        note += (
-            " The specular lobe does not help here (paper below diffuse-only): likely because the "
-            "relief's shading and cast shadows, not gloss, are what changes with the light."
-        )
-    if c.get("medium") == "metal":
-        note += (
-            " The coin is bare metal: no Lambertian base, mirror-like highlights and "
-            "interreflection inside the relief. The paper's model spends its parameters on a "
-            "diffuse colour the coin does not have and one lobe around one normal; that is the "
-            "likely reason, not a measured one."
-        )
-    return (
-        f"On `{c['id']}` ({c.get('title') or c.get('medium') or ''}), held-out PSNR without "
-        f"residual: {facts} dB." + note
-    )
-
-
-def _absolute(result) -> list[str]:
-    """Captures no method reproduces well, whatever the ranking says."""
+def losses(result: dict) -> list[str]:
+    """The 'where we lose, and why' sentences, from the numbers of this run."""
     out = []
-    for c in result["captures"]:
-        best = _best(_rows_of(result, c["id"]))
-        if best is not None and best["heldout_rms"] > 10:
+    caps = {c["id"]: c for c in result["captures"]}
+    for s in result["summary"]:
+        rows = _rows_of(result, s["capture"])
+        default = _row(rows, "default")
+        if default is None:
+            continue
+        for m in s["margins"]:
+            if m["best_classic"] is None:
+                continue
+            classic = _row(rows, m["best_classic"])
+            head = (
+                f"`{s['capture']}`, <= {m['budget']:g} B/px: the best classic is `{m['best_classic']}` "
+                f"({m['best_classic_psnr']:.2f} dB, {m['best_classic_bytes_per_pixel']:.0f} B/px)"
+            )
+            if not m["default_within"]:
+                out.append(
+                    f"{head}; the default stores {default['bytes_per_pixel']:.0f} B/px, over the budget "
+                    f"({default['heldout_psnr']:.2f} dB, {m['margin_db']:+.2f} dB)."
+                )
+                continue
+            if m["margin_db"] >= 0:
+                continue
+            facts = why_lose(rows, default, classic, caps.get(s["capture"], {}))
             out.append(
-                f"**No method is good on `{c['id']}`** ({c.get('title') or ''}): the best held-out RMS is "
-                f"{best['heldout_rms']:.1f} grey levels ({best['method']}, {best['heldout_psnr']:.1f} dB). "
-                "Winning the ranking there means being less wrong."
+                f"{head}; the default is {-m['margin_db']:.2f} dB below it"
+                + (": " + "; ".join(facts) if facts else "")
+                + "."
             )
     return out
 
 
-def _overfit(result) -> list[str]:
-    """Where forcing the lobe (``paper``) is worse than letting ``auto`` drop it."""
-    out = []
-    for c in result["captures"]:
-        rows = _rows_of(result, c["id"])
-        p = next((r for r in rows if r["method"] == "paper" and r["heldout_psnr"] is not None), None)
-        a = next((r for r in rows if r["method"] == "auto" and r["heldout_psnr"] is not None), None)
-        if p and a and a["heldout_psnr"] - p["heldout_psnr"] > 0.5:
-            out.append(
-                f"**Model no more than the scene needs:** on `{c['id']}` `auto` keeps the lobe on "
-                f"{a['lobe_frac']:.0%} of pixels and is {a['heldout_psnr'] - p['heldout_psnr']:.2f} dB "
-                "better "
-                "on held-out lights than `paper`, which forces it everywhere (a lobe fitted to noise "
-                "predicts highlights that are not there), at the same bytes per pixel."
-            )
-    return out
-
-
-def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, seconds: float) -> Path:
-    from workflow.evaluate import CLASSIC
-
+def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, seconds: float, skipped) -> Path:
     m = result["machine"]
+    p = result["protocol"]
     lines = [
         "# Evaluation: accuracy on held-out lights, storage, fit time, stability",
         "",
         "Generated by `make evaluate` (`.venv/bin/python -m bench.evaluation_record"
         + (" " + " ".join(argv) if argv else "")
         + "`); do not edit by hand.",
-        f"Run {result['started']} in {seconds:.0f} s on {m['cpu']} ({m['cpus']} cores, "
-        f"{m['memory_gb']} GB, shared with other jobs; load {_f(m.get('load_average_1min_at_start'))} "
-        f"at start), {m['platform']}, Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, "
-        f"numba {m.get('numba') or 'absent'}.",
+        f"Run {result['started']} in {seconds:.0f} s on {m['cpu']} ({m['cpus']} cores, {m['memory_gb']} GB, "
+        f"shared with other jobs; load {_f(m.get('load_average_1min_at_start'))} at start), {m['platform']}, "
+        f"Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, numba {m.get('numba') or 'absent'}.",
         "",
         "Data: JSON and CSV beside the charts in [`figures/evaluation/`](figures/evaluation/). The real "
-        "captures are read from `../shared/data/realrti/` (RealRTI, University of Verona; no licence "
-        "stated, so only these numbers are in the repository, never the photographs).",
+        "captures are read from `../shared/data/realrti/` (RealRTI, University of Verona; no licence stated, "
+        "so only these numbers are in the repository, never the photographs).",
         "",
+    ]
+    if skipped:
+        lines += ["Skipped: " + "; ".join(skipped) + ".", ""]
+    lines += [
         "## Protocol",
         "",
-        f"- Held-out lights: `{result['protocol']['holdout']}`: indices 2, 8, 14, ...; every method is "
-        "fitted on the other lights.",
-        "- The held-out directions are rendered from the in-memory asset exactly as `workflow run` stores "
-        "it (parameter maps rounded to their storage dtypes, residual mean, k residual components "
-        f"quantised to {result['protocol']['coeff_bits']} bits with plane ranges from a pixel sample; the "
-        "residual is kept in float32 between fit and PCA, where the pipeline's work area keeps float16) by "
-        "`paintlight.render.relight`, the renderer `catalog render` uses: the residual, known only at the "
-        "captured lights, is interpolated between them.",
-        "- Scores (`paintlight.metrics`): RMS in 8-bit grey levels after encoding (sRGB for the JPEG/PNG "
-        "captures), PSNR = 20 log10(255 / RMS), SSIM averaged over the held-out images.",
-        f"- Bytes per pixel: {result['protocol']['bytes_per_pixel']}.",
-        "- Fit seconds per megapixel: model fit + residuals + PCA + component selection + projection + "
-        "quantisation, one process (numba may use both cores), no I/O; CPU seconds (charted) and wall "
-        "seconds (tables; inflated by other jobs on the shared machine).",
-        f"- Methods as `--model` names them; `+k<M>` keeps M residual components; the selected M is the "
-        f"fewest meeting {result['protocol']['target_rms']:g} grey levels RMS on the training lights "
-        "(`choose_components`, default target, at most 16).",
+        f"- Held-out lights: `{p['holdout']}`: indices 2, 8, 14, ...",
+        "- Every number is what `workflow run` publishes: the training lights become a capture folder (links "
+        "to the photographs, a `.lp` listing only them), ingested by `workflow.ingest` into a temporary "
+        "home; "
+        "each method is fitted and published there by `workflow.pipeline.run_home` with the serial executor.",
+        "- The held-out lights are rendered from the *published* asset by `Catalog.load_asset` + "
+        "`paintlight.render.relight` (what `catalog render` draws), at the light in the capture's own "
+        "convention, and compared with the held-out photographs decoded by `workflow.pipeline.decode_raw` "
+        "(the pipeline's raw-to-linear rule).",
+        "- Scores (`paintlight.metrics`): RMS in 8-bit grey levels after encoding (sRGB for 8/16-bit files), "
+        "PSNR = 20 log10(255 / RMS), SSIM averaged over the held-out images.",
+        f"- Scored pixels: a uniform grid of at most {p['sample_pixels']} pixels per capture (every pixel of "
+        "the captures here, unless the capture's line below says otherwise).",
+        "- Bytes per pixel, training RMS (`fit_rms`) and fit seconds are read from the published version's "
+        "catalog record; fit seconds are the wall clock of the serial run on a shared machine.",
+        "- Methods: `default` is exactly `Settings()` (the defaults of `workflow run`); a model name is "
+        "`workflow run --model NAME`; `NAME+kM` adds `--components M`.",
         "",
     ]
-    notes = [f"`{c['id']}`: {c['note']}" for c in result["captures"] if c.get("note")]
-    if notes:
-        lines += [
-            "Subsampled for time (every s-th row and column, so each kept sample is an unmodified "
-            "photograph pixel): " + "; ".join(notes) + ".",
-            "",
-        ]
-    lines += ["## Summary: best method per capture", ""]
+    lines += ["## The default against the classics", ""]
     srows = []
     for s in result["summary"]:
-        srows.append(
-            [
-                f"`{s['capture']}`",
-                s["source"],
-                f"{s['best_method']}",
-                _f(s["best_psnr"]),
-                _f(s["best_bytes_per_pixel"], 0),
-                s.get("best_classic", "-"),
-                _f(s.get("best_classic_psnr")),
-                _f(s.get("best_classic_bytes_per_pixel"), 0),
-                s.get("best_at_classic_bytes", "-"),
-                _f(s.get("best_at_classic_bytes_psnr")),
-                _f(s.get("margin_at_classic_bytes_db")),
-            ]
-        )
+        m9, m16 = (s["margins"] + [None, None])[:2]
+        cells = [
+            f"`{s['capture']}`",
+            s["source"],
+            _f(s["default_psnr"]),
+            _f(s["default_bytes_per_pixel"], 0),
+            s["best_method"],
+            _f(s["best_psnr"]),
+        ]
+        for mg in (m9, m16):
+            if mg is None or mg["best_classic"] is None:
+                cells += ["-", "-"]
+            else:
+                cells += [
+                    f"{mg['best_classic']} {mg['best_classic_psnr']:.2f} "
+                    f"({mg['best_classic_bytes_per_pixel']:.0f} B/px)",
+                    _f(mg["margin_db"]) + ("" if mg["default_within"] else " (default over budget)"),
+                ]
+        srows.append(cells)
+    budgets = [mg["budget"] for mg in result["summary"][0]["margins"]] if result["summary"] else [9, 16]
+    heads = ["capture", "source", "default PSNR dB", "default B/px", "best method", "PSNR dB"]
+    for b in budgets:
+        heads += [f"best classic <= {b:g} B/px", "margin dB"]
     lines += [
-        _table(
-            [
-                "capture",
-                "source",
-                "best method",
-                "PSNR dB",
-                "B/px",
-                "best classic",
-                "PSNR dB",
-                "B/px",
-                "best ours at <= classic B/px",
-                "PSNR dB",
-                "margin dB",
-            ],
-            srows,
-        ),
+        _table(heads, srows),
+        "",
+        "'Classic' = the best of `ptm`, `hsh2`, `hsh3`, `rbf` (those the pipeline has) storing at most the "
+        "budget; the margin is the default's held-out PSNR minus that one's (negative: the default loses).",
         "",
     ]
-    lines += [
-        "'Classic' = PTM or HSH without residual (what RTI tools ship). 'Ours' = `paper`, `auto` or "
-        "`diffuse`, with or without residual components, using no more bytes per pixel than that "
-        "classic fit. A negative margin is a loss.",
-        "",
-    ]
-    lines += ["## Reading", ""]
-    lines += [f"- {s}" for s in reading(result, stress)]
+    lines += ["## Where we lose, and why", ""]
+    lost = losses(result)
+    lines += (
+        [f"- {s}" for s in lost]
+        if lost
+        else [
+            "- Nowhere in this run: the default is at or above the best "
+            "classic at every budget on every capture."
+        ]
+    )
+    errs = [r for r in result["results"] if r["error"]]
+    if errs:
+        lines += [f"- `{r['capture']}` `{r['method']}` has no asset: {r['error']}" for r in errs]
     lines += [
         "",
         "## Accuracy against storage and time",
@@ -371,45 +222,59 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
         "",
         "![held-out PSNR against fit time](figures/evaluation/psnr_vs_time.png)",
         "",
-        "## Figure 12 of the paper, reproduced and extended",
-        "",
-        "Held-out (solid) and training-light (dashed) RMS against residual components kept, "
-        "for the paper model. The paper reports under 4 grey levels with 13 components on its "
-        "training images.",
-        "",
-        "![RMS against residual components](figures/evaluation/fig12_components.png)",
-        "",
     ]
-    f12rows = []
-    for e in result["fig12"]:
-        for k, h, t in zip(e["components"], e["heldout_rms"], e["train_rms"], strict=True):
-            f12rows.append([f"`{e['capture']}`", k, _f(h), _f(t)])
-    if f12rows:
+    if result["fig12"]:
+        lines += [
+            "## Figure 12 of the paper, reproduced and extended",
+            "",
+            "Held-out (solid) and training-light (dashed) RMS against residual components kept, for the "
+            "paper "
+            "model, from one published `--components` run per capture (its first k components are the "
+            "`--components k` asset). The paper reports under 4 grey levels with 13 components on its "
+            "training "
+            "images.",
+            "",
+            "![RMS against residual components](figures/evaluation/fig12_components.png)",
+            "",
+        ]
+        f12rows = []
+        for e in result["fig12"]:
+            for k, h, t in zip(e["components"], e["heldout_rms"], e["train_rms"], strict=True):
+                f12rows.append(
+                    [
+                        f"`{e['capture']}`",
+                        str(k) + (" (selected)" if k == e["selected"] else ""),
+                        _f(h),
+                        _f(t),
+                    ]
+                )
         lines += [_table(["capture", "components", "held-out RMS", "training RMS"], f12rows), ""]
     lines += ["## Every method on every capture", ""]
     for c in result["captures"]:
         lines += [
-            f"### `{c['id']}` ({c['source']}; {c.get('medium') or c.get('title') or ''}; "
-            f"{c['width']} x {c['height']} px, {c['n_lights']} lights, {c['light_kind']}, "
-            f"{c['saturated_frac']:.1%} of samples saturated)",
+            f"### `{c['id']}` ({c['source']}; {c.get('medium') or c.get('title') or ''}; {c['width']} x "
+            f"{c['height']} px, {c['n_lights']} lights, {c['light_kind']}, {c['dtype']}, scored on "
+            f"{c['scored_on']}; {c['heldout_saturated_frac']:.1%} of held-out samples clipped)",
             "",
         ]
+        if c.get("note"):
+            lines += [f"Note: {c['note']}.", ""]
         trows = []
         for r in _rows_of(result, c["id"]):
             if r["error"]:
-                trows.append([r["method"], "-", "-", "-", "-", "-", "-", "-", "-", f"error: {r['error']}"])
+                trows.append([r["method"], r["model"]] + ["-"] * 7 + [f"error: {r['error']}"])
                 continue
             trows.append(
                 [
-                    r["method"] + (" (sel)" if r["selected"] else ""),
+                    r["method"],
+                    r["model"],
                     _f(r["heldout_rms"]),
                     _f(r["heldout_psnr"]),
                     _f(r["heldout_ssim"], 3),
                     _f(r["train_rms"]),
                     _f(r["bytes_per_pixel"], 0),
-                    _f(r["fit_cpu_seconds_per_mp"], 0),
+                    str(r["components"]),
                     _f(r["fit_seconds_per_mp"], 0),
-                    _f(r["nonconverged_frac"], 3),
                     "" if r["lobe_frac"] is None else f"lobe on {r['lobe_frac']:.0%} of pixels",
                 ]
             )
@@ -417,14 +282,14 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
             _table(
                 [
                     "method",
+                    "model",
                     "held-out RMS",
                     "PSNR dB",
                     "SSIM",
                     "train RMS",
                     "B/px",
-                    "fit CPU s/MP",
-                    "fit wall s/MP",
-                    "not converged",
+                    "components",
+                    "fit s/MP",
                     "notes",
                 ],
                 trows,
@@ -432,101 +297,93 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
             "",
         ]
     if stress:
-        st = stress["settings"]
-        lines += [
-            "## Stability where methods fail (stress sweeps)",
-            "",
-            f"Synthetic `{st['base']}` capture, {st['width']} x {st['height']} px, seed {st['seed']}; "
-            "one knob turned per sweep, every other knob at its default. A method *fails* a "
-            f"condition on a fit error, any non-finite render, a non-converged fraction more than "
-            f"{st['fail_nonconverged']:.0%} above the clean capture's, or a held-out PSNR more than "
-            f"{st['fail_drop_db']:g} dB below the clean capture's.",
-            "The noise, lights and spread sweeps are scored against the *clean* capture's held-out "
-            "photographs (same painting, default rig and noise): a fit from few lights, or from lights "
-            "all near the axis, must still relight the painting from everywhere the full rig lights it "
-            "(scored on its own near-axis held-out lights, a narrow-spread fit looks better, not worse).",
-            "",
-        ]
-        lines += [_table(["method", "clean PSNR dB"], [[m, _f(v)] for m, v in stress["clean"].items()]), ""]
-        for sweep, spec in st["sweeps"].items():
-            rs = [r for r in stress["conditions"] if r["sweep"] == sweep]
-            xs = list(dict.fromkeys(r["x"] for r in rs))
-            methods = list(dict.fromkeys(_rule(r) for r in rs))
-            trows = []
-            for mth in methods:
-                cells = []
-                for x in xs:
-                    r = next((r for r in rs if _rule(r) == mth and r["x"] == x), None)
-                    if r is None:
-                        cells.append("")
-                    elif r["heldout_psnr"] is None:
-                        cells.append("fit error")
-                    else:
-                        cells.append(_f(r["heldout_psnr"], 1) + (" **x**" if r["failed"] else ""))
-                trows.append([mth, *cells, f"{stress['failure_rates'][sweep].get(mth, 0):.0%}"])
-            xl = [(f"{x:.1%}" if sweep == "saturation" else f"{x:g}") for x in xs]
-            lines += [
-                f"### {sweep}: `{spec['knob']}` ({spec['x_label']})",
-                "",
-                _table(["method", *xl, "failure rate"], trows),
-                "",
-                f"![stress {sweep}](figures/evaluation/stress_{sweep}.png)",
-                "",
-            ]
-        errs = sorted({r["error"] for r in stress["conditions"] if r["error"]})
-        if errs:
-            lines += ["Fit errors met in the sweeps:", ""] + [f"- {e}" for e in errs] + [""]
-    lines += [
-        "## How to read the classic baselines",
-        "",
-        f"The classic models ({', '.join(CLASSIC)}) are fitted by the same kernel interface and scored "
-        "through the same renderer; like every asset they keep the mean residual at the captured "
-        "lights (per-painting data, 0 bytes per pixel). Their coefficient maps are stored as "
-        "float32 (`catalog.store.storage_dtype`), which is why they cost more bytes per pixel than "
-        "the paper model's float16 colours.",
-        "",
-    ]
+        lines += _stress_section(stress)
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-def _rule(r):
-    from workflow.evaluate_stress import _rule_name
+def _stress_section(stress: dict) -> list[str]:
+    st = stress["settings"]
+    lines = [
+        "## Stability where methods fail (stress sweeps)",
+        "",
+        f"Synthetic `{st['base']}` capture, {st['width']} x {st['height']} px, seed {st['seed']}, on the "
+        "same "
+        "path (written as `workflow synth` writes it, ingested, published, rendered); one knob turned per "
+        "sweep. A method *fails* a condition on a fit error, any non-finite render, a non-converged "
+        "fraction "
+        f"more than {st['fail_nonconverged']:.0%} above the clean capture's, or a held-out PSNR more than "
+        f"{st['fail_drop_db']:g} dB below the clean capture's. The noise, lights and spread sweeps are "
+        "scored "
+        "against the *clean* capture's held-out photographs.",
+        "",
+        _table(["method", "clean PSNR dB"], [[m, _f(v)] for m, v in stress["clean"].items()]),
+        "",
+    ]
+    for sweep, spec in st["sweeps"].items():
+        rs = [r for r in stress["conditions"] if r["sweep"] == sweep]
+        xs = list(dict.fromkeys(r["x"] for r in rs))
+        trows = []
+        for mth in dict.fromkeys(r["method"] for r in rs):
+            cells = []
+            for x in xs:
+                r = next((r for r in rs if r["method"] == mth and r["x"] == x), None)
+                if r is None:
+                    cells.append("")
+                elif r["heldout_psnr"] is None:
+                    cells.append("fit error")
+                else:
+                    cells.append(_f(r["heldout_psnr"], 1) + (" **x**" if r["failed"] else ""))
+            trows.append([mth, *cells, f"{stress['failure_rates'][sweep].get(mth, 0):.0%}"])
+        xl = [(f"{x:.1%}" if sweep == "saturation" else f"{x:g}") for x in xs]
+        lines += [
+            f"### {sweep}: `{spec['knob']}` ({spec['x_label']})",
+            "",
+            _table(["method", *xl, "failure rate"], trows),
+            "",
+            f"![stress {sweep}](figures/evaluation/stress_{sweep}.png)",
+            "",
+        ]
+    errs = sorted({r["error"] for r in stress["conditions"] if r["error"]})
+    if errs:
+        lines += ["Fit errors met in the sweeps:", ""] + [f"- {e}" for e in errs] + [""]
+    return lines
 
-    return _rule_name(r)
 
+def real_sources(root: Path) -> list:
+    """The real captures, read as ``workflow ingest --drop-below-horizon`` reads them.
 
-def load_real(root: Path) -> list:
-    """The real captures, read by ``workflow.capture`` / ``workflow.imageio`` as ingest reads them.
-
-    One RealRTI capture (item7) lists a grazing light a hair below the horizon (z = -0.0012, a
-    calibration wobble of 0.07 degrees), which ``workflow ingest`` refuses by default; it is read
-    here as ``workflow ingest --drop-below-horizon`` reads it: that light is left out, and the
-    capture's note (and so docs/evaluation.md) says which.
+    One RealRTI capture (item7) lists a grazing light a hair below the horizon (z = -0.0012), which
+    ``workflow ingest`` refuses by default; with the flag that light is left out, and the capture's
+    note (and so docs/evaluation.md) says which.
     """
     from workflow import evaluate as ev
 
-    caps = [
-        ev.load_folder(folder, source="real", drop_below_horizon=True)
-        for folder in sorted(p for p in root.iterdir() if p.is_dir() and any(p.glob("*.lp")))
-    ]
-    for cap in caps:
-        title, medium = REAL_TITLES.get(cap.id, (None, None))
-        cap.metadata.setdefault("title", title)
-        cap.metadata.setdefault("medium", medium)
-    return caps
+    out = []
+    for folder in sorted(p for p in root.iterdir() if p.is_dir() and any(p.glob("*.lp"))):
+        title, medium = REAL_TITLES.get(folder.name, (None, None))
+        out.append(
+            ev.CaptureSource(folder, "real", drop_below_horizon=True, info={"title": title, "medium": medium})
+        )
+    return out
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="small sizes, few methods (smoke run)")
-    parser.add_argument("--max-pixels", type=int, default=None, help="subsample real captures above this")
     parser.add_argument(
-        "--synth-max-pixels", type=int, default=30000, help="subsample the synthetic captures above this"
+        "--quick", action="store_true", help="small synthetic captures, few methods (smoke run)"
     )
-    parser.add_argument("--synth-size", type=int, nargs=2, default=(384, 288), metavar=("W", "H"))
+    parser.add_argument(
+        "--methods", default=None, help="comma list (default: default and every --model name)"
+    )
+    parser.add_argument("--sample-pixels", type=int, default=None, help="scored pixels per capture (grid)")
+    parser.add_argument("--synth-size", type=int, nargs=2, default=(192, 144), metavar=("W", "H"))
     parser.add_argument("--no-real", action="store_true")
+    parser.add_argument("--no-synthetic", action="store_true")
     parser.add_argument("--no-stress", action="store_true")
+    parser.add_argument(
+        "--full-stress", action="store_true", help="every sweep value (default: the short sweeps)"
+    )
     parser.add_argument("--docs", default=str(DOCS), help="docs folder to write (default the repository's)")
     parser.add_argument(
         "--from-json",
@@ -535,66 +392,92 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     argv = sys.argv[1:] if argv is None else list(argv)
+    docs = Path(args.docs)
+    fig = docs / "figures" / "evaluation"
     if args.from_json:
-        import json
-
-        fig = Path(args.docs) / "figures" / "evaluation"
         result = json.loads((fig / "results.json").read_text())
         sp = fig / "stress.json"
         stress = json.loads(sp.read_text()) if sp.is_file() else None
-        run = result.get("record", {})
+        rec = result.get("record", {})
         out = write_markdown(
             result,
             stress,
-            Path(args.docs) / "evaluation.md",
-            argv=run.get("argv", []),
-            seconds=run.get("seconds", result["seconds"]),
+            docs / "evaluation.md",
+            argv=rec.get("argv", []),
+            seconds=rec.get("seconds", result["seconds"]),
+            skipped=rec.get("skipped", []),
         )
         print(f"evaluation: {out} rewritten from {fig}/results.json")
         return 0
 
     from paintlight import synth
     from workflow import evaluate as ev
+    from workflow import evaluate_report as rep
     from workflow import evaluate_stress as st
 
-    docs = Path(args.docs)
-    fig = docs / "figures" / "evaluation"
     fig.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    last = {"stage": None}
 
     def progress(stage, done, total):
-        print(f"  [{time.perf_counter() - t0:6.1f} s] {stage} ({done}/{total})", file=sys.stderr, flush=True)
+        if stage != last["stage"]:
+            last["stage"] = stage
+            print(
+                f"  [{time.perf_counter() - t0:6.1f} s] {stage} ({done}/{total})", file=sys.stderr, flush=True
+            )
 
-    if args.quick:
-        specs = ev.parse_methods(["ptm", "hsh3", "paper", "auto"], [0, "sel"])
-        size, max_px = (96, 72), args.max_pixels or 96 * 72
+    if args.methods:
+        methods = ev.parse_methods(args.methods)
+    elif args.quick:
+        methods = ev.parse_methods(
+            ",".join(m for m in ("default", "ptm", "hsh3", "paper") if m == "default" or m in ev.models())
+        )
     else:
-        specs = ev.parse_methods(None, ev.DEFAULT_COMPONENTS)
-        size, max_px = tuple(args.synth_size), args.max_pixels
-    synth_px = max_px if args.quick else args.synth_max_pixels
-    captures = [ev.from_synth(c).subsample(synth_px) for c in synth.make_collection(*size)]
-    if not args.no_real:
-        if REALRTI.is_dir():
-            captures += load_real(REALRTI)
+        methods = ev.parse_methods(None)
+    size = (64, 48) if args.quick else tuple(args.synth_size)
+    sample = args.sample_pixels or ev.DEFAULT_SAMPLE_PIXELS
+    skipped = []
+    with tempfile.TemporaryDirectory(prefix="paintlight-record-") as tmp:
+        sources = []
+        if args.no_synthetic:
+            skipped.append("the synthetic set (--no-synthetic)")
         else:
+            sources += [ev.write_synthetic(c, Path(tmp)) for c in synth.make_collection(*size)]
+        if args.no_real:
+            skipped.append("the real captures (--no-real)")
+        elif REALRTI.is_dir():
+            sources += real_sources(REALRTI)
+        else:
+            skipped.append(f"the real captures: {REALRTI.resolve()} not found")
             print(f"note: {REALRTI} not found; real captures skipped", file=sys.stderr)
-    result = ev.run_evaluation(captures, specs, max_pixels=max_px, progress=progress)
+        result = ev.run_evaluation(
+            sources,
+            methods,
+            sample_pixels=sample,
+            fig12_components=(0, 1, 2, 4, 8, 13) if args.quick else ev.FIG12_COMPONENTS,
+            progress=progress,
+        )
+    t_eval = time.perf_counter() - t0
     result["command"] = "make evaluate  # = .venv/bin/python -m bench.evaluation_record " + " ".join(argv)
-    ev.write_outputs(result, fig)
+    rep.write_outputs(result, fig)
     stress = None
     if not args.no_stress:
-        sspecs = ev.parse_methods(None, [0, "sel"])
-        size_st = (48, 36) if args.quick else (64, 48)
         stress = st.run_stress(
-            sspecs, quick=args.quick, width=size_st[0], height=size_st[1], progress=progress
+            methods,
+            quick=args.quick or not args.full_stress,
+            width=48 if args.quick else 64,
+            height=36 if args.quick else 48,
+            progress=progress,
         )
         st.write_stress(stress, fig)
+    else:
+        skipped.append("the stress sweeps (--no-stress)")
     seconds = time.perf_counter() - t0
     # how the record was made, so --from-json can rewrite the page without rerunning
-    result["record"] = {"argv": argv, "seconds": seconds}
-    ev.write_json(result, fig / "results.json")
-    out = write_markdown(result, stress, docs / "evaluation.md", argv=argv, seconds=seconds)
-    print(f"evaluation: {out} and {fig}/ written in {seconds:.0f} s")
+    result["record"] = {"argv": argv, "seconds": seconds, "evaluation_seconds": t_eval, "skipped": skipped}
+    rep.write_json(result, fig / "results.json")
+    out = write_markdown(result, stress, docs / "evaluation.md", argv=argv, seconds=seconds, skipped=skipped)
+    print(f"evaluation: {out} and {fig}/ written in {seconds:.0f} s (evaluation {t_eval:.0f} s)")
     return 0
 
 

@@ -60,7 +60,9 @@ def test_default_equals_workflow_run_asset_rendered_by_catalog_render(tmp_path, 
     for i in split.test:
         out = tmp_path / f"l{i}.exr"
         light = ",".join(repr(float(v)) for v in spec.lights[i])
-        res = run.invoke(catalog_main, ["render", spec.id, "--light", light, "-o", str(out), "--home", str(home)])
+        res = run.invoke(
+            catalog_main, ["render", spec.id, "--light", light, "-o", str(out), "--home", str(home)]
+        )
         assert res.exit_code == 0, res.output
         ch, _ = read_exr(out)
         preds.append(np.stack([ch["R"], ch["G"], ch["B"]], axis=-1))
@@ -103,8 +105,9 @@ def test_protocol_rows_and_record_numbers(oil_result):
         assert r["fit_seconds_per_mp"] == pytest.approx(r["fit_seconds"] / (W * H / 1e6))
     assert by["paper+k4"]["components"] == 4
     # four 8-bit coefficient planes on top of the paper model's maps (one bytes definition)
-    assert by["paper+k4"]["bytes_per_pixel"] == pytest.approx(by["paper"]["bytes_per_pixel"]
-                                                              - by["paper"]["components"] + 4)
+    assert by["paper+k4"]["bytes_per_pixel"] == pytest.approx(
+        by["paper"]["bytes_per_pixel"] - by["paper"]["components"] + 4
+    )
     # the oil is glossy: the lobe model relights it better than PTM, in fewer bytes
     assert by["paper"]["heldout_psnr"] > by["ptm"]["heldout_psnr"] + 3
     assert by["paper"]["bytes_per_pixel"] < by["ptm"]["bytes_per_pixel"]
@@ -122,9 +125,21 @@ def test_fig12_counts_equal_the_published_component_runs(oil_result):
 
 def test_margins_against_the_best_classic_within_each_budget():
     rows = [
-        {"capture": "c", "source": "s", "method": m, "heldout_psnr": p, "heldout_rms": 1.0, "bytes_per_pixel": b}
-        for m, p, b in [("default", 30.0, 12.0), ("ptm", 31.0, 18.0), ("hsh2", 28.0, 12.0), ("rbf", 29.5, 9.0),
-                        ("paper", 33.0, 23.0)]
+        {
+            "capture": "c",
+            "source": "s",
+            "method": m,
+            "heldout_psnr": p,
+            "heldout_rms": 1.0,
+            "bytes_per_pixel": b,
+        }
+        for m, p, b in [
+            ("default", 30.0, 12.0),
+            ("ptm", 31.0, 18.0),
+            ("hsh2", 28.0, 12.0),
+            ("rbf", 29.5, 9.0),
+            ("paper", 33.0, 23.0),
+        ]
     ]
     (s,) = rep.summarise(rows)
     m9, m16 = s["margins"]
@@ -139,7 +154,10 @@ def test_scoring_on_a_pixel_grid_is_the_full_images_subsampled(oil):
     split = ev.split_capture(oil)
     grid = ev.PixelGrid.for_capture(H, W, 300)
     assert grid.stride == 2 and grid.n_pixels <= 300 * 1.2
-    assert ev.PixelGrid.for_capture(10_000, 10_000, ev.DEFAULT_SAMPLE_PIXELS).n_pixels <= ev.DEFAULT_SAMPLE_PIXELS
+    assert (
+        ev.PixelGrid.for_capture(10_000, 10_000, ev.DEFAULT_SAMPLE_PIXELS).n_pixels
+        <= ev.DEFAULT_SAMPLE_PIXELS
+    )
     full, _ = ev.read_heldout(split, ev.PixelGrid.for_capture(H, W, None))
     sub, _ = ev.read_heldout(split, grid, band_rows=7)  # bands that do not divide the stride
     np.testing.assert_array_equal(sub, full[:, 1::2, 1::2])
@@ -148,7 +166,12 @@ def test_scoring_on_a_pixel_grid_is_the_full_images_subsampled(oil):
 def test_outputs_have_the_documented_fields(oil_result, tmp_path):
     files = rep.write_outputs(oil_result, tmp_path)
     assert {p.name for p in files.values()} == {
-        "results.json", "results.csv", "psnr_vs_bytes.png", "psnr_vs_time.png", "fig12_components.png"}
+        "results.json",
+        "results.csv",
+        "psnr_vs_bytes.png",
+        "psnr_vs_time.png",
+        "fig12_components.png",
+    }
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["fields"] == list(ev.RESULT_FIELDS)
     assert all(set(r) == set(ev.RESULT_FIELDS) for r in data["results"])
@@ -178,8 +201,10 @@ def test_command_quick_on_a_written_collection(tmp_path):
     coll = tmp_path / "coll"
     write_capture(synth.make_oil(32, 24, seed=2), coll / "oil")
     out = tmp_path / "out"
-    res = CliRunner().invoke(main, ["evaluate", str(coll), "--quick", "--quiet", "--methods", "ptm,paper",
-                                    "--no-fig12", "-o", str(out)])
+    res = CliRunner().invoke(
+        main,
+        ["evaluate", str(coll), "--quick", "--quiet", "--methods", "ptm,paper", "--no-fig12", "-o", str(out)],
+    )
     assert res.exit_code == 0, res.output
     data = json.loads((out / "results.json").read_text())
     by = _by(data)

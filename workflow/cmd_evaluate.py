@@ -33,30 +33,75 @@ def _progress(quiet: bool):
 
 @click.command("evaluate")
 @click.argument("collection", required=False, type=click.Path(path_type=Path))
-@click.option("-o", "--out", "out", required=True, type=click.Path(path_type=Path), metavar="DIR",
-              help="Folder for results.json, results.csv and the charts (created).")
-@click.option("--holdout-every", default=6, show_default=True, type=click.IntRange(2, None),
-              help="Hold out every N-th light, starting at index 2 (the shared protocol).")
-@click.option("--methods", multiple=True, metavar="M[,M...]",
-              help="Comma list of `default` (exactly the settings of `workflow run`), --model names, "
-              "and <model>+k<M> (--components M). Default: default and every --model name.")
-@click.option("--sample-pixels", type=click.IntRange(1, None), default=None, metavar="N",
-              help="Score each capture on a uniform grid of at most N pixels (default 1000000; "
-              "smaller captures are scored on every pixel).")
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(path_type=Path),
+    metavar="DIR",
+    help="Folder for results.json, results.csv and the charts (created).",
+)
+@click.option(
+    "--holdout-every",
+    default=6,
+    show_default=True,
+    type=click.IntRange(2, None),
+    help="Hold out every N-th light, starting at index 2 (the shared protocol).",
+)
+@click.option(
+    "--methods",
+    multiple=True,
+    metavar="M[,M...]",
+    help="Comma list of `default` (exactly the settings of `workflow run`), --model names, "
+    "and <model>+k<M> (--components M). Default: default and every --model name.",
+)
+@click.option(
+    "--sample-pixels",
+    type=click.IntRange(1, None),
+    default=None,
+    metavar="N",
+    help="Score each capture on a uniform grid of at most N pixels (default 1000000; "
+    "smaller captures are scored on every pixel).",
+)
 @click.option("--only", multiple=True, metavar="ID", help="Evaluate only these captures of the collection.")
-@click.option("--drop-below-horizon", is_flag=True,
-              help="Leave out lights with z <= 0, as `workflow ingest --drop-below-horizon` does.")
+@click.option(
+    "--drop-below-horizon",
+    is_flag=True,
+    help="Leave out lights with z <= 0, as `workflow ingest --drop-below-horizon` does.",
+)
 @click.option("--no-fig12", is_flag=True, help="Skip the Figure 12 curve (paper model, residual components).")
-@click.option("--stress", is_flag=True,
-              help="Also run the synthetic stress sweeps (stress.json/.csv, stress_*.png).")
-@click.option("--stress-base", type=click.Choice(["dome", "oil"]), default="dome", show_default=True,
-              help="Synthetic capture the stress sweeps start from.")
-@click.option("--quick", is_flag=True,
-              help=f"Smoke run: methods {', '.join(QUICK_METHODS)} (those that exist), at most "
-              f"{QUICK_SAMPLE_PIXELS} scored pixels per capture, a short Figure 12, shorter sweeps.")
+@click.option(
+    "--stress", is_flag=True, help="Also run the synthetic stress sweeps (stress.json/.csv, stress_*.png)."
+)
+@click.option(
+    "--stress-base",
+    type=click.Choice(["dome", "oil"]),
+    default="dome",
+    show_default=True,
+    help="Synthetic capture the stress sweeps start from.",
+)
+@click.option(
+    "--quick",
+    is_flag=True,
+    help=f"Smoke run: methods {', '.join(QUICK_METHODS)} (those that exist), at most "
+    f"{QUICK_SAMPLE_PIXELS} scored pixels per capture, a short Figure 12, shorter sweeps.",
+)
 @click.option("--quiet", is_flag=True, help="No progress lines.")
-def evaluate(collection, out, holdout_every, methods, sample_pixels, only, drop_below_horizon, no_fig12, stress,
-             stress_base, quick, quiet):
+def evaluate(
+    collection,
+    out,
+    holdout_every,
+    methods,
+    sample_pixels,
+    only,
+    drop_below_horizon,
+    no_fig12,
+    stress,
+    stress_base,
+    quick,
+    quiet,
+):
     """Score methods on held-out lights of every capture in COLLECTION, on the pipeline's own path.
 
     For each capture, every 6th light (indices 2, 8, 14, ...) is held out; the other lights are
@@ -89,7 +134,10 @@ def evaluate(collection, out, holdout_every, methods, sample_pixels, only, drop_
     written = {}
     if sources:
         result = ev.run_evaluation(
-            sources, specs, holdout_every=holdout_every, sample_pixels=sample_pixels,
+            sources,
+            specs,
+            holdout_every=holdout_every,
+            sample_pixels=sample_pixels,
             fig12_components=None if no_fig12 else (QUICK_FIG12 if quick else ev.FIG12_COMPONENTS),
             progress=report,
         )
@@ -105,8 +153,10 @@ def evaluate(collection, out, holdout_every, methods, sample_pixels, only, drop_
                 line += f"; default {s['default_psnr']:.2f} dB at {s['default_bytes_per_pixel']:.0f} B/px"
             for mg in s["margins"]:
                 if mg["margin_db"] is not None:
-                    line += (f"; vs best classic <= {mg['budget']:g} B/px ({mg['best_classic']}) "
-                             f"{mg['margin_db']:+.2f} dB")
+                    line += (
+                        f"; vs best classic <= {mg['budget']:g} B/px ({mg['best_classic']}) "
+                        f"{mg['margin_db']:+.2f} dB"
+                    )
             click.echo(line)
         for r in result["results"]:
             if r["error"]:
@@ -114,8 +164,15 @@ def evaluate(collection, out, holdout_every, methods, sample_pixels, only, drop_
     if stress:
         from workflow import evaluate_stress as st
 
-        sres = st.run_stress(specs, base=stress_base, quick=quick, width=48 if quick else 64,
-                             height=36 if quick else 48, holdout_every=holdout_every, progress=report)
+        sres = st.run_stress(
+            specs,
+            base=stress_base,
+            quick=quick,
+            width=48 if quick else 64,
+            height=36 if quick else 48,
+            holdout_every=holdout_every,
+            progress=report,
+        )
         written.update(st.write_stress(sres, out))
         for sweep, rates in sres["failure_rates"].items():
             worst = ", ".join(f"{m} {r:.0%}" for m, r in rates.items() if r > 0) or "none"

@@ -159,7 +159,9 @@ class CaptureSource:
         return Path(os.path.abspath(self.folder)).name
 
 
-def write_synthetic(sc, root: Path, source: str = "synthetic", capture_id: str | None = None) -> CaptureSource:
+def write_synthetic(
+    sc, root: Path, source: str = "synthetic", capture_id: str | None = None
+) -> CaptureSource:
     """Write a ``paintlight.synth.SynthCapture`` with the writer ``workflow synth`` uses.
 
     The capture goes to ``root/<id>`` in its own file format (``sc.file_format``).
@@ -173,8 +175,12 @@ def write_synthetic(sc, root: Path, source: str = "synthetic", capture_id: str |
     return CaptureSource(folder, source=source, info=info)
 
 
-def collection_sources(collection: Path, source: str = "collection", only: Sequence[str] | None = None,
-                       drop_below_horizon: bool = False) -> list[CaptureSource]:
+def collection_sources(
+    collection: Path,
+    source: str = "collection",
+    only: Sequence[str] | None = None,
+    drop_below_horizon: bool = False,
+) -> list[CaptureSource]:
     """Every capture folder of a collection (``workflow.capture.discover_collection``), by name.
 
     A folder that looks like a capture but is not (images, no ``.lp``) is an error here, as in
@@ -188,8 +194,9 @@ def collection_sources(collection: Path, source: str = "collection", only: Seque
     if only:
         folders = [p for p in folders if p.name in set(only)]
         if not folders:
-            raise InputError(f"none of the captures {', '.join(only)} is in the collection",
-                             path=str(collection))
+            raise InputError(
+                f"none of the captures {', '.join(only)} is in the collection", path=str(collection)
+            )
     return [CaptureSource(Path(p), source, drop_below_horizon) for p in sorted(folders)]
 
 
@@ -221,8 +228,10 @@ def split_capture(src: CaptureSource, every: int = 6, first: int = 2) -> Split:
     spec = validate_capture(src.folder, drop_below_horizon=src.drop_below_horizon)
     train, test = holdout_split(spec.n_lights, every=every, first=first)
     if len(test) == 0:
-        raise InputError(f"{spec.n_lights} lights: too few to hold any out (every {every} from {first})",
-                         path=str(spec.lp_path))
+        raise InputError(
+            f"{spec.n_lights} lights: too few to hold any out (every {every} from {first})",
+            path=str(spec.lp_path),
+        )
     return Split(spec, np.asarray(train, np.intp), np.asarray(test, np.intp))
 
 
@@ -323,12 +332,14 @@ class PixelGrid:
         h, w = self.shape
         if self.stride == 1:
             return f"every pixel ({w} x {h})"
-        return (f"every {self.stride}th row and column from {self.offset} ({w} x {h} = {h * w} of "
-                f"{self.width * self.height} pixels)")
+        return (
+            f"every {self.stride}th row and column from {self.offset} ({w} x {h} = {h * w} of "
+            f"{self.width * self.height} pixels)"
+        )
 
 
 def read_heldout(split: Split, grid: PixelGrid, band_rows: int = 256) -> tuple[np.ndarray, float]:
-    """The held-out photographs at the grid's pixels, linear: ``(N, h, w, C)`` float32, and the saturated fraction.
+    """The held-out photographs at the grid's pixels, linear ``(N, h, w, C)`` float32; the clipped fraction.
 
     One photograph at a time, band by band (``workflow.imageio.iter_bands``), converted by
     ``workflow.pipeline.decode_raw``: memory is the scored sample plus one band (one image for
@@ -356,16 +367,24 @@ def read_heldout(split: Split, grid: PixelGrid, band_rows: int = 256) -> tuple[n
             filled += values.shape[0]
             n_sat += int(np.count_nonzero(sat))
         if filled != h:
-            raise InputError(f"read {filled} rows of the scored grid, expected {h}", path=str(spec.image_paths[i]))
+            raise InputError(
+                f"read {filled} rows of the scored grid, expected {h}", path=str(spec.image_paths[i])
+            )
     return out, n_sat / max(out.size, 1)
 
 
 def render_heldout(asset, lights: np.ndarray, grid: PixelGrid, components: int | None = None) -> np.ndarray:
-    """``paintlight.render.relight`` (what ``catalog render`` draws) at each light, on the grid: ``(N, h, w, C)``."""
+    """``paintlight.render.relight`` (what ``catalog render`` draws) at each light, on the grid.
+
+    Returns ``(N, h, w, C)`` float32 linear.
+    """
     from paintlight import render
 
     return np.stack(
-        [render.relight(asset, light, rows=grid.rows, cols=grid.cols, components=components) for light in lights]
+        [
+            render.relight(asset, light, rows=grid.rows, cols=grid.cols, components=components)
+            for light in lights
+        ]
     )
 
 
@@ -444,8 +463,9 @@ class CaptureRun:
         root = Path(self._tmp.name)
         self._home = root / "home"
         try:
-            self._capture = ingest_training(self.split, self._home, root / "collection",
-                                            self.src.drop_below_horizon)
+            self._capture = ingest_training(
+                self.split, self._home, root / "collection", self.src.drop_below_horizon
+            )
             self._obs, self.heldout_saturated_frac = read_heldout(self.scored, self.grid)
         except BaseException:
             self.__exit__(None, None, None)
@@ -505,7 +525,7 @@ class CaptureRun:
         }
 
     def row(self, method: Method) -> dict:
-        """Fit (via :meth:`publish`), render the held-out lights and score: one row of :data:`RESULT_FIELDS`."""
+        """Fit (:meth:`publish`), render the held-out lights, score: one row of :data:`RESULT_FIELDS`."""
         spec = self.split.spec
         base = self.base_row(method)
         try:
@@ -519,16 +539,22 @@ class CaptureRun:
         m = rec.metrics
         lobe = asset.params.get("lobe")
         conv = m.extra.get("converged_fraction")
-        return base | score(pred, self._obs, spec.colorspace) | {
-            "components": int(rec.components),
-            "train_rms": m.fit_rms,
-            "bytes_per_pixel": m.bytes_per_pixel,
-            "fit_seconds": m.fit_seconds,
-            "fit_seconds_per_mp": None if m.fit_seconds is None else m.fit_seconds / (base["pixels"] / 1e6),
-            "nonconverged_frac": None if conv is None else 1.0 - float(conv),
-            "lobe_frac": None if lobe is None else float(np.mean(np.asarray(lobe) > 0)),
-            "version": version,
-        }
+        return (
+            base
+            | score(pred, self._obs, spec.colorspace)
+            | {
+                "components": int(rec.components),
+                "train_rms": m.fit_rms,
+                "bytes_per_pixel": m.bytes_per_pixel,
+                "fit_seconds": m.fit_seconds,
+                "fit_seconds_per_mp": None
+                if m.fit_seconds is None
+                else m.fit_seconds / (base["pixels"] / 1e6),
+                "nonconverged_frac": None if conv is None else 1.0 - float(conv),
+                "lobe_frac": None if lobe is None else float(np.mean(np.asarray(lobe) > 0)),
+                "version": version,
+            }
+        )
 
     def fig12(self, components: Sequence[int], selected: int | None = None) -> dict | None:
         """Held-out and training RMS against residual components kept, for :data:`FIG12_MODEL`.
@@ -547,10 +573,16 @@ class CaptureRun:
         version, rec = self.publish(Settings(model=FIG12_MODEL, components=kmax))
         asset = self.load(version)
         kept = int(rec.components)
-        ks = sorted({k for k in components if k <= kept} | ({selected} if selected is not None and selected <= kept else set()))
+        ks = sorted(
+            {k for k in components if k <= kept}
+            | ({selected} if selected is not None and selected <= kept else set())
+        )
         held = [
-            score(render_heldout(asset, self.scored.test_lights, self.grid, components=k), self._obs,
-                  spec.colorspace)["heldout_rms"]
+            score(
+                render_heldout(asset, self.scored.test_lights, self.grid, components=k),
+                self._obs,
+                spec.colorspace,
+            )["heldout_rms"]
             for k in ks
         ]
         curve = list(rec.metrics.extra.get("rms_by_components") or [])
@@ -630,9 +662,15 @@ def evaluate_capture(
     if test_source is not None:
         test_split = split_capture(test_source, holdout_every, holdout_first)
         t = test_split.spec
-        if (t.height, t.width, t.channels, t.light_kind) != (spec.height, spec.width, spec.channels, spec.light_kind):
-            raise InputError("the test capture must have the same size, channels and kind of lights",
-                             path=str(t.folder))
+        if (t.height, t.width, t.channels, t.light_kind) != (
+            spec.height,
+            spec.width,
+            spec.channels,
+            spec.light_kind,
+        ):
+            raise InputError(
+                "the test capture must have the same size, channels and kind of lights", path=str(t.folder)
+            )
     grid = PixelGrid.for_capture(spec.height, spec.width, sample_pixels)
     rows: list[dict] = []
     fig12 = None
@@ -651,7 +689,9 @@ def evaluate_capture(
             rows.append(run.row(m))
         if fig12_components and FIG12_MODEL in models():
             progress(f"{spec.id}: figure 12", len(methods), len(methods) + 1)
-            sel = next((r["components"] for r in rows if r["method"] == FIG12_MODEL and r["error"] is None), None)
+            sel = next(
+                (r["components"] for r in rows if r["method"] == FIG12_MODEL and r["error"] is None), None
+            )
             try:
                 fig12 = run.fig12(fig12_components, sel)
             except PaintlightError:
@@ -681,8 +721,13 @@ def run_evaluation(
     caps, rows, fig12 = [], [], []
     for src in sources:
         info, r, f = evaluate_capture(
-            src, methods, holdout_every=holdout_every, holdout_first=holdout_first,
-            sample_pixels=sample_pixels, fig12_components=fig12_components, record_errors=record_errors,
+            src,
+            methods,
+            holdout_every=holdout_every,
+            holdout_first=holdout_first,
+            sample_pixels=sample_pixels,
+            fig12_components=fig12_components,
+            record_errors=record_errors,
             progress=progress,
         )
         caps.append(info)
@@ -700,7 +745,8 @@ def run_evaluation(
             "holdout_first": holdout_first,
             "path": "training lights -> capture folder (symlinks + .lp) -> workflow.ingest -> "
             "workflow.pipeline.run_home(Settings, SerialExecutor) -> published version",
-            "render": "Catalog.load_asset + paintlight.render.relight at the held-out light (as catalog render)",
+            "render": "Catalog.load_asset + paintlight.render.relight at the held-out light "
+            "(as catalog render)",
             "photographs": "workflow.pipeline.decode_raw (the pipeline's raw-to-linear rule)",
             "metrics": "RMS of 255*encode(clip(render)) - 255*encode(photo) over scored pixels, channels and "
             "held-out lights; PSNR = 20 log10(255/RMS); SSIM averaged over held-out images",

@@ -45,8 +45,9 @@ def _grid(n: int) -> tuple[int, int]:
     return int(math.ceil(n / cols)), cols
 
 
-def chart_psnr_vs(rows: Sequence[dict], xkey: str, xlabel: str, path: Path, *, logx: bool = False,
-                  title: str = "") -> Path:
+def chart_psnr_vs(
+    rows: Sequence[dict], xkey: str, xlabel: str, path: Path, *, logx: bool = False, title: str = ""
+) -> Path:
     """One panel per capture: held-out PSNR against ``xkey``, one point per method, Pareto front.
 
     The front (no other method has fewer ``xkey`` and a higher PSNR) is a step line with ringed
@@ -60,14 +61,29 @@ def chart_psnr_vs(rows: Sequence[dict], xkey: str, xlabel: str, path: Path, *, l
     st = styles(methods)
     nr, nc = _grid(max(1, len(caps)))
     fig, axes = pyplot.subplots(nr, nc, figsize=(4.6 * nc, 3.6 * nr + 0.8), squeeze=False)
-    for ax in axes.ravel()[len(caps):]:
+    for ax in axes.ravel()[len(caps) :]:
         ax.axis("off")
     for ax, cap in zip(axes.ravel(), caps, strict=False):
-        rs = [r for r in rows if r["capture"] == cap and r.get(xkey) is not None
-              and r.get("heldout_psnr") is not None and (not logx or r[xkey] > 0)]
+        rs = [
+            r
+            for r in rows
+            if r["capture"] == cap
+            and r.get(xkey) is not None
+            and r.get("heldout_psnr") is not None
+            and (not logx or r[xkey] > 0)
+        ]
         for r in rs:
             colour, marker = st[r["method"]]
-            ax.scatter(r[xkey], r["heldout_psnr"], color=colour, marker=marker, s=32, zorder=3)
+            # later methods drawn smaller and on top: two methods at one point both stay visible
+            i = methods.index(r["method"])
+            ax.scatter(
+                r[xkey],
+                r["heldout_psnr"],
+                color=colour,
+                marker=marker,
+                s=max(12, 64 - 8 * i),
+                zorder=3 + i / len(methods),
+            )
         if rs:
             idx = pareto_front([(r[xkey], r["heldout_psnr"]) for r in rs])
             fx = [rs[i][xkey] for i in idx]
@@ -81,9 +97,7 @@ def chart_psnr_vs(rows: Sequence[dict], xkey: str, xlabel: str, path: Path, *, l
         ax.set_ylabel("held-out PSNR (dB)", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
-    handles = [
-        pyplot.Line2D([], [], color=st[m][0], marker=st[m][1], ls="none", label=m) for m in methods
-    ]
+    handles = [pyplot.Line2D([], [], color=st[m][0], marker=st[m][1], ls="none", label=m) for m in methods]
     handles.append(pyplot.Line2D([], [], color="k", marker="o", mfc="none", lw=0.8, label="Pareto front"))
     ncol = min(len(handles), 8)
     fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=7, frameon=False)
@@ -120,8 +134,11 @@ def chart_fig12(fig12: Sequence[dict], path: Path) -> Path:
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, ncol=2)
-    fig.suptitle(f"Figure 12 reproduced: {model} model + residual PCA, published assets (solid held-out, "
-                 "dashed training, star = selected)", fontsize=9)
+    fig.suptitle(
+        f"Figure 12 reproduced: {model} model + residual PCA, published assets\n"
+        "solid held-out, dashed training, star = selected",
+        fontsize=9,
+    )
     return save_figure(fig, path)
 
 
@@ -143,12 +160,19 @@ def chart_sweep(rows: Sequence[dict], sweep: str, path: Path, fail_drop_db: floa
         ax.scatter(fx, fy, marker="x", s=50, color=colour, zorder=5)
         for r in mine:
             if r["heldout_psnr"] is None:  # no asset: marked at the bottom of the axes
-                ax.annotate("fit error", (r["x"], 0.02), xycoords=("data", "axes fraction"), fontsize=6,
-                            rotation=90, color=colour)
+                ax.annotate(
+                    "fit error",
+                    (r["x"], 0.02),
+                    xycoords=("data", "axes fraction"),
+                    fontsize=6,
+                    rotation=90,
+                    color=colour,
+                )
     ax.set_xlabel(rs[0]["x_label"] if rs else sweep, fontsize=9)
     ax.set_ylabel("held-out PSNR (dB)", fontsize=9)
-    ax.set_title(f"stress: {sweep} (x = failed: non-finite, non-converged, or > {fail_drop_db:g} dB drop)",
-                 fontsize=8)
+    ax.set_title(
+        f"stress: {sweep} (x = failed: non-finite, non-converged, or > {fail_drop_db:g} dB drop)", fontsize=8
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=2)
     return save_figure(fig, path)

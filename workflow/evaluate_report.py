@@ -39,7 +39,9 @@ def _best(rows: Sequence[dict]) -> dict | None:
     return max(rows, key=lambda r: r["heldout_psnr"]) if rows else None
 
 
-def margins(rows: Sequence[dict], budgets: Sequence[float] | None = None, classic: Sequence[str] | None = None) -> list[dict]:
+def margins(
+    rows: Sequence[dict], budgets: Sequence[float] | None = None, classic: Sequence[str] | None = None
+) -> list[dict]:
     """The default against the best classic at each byte budget, for one capture's rows.
 
     For a budget ``B``: the best of the classic methods (``ptm``, ``hsh2``, ``hsh3``, ``rbf``,
@@ -56,14 +58,22 @@ def margins(rows: Sequence[dict], budgets: Sequence[float] | None = None, classi
     out = []
     for b in budgets:
         bc = _best([r for r in ok if r["method"] in classic and r["bytes_per_pixel"] <= b + 1e-9])
-        e = {"budget": float(b), "best_classic": None, "best_classic_psnr": None,
-             "best_classic_bytes_per_pixel": None, "margin_db": None,
-             "default_psnr": None if default is None else default["heldout_psnr"],
-             "default_bytes_per_pixel": None if default is None else default["bytes_per_pixel"],
-             "default_within": None if default is None else bool(default["bytes_per_pixel"] <= b + 1e-9)}
+        e = {
+            "budget": float(b),
+            "best_classic": None,
+            "best_classic_psnr": None,
+            "best_classic_bytes_per_pixel": None,
+            "margin_db": None,
+            "default_psnr": None if default is None else default["heldout_psnr"],
+            "default_bytes_per_pixel": None if default is None else default["bytes_per_pixel"],
+            "default_within": None if default is None else bool(default["bytes_per_pixel"] <= b + 1e-9),
+        }
         if bc is not None:
-            e.update(best_classic=bc["method"], best_classic_psnr=bc["heldout_psnr"],
-                     best_classic_bytes_per_pixel=bc["bytes_per_pixel"])
+            e.update(
+                best_classic=bc["method"],
+                best_classic_psnr=bc["heldout_psnr"],
+                best_classic_bytes_per_pixel=bc["bytes_per_pixel"],
+            )
             if default is not None:
                 e["margin_db"] = default["heldout_psnr"] - bc["heldout_psnr"]
         out.append(e)
@@ -81,18 +91,20 @@ def summarise(rows: Sequence[dict]) -> list[dict]:
         best = _best(ok)
         front = pareto_front([(r["bytes_per_pixel"], r["heldout_psnr"]) for r in ok])
         default = next((r for r in ok if r["method"] == "default"), None)
-        out.append({
-            "capture": cap,
-            "source": rs[0]["source"],
-            "best_method": best["method"],
-            "best_psnr": best["heldout_psnr"],
-            "best_rms": best["heldout_rms"],
-            "best_bytes_per_pixel": best["bytes_per_pixel"],
-            "default_psnr": None if default is None else default["heldout_psnr"],
-            "default_bytes_per_pixel": None if default is None else default["bytes_per_pixel"],
-            "pareto": [ok[i]["method"] for i in front],
-            "margins": margins(rs),
-        })
+        out.append(
+            {
+                "capture": cap,
+                "source": rs[0]["source"],
+                "best_method": best["method"],
+                "best_psnr": best["heldout_psnr"],
+                "best_rms": best["heldout_rms"],
+                "best_bytes_per_pixel": best["bytes_per_pixel"],
+                "default_psnr": None if default is None else default["heldout_psnr"],
+                "default_bytes_per_pixel": None if default is None else default["bytes_per_pixel"],
+                "pareto": [ok[i]["method"] for i in front],
+                "margins": margins(rs),
+            }
+        )
     return out
 
 
@@ -191,12 +203,18 @@ def write_outputs(result: dict, out: Path) -> dict[str, Path]:
         "json": write_json(result, out / "results.json"),
         "csv": write_csv(result["results"], RESULT_FIELDS, out / "results.csv"),
         "psnr_vs_bytes": ch.chart_psnr_vs(
-            result["results"], "bytes_per_pixel", "bytes per pixel (catalog record)", out / "psnr_vs_bytes.png",
+            result["results"],
+            "bytes_per_pixel",
+            "bytes per pixel (catalog record)",
+            out / "psnr_vs_bytes.png",
             title="held-out PSNR against storage (black line and rings: Pareto front)",
         ),
         "psnr_vs_time": ch.chart_psnr_vs(
-            result["results"], "fit_seconds_per_mp", "fit seconds per megapixel (record, log)",
-            out / "psnr_vs_time.png", logx=True,
+            result["results"],
+            "fit_seconds_per_mp",
+            "fit seconds per megapixel (record, log)",
+            out / "psnr_vs_time.png",
+            logx=True,
             title="held-out PSNR against fit time (black line and rings: Pareto front)",
         ),
     }

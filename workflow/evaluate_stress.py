@@ -155,14 +155,20 @@ def _stress_rows(src, methods, holdout_every: int, test_source=None) -> tuple[li
     """The rows of one condition, as ``workflow.evaluate.evaluate_capture`` scores it (errors kept as
     rows, no Figure 12, every pixel scored)."""
     info, rows, _ = ev.evaluate_capture(
-        src, methods, holdout_every=holdout_every, sample_pixels=None, fig12_components=None,
-        record_errors=True, test_source=test_source,
+        src,
+        methods,
+        holdout_every=holdout_every,
+        sample_pixels=None,
+        fig12_components=None,
+        record_errors=True,
+        test_source=test_source,
     )
     return rows, info
 
 
-def _condition_rows(sweep: Sweep, value, x, src, methods, clean: dict, holdout_every: int, clean_src,
-                    saturated_frac: float) -> list[dict]:
+def _condition_rows(
+    sweep: Sweep, value, x, src, methods, clean: dict, holdout_every: int, clean_src, saturated_frac: float
+) -> list[dict]:
     rows, _ = _stress_rows(src, methods, holdout_every, clean_src if sweep.test_on_clean else None)
     out = []
     for r in rows:
@@ -177,33 +183,36 @@ def _condition_rows(sweep: Sweep, value, x, src, methods, clean: dict, holdout_e
             or more_nonconv > FAIL_NONCONVERGED
             or (drop is not None and drop > FAIL_DROP_DB)
         )
-        out.append({
-            "sweep": sweep.name,
-            "knob": sweep.knob,
-            "value": value,
-            "x": x,
-            "x_label": sweep.x_label,
-            "method": r["method"],
-            "model": r["model"],
-            "components": r["components"],
-            "heldout_psnr": psnr,
-            "heldout_rms": r["heldout_rms"],
-            "clean_psnr": c,
-            "psnr_drop_db": drop,
-            "nonfinite_frac": r["nonfinite_frac"],
-            "nonconverged_frac": r["nonconverged_frac"],
-            "saturated_frac": saturated_frac,
-            "shadowed_frac": src.info.get("shadowed_frac"),
-            "tested_on": "clean" if sweep.test_on_clean else "own",
-            "failed": bool(failed),
-            "error": r["error"],
-        })
+        out.append(
+            {
+                "sweep": sweep.name,
+                "knob": sweep.knob,
+                "value": value,
+                "x": x,
+                "x_label": sweep.x_label,
+                "method": r["method"],
+                "model": r["model"],
+                "components": r["components"],
+                "heldout_psnr": psnr,
+                "heldout_rms": r["heldout_rms"],
+                "clean_psnr": c,
+                "psnr_drop_db": drop,
+                "nonfinite_frac": r["nonfinite_frac"],
+                "nonconverged_frac": r["nonconverged_frac"],
+                "saturated_frac": saturated_frac,
+                "shadowed_frac": src.info.get("shadowed_frac"),
+                "tested_on": "clean" if sweep.test_on_clean else "own",
+                "failed": bool(failed),
+                "error": r["error"],
+            }
+        )
     return out
 
 
 def _condition_id(base: str, knobs: dict) -> str:
-    return f"{base}-" + ("-".join(f"{k}{v:g}" if isinstance(v, float) else f"{k}{v}" for k, v in knobs.items())
-                         or "clean")
+    return f"{base}-" + (
+        "-".join(f"{k}{v:g}" if isinstance(v, float) else f"{k}{v}" for k, v in knobs.items()) or "clean"
+    )
 
 
 def _write(root: Path, base, width, height, seed, **knobs):
@@ -258,8 +267,9 @@ def run_stress(
                     kn = {sw.knob: (int(v) if sw.knob == "n_lights" else float(v))}
                     src, sat = _write(root, base, width, height, seed, **kn)
                     value, x = kn[sw.knob], kn[sw.knob]
-                rows.extend(_condition_rows(sw, value, x, src, methods, clean_lookup, holdout_every, clean_src,
-                                            sat))
+                rows.extend(
+                    _condition_rows(sw, value, x, src, methods, clean_lookup, holdout_every, clean_src, sat)
+                )
                 done += 1
     progress("stress done", total, total)
     rates: dict[str, dict[str, float]] = {}
@@ -282,8 +292,11 @@ def run_stress(
             "fail_drop_db": FAIL_DROP_DB,
             "fail_nonconverged": FAIL_NONCONVERGED,
             "sweeps": {
-                s.name: {"knob": s.knob, "values": list(QUICK_VALUES[s.name] if quick else s.values),
-                         "x_label": s.x_label}
+                s.name: {
+                    "knob": s.knob,
+                    "values": list(QUICK_VALUES[s.name] if quick else s.values),
+                    "x_label": s.x_label,
+                }
                 for s in chosen
             },
         },
@@ -306,6 +319,7 @@ def write_stress(result: dict, out: Path) -> dict[str, Path]:
         "stress_csv": rep.write_csv(result["conditions"], STRESS_FIELDS, out / "stress.csv"),
     }
     for sweep in result["settings"]["sweeps"]:
-        files[f"stress_{sweep}"] = ch.chart_sweep(result["conditions"], sweep, out / f"stress_{sweep}.png",
-                                                  FAIL_DROP_DB)
+        files[f"stress_{sweep}"] = ch.chart_sweep(
+            result["conditions"], sweep, out / f"stress_{sweep}.png", FAIL_DROP_DB
+        )
     return files

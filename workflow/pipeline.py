@@ -382,7 +382,7 @@ def _decode_lut(dtype: np.dtype, saturation: float, colorspace: str) -> np.ndarr
 
 
 def decode_raw(raw: np.ndarray, saturation: float, colorspace: str) -> tuple[np.ndarray, np.ndarray]:
-    """The pipeline's one raw-to-linear rule: file values -> linear float32 (1.0 = clip level), saturated mask.
+    """The one raw-to-linear rule: file values -> linear float32 (1.0 = clip level), saturated mask.
 
     Parameters
     ----------
