@@ -163,6 +163,20 @@ def test_scoring_on_a_pixel_grid_is_the_full_images_subsampled(oil):
     np.testing.assert_array_equal(sub, full[:, 1::2, 1::2])
 
 
+def test_renders_on_a_pixel_grid_are_the_full_renders_subsampled(oil):
+    split = ev.split_capture(oil)
+    grid, full_grid = ev.PixelGrid.for_capture(H, W, 300), ev.PixelGrid.for_capture(H, W, None)
+    with ev.CaptureRun(oil, split, grid) as run:
+        version, rec = run.publish(ev.parse_method("ptm").settings)
+        asset = run.load(version)
+        sub = ev.render_heldout(asset, split.test_lights, grid)
+        full = ev.render_heldout(asset, split.test_lights, full_grid)
+        row = run.row(ev.parse_method("ptm"))
+    np.testing.assert_array_equal(sub, full[:, 1::2, 1::2])
+    assert row["scored_pixels"] == sub.shape[1] * sub.shape[2] == 15 * 20
+    assert row["version"] == version and row["bytes_per_pixel"] == rec.metrics.bytes_per_pixel
+
+
 def test_outputs_have_the_documented_fields(oil_result, tmp_path):
     files = rep.write_outputs(oil_result, tmp_path)
     assert {p.name for p in files.values()} == {
