@@ -93,7 +93,13 @@ def why_lose(rows: list[dict], default: dict, classic: dict, cap: dict) -> list[
 
 
 def losses(result: dict) -> list[str]:
-    """The 'where we lose, and why' sentences, from the numbers of this run."""
+    """The 'where we lose, and why' sentences, from the numbers of this run.
+
+    Per capture: each budget the default does not meet, each budget where a classic method within
+    it beats the default, and, at any storage, a classic method that beats the default.
+    """
+    from workflow.evaluate import CLASSIC
+
     out = []
     caps = {c["id"]: c for c in result["captures"]}
     for s in result["summary"]:
@@ -101,25 +107,42 @@ def losses(result: dict) -> list[str]:
         default = _row(rows, "default")
         if default is None:
             continue
+        cap = f"`{s['capture']}`"
+        over = [m["budget"] for m in s["margins"] if not m["default_within"]]
+        if over:
+            out.append(
+                f"{cap}: the default stores {default['bytes_per_pixel']:.0f} B/px, over the "
+                + " and ".join(f"{b:g}" for b in over)
+                + " B/px budget"
+                + ("s" if len(over) > 1 else "")
+                + "."
+            )
         for m in s["margins"]:
-            if m["best_classic"] is None:
+            if m["best_classic"] is None or not m["default_within"] or m["margin_db"] >= 0:
                 continue
             classic = _row(rows, m["best_classic"])
-            head = (
-                f"`{s['capture']}`, <= {m['budget']:g} B/px: the best classic is `{m['best_classic']}` "
-                f"({m['best_classic_psnr']:.2f} dB, {m['best_classic_bytes_per_pixel']:.0f} B/px)"
-            )
-            if not m["default_within"]:
-                out.append(
-                    f"{head}; the default stores {default['bytes_per_pixel']:.0f} B/px, over the budget "
-                    f"({default['heldout_psnr']:.2f} dB, {m['margin_db']:+.2f} dB)."
-                )
-                continue
-            if m["margin_db"] >= 0:
-                continue
             facts = why_lose(rows, default, classic, caps.get(s["capture"], {}))
             out.append(
-                f"{head}; the default is {-m['margin_db']:.2f} dB below it"
+                f"{cap}, <= {m['budget']:g} B/px: `{m['best_classic']}` ({m['best_classic_psnr']:.2f} dB, "
+                f"{m['best_classic_bytes_per_pixel']:.0f} B/px) is {-m['margin_db']:.2f} dB above the default"
+                + (": " + "; ".join(facts) if facts else "")
+                + "."
+            )
+        classics = [r for r in rows if r["method"] in CLASSIC and r["heldout_psnr"] is not None]
+        if not any(m["best_classic"] for m in s["margins"]) and classics:
+            small = min(classics, key=lambda r: r["bytes_per_pixel"])
+            out.append(
+                f"{cap}: no classic method stores <= {max(m['budget'] for m in s['margins']):g} B/px in this "
+                f"run (the smallest, `{small['method']}`, stores {small['bytes_per_pixel']:.0f} B/px)."
+            )
+        best = max(classics, key=lambda r: r["heldout_psnr"], default=None)
+        if best is not None and best["heldout_psnr"] > default["heldout_psnr"]:
+            facts = why_lose(rows, default, best, caps.get(s["capture"], {}))
+            gap = best["heldout_psnr"] - default["heldout_psnr"]
+            out.append(
+                f"{cap}, at any storage: `{best['method']}` ({best['heldout_psnr']:.2f} dB, "
+                f"{best['bytes_per_pixel']:.0f} B/px) is {gap:.2f} dB "
+                f"above the default ({default['heldout_psnr']:.2f} dB, {default['bytes_per_pixel']:.0f} B/px)"
                 + (": " + "; ".join(facts) if facts else "")
                 + "."
             )
