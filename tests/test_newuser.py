@@ -27,7 +27,7 @@ from paintlight.lightcheck import FAR_ANGLE_DEG
 from paintlight.synth import make_dome, make_oil
 from tests.test_catalog_support import make_asset, record
 from workflow.cli import main as workflow_main
-from workflow.evaluate import chart_psnr_vs, point_labels
+from workflow.evaluate_charts import chart_psnr_vs
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -331,19 +331,30 @@ def test_real_capture_tests_read_paintlight_realrti(tmp_path):
 # ------------------------------------------------------------------------------ 10: chart labels
 
 
-def test_psnr_chart_names_only_the_pareto_front(tmp_path):
+def test_psnr_chart_labels_methods_in_one_legend_and_never_on_the_points(tmp_path, monkeypatch):
+    import matplotlib.figure
+
     rows = [
         {"method": "ptm", "bytes_per_pixel": 18.0, "heldout_psnr": 30.0},
         {"method": "paper", "bytes_per_pixel": 25.0, "heldout_psnr": 36.0},
-        {"method": "auto", "bytes_per_pixel": 25.0, "heldout_psnr": 36.0},  # auto chose paper
-        {"method": "paper+k16", "bytes_per_pixel": 41.0, "heldout_psnr": 35.5},  # dominated
-        {"method": "hsh3", "bytes_per_pixel": 27.0, "heldout_psnr": 31.0},  # dominated
+        {"method": "auto", "bytes_per_pixel": 25.0, "heldout_psnr": 36.0},  # the same point as paper
+        {"method": "paper+k16", "bytes_per_pixel": 41.0, "heldout_psnr": 35.5},
+        {"method": "hsh3", "bytes_per_pixel": 27.0, "heldout_psnr": 31.0},
     ]
-    assert point_labels(rows, "bytes_per_pixel", pareto=True) == {0: "ptm", 1: "paper = auto"}
-    assert point_labels(rows, "bytes_per_pixel", pareto=False) == {
-        0: "ptm", 1: "paper = auto", 3: "paper+k16", 4: "hsh3"}
-    rows = [{**r, "capture": "c", "components": 0, "selected": False, "model": r["method"].split("+")[0]}
-            for r in rows]
+    rows = [{**r, "capture": "c"} for r in rows]
+    seen = {}
+    real_savefig = matplotlib.figure.Figure.savefig
+
+    def keep(fig, *a, **kw):
+        seen["fig"] = fig
+        return real_savefig(fig, *a, **kw)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
     out = chart_psnr_vs(rows, "bytes_per_pixel", "bytes per pixel", tmp_path / "c.png")
+    fig = seen["fig"]
+    # no text on the axes (labels there overprint when methods coincide), one legend entry per method
+    assert all(not ax.texts for ax in fig.axes)
+    labels = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
+    assert labels == ["ptm", "paper", "auto", "paper+k16", "hsh3", "Pareto front"]
     with Image.open(out) as im:
         assert im.size[0] > 300
