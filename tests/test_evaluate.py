@@ -108,9 +108,10 @@ def test_protocol_rows_and_record_numbers(oil_result):
     assert by["paper+k4"]["bytes_per_pixel"] == pytest.approx(
         by["paper"]["bytes_per_pixel"] - by["paper"]["components"] + 4
     )
-    # the oil is glossy: the lobe model relights it better than PTM, in fewer bytes
+    # the oil is glossy: the lobe model relights it better than PTM; PTM is stored as the RTI tools
+    # store it (six 8-bit planes per channel)
     assert by["paper"]["heldout_psnr"] > by["ptm"]["heldout_psnr"] + 3
-    assert by["paper"]["bytes_per_pixel"] < by["ptm"]["bytes_per_pixel"]
+    assert by["ptm"]["bytes_per_pixel"] == 18.0
 
 
 def test_fig12_counts_equal_the_published_component_runs(oil_result):

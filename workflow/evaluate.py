@@ -422,6 +422,8 @@ RESULT_FIELDS = (
     "heldout_psnr",  # dB, 20 log10(255 / heldout_rms)
     "heldout_ssim",  # mean SSIM over the held-out images
     "train_rms",  # the record's fit_rms: the asset against the training photographs (pixel sample)
+    "record_heldout_rms",  # the record's heldout_rms: the run's own validation estimate (training lights)
+    "representation",  # what the run chose (light-basis family), else the model
     "bytes_per_pixel",  # the record's bytes_per_pixel (the catalog's one definition)
     "fit_seconds",  # the record's fit_seconds (wall clock of the run, serial executor)
     "fit_seconds_per_mp",  # fit_seconds per megapixel of the capture
@@ -545,6 +547,8 @@ class CaptureRun:
             | {
                 "components": int(rec.components),
                 "train_rms": m.fit_rms,
+                "record_heldout_rms": m.heldout_rms,
+                "representation": m.extra.get("representation", method.settings.model),
                 "bytes_per_pixel": m.bytes_per_pixel,
                 "fit_seconds": m.fit_seconds,
                 "fit_seconds_per_mp": None
