@@ -468,6 +468,15 @@ def main(argv=None) -> int:
             skipped.append("the synthetic set (--no-synthetic)")
         else:
             sources += [ev.write_synthetic(c, Path(tmp)) for c in synth.make_collection(*size)]
+            # reflectances no paintlight model fits: a microfacet lobe, rough diffuse
+            sources += [
+                ev.write_synthetic(synth.make_dome(*size, specular="ggx", diffuse_roughness=0.3), Path(tmp),
+                                   capture_id="dome-ggx"),
+                ev.write_synthetic(synth.make_oil(*size, specular="ggx", diffuse_roughness=0.3), Path(tmp),
+                                   capture_id="oil-ggx"),
+                ev.write_synthetic(synth.make_watercolour(*size, diffuse_roughness=0.5), Path(tmp),
+                                   capture_id="watercolour-rough"),
+            ]
         if args.no_real:
             skipped.append("the real captures (--no-real)")
         elif REALRTI.is_dir():
