@@ -1,0 +1,249 @@
+"""Throughput benchmark: ``workflow ingest`` + ``workflow run`` as a user runs them, by image size and workers.
+
+For each size (1, 4 and 16 megapixels; ``--quick``: 0.25 and 1), a dome capture of 43 JPEG
+photographs is written (a smooth painted surface lit by Lambert + Blinn-Phong, rendered one light
+at a time so the bench itself stays small), then timed as two commands in subprocesses, exactly
+as on the command line: ``workflow ingest`` and ``workflow run --workers N`` (N = 1 and 2, default
+settings; ``--model paper`` at the two smallest sizes). A sampler polls ``/proc`` every 0.1 s for
+the run's process tree and keeps each process's peak resident set (``VmHWM``), so the record
+gives the peak of the main process and of every Dask worker.
+
+Also recorded: the first and the second ``workflow run`` of the same capture with default settings
+(``--refit``), the cost a fresh install pays on first use.
+
+Figures are rates (pixels per second) and ratios measured in the same run: 2 workers against 1,
+the paper model against the default. Writes ``DIR/throughput.json`` and ``DIR/throughput.png``.
+
+Usage: ``python -m bench.throughput -o DIR [--quick]`` (``make bench`` runs it through ``bench.run``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+N_LIGHTS = 43
+SIZES_MP = (1, 4, 16)
+QUICK_SIZES_MP = (0.25, 1)
+
+
+def _bin(name: str) -> str:
+    return str(Path(sys.executable).with_name(name))
+
+
+def write_collection(root: Path, megapixels: float, seed: int = 0) -> Path:
+    """A ``COLLECTION/<id>/`` dome capture of 43 JPEGs at about ``megapixels`` (4:3), and its ``.lp``."""
+    from PIL import Image
+
+    from paintlight.synth import dome_directions
+
+    W = int(round(np.sqrt(megapixels * 1e6 * 4 / 3) / 8)) * 8
+    H = int(round(W * 3 / 4 / 8)) * 8
+    cid = f"dome{megapixels:g}mp"
+    folder = root / cid
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    # a smooth relief and colour field (a few sinusoids): enough structure for the PCA, no texture cost
+    h = sum(rng.uniform(0.5, 1.5) * np.sin(2 * np.pi * (xx * rng.uniform(2, 9) / W + yy * rng.uniform(2, 9) / H
+                                                         + rng.uniform()))
+            for _ in range(4)).astype(np.float32)
+    gy, gx = np.gradient(h * 0.02 * W / 100.0)
+    n = np.stack([-gx, -gy, np.ones_like(h)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    kd = np.stack([0.35 + 0.25 * np.sin(2 * np.pi * (xx / W * f + p)) for f, p in ((3, 0.1), (5, 0.4), (2, 0.7))],
+                  axis=-1).astype(np.float32)
+    ks = (0.15 * (np.sin(2 * np.pi * yy / H * 3) > 0)).astype(np.float32)[..., None]
+    lights = dome_directions(N_LIGHTS, 75.0, 4)
+    lines = [str(N_LIGHTS)]
+    V = np.array([0.0, 0.0, 1.0], np.float32)
+    for k, L in enumerate(lights.astype(np.float32)):
+        ndl = np.clip(n @ L, 0.0, None)
+        hv = (L + V) / np.linalg.norm(L + V)
+        lobe = np.clip(n @ hv, 0.0, None) ** 30.0
+        img = kd * ndl[..., None] + ks * lobe[..., None]
+        srgb = np.where(img <= 0.0031308, img * 12.92, 1.055 * np.power(np.clip(img, 0.0031308, 1), 1 / 2.4) - 0.055)
+        name = f"img{k:02d}.jpg"
+        Image.fromarray(np.clip(np.rint(srgb * 255), 0, 255).astype(np.uint8)).save(folder / name, quality=92)
+        lines.append(f"{name} {L[0]:.6f} {L[1]:.6f} {L[2]:.6f}")
+    (folder / "dome.lp").write_text("\n".join(lines) + "\n")
+    return root
+
+
+class TreeSampler:
+    """Peak ``VmHWM`` (bytes) of a process and all its descendants, polled from ``/proc``."""
+
+    def __init__(self, pid: int, period: float = 0.1):
+        self.pid, self.period = pid, period
+        self.peaks: dict[int, tuple[str, int]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+    def _children(self) -> dict[int, int]:
+        parent = {}
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    with open(f"/proc/{d}/stat") as f:
+                        parent[int(d)] = int(f.read().rsplit(")", 1)[1].split()[1])
+                except (OSError, ValueError, IndexError):
+                    pass
+        return parent
+
+    def _loop(self):
+        while not self._stop.is_set():
+            parent = self._children()
+            tree = {self.pid}
+            grew = True
+            while grew:
+                grew = False
+                for p, pp in parent.items():
+                    if pp in tree and p not in tree:
+                        tree.add(p)
+                        grew = True
+            for p in tree:
+                try:
+                    with open(f"/proc/{p}/status") as f:
+                        st = dict(line.split(":", 1) for line in f if ":" in line)
+                    with open(f"/proc/{p}/cmdline", "rb") as f:
+                        cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+                    hwm = int(st.get("VmHWM", "0 kB").split()[0]) * 1024
+                except (OSError, ValueError):
+                    continue
+                kind = "main" if p == self.pid else ("worker" if "spawn" in cmd or "multiprocessing" in cmd
+                                                     else "child")
+                old = self.peaks.get(p, (kind, 0))
+                self.peaks[p] = (kind, max(old[1], hwm))
+            self._stop.wait(self.period)
+
+    def summary(self) -> dict:
+        main = max((v for k, v in self.peaks.values() if k == "main"), default=0)
+        workers = sorted((v for k, v in self.peaks.values() if k != "main"), reverse=True)
+        return {"main_peak_mb": main / 2**20, "worker_peaks_mb": [w / 2**20 for w in workers]}
+
+
+def timed(cmd: list[str], env: dict) -> dict:
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+    with TreeSampler(proc.pid) as sampler:
+        out, err = proc.communicate()
+    seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {err.strip()[-500:]}")
+    return {"seconds": seconds, "stdout": out, **sampler.summary()}
+
+
+def run(out: Path, quick: bool = False) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sizes = QUICK_SIZES_MP if quick else SIZES_MP
+    env = {k: v for k, v in os.environ.items() if k != "PAINTLIGHT_HOME"}
+    rows = []
+    first_second = None
+    with tempfile.TemporaryDirectory(prefix="paintlight-throughput-") as tmp:
+        tmp = Path(tmp)
+        for mp in sizes:
+            coll = write_collection(tmp / f"coll{mp:g}", mp)
+            (cid,) = [p.name for p in coll.iterdir()]
+            models = ["auto"] + (["paper"] if mp in sizes[:2] else [])
+            for model in models:
+                for workers in (1, 2):
+                    home = tmp / f"home-{mp:g}-{model}-{workers}"
+                    ing = timed([_bin("workflow"), "ingest", str(coll), "--home", str(home)], env)
+                    args = [_bin("workflow"), "run", "--home", str(home), "--workers", str(workers), "--json",
+                            "--model", model]
+                    res = timed(args, env)
+                    rec = json.loads(res["stdout"])["captures"][0]
+                    pixels = rec["pixels"]
+                    row = {
+                        "megapixels": pixels / 1e6, "model": model, "workers": workers, "lights": N_LIGHTS,
+                        "ingest_seconds": ing["seconds"], "run_seconds": res["seconds"],
+                        "ingest_and_run_px_per_s": pixels / (ing["seconds"] + res["seconds"]),
+                        "run_px_per_s": pixels / res["seconds"],
+                        "main_peak_mb": res["main_peak_mb"], "worker_peaks_mb": res["worker_peaks_mb"],
+                        "ingest_peak_mb": ing["main_peak_mb"],
+                        "heldout_rms": rec.get("heldout_rms"), "bytes_per_pixel": rec.get("bytes_per_pixel"),
+                    }
+                    rows.append(row)
+                    print(f"throughput: {mp:g} MP {model} x{workers}: ingest {ing['seconds']:.1f} s, run "
+                          f"{res['seconds']:.1f} s, {row['ingest_and_run_px_per_s']:,.0f} px/s end to end",
+                          file=sys.stderr, flush=True)
+                    if mp == sizes[0] and model == "auto" and workers == 2:
+                        again = timed(args + ["--refit"], env)
+                        first_second = {"megapixels": pixels / 1e6, "first_run_seconds": res["seconds"],
+                                        "second_run_seconds": again["seconds"]}
+                    shutil.rmtree(home, ignore_errors=True)
+    ratios = {}
+    for mp in sizes:
+        sel = {(r["model"], r["workers"]): r for r in rows if abs(r["megapixels"] - mp) / mp < 0.05}
+        if ("auto", 1) in sel and ("auto", 2) in sel:
+            ratios[f"{mp:g}MP_two_workers_vs_one"] = sel[("auto", 1)]["run_seconds"] / sel[("auto", 2)]["run_seconds"]
+        if ("paper", 2) in sel and ("auto", 2) in sel:
+            ratios[f"{mp:g}MP_paper_vs_default_rate"] = (sel[("paper", 2)]["run_px_per_s"]
+                                                        / sel[("auto", 2)]["run_px_per_s"])
+    result = {"rows": rows, "ratios": ratios, "first_vs_second_run": first_second,
+              "machine": {"cpus": os.cpu_count(), "load_average": os.getloadavg()}}
+    (out / "throughput.json").write_text(json.dumps(result, indent=2))
+    _chart(rows, out / "throughput.png")
+    return result
+
+
+def _chart(rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for model in dict.fromkeys(r["model"] for r in rows):
+        for workers in (1, 2):
+            rs = sorted((r for r in rows if r["model"] == model and r["workers"] == workers),
+                        key=lambda r: r["megapixels"])
+            if not rs:
+                continue
+            x = [r["megapixels"] for r in rs]
+            style = "-o" if workers == 2 else "--s"
+            label = f"{'default' if model == 'auto' else model}, {workers} worker{'s' * (workers > 1)}"
+            a.plot(x, [r["ingest_and_run_px_per_s"] / 1e3 for r in rs], style, label=label)
+            b.plot(x, [max(r["worker_peaks_mb"] or [r["main_peak_mb"]]) for r in rs], style, label=label)
+    a.set(xscale="log", xlabel="megapixels (43 lights)", ylabel="ingest + run, thousand px/s",
+          title="throughput")
+    b.set(xscale="log", xlabel="megapixels (43 lights)", ylabel="peak RSS of the largest worker (MB)",
+          title="memory")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("-o", "--out", default="bench-results")
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    run(Path(args.out), quick=args.quick)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
