@@ -35,11 +35,27 @@ are stacked vertically into one PNG, which the viewer uploads as a ``TEXTURE_2D_
 Residual coefficients keep their stored quantisation exactly (``q * scale + bias`` with the
 asset's own integers), so the browser sees the same numbers ``paintlight.render`` does.
 
+Light-basis assets
+------------------
+An asset of the light-basis family (``asset.light_model`` is set: ``lightpca``, ``rbf`` and the
+classic ``ptm``, ``hsh2``, ``hsh3`` of :mod:`paintlight.lightbasis`) is published as family
+``"light"``: its channels are the M coefficient planes ``q[m]`` of ``params["planes"]``, stored
+with the asset's own integers and dequantisation (:math:`q_m = \\mathrm{planes}_m s_m + b_m`, with
+``scale = s_m (2^{bits} - 1)`` and ``bias = b_m`` in the channel's terms, so level 0 holds the
+stored integers byte for byte), and the manifest's ``light`` object carries what the viewer needs
+to evaluate :math:`y(l) = b(l)^T (c_0 + V q)` at any light: the representation ``family``, the
+``basis`` (``LightBasis.to_dict``), ``ridge``, ``mean`` :math:`c_0` (n_b x C, row-major),
+``components`` :math:`V` (M x n_b x C, row-major) and the planes' ``scale`` :math:`s_m` and
+``bias`` :math:`b_m`.
+
 Pyramid
 -------
 Level 0 is the full image; level ``l + 1`` halves level ``l`` (2 x 2 box mean, the last row or
 column repeated for odd sizes; normals renormalised, the lobe flag rounded) until one tile holds
-the whole image. Tiles are ``tile x tile`` pixels (the last row and column of tiles are smaller).
+the whole image. Means are taken of the decoded values, so a light-basis level averages the
+dequantised coefficients :math:`q` and re-quantises them with the same scale and bias: the
+relit display value is linear in :math:`q`, so the box mean of the coefficients relights to the box
+mean of the full-resolution display values (before clipping). Tiles are ``tile x tile`` pixels (the last row and column of tiles are smaller).
 The viewer loads only the tiles of the level that matches the zoom and that are on screen.
 """
 
@@ -75,8 +91,17 @@ LOG_KNEE = 1e-4
 LOG_ABOVE = 4.0
 
 
+def asset_family(asset: Asset) -> str:
+    """Which shader evaluates ``asset``: ``"light"`` for the light-basis family (whatever its
+    ``model`` name, ``ptm`` included), else :func:`model_family` of its model."""
+    if asset.light_model is not None:
+        return "light"
+    return model_family(asset.model)
+
+
 def model_family(model: str) -> str:
-    """``"paper"`` (paper, diffuse, auto), ``"ptm"`` or ``"hsh"``: which shader evaluates it."""
+    """``"paper"`` (paper, diffuse, auto), ``"ptm"`` or ``"hsh"``: which shader evaluates a
+    reflectance model's maps (light-basis assets: :func:`asset_family`)."""
     if model in PAPER_FAMILY:
         return "paper"
     if model == "ptm":
@@ -151,7 +176,7 @@ def plan_channels(asset: Asset, precision: str = "standard") -> list[Channel]:
     """
     if precision not in ("standard", "high"):
         raise InputError(f"precision must be 'standard' or 'high', got {precision!r}")
-    family = model_family(asset.model)
+    family = asset_family(asset)
     H, W = asset.shape
     chans: list[Channel] = []
     colour_bits = 16 if precision == "high" else 8
@@ -191,6 +216,20 @@ def plan_channels(asset: Asset, precision: str = "standard") -> list[Channel]:
         chans.append(Channel("shininess", "shininess", (), 16, "linear", hi - lo, lo))
         require("lobe")
         chans.append(Channel("lobe", "lobe", (), 8, "linear", 255.0, 0.0, "round"))
+    elif family == "light":
+        planes = require("planes")
+        scale, bias = _plane_dequantisation(asset)
+        if planes.ndim != 3 or planes.shape[2] != scale.shape[0]:
+            raise InputError(f"parameter map 'planes' has shape {planes.shape}, expected ({H}, {W}, "
+                             f"{scale.shape[0]}) for the light model's {scale.shape[0]} planes")
+        if planes.dtype not in (np.uint8, np.uint16):
+            raise InputError(f"parameter map 'planes' must be uint8 or uint16, got {planes.dtype}")
+        bits = 8 * planes.dtype.itemsize
+        full = 2**bits - 1
+        for m in range(planes.shape[2]):
+            # t = q / full, so value = q * scale + bias = t * (scale * full) + bias: exact
+            chans.append(Channel(f"q[{m}]", "planes", (m,), bits, "linear",
+                                 float(scale[m]) * full, float(bias[m])))
     else:
         coef = require("coef").astype(np.float32)
         if coef.ndim != 4:
@@ -227,6 +266,21 @@ def plan_channels(asset: Asset, precision: str = "standard") -> list[Channel]:
     return chans
 
 
+def _plane_dequantisation(asset: Asset) -> tuple[np.ndarray, np.ndarray]:
+    """A light-basis asset's plane ``scale`` and ``bias`` (M,) float32, as ``LightBasisModel`` reads them."""
+    lm = asset.light_model
+    try:
+        scale = np.asarray(lm["scale"], dtype=np.float32).reshape(-1)
+        bias = np.asarray(lm["bias"], dtype=np.float32).reshape(-1)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"light model has no usable plane scale and bias: {exc}") from None
+    if scale.shape != bias.shape:
+        raise InputError(f"light model scale has {scale.size} values and bias {bias.size}")
+    if not (np.all(np.isfinite(scale)) and np.all(np.isfinite(bias)) and np.all(scale > 0)):
+        raise InputError("light model scale must be positive and finite, bias finite")
+    return scale, bias
+
+
 # ---------------------------------------------------------------------------------------------
 # Level maps and their encoding
 
@@ -259,6 +313,10 @@ def _level0_values(asset: Asset, chans: list[Channel], r0: int = 0, r1: int | No
         else:
             res = np.asarray(c[r0:r1], dtype=np.float32)
     rows = {}
+    if any(ch.param == "planes" for ch in chans):
+        # dequantised exactly as paintlight.lightbasis.LightBasisModel.coefficients does
+        scale, bias = _plane_dequantisation(asset)
+        rows["planes"] = np.asarray(asset.params["planes"][r0:r1]).astype(np.float32) * scale + bias
     for i, ch in enumerate(chans):
         if ch.param == "res":
             out[..., i] = res[..., ch.index[0]]
@@ -388,10 +446,12 @@ def decoded_asset(asset: Asset, precision: str = "standard") -> Asset:
     vals = decode_bytes(encode_bytes(_level0_values(asset, chans), chans), chans)
     params = {k: np.array(v, dtype=np.float32) for k, v in asset.params.items()}
     for i, ch in enumerate(chans):
-        if ch.param == "res":
+        if ch.param in ("res", "planes"):  # stored integers, published exactly
             continue
         params[ch.param][(slice(None), slice(None), *ch.index)] = vals[..., i]
-    if "normal" in params and model_family(asset.model) == "paper":
+    if "planes" in asset.params:
+        params["planes"] = np.array(asset.params["planes"])
+    if "normal" in params and asset_family(asset) == "paper":
         n = params["normal"]
         n[..., 2] = np.sqrt(np.maximum(0.0, 1.0 - n[..., 0] ** 2 - n[..., 1] ** 2))
     if "lobe" in params:
@@ -469,12 +529,52 @@ def interpolation_data(asset: Asset, fade_deg: float | None = None) -> dict:
     return out
 
 
+def light_manifest(asset: Asset) -> dict:
+    """The manifest's ``light`` object of a light-basis asset (module docstring).
+
+    Checked here with :func:`paintlight.lightbasis.representation_from_meta`, the reader
+    ``catalog render`` uses, so a bundle describes only what renders.
+    """
+    from paintlight.lightbasis import representation_from_meta
+
+    lm = asset.light_model
+    if asset.light_mean is None or asset.light_components is None:
+        raise InputError("light-basis asset has no mean or components table")
+    rep = representation_from_meta(lm, asset.light_mean, asset.light_components)
+    nb, C = rep.mean.shape
+    M = rep.n_planes
+    if rep.components.shape != (M, nb, C) or nb != rep.basis.size:
+        raise InputError(f"light model tables have shapes {rep.mean.shape} and {rep.components.shape}, "
+                         f"expected ({rep.basis.size}, C) and (M, {rep.basis.size}, C)")
+    scale, bias = _plane_dequantisation(asset)
+    if scale.shape != (M,):
+        raise InputError(f"light model has {scale.size} plane scales for {M} components")
+    for name, a in (("mean", rep.mean), ("components", rep.components)):
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"light model {name} holds non-finite values; the asset cannot be published")
+    return {
+        "family": rep.family,
+        "basis": rep.basis.to_dict(),
+        "ridge": float(rep.ridge),
+        "n_basis": int(nb),
+        "n_planes": int(M),
+        "mean": _f32list(rep.mean),
+        "components": _f32list(rep.components),
+        "scale": _f32list(scale),
+        "bias": _f32list(bias),
+    }
+
+
 def build_manifest(
     asset: Asset, chans: list[Channel], tile: int, *, asset_id: str, version, record=None
 ) -> dict:
     """The bundle's ``manifest.json`` object (see the module docstring and ``viewer.js``)."""
     H, W = asset.shape
-    C = int(np.asarray(asset.params.get("kd", asset.params.get("coef"))).shape[-1])
+    family = asset_family(asset)
+    if family == "light":
+        C = int(np.asarray(asset.light_mean).shape[-1])
+    else:
+        C = int(np.asarray(asset.params.get("kd", asset.params.get("coef"))).shape[-1])
     n_bytes = sum(c.bits // 8 for c in chans)
     levels = []
     for lvl, (h, w) in enumerate(level_shapes(H, W, tile)):
@@ -497,7 +597,7 @@ def build_manifest(
         "channels": C,
         "colorspace": asset.colorspace,
         "model": asset.model,
-        "family": model_family(asset.model),
+        "family": family,
         "light_kind": asset.light_kind,
         "light_dirs": _f32list(asset.light_dirs),
         "light_positions_mm": (
@@ -520,8 +620,10 @@ def build_manifest(
         "tile_path": "tiles/{level}/{row}_{col}.js",
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    if model_family(asset.model) == "hsh":
+    if family == "hsh":
         man["hsh_order"] = 2 if asset.model == "hsh2" else 3
+    if family == "light":
+        man["light"] = light_manifest(asset)
     if record:
         metrics = record.get("metrics") if isinstance(record, dict) else None
         if metrics:

@@ -12,6 +12,13 @@
 // paintlight.render.basis_weights) and the interpolated mean (C values) and basis (M x C) are
 // passed as uniforms.
 //
+// Light-basis assets (family "light", paintlight.lightbasis) have no reflectance model: their
+// display value is y(L) = b(L)^T (c0 + V q), q the dequantised planes, so per light the CPU
+// evaluates the basis b(L) at the light's nominal direction (lightBasisValues, a port of
+// paintlight.lightbasis.LightBasis.values), then mean(L) = b(L)^T c0 and comp_m(L) = b(L)^T V_m
+// (uniforms), and the shader computes lin = decode(clamp(mean(L) + sum_m q_m comp_m(L), 0, 1)),
+// as paintlight.lightbasis.LightBasisModel.evaluate does.
+//
 // Test hooks: window.paintlightViewer.{setLight, getLight, setMode, setView, setCanvasSize, ready,
 // stats}.
 
@@ -45,6 +52,11 @@
   // the same numbers as paintlight.render.
   for (const key of ["light_dirs", "light_positions_mm", "camera_mm", "residual_mean", "residual_basis"]) {
     if (Array.isArray(man[key])) man[key] = man[key].map(Math.fround);
+  }
+  if (man.light) {
+    for (const key of ["mean", "components", "scale", "bias"]) man.light[key] = man.light[key].map(Math.fround);
+    man.light.basis.sigma = Math.fround(man.light.basis.sigma);
+    man.light.basis.centres = man.light.basis.centres.map((c) => c.map(Number));
   }
   const K = man.n_lights, C = man.channels, M = man.n_components;
   const lightDirs = [];
@@ -161,6 +173,112 @@
   // BASIS_WEIGHTS_END
 
   // ------------------------------------------------------------------------------------------
+  // Light bases: port of paintlight.lightbasis.LightBasis.values (one function per kind).
+  // LIGHT_BASIS_BEGIN (tests/test_web_light.py compares every kind with Python)
+
+  // paintlight.models.linear.ptm_basis
+  function ptmValues(l) {
+    const u = l[0], v = l[1];
+    return [u * u, v * v, u * v, u, v, 1];
+  }
+  // paintlight.models.linear.hsh_basis: orders 2 and 3 in the RTI tools' order and normalisation
+  function hshRtiValues(l, order) {
+    const t = Math.min(Math.max(l[2], 0), 1);
+    const phi = Math.atan2(l[1], l[0]);
+    const w = Math.sqrt(Math.max(t - t * t, 0));
+    const cp = Math.cos(phi), sp = Math.sin(phi);
+    const b = [
+      1 / Math.sqrt(2 * Math.PI),
+      Math.sqrt(6 / Math.PI) * cp * w,
+      Math.sqrt(3 / (2 * Math.PI)) * (2 * t - 1),
+      Math.sqrt(6 / Math.PI) * sp * w,
+    ];
+    if (order >= 3) {
+      b.push(
+        Math.sqrt(30 / Math.PI) * Math.cos(2 * phi) * (t * t - t),
+        Math.sqrt(30 / Math.PI) * cp * (2 * t - 1) * w,
+        Math.sqrt(5 / (2 * Math.PI)) * (1 - 6 * t + 6 * t * t),
+        Math.sqrt(30 / Math.PI) * sp * (2 * t - 1) * w,
+        Math.sqrt(30 / Math.PI) * Math.sin(2 * phi) * (t * t - t),
+      );
+    }
+    return b;
+  }
+  // paintlight.lightbasis._hsh_legendre: P[l][m], l < order, no Condon-Shortley phase
+  function hshLegendre(x, order) {
+    const s = Math.sqrt(Math.max(1 - x * x, 0));
+    const P = [];
+    for (let l = 0; l < order; l++) P.push(new Array(order).fill(0));
+    P[0][0] = 1;
+    for (let m = 0; m < order; m++) {
+      if (m > 0) P[m][m] = (2 * m - 1) * s * P[m - 1][m - 1];
+      if (m + 1 < order) P[m + 1][m] = (2 * m + 1) * x * P[m][m];
+      for (let l = m + 2; l < order; l++) {
+        P[l][m] = ((2 * l - 1) * x * P[l - 1][m] - (l + m - 1) * P[l - 2][m]) / (l - m);
+      }
+    }
+    return P;
+  }
+  function factorial(n) { let f = 1; for (let i = 2; i <= n; i++) f *= i; return f; }
+  // paintlight.lightbasis.hsh_values: degree l then m from -l to l
+  function hshValues(l, order) {
+    if (order === 2 || order === 3) return hshRtiValues(l, order);
+    const t = Math.min(Math.max(l[2], 0), 1);
+    const x = 2 * t - 1;
+    const phi = Math.atan2(l[1], l[0]);
+    const P = hshLegendre(x, order);
+    const out = [];
+    for (let d = 0; d < order; d++) {
+      for (let m = -d; m <= d; m++) {
+        const a = Math.abs(m);
+        const Kn = Math.sqrt((2 * d + 1) / (2 * Math.PI) * (factorial(d - a) / factorial(d + a)));
+        if (m === 0) out.push(Kn * P[d][0]);
+        else if (m > 0) out.push(Math.SQRT2 * Kn * Math.cos(m * phi) * P[d][m]);
+        else out.push(Math.SQRT2 * Kn * Math.sin(a * phi) * P[d][a]);
+      }
+    }
+    return out;
+  }
+  function squaredDistances(l, centres) {
+    return centres.map((c) => (l[0] - c[0]) ** 2 + (l[1] - c[1]) ** 2 + (l[2] - c[2]) ** 2);
+  }
+  // LightBasis.values, kind "kernel": Gaussians exp(-|l - l_j|^2 / (2 sigma^2))
+  function kernelValues(l, basis) {
+    const s2 = basis.sigma * basis.sigma;
+    return squaredDistances(l, basis.centres).map((d2) => Math.exp(-d2 / (2 * s2)));
+  }
+  // LightBasis.values, kind "nrbf": relight's normalised weights, shifted by the nearest centre
+  function nrbfValues(l, basis) {
+    const s2 = basis.sigma * basis.sigma;
+    const d2 = squaredDistances(l, basis.centres);
+    const lo = Math.min(...d2);
+    const e = d2.map((d) => Math.exp(-(d - lo) / s2));
+    const sum = e.reduce((a, b) => a + b, 0);
+    return e.map((v) => v / sum);
+  }
+  function lightBasisValues(basis, l) {
+    if (basis.kind === "ptm") return ptmValues(l);
+    if (basis.kind === "hsh") return hshValues(l, basis.order);
+    if (basis.kind === "kernel") return kernelValues(l, basis);
+    if (basis.kind === "nrbf") return nrbfValues(l, basis);
+    throw new Error("unknown light basis " + basis.kind);
+  }
+  // Representation.at: mean(L) (C) and comp_m(L) (M x C), float64 sums of the float32 tables
+  function lightTablesAt(lt, l) {
+    const b = lightBasisValues(lt.basis, l);
+    const nb = lt.n_basis, Mq = lt.n_planes;
+    const mean = new Float64Array(C), comps = new Float64Array(Mq * C);
+    for (let j = 0; j < nb; j++) {
+      for (let c = 0; c < C; c++) mean[c] += b[j] * lt.mean[j * C + c];
+      for (let m = 0; m < Mq; m++) {
+        for (let c = 0; c < C; c++) comps[m * C + c] += b[j] * lt.components[(m * nb + j) * C + c];
+      }
+    }
+    return [b, mean, comps];
+  }
+  // LIGHT_BASIS_END
+
+  // ------------------------------------------------------------------------------------------
   // WebGL setup
 
   const canvas = $("view");
@@ -234,6 +352,19 @@
   vec3 model = diffuse + specular;
   vec3 albedo = kd;
   vec3 normalVis = N * 0.5 + 0.5;`;
+    }
+    if (family === "light") {
+      // paintlight.lightbasis.LightBasisModel.evaluate: decode(clip(b(L)^T (c0 + V q), 0, 1))
+      const lines = ["  vec3 disp = uLightMean;"];
+      for (let m = 0; m < man.light.n_planes; m++) lines.push(`  disp += ${ch(`q[${m}]`)} * uLightComp[${m}];`);
+      return `
+${lines.join("\n")}
+  disp = clamp(disp, 0.0, 1.0);
+  vec3 model = uSrgb == 1 ? vec3(srgbToLinear(disp.r), srgbToLinear(disp.g), srgbToLinear(disp.b)) : disp;
+  vec3 diffuse = model;
+  vec3 specular = vec3(0.0);
+  vec3 albedo = model;
+  vec3 normalVis = vec3(0.5, 0.5, 1.0);`;
     }
     if (family === "ptm") {
       const terms = ["L.x * L.x", "L.y * L.y", "L.x * L.y", "L.x", "L.y", "1.0"];
@@ -344,6 +475,8 @@ uniform int uMode;           // 0 relit, 1 diffuse colour, 2 normals, 3 specular
 uniform int uSrgb;
 uniform vec3 uResMean;
 uniform vec3 uBasis[${Math.max(M, 1)}];
+uniform vec3 uLightMean;     // light family: b(L)^T c0
+uniform vec3 uLightComp[${Math.max(man.light ? man.light.n_planes : 0, 1)}]; // light family: b(L)^T V_m
 in vec2 vTex;
 in vec2 vImage;
 out vec4 outColor;
@@ -401,7 +534,7 @@ ${residualGLSL()}
   const U = {};
   for (const n of ["uTex", "uTileOrigin", "uTileSize", "uLevelToImage", "uCentre", "uZoom", "uCanvas",
     "uImageSize", "uSizeMm", "uLight", "uLightIsPos", "uCamera", "uHasCamera", "uMode", "uSrgb",
-    "uResMean", "uBasis"]) {
+    "uResMean", "uBasis", "uLightMean", "uLightComp"]) {
     U[n] = gl.getUniformLocation(prog, n);
   }
   const vao = gl.createVertexArray();
@@ -446,8 +579,23 @@ ${residualGLSL()}
     return norm3(state.light);
   }
 
+  // the light's nominal direction as paintlight.render passes it to a nominal-light model (float32)
+  const nominalDirection = () => norm3(state.light).map(Math.fround);
+
   function updateLightUniforms() {
     gl.uniform3fv(U.uLight, state.light);
+    if (family === "light") {
+      const Mq = man.light.n_planes;
+      const [, mean, comps] = lightTablesAt(man.light, nominalDirection());
+      const m3 = new Float32Array(3), c3 = new Float32Array(3 * Math.max(Mq, 1));
+      for (let c = 0; c < 3; c++) {
+        const cc = C === 1 ? 0 : c;
+        m3[c] = mean[cc];
+        for (let m = 0; m < Mq; m++) c3[3 * m + c] = comps[m * C + cc];
+      }
+      gl.uniform3fv(U.uLightMean, m3);
+      gl.uniform3fv(U.uLightComp, c3);
+    }
     if (M > 0) {
       const w = basisWeights(lightDirection(), lightDirs, man.interp);
       const mean = new Float32Array(3), basis = new Float32Array(3 * M);
@@ -766,7 +914,7 @@ ${residualGLSL()}
       input.disabled = true;
       input.parentElement.classList.add("disabled");
     }
-    if (family === "hsh" && input.value === "normals") {
+    if ((family === "hsh" || family === "light") && input.value === "normals") {
       input.disabled = true;
       input.parentElement.classList.add("disabled");
     }
@@ -779,7 +927,8 @@ ${residualGLSL()}
   $("title").textContent = man.title || man.id;
   const md = man.metadata || {};
   $("meta").textContent = [md.artist, md.year, md.medium, `${man.width} x ${man.height} px`,
-    `model ${man.model}`, M ? `${M} residual components` : ""].filter(Boolean).join(" \u00b7 ");
+    `model ${man.model}`, M ? `${M} residual components` : "",
+    man.light ? `${man.light.basis.kind}${man.light.basis.order || ""} basis, ${man.light.n_planes} planes` : ""].filter(Boolean).join(" \u00b7 ");
   document.title = (man.title || man.id) + " \u2014 paintlight";
 
   const api = {
@@ -815,6 +964,10 @@ ${residualGLSL()}
       return new Promise((resolve) => { readyWaiters.push(resolve); schedule(); });
     },
     basisWeights: (l) => Array.from(basisWeights(norm3(l), lightDirs, man.interp)),
+    /** Light family: [b(l), mean(l), comp(l)] for a unit direction l (float64, for the tests). */
+    lightTables: (l) => (man.light ? lightTablesAt(man.light, l).map((a) => Array.from(a)) : null),
+    /** Any basis description (LightBasis.to_dict) at unit directions: for the tests of the ports. */
+    lightBasisValues: (basis, dirs) => dirs.map((l) => lightBasisValues(basis, l)),
   };
   window.paintlightViewer = api;
   updateLightUniforms();
