@@ -55,8 +55,9 @@ column repeated for odd sizes; normals renormalised, the lobe flag rounded) unti
 the whole image. Means are taken of the decoded values, so a light-basis level averages the
 dequantised coefficients :math:`q` and re-quantises them with the same scale and bias: the
 relit display value is linear in :math:`q`, so the box mean of the coefficients relights to the box
-mean of the full-resolution display values (before clipping). Tiles are ``tile x tile`` pixels (the last row and column of tiles are smaller).
-The viewer loads only the tiles of the level that matches the zoom and that are on screen.
+mean of the full-resolution display values (before clipping). Tiles are ``tile x tile`` pixels
+(the last row and column of tiles are smaller). The viewer loads only the tiles of the level that
+matches the zoom and that are on screen.
 """
 
 from __future__ import annotations

@@ -185,7 +185,7 @@ def test_pyramid_level1_is_the_dequantised_mean_requantised(homes, case):
 
 def test_relit_level1_is_the_box_mean_of_the_relit_image(homes):
     """Why the pyramid averages coefficients: the display value is linear in them."""
-    from paintlight.lightbasis import representation_from_meta, predict
+    from paintlight.lightbasis import predict, representation_from_meta
 
     home, aid = homes("dome-rbf")
     asset = load(home, aid)
@@ -339,7 +339,8 @@ def test_js_light_bases_equal_python(browser, homes, tmp_path):  # noqa: F811
             b, mean, comps = pg.page.evaluate("(l) => paintlightViewer.lightTables(l)", l.tolist())
             m_py, c_py = rep.at(l[None])
             np.testing.assert_allclose(np.float32(mean), m_py[0], rtol=1e-6, atol=1e-7)
-            np.testing.assert_allclose(np.float32(comps).reshape(rep.n_planes, -1), c_py[:, 0], rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(np.float32(comps).reshape(rep.n_planes, -1), c_py[:, 0],
+                                       rtol=1e-6, atol=1e-7)
         assert not pg.errors, pg.errors
     finally:
         pg.close()
