@@ -55,8 +55,7 @@
   }
   if (man.light) {
     for (const key of ["mean", "components", "scale", "bias"]) man.light[key] = man.light[key].map(Math.fround);
-    man.light.basis.sigma = Math.fround(man.light.basis.sigma);
-    man.light.basis.centres = man.light.basis.centres.map((c) => c.map(Number));
+    // the basis description stays float64, as LightBasis.from_dict reads it
   }
   const K = man.n_lights, C = man.channels, M = man.n_components;
   const lightDirs = [];
