@@ -221,7 +221,13 @@ def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rm
         results = run_home(home, settings, None, reporter, captures=captures, note=reporter.note)
         reporter.note(f"nothing to fit: {len(done)} up to date, {len(set_aside)} matching an older version")
     else:
-        with make_executor(serial, workers, scheduler) as executor, reporter:
+        from threadpoolctl import threadpool_limits
+
+        # one BLAS thread in this process, as in every Dask worker: its matrices are small
+        # (statistics of one tile, a few hundred features) and a second thread that waits for a
+        # busy core made the serial run several times slower on a loaded machine
+        with make_executor(serial, workers, scheduler) as executor, reporter, \
+                threadpool_limits(limits=1, user_api="blas"):
             results = run_home(home, settings, executor, reporter, captures=captures, note=reporter.note)
     results = sorted(results + set_aside, key=lambda r: r.id)
     seconds = time.perf_counter() - t0
