@@ -20,6 +20,9 @@ from catalog.cliutil import home_option, resolve_home
 from paintlight.errors import InputError
 
 from workflow.pipeline import DEFAULT_MAX_BYTES
+
+#: below this many pixels to fit, and without --workers / --scheduler, the run stays in this process
+SERIAL_BELOW_PIXELS = 2_000_000
 from workflow.pipeline import MODELS as MODEL_CHOICES
 
 
@@ -223,6 +226,13 @@ def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rm
     else:
         from threadpoolctl import threadpool_limits
 
+        workers_given = ctx.get_parameter_source("workers") not in (click.core.ParameterSource.DEFAULT, None)
+        pixels = sum(c.n_pixels for c in todo)
+        if not (serial or scheduler or workers_given) and pixels < SERIAL_BELOW_PIXELS:
+            # starting a cluster costs seconds that a small collection never wins back
+            serial = True
+            reporter.note(f"{pixels:,} pixels to fit: fitting in this process, without a Dask cluster "
+                          f"(--workers N starts one anyway)")
         # one BLAS thread in this process, as in every Dask worker: its matrices are small
         # (statistics of one tile, a few hundred features) and a second thread that waits for a
         # busy core made the serial run several times slower on a loaded machine
