@@ -300,8 +300,7 @@ class Catalog:
         """The zarr folder of a registered version."""
         return self.home / self.get(asset_id, version).path
 
-    def load_asset(self, asset_id: str, version=None) -> Asset:
-        """The asset of a version (``None`` = latest, an int, ``"v3"`` or a tag name)."""
+    def _registered_data(self, asset_id: str, version) -> tuple[Path, str]:
         n = self.resolve_version(asset_id, version)
         row = self._rows(
             "SELECT path, data_uuid FROM asset_versions WHERE painting_id = ? AND version = ?", (asset_id, n)
@@ -313,7 +312,20 @@ class Catalog:
                 f"corrupt catalog row: {asset_id} v{n} points at {row['path']!r}, not {expected!r}",
                 path=str(self.db_path),
             )
-        return store.load_asset(self.home / expected, expect_uuid=row["data_uuid"])
+        return self.home / expected, row["data_uuid"]
+
+    def load_asset(self, asset_id: str, version=None) -> Asset:
+        """The asset of a version (``None`` = latest, an int, ``"v3"`` or a tag name), in memory."""
+        return store.load_asset(*self._registered_data(asset_id, version))
+
+    def open_asset(self, asset_id: str, version=None) -> Asset:
+        """The asset of a version with its per-pixel maps left on disk, read window by window.
+
+        Same checks and same values as :meth:`load_asset` (``catalog.store.open_asset``); what
+        every command that renders, exports or publishes uses, so that memory is bounded by the
+        window it works on and not by the painting.
+        """
+        return store.open_asset(*self._registered_data(asset_id, version))
 
     def diff(self, asset_id: str, v1, v2) -> dict:
         """What changed from version ``v1`` to ``v2``: settings, metrics, inputs, model.

@@ -131,9 +131,25 @@ def _f32list(a) -> list:
 # Channel plan: which values, how many bits, which transfer
 
 
-def _range(v: np.ndarray) -> tuple[float, float]:
-    lo = float(np.min(v)) if v.size else 0.0
-    hi = float(np.max(v)) if v.size else 1.0
+def _band_ranges(a) -> tuple[np.ndarray, np.ndarray]:
+    """Per-component min and max of a map ``(H, W, *trailing)``, read a band of rows at a time.
+
+    Maps may be lazy (``catalog.store.LazyMap``): the whole map is never in memory. NaN
+    propagates, so :func:`_checked_range` still refuses it.
+    """
+    H, W = np.shape(a)[:2]
+    step = max(1, (1 << 20) // max(1, W))
+    lo = hi = None
+    for r0 in range(0, H, step):
+        v = np.asarray(a[r0:r0 + step], dtype=np.float32)
+        blo, bhi = v.min(axis=(0, 1)), v.max(axis=(0, 1))
+        lo = blo if lo is None else np.minimum(lo, blo)
+        hi = bhi if hi is None else np.maximum(hi, bhi)
+    return np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+
+
+def _checked_range(lo: float, hi: float) -> tuple[float, float]:
+    lo, hi = float(lo), float(hi)
     if not (np.isfinite(lo) and np.isfinite(hi)):
         raise InputError("parameter map holds non-finite values; the asset cannot be published")
     if hi - lo < 1e-12:
@@ -160,18 +176,16 @@ def plan_channels(asset: Asset, precision: str = "standard") -> list[Channel]:
     def require(name: str) -> np.ndarray:
         if name not in asset.params:
             raise InputError(f"asset of model {asset.model!r} has no parameter map {name!r}")
-        a = np.asarray(asset.params[name])
-        if a.shape[:2] != (H, W):
-            raise InputError(f"parameter map {name!r} has shape {a.shape}, expected ({H}, {W}, ...)")
+        a = asset.params[name]  # not read here: ranges are gathered band by band
+        if np.shape(a)[:2] != (H, W):
+            raise InputError(f"parameter map {name!r} has shape {np.shape(a)}, expected ({H}, {W}, ...)")
         return a
 
     if family == "paper":
         for pname in ("kd", "ks"):
-            a = require(pname).astype(np.float32)
-            a = a.reshape(H, W, -1)
-            for c in range(a.shape[2]):
-                v = a[..., c]
-                lo, hi = _range(v)
+            los, his = (r.reshape(-1) for r in _band_ranges(require(pname)))
+            for c in range(los.size):
+                lo, hi = _checked_range(los[c], his[c])
                 if lo < 0.0:
                     chans.append(Channel(f"{pname}[{c}]", pname, (c,), 16, "linear", hi - lo, lo))
                 elif pname == "ks" or hi > LOG_ABOVE:
@@ -180,24 +194,24 @@ def plan_channels(asset: Asset, precision: str = "standard") -> list[Channel]:
                 else:
                     # colours are non-negative: bias 0 keeps the sRGB transfer meaningful
                     chans.append(Channel(f"{pname}[{c}]", pname, (c,), colour_bits, colour_transfer, hi, 0.0))
-        n = require("normal").astype(np.float32)
-        if n.shape[2:] != (3,):
-            raise InputError(f"parameter map 'normal' must be (H, W, 3), got {n.shape}")
+        n = require("normal")
+        if np.shape(n)[2:] != (3,):
+            raise InputError(f"parameter map 'normal' must be (H, W, 3), got {np.shape(n)}")
         # two components suffice: the viewer rebuilds z = sqrt(1 - x^2 - y^2) (normals face the camera)
         for c in range(2):
             chans.append(Channel(f"normal[{c}]", "normal", (c,), 16, "linear", 2.0, -1.0, "normal"))
-        s = require("shininess").astype(np.float32)
-        lo, hi = _range(s)
+        lo, hi = _checked_range(*_band_ranges(require("shininess")))
         chans.append(Channel("shininess", "shininess", (), 16, "linear", hi - lo, lo))
         require("lobe")
         chans.append(Channel("lobe", "lobe", (), 8, "linear", 255.0, 0.0, "round"))
     else:
-        coef = require("coef").astype(np.float32)
-        if coef.ndim != 4:
-            raise InputError(f"parameter map 'coef' must be (H, W, J, C), got {coef.shape}")
-        for j in range(coef.shape[2]):
-            for c in range(coef.shape[3]):
-                lo, hi = _range(coef[..., j, c])
+        coef = require("coef")
+        if np.ndim(coef) != 4:
+            raise InputError(f"parameter map 'coef' must be (H, W, J, C), got {np.shape(coef)}")
+        los, his = _band_ranges(coef)
+        for j in range(np.shape(coef)[2]):
+            for c in range(np.shape(coef)[3]):
+                lo, hi = _checked_range(los[j, c], his[j, c])
                 chans.append(Channel(f"coef[{j},{c}]", "coef", (j, c), 16, "linear", hi - lo, lo))
 
     M = asset.n_components
@@ -213,11 +227,11 @@ def plan_channels(asset: Asset, precision: str = "standard") -> list[Channel]:
                             float(q.scale[m]) * full, float(q.bias[m]))
                 )
         else:
-            arr = asset.coefficient_array()
-            if arr is None:
+            if asset.coeffs is None:
                 raise InputError("asset keeps residual components but no coefficients")
+            los, his = _band_ranges(asset.coeffs)
             for m in range(M):
-                lo, hi = _range(arr[..., m])
+                lo, hi = _checked_range(los[m], his[m])
                 chans.append(Channel(f"res[{m}]", "res", (m,), 16, "linear", hi - lo, lo))
 
     b = 0
@@ -474,7 +488,7 @@ def build_manifest(
 ) -> dict:
     """The bundle's ``manifest.json`` object (see the module docstring and ``viewer.js``)."""
     H, W = asset.shape
-    C = int(np.asarray(asset.params.get("kd", asset.params.get("coef"))).shape[-1])
+    C = int(np.shape(asset.params.get("kd", asset.params.get("coef")))[-1])
     n_bytes = sum(c.bits // 8 for c in chans)
     levels = []
     for lvl, (h, w) in enumerate(level_shapes(H, W, tile)):
@@ -539,6 +553,7 @@ def write_bundle(
     precision: str = "standard",
     record: dict | None = None,
     compress_level: int = 6,
+    progress=None,
 ) -> dict:
     """Write the static viewer bundle of ``asset`` into ``out_dir``; return the manifest.
 
@@ -558,6 +573,14 @@ def write_bundle(
         Tile edge in pixels (a power of two from 64 to 2048).
     precision : {"standard", "high"}
         See :func:`plan_channels`.
+    progress : callable, optional
+        ``progress(stage, done_rows, total_rows)`` as level-0 rows go through the pyramid.
+
+    Notes
+    -----
+    Memory is bounded by a band of ``tile`` rows per level (:class:`_LevelWriter`) and the maps
+    are read a band at a time, so a lazily opened asset (``Catalog.open_asset``) is published
+    without ever holding a whole map.
     """
     if tile < 16 or tile > 4096 or tile & (tile - 1):
         raise InputError(f"tile must be a power of two between 16 and 4096, got {tile}")
@@ -591,6 +614,8 @@ def write_bundle(
         H = man["height"]
         for r0 in range(0, H, tile):
             writers.push(_level0_values(asset, chans, r0, min(H, r0 + tile)))
+            if progress is not None:
+                progress("publish", min(H, r0 + tile), H)
         writers.finish()
         text = json.dumps(man, separators=(",", ":"), allow_nan=False)
         (staging / "manifest.json").write_text(text + "\n", encoding="utf-8")

@@ -39,6 +39,10 @@ from catalog.cliutil import home_option, resolve_home, version_option
 from paintlight.errors import CatalogError, InputError
 
 
+#: ``--silent``: no progress lines (progress goes to standard error, with the time left)
+silent_option = click.option("--silent", is_flag=True, help="Report no progress on standard error.")
+
+
 def _catalog(home):
     from catalog.api import Catalog
 
@@ -339,67 +343,112 @@ def _renderer():
     type=click.Path(dir_okay=False, path_type=Path),
     help="OUT.png (8-bit, encoded for the capture's colour space) or OUT.exr (linear float).",
 )
+@silent_option
 @home_option
-def render(asset_id, light, version, output, home):
-    """Relight an asset at any light and write PNG or EXR (same pixels as paintlight.render)."""
+def render(asset_id, light, version, output, silent, home):
+    """Relight an asset at any light and write PNG or EXR (same pixels as paintlight.render).
+
+    The painting is rendered and written band by band, so memory does not grow with its size.
+    """
     suffix = output.suffix.lower()
     if suffix not in (".png", ".exr"):
         raise InputError("the output must end in .png or .exr", path=str(output))
     L = parse_light(light)
-    rmod = _renderer()
+    _renderer()
+    from catalog.tiled import render_file
+    from workflow.progress import make_progress
+
     with _catalog(home) as cat:
         n = cat.resolve_version(asset_id, version)
-        asset = cat.load_asset(asset_id, n)
-    with _atomic_file(output) as tmp:
-        if suffix == ".png":
-            _write_png(tmp, rmod.render_display(asset, L))
-        else:
-            from catalog.exr import image_channels, write_exr
-
-            write_exr(
-                tmp,
-                image_channels(rmod.relight(asset, L)),
-                {
-                    "paintlight_asset": asset_id,
-                    "paintlight_version": str(n),
-                    "paintlight_light": ",".join(f"{x:g}" for x in L),
-                },
-            )
+        asset = cat.open_asset(asset_id, n)
+    attributes = {
+        "paintlight_asset": asset_id,
+        "paintlight_version": str(n),
+        "paintlight_light": ",".join(f"{x:g}" for x in L),
+    }
+    with _atomic_file(output) as tmp, make_progress(silent) as progress:
+        render_file(asset, L, tmp, suffix[1:], attributes=attributes, progress=progress)
     click.echo(f"{output}: {asset_id} v{n} lit from {','.join(f'{x:g}' for x in L)}")
 
 
-def _preview_images(asset) -> dict[str, tuple[np.ndarray, str]]:
-    """8-bit previews of every map: {file stem: (uint8 image, how it was scaled)}."""
+def _preview_ranges(asset, progress) -> dict[str, tuple[float, float]]:
+    """The whole-map ranges the previews are scaled by, gathered band by band (a first pass)."""
+    from catalog.tiled import bands
+
+    H, W = asset.shape
+    need = [
+        name for name, value in asset.params.items()
+        if not ((name in ("kd", "ks") and value.ndim == 3) or (name == "normal" and value.ndim == 3)
+                or (name == "lobe" and value.ndim == 2))
+    ]
+    ranges: dict[str, tuple[float, float]] = {}
+    for r0, r1 in bands(H, W):
+        for name in need:
+            v = np.asarray(asset.params[name][r0:r1], dtype=np.float32)
+            if v.size:
+                lo, hi = float(v.min()), float(v.max())
+                old = ranges.get(name, (lo, hi))
+                ranges[name] = (min(lo, old[0]), max(hi, old[1]))
+        progress("preview ranges", r1, H)
+    return ranges
+
+
+def _preview_band(asset, name: str, value, ranges) -> list[tuple[str, np.ndarray, str]]:
+    """8-bit previews of rows of map ``name``: ``[(file stem, uint8 rows, how it was scaled)]``."""
     from paintlight.color import encode, to_uint8
 
-    out: dict[str, tuple[np.ndarray, str]] = {}
-    for name, value in asset.params.items():
-        v = np.asarray(value, dtype=np.float32)
-        if name in ("kd", "ks") and v.ndim == 3:
-            out[name] = (
-                to_uint8(encode(np.clip(v, 0, 1), asset.colorspace)),
-                f"colour encoded {asset.colorspace}",
-            )
-        elif name == "normal" and v.ndim == 3 and v.shape[2] == 3:
-            out[name] = (to_uint8((v + 1.0) / 2.0), "(n + 1) / 2 per axis (x->R, y->G, z->B)")
-        elif name == "shininess" and v.ndim == 2:
-            top = float(np.max(v)) if v.size else 1.0
-            scale = np.log1p(max(top, 1e-6))
-            out[name] = (to_uint8(np.log1p(np.maximum(v, 0)) / scale), f"log(1 + n) / log(1 + {top:.4g})")
-        elif name == "lobe" and v.ndim == 2:
-            out[name] = (to_uint8(v > 0), "255 = specular lobe kept, 0 = diffuse only")
-        else:
-            planes = v.reshape(v.shape[0], v.shape[1], -1)
-            lo, hi = float(planes.min()), float(planes.max())
-            span = hi - lo if hi > lo else 1.0
-            norm = (planes - lo) / span
-            C = planes.shape[2]
-            if C in (1, 3):
-                out[name] = (to_uint8(norm), f"min {lo:.4g} -> 0, max {hi:.4g} -> 255")
-            else:
-                for i in range(C):
-                    out[f"{name}.{i}"] = (to_uint8(norm[..., i]), f"min {lo:.4g} -> 0, max {hi:.4g} -> 255")
-    return out
+    v = np.asarray(value, dtype=np.float32)
+    if name in ("kd", "ks") and v.ndim == 3:
+        return [(name, to_uint8(encode(np.clip(v, 0, 1), asset.colorspace)), f"colour encoded {asset.colorspace}")]
+    if name == "normal" and v.ndim == 3 and v.shape[2] == 3:
+        return [(name, to_uint8((v + 1.0) / 2.0), "(n + 1) / 2 per axis (x->R, y->G, z->B)")]
+    if name == "lobe" and v.ndim == 2:
+        return [(name, to_uint8(v > 0), "255 = specular lobe kept, 0 = diffuse only")]
+    lo, hi = ranges.get(name, (0.0, 1.0))
+    if name == "shininess" and v.ndim == 2:
+        top = hi
+        scale = np.log1p(max(top, 1e-6))
+        return [(name, to_uint8(np.log1p(np.maximum(v, 0)) / scale), f"log(1 + n) / log(1 + {top:.4g})")]
+    planes = v.reshape(v.shape[0], v.shape[1], -1)
+    span = hi - lo if hi > lo else 1.0
+    norm = (planes - lo) / span
+    how = f"min {lo:.4g} -> 0, max {hi:.4g} -> 255"
+    if planes.shape[2] in (1, 3):
+        return [(name, to_uint8(norm), how)]
+    return [(f"{name}.{i}", to_uint8(norm[..., i]), how) for i in range(planes.shape[2])]
+
+
+def _export_previews(asset, folder: Path, progress) -> dict[str, str]:
+    """Write ``<map>.png`` for every map and ``relit.png``, band by band; {file: how scaled}."""
+    from catalog.tiled import PngStripWriter, bands, render_file
+
+    H, W = asset.shape
+    ranges = _preview_ranges(asset, progress)
+    writers: dict[str, PngStripWriter] = {}
+    files: dict[str, str] = {}
+    try:
+        for r0, r1 in bands(H, W):
+            for name, value in asset.params.items():
+                for stem, img, how in _preview_band(asset, name, value[r0:r1], ranges):
+                    if stem not in writers:
+                        channels = 1 if img.ndim == 2 or img.shape[2] == 1 else 3
+                        writers[stem] = PngStripWriter(folder / f"{stem}.png", W, H, channels)
+                        files[f"{stem}.png"] = how
+                    writers[stem].write_rows(img)
+            progress("previews", r1, H)
+        for w in writers.values():
+            w.close()
+    finally:
+        for w in writers.values():
+            w._f.close()
+    try:
+        _renderer()
+    except CatalogError:
+        return files
+    L = _head_on_light(asset)
+    render_file(asset, L, folder / "relit.png", "png", progress=progress)
+    files["relit.png"] = f"render_display at light {L.tolist()}"
+    return files
 
 
 def _head_on_light(asset) -> np.ndarray:
@@ -428,8 +477,9 @@ def _head_on_light(asset) -> np.ndarray:
     type=click.Path(path_type=Path),
     help="OUT.exr, OUT.ptm, or a new (or empty) folder for png.",
 )
+@silent_option
 @home_option
-def export(asset_id, fmt, version, output, home):
+def export(asset_id, fmt, version, output, silent, home):
     """Export parameter maps (exr: named float channels; png: 8-bit previews) or a PTM file.
 
     \b
@@ -438,45 +488,38 @@ def export(asset_id, fmt, version, output, home):
     paintlight_model, paintlight_colorspace, paintlight_asset, paintlight_version.
     png: <map>.png per map, relit.png (lit from the camera axis) and index.json (how each is scaled).
     """
+    from workflow.progress import make_progress
+
     with _catalog(home) as cat:
         n = cat.resolve_version(asset_id, version)
-        asset = cat.load_asset(asset_id, n)
+        asset = cat.open_asset(asset_id, n)
     if fmt == "exr":
-        from catalog.exr import param_channels, write_exr
+        from catalog.tiled import export_exr
 
-        with _atomic_file(output) as tmp:
-            write_exr(
+        with _atomic_file(output) as tmp, make_progress(silent) as progress:
+            export_exr(
+                asset,
                 tmp,
-                param_channels(asset.params),
                 {
                     "paintlight_model": asset.model,
                     "paintlight_colorspace": asset.colorspace,
                     "paintlight_asset": asset_id,
                     "paintlight_version": str(n),
                 },
+                progress=progress,
             )
     elif fmt == "png":
-        with _atomic_dir(output) as tmp:
+        with _atomic_dir(output) as tmp, make_progress(silent) as progress:
             index = {"id": asset_id, "version": n, "model": asset.model, "files": {}}
-            for stem, (img, how) in _preview_images(asset).items():
-                _write_png(tmp / f"{stem}.png", img)
-                index["files"][f"{stem}.png"] = how
-            try:
-                rmod = _renderer()
-            except CatalogError:
-                rmod = None
-            if rmod is not None and hasattr(rmod, "render_display"):
-                L = _head_on_light(asset)
-                _write_png(tmp / "relit.png", rmod.render_display(asset, L))
-                index["files"]["relit.png"] = f"render_display at light {L.tolist()}"
+            index["files"] = _export_previews(asset, tmp, progress)
             (tmp / "index.json").write_text(json.dumps(index, indent=2))
     else:
         try:
             from catalog.ptm import export_ptm
         except ImportError as exc:
             raise CatalogError(f"PTM export is not available in this installation ({exc})") from None
-        with _atomic_file(output) as tmp:
-            info = export_ptm(asset, tmp)
+        with _atomic_file(output) as tmp, make_progress(silent) as progress:
+            info = export_ptm(asset, tmp, progress=progress)
         if isinstance(info, dict) and "quantisation_rms" in info:
             click.echo(
                 f"{output}: {asset_id} v{n} exported as ptm "

@@ -22,7 +22,9 @@ Header attributes (strings): ``paintlight_model``, ``paintlight_colorspace``, ``
 from __future__ import annotations
 
 import os
+import struct
 import uuid as uuidlib
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -126,3 +128,142 @@ def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     except Exception as exc:  # OpenEXR raises RuntimeError/ValueError for damaged files
         raise InputError(f"not a readable OpenEXR file ({exc})", path=str(path)) from None
     return channels, header
+
+
+# ---------------------------------------------------------------------------- streaming writer
+#: scanlines per ZIP-compressed block (fixed by the format for ZIP_COMPRESSION)
+ZIP_LINES = 16
+_MAGIC = 20000630
+_ZIP_COMPRESSION = 3  # the compression attribute's code for ZIP (16-line blocks)
+_FLOAT = 2  # pixel type code of 32-bit float channels
+_LONG_NAMES = 0x400  # version flag: attribute or channel names longer than 31 bytes
+
+
+def _attr(name: str, kind: str, value: bytes) -> bytes:
+    return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(value)) + value
+
+
+def zip_block(raw: bytes) -> bytes:
+    """One block's pixel bytes as OpenEXR's ZIP compression stores them.
+
+    The bytes are split into the even- and odd-indexed halves (the high and low bytes of
+    neighbouring values fall together), then delta-coded, :math:`d_i = (t_i - t_{i-1} + 128)
+    \\bmod 256`, then deflated (zlib). A block that does not shrink is stored raw, which a reader
+    recognises by its size.
+    """
+    b = np.frombuffer(raw, dtype=np.uint8)
+    t = np.concatenate([b[0::2], b[1::2]]).astype(np.int16)
+    if t.size:
+        t[1:] = (t[1:] - t[:-1] + 128) & 0xFF
+    packed = zlib.compress(t.astype(np.uint8).tobytes(), 4)
+    return packed if len(packed) < len(raw) else raw
+
+
+class ExrStripWriter:
+    """Write a float32 scanline OpenEXR file a band of rows at a time, in bounded memory.
+
+    Rows are given top to bottom with :meth:`write_rows` (any number at a time); they are buffered
+    to whole 16-line ZIP blocks, each compressed and written as it fills, and the chunk offset
+    table is filled in by :meth:`close`. Memory is one block of every channel, not the image.
+    The file is the one :func:`write_exr` would write (same channels, attributes, compression),
+    readable by any OpenEXR reader; use it as a context manager on a temporary name and rename
+    on success (the commands do).
+
+    Parameters
+    ----------
+    path : path-like
+    channels : list of str
+        Channel names (stored sorted, as the format requires).
+    width, height : int
+    attributes : dict of str to str, optional
+        Extra string attributes of the header.
+    """
+
+    def __init__(self, path, channels, width: int, height: int, attributes: dict | None = None):
+        if not channels:
+            raise CatalogError("no channels to write")
+        if width < 1 or height < 1:
+            raise CatalogError(f"EXR size must be positive, got {width} x {height}")
+        self.names = sorted(channels, key=lambda n: n.encode())
+        self.width, self.height = int(width), int(height)
+        self.rows_done = 0
+        self._pending: list[dict[str, np.ndarray]] = []
+        self._pending_rows = 0
+        self._offsets: list[int] = []
+        chlist = b"".join(
+            n.encode() + b"\0" + struct.pack("<iB3xii", _FLOAT, 0, 1, 1) for n in self.names
+        ) + b"\0"
+        box = struct.pack("<iiii", 0, 0, self.width - 1, self.height - 1)
+        header = [
+            _attr("channels", "chlist", chlist),
+            _attr("compression", "compression", bytes([_ZIP_COMPRESSION])),
+            _attr("dataWindow", "box2i", box),
+            _attr("displayWindow", "box2i", box),
+            _attr("lineOrder", "lineOrder", b"\0"),
+            _attr("pixelAspectRatio", "float", struct.pack("<f", 1.0)),
+            _attr("screenWindowCenter", "v2f", struct.pack("<ff", 0.0, 0.0)),
+            _attr("screenWindowWidth", "float", struct.pack("<f", 1.0)),
+        ]
+        for key, value in (attributes or {}).items():
+            header.append(_attr(str(key), "string", str(value).encode()))
+        long_names = any(len(n.encode()) > 31 for n in [*self.names, *(attributes or {})])
+        self.n_blocks = -(-self.height // ZIP_LINES)
+        self._f = open(Path(path), "wb")  # noqa: SIM115 (closed by close())
+        self._f.write(struct.pack("<ii", _MAGIC, 2 | (_LONG_NAMES if long_names else 0)))
+        self._f.write(b"".join(header) + b"\0")
+        self._table_at = self._f.tell()
+        self._f.write(b"\0" * (8 * self.n_blocks))  # the offset table, filled in by close()
+
+    def write_rows(self, channels: dict[str, np.ndarray]) -> None:
+        """Append rows: every channel ``(h, width)``, the same h, in row order."""
+        if set(channels) != set(self.names):
+            raise CatalogError(f"EXR strip has channels {sorted(channels)}, expected {self.names}")
+        shapes = {np.shape(v) for v in channels.values()}
+        h = next(iter(shapes))[0] if len(shapes) == 1 and len(next(iter(shapes))) == 2 else -1
+        if h < 0 or next(iter(shapes))[1] != self.width:
+            raise CatalogError(f"EXR strip channels must share one (h, {self.width}) shape, got {sorted(shapes)}")
+        if self.rows_done + self._pending_rows + h > self.height:
+            raise CatalogError(f"more than the {self.height} rows of this EXR file were written")
+        self._pending.append({n: np.asarray(channels[n], dtype="<f4") for n in self.names})
+        self._pending_rows += h
+        while self._pending_rows >= ZIP_LINES:
+            self._emit(ZIP_LINES)
+
+    def _emit(self, lines: int) -> None:
+        block = {n: np.concatenate([p[n] for p in self._pending], axis=0) for n in self.names}
+        rest = {n: v[lines:] for n, v in block.items()}
+        # scanline-major, then channel: row y of every channel, then row y + 1
+        raw = np.stack([block[n][:lines] for n in self.names], axis=1).tobytes()
+        data = zip_block(raw)
+        self._offsets.append(self._f.tell())
+        self._f.write(struct.pack("<ii", self.rows_done, len(data)))
+        self._f.write(data)
+        self.rows_done += lines
+        self._pending_rows -= lines
+        self._pending = [rest] if self._pending_rows else []
+
+    def close(self) -> None:
+        """Write the last block and the offset table, fsync and close; refuses a short image."""
+        if self._f.closed:
+            return
+        try:
+            if self._pending_rows:
+                self._emit(self._pending_rows)
+            if self.rows_done != self.height:
+                raise CatalogError(f"EXR file closed after {self.rows_done} of {self.height} rows")
+            self._f.seek(self._table_at)
+            self._f.write(struct.pack(f"<{len(self._offsets)}Q", *self._offsets))
+            self._f.flush()
+            os.fsync(self._f.fileno())
+        finally:
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        else:
+            self._f.close()
+        return False

@@ -62,20 +62,8 @@ def ptm_basis(L: np.ndarray) -> np.ndarray:
     return np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
 
 
-def fit_ptm(asset: Asset, *, block_pixels: int = BLOCK_PIXELS) -> tuple[np.ndarray, np.ndarray]:
-    """Float PTM coefficients of ``asset``: ``(H, W, 3, 6)`` in 0..255 display units, and the lights.
-
-    Returns
-    -------
-    coef : ndarray float32 (H, W, 3, 6)
-        Per pixel and channel (grey assets repeat their one channel), the least-squares
-        biquadratic through the asset's display values at the capture's lights.
-    dirs : ndarray float64 (K, 3)
-        The nominal unit light directions the fit used.
-    """
-    from paintlight import render
-
-    H, W = asset.shape
+def _ptm_setup(asset: Asset) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    # (nominal unit directions (K, 3), pseudo-inverse (6, K), lights in the capture's convention)
     dirs = np.asarray(asset.light_dirs, dtype=np.float64)
     dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
     K = dirs.shape[0]
@@ -88,22 +76,48 @@ def fit_ptm(asset: Asset, *, block_pixels: int = BLOCK_PIXELS) -> tuple[np.ndarr
         lights = np.asarray(asset.light_positions_mm, dtype=np.float64)
     else:
         lights = dirs
-    coef = np.empty((H, W, 3, N_COEF), dtype=np.float32)
+    return dirs, pinv, lights
+
+
+def _fit_rows(asset: Asset, r0: int, r1: int, pinv: np.ndarray, lights: np.ndarray) -> np.ndarray:
+    # PTM coefficients (r1 - r0, W, 3, 6) of rows r0:r1: the K renders of the band, then one solve
+    from paintlight import render
+
+    stack = None
+    for k in range(lights.shape[0]):
+        img = render.relight(asset, lights[k], rows=slice(r0, r1))  # (h, W, C) linear
+        disp = 255.0 * encode(img, asset.colorspace)
+        if stack is None:
+            stack = np.empty((lights.shape[0],) + disp.shape, dtype=np.float32)
+        stack[k] = disp
+    a = np.einsum("ik,khwc->hwci", pinv, stack.astype(np.float64))  # (h, W, C, 6)
+    if a.shape[2] == 1:
+        a = np.repeat(a, 3, axis=2)
+    return a.astype(np.float32)
+
+
+def _row_blocks(H: int, W: int, block_pixels: int):
     rows_per = max(1, block_pixels // max(W, 1))
     for r0 in range(0, H, rows_per):
-        r1 = min(H, r0 + rows_per)
-        stack = None
-        for k in range(K):
-            img = render.relight(asset, lights[k], rows=slice(r0, r1))  # (h, W, C) linear
-            disp = 255.0 * encode(img, asset.colorspace)
-            if stack is None:
-                stack = np.empty((K,) + disp.shape, dtype=np.float32)
-            stack[k] = disp
-        C = stack.shape[-1]
-        a = np.einsum("ik,khwc->hwci", pinv, stack.astype(np.float64))  # (h, W, C, 6)
-        if C == 1:
-            a = np.repeat(a, 3, axis=2)
-        coef[r0:r1] = a
+        yield r0, min(H, r0 + rows_per)
+
+
+def fit_ptm(asset: Asset, *, block_pixels: int = BLOCK_PIXELS) -> tuple[np.ndarray, np.ndarray]:
+    """Float PTM coefficients of ``asset``: ``(H, W, 3, 6)`` in 0..255 display units, and the lights.
+
+    Returns
+    -------
+    coef : ndarray float32 (H, W, 3, 6)
+        Per pixel and channel (grey assets repeat their one channel), the least-squares
+        biquadratic through the asset's display values at the capture's lights.
+    dirs : ndarray float64 (K, 3)
+        The nominal unit light directions the fit used.
+    """
+    H, W = asset.shape
+    dirs, pinv, lights = _ptm_setup(asset)
+    coef = np.empty((H, W, 3, N_COEF), dtype=np.float32)
+    for r0, r1 in _row_blocks(H, W, block_pixels):
+        coef[r0:r1] = _fit_rows(asset, r0, r1, pinv, lights)
     return coef, dirs
 
 
@@ -136,11 +150,31 @@ def write_ptm(path, q: np.ndarray, scale: np.ndarray, bias: np.ndarray) -> None:
         f.write(body.tobytes())
 
 
-def export_ptm(asset: Asset, path) -> dict:
-    """Refit ``asset`` as an RGB PTM 1.2 and write it to ``path``.
+def _header(W: int, H: int, scale, bias) -> bytes:
+    return "PTM_1.2\nPTM_FORMAT_RGB\n{w}\n{h}\n{s}\n{b}\n".format(
+        w=W, h=H,
+        s=" ".join(f"{float(x):.6g}" for x in scale),
+        b=" ".join(str(int(x)) for x in bias),
+    ).encode("ascii")
+
+
+def export_ptm(asset: Asset, path, *, progress=None, block_pixels: int = BLOCK_PIXELS) -> dict:
+    """Refit ``asset`` as an RGB PTM 1.2 and write it to ``path``, in bounded memory.
 
     The scale written to the header is the float32 value printed with 6 significant digits; the
     bytes are quantised against exactly that printed value, so a reader decodes what was meant.
+
+    Two passes over bands of rows: the first fits each band and keeps only the range of every
+    coefficient index (the scales and biases need the whole painting's range); the second fits
+    the band again, quantises it and writes its bytes at their place in each channel's block
+    (rows bottom to top), so neither the float coefficients nor the bytes of the whole painting
+    are ever held. The result is the file :func:`quantize_ptm` and :func:`write_ptm` give for
+    :func:`fit_ptm`'s coefficients.
+
+    Parameters
+    ----------
+    progress : callable, optional
+        ``progress(stage, done_rows, total_rows)``.
 
     Returns
     -------
@@ -148,13 +182,37 @@ def export_ptm(asset: Asset, path) -> dict:
         ``width``, ``height`` and ``quantisation_rms``: grey levels between the float biquadratic
         and the written 8-bit coefficients, at the capture's lights.
     """
-    coef, dirs = fit_ptm(asset)
-    q, scale, bias = quantize_ptm(coef)
-    scale = np.array([float(f"{float(x):.6g}") for x in scale])
-    q = np.clip(np.rint(coef / scale + bias), 0, 255).astype(np.uint8)
-    write_ptm(path, q, scale, bias)
+    H, W = asset.shape
+    dirs, pinv, lights = _ptm_setup(asset)
+    blocks = list(_row_blocks(H, W, block_pixels))
+    lo = np.full(N_COEF, np.inf)
+    hi = np.full(N_COEF, -np.inf)
+    for r0, r1 in blocks:
+        flat = _fit_rows(asset, r0, r1, pinv, lights).reshape(-1, N_COEF).astype(np.float64)
+        lo, hi = np.minimum(lo, flat.min(axis=0)), np.maximum(hi, flat.max(axis=0))
+        if progress is not None:
+            progress("ptm ranges", r1, H)
+    scale = np.maximum((hi - lo) / 254.0, 1e-6)
+    bias = np.rint(-lo / scale).astype(np.int64)
+    scale = np.array([float(f"{float(x):.6g}") for x in scale.astype(np.float32)])
+    header = _header(W, H, scale, bias)
     A = ptm_basis(dirs)
-    deq = (q.astype(np.float64) - bias) * scale
-    diff = np.einsum("ki,hwci->hwck", A, deq - coef)
-    return {"width": int(q.shape[1]), "height": int(q.shape[0]),
-            "quantisation_rms": float(np.sqrt(np.mean(diff**2)))}
+    sq = 0.0
+    row_bytes = W * N_COEF
+    with open(Path(path), "wb") as f:
+        f.write(header)
+        f.truncate(len(header) + 3 * H * row_bytes)
+        for r0, r1 in blocks:
+            coef = _fit_rows(asset, r0, r1, pinv, lights)
+            q = np.clip(np.rint(coef / scale + bias), 0, 255).astype(np.uint8)  # (h, W, 3, 6)
+            for c in range(3):
+                # file rows run bottom to top: rows r0..r1-1 are file rows H-r1..H-1-r0, reversed
+                f.seek(len(header) + c * H * row_bytes + (H - r1) * row_bytes)
+                f.write(np.ascontiguousarray(q[::-1, :, c, :]).tobytes())
+            deq = (q.astype(np.float64) - bias) * scale
+            diff = np.einsum("ki,hwci->hwck", A, deq - coef)
+            sq += float(np.sum(diff * diff))
+            if progress is not None:
+                progress("ptm", r1, H)
+    n = H * W * 3 * A.shape[0]
+    return {"width": int(W), "height": int(H), "quantisation_rms": float(np.sqrt(sq / n))}

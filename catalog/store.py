@@ -476,18 +476,84 @@ def write_arrays(group, asset: Asset) -> None:
         group["coeffs"][...] = q
 
 
-def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
-    """Read a sealed version group into an in-memory :class:`paintlight.asset.Asset`.
 
-    Float maps come back as float32 (``normal`` renormalised to unit length: it was rounded to
-    float16); quantised coefficients as :class:`~paintlight.asset.QuantizedPlanes`.
+class LazyMap:
+    """A stored per-pixel map read window by window, as :func:`load_asset` would give it.
 
-    Raises
-    ------
-    CatalogError
-        The folder is missing, not sealed (``complete``), of a newer asset schema, or not the
-        folder the catalog registered (``uuid`` mismatch).
+    ``lazy[rows, cols]`` (slices, integers, or the index arrays of ``np.ix_``) reads only the
+    chunks that window touches and returns a numpy array converted as :func:`as_loaded` converts
+    the whole map (floats as float32, ``normal`` renormalised), so a renderer sees the same numbers
+    from an opened asset as from a loaded one. ``np.asarray(lazy)`` reads everything: consumers that
+    must stay in bounded memory index windows instead.
+
+    A renderer asks for many small blocks of rows inside one band of chunks (``paintlight.render``
+    works by blocks of about 65,000 pixels); decompressing the band's chunks again for every block
+    would cost tens of times the data. So a row-slice request reads the whole band of chunk rows
+    it falls in (full width, ``band`` rows of chunks at least) and keeps the last band: memory is
+    one band of the map, ``band_rows x W x trailing`` values.
+
+    Parameters
+    ----------
+    array : zarr.Array
+        The stored map ``(H, W, *trailing)``.
+    name : str
+        The map's name (``normal`` is renormalised on read).
+    raw : bool
+        Return the stored values as they are (quantised residual coefficients).
     """
+
+    def __init__(self, array, name: str, *, raw: bool = False):
+        self.array = array
+        self.name = name
+        self.raw = raw
+        self.shape = tuple(int(s) for s in array.shape)
+        stored = np.dtype(array.dtype)
+        self.dtype = stored if raw or stored.kind != "f" else np.dtype(np.float32)
+        self.ndim = len(self.shape)
+        self.chunks = tuple(int(c) for c in (getattr(array, "shards", None) or array.chunks))
+        self._band: tuple[int, int, np.ndarray] | None = None  # (r0, r1, converted rows r0:r1)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _convert(self, values: np.ndarray) -> np.ndarray:
+        return np.asarray(values) if self.raw else as_loaded({self.name: values})[self.name]
+
+    def __getitem__(self, key) -> np.ndarray:
+        if not isinstance(key, tuple):
+            key = (key,)
+        if any(isinstance(k, np.ndarray | list) for k in key):
+            # orthogonal (np.ix_-style) selection: zarr reads the bounding chunks once
+            flat = tuple(np.asarray(k).reshape(-1) if isinstance(k, np.ndarray | list) else k for k in key)
+            return self._convert(self.array.oindex[flat])
+        rows = key[0]
+        if isinstance(rows, int | np.integer) and self.ndim >= 2:
+            rows = slice(int(rows) % self.shape[0], int(rows) % self.shape[0] + 1)
+            return self[(rows, *key[1:])][0]
+        if isinstance(rows, slice) and rows.step in (None, 1) and self.ndim >= 2:
+            a, b, _ = rows.indices(self.shape[0])
+            b = max(a, b)
+            band = self._rows(a, b)
+            return band[(slice(a - self._band[0], b - self._band[0]), *key[1:])]
+        return self._convert(self.array[key])
+
+    def _rows(self, a: int, b: int) -> np.ndarray:
+        # the cached band if it holds rows a:b, else the aligned band of chunk rows around them
+        if self._band is not None and self._band[0] <= a and b <= self._band[1]:
+            return self._band[2]
+        T = self.chunks[0]
+        r0 = (a // T) * T
+        r1 = min(self.shape[0], max(-(-b // T) * T, r0 + T))
+        self._band = None  # drop the old band before reading the new one
+        self._band = (r0, r1, self._convert(self.array[r0:r1]))
+        return self._band[2]
+
+    def __array__(self, dtype=None, copy=None):
+        out = self[...]
+        return out if dtype is None else out.astype(dtype)
+
+
+def _open_sealed(path: Path, expect_uuid: str | None):
     path = Path(path)
     if not path.is_dir():
         raise CatalogError("asset version data is missing", path=str(path))
@@ -506,18 +572,26 @@ def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
             "asset version data does not match the catalog record (uuid differs): not serving it",
             path=str(path),
         )
-    params = as_loaded({name: arr[...] for name, arr in group["params"].arrays()})
+    return group, attrs
+
+
+def _asset_from_group(group, attrs: dict, *, lazy: bool) -> Asset:
+    if lazy:
+        params = {name: LazyMap(arr, name) for name, arr in group["params"].arrays()}
+    else:
+        params = as_loaded({name: arr[...] for name, arr in group["params"].arrays()})
     params = {k: params[k] for k in attrs["params"] if k in params}  # creation order
     M = int(attrs["n_components"])
     coeffs = None
     basis = None
     if M:
         basis = group["residual_basis"][...].astype(np.float32)
-        q = group["coeffs"][...]
-        if q.dtype.kind == "u":
+        stored = group["coeffs"]
+        if np.dtype(stored.dtype).kind == "u":
+            q = LazyMap(stored, "coeffs", raw=True) if lazy else stored[...]
             coeffs = QuantizedPlanes(q=q, scale=group["coeff_scale"][...], bias=group["coeff_bias"][...])
         else:
-            coeffs = q.astype(np.float32)
+            coeffs = LazyMap(stored, "coeffs") if lazy else stored[...].astype(np.float32)
     mean = group["residual_mean"][...].astype(np.float32) if "residual_mean" in group else None
 
     def _opt_array(v):
@@ -539,6 +613,42 @@ def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
         coeffs=coeffs,
         metadata=dict(attrs.get("metadata") or {}),
     )
+
+
+def load_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
+    """Read a sealed version group into an in-memory :class:`paintlight.asset.Asset`.
+
+    Float maps come back as float32 (``normal`` renormalised to unit length: it was rounded to
+    float16); quantised coefficients as :class:`~paintlight.asset.QuantizedPlanes`. The whole
+    version is read: for large paintings use :func:`open_asset`.
+
+    Raises
+    ------
+    CatalogError
+        The folder is missing, not sealed (``complete``), of a newer asset schema, or not the
+        folder the catalog registered (``uuid`` mismatch).
+    """
+    group, attrs = _open_sealed(path, expect_uuid)
+    return _asset_from_group(group, attrs, lazy=False)
+
+
+def open_asset(path: str | Path, expect_uuid: str | None = None) -> Asset:
+    """Open a sealed version for windowed reading: per-pixel maps stay on disk.
+
+    The per-pixel maps (``params``, and the ``q`` planes of quantised coefficients) are
+    :class:`LazyMap` objects that read only the window they are indexed with; the small
+    per-painting fields (lights, residual mean and basis, scales) are read into memory. Indexed
+    by a window, the asset gives exactly the values :func:`load_asset` gives, so
+    ``paintlight.render.relight(open_asset(p), light, rows=..., cols=...)`` equals the render of
+    the loaded asset on that window, while memory is bounded by the window, not the painting.
+
+    Raises
+    ------
+    CatalogError
+        As :func:`load_asset`.
+    """
+    group, attrs = _open_sealed(path, expect_uuid)
+    return _asset_from_group(group, attrs, lazy=True)
 
 
 def read_attrs(path: str | Path) -> dict:

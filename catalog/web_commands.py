@@ -60,8 +60,9 @@ def published_dir(home) -> Path:
 @click.option("--precision", default="standard", show_default=True, type=click.Choice(["standard", "high"]),
               help="standard: diffuse colour in 8 bits (sRGB transfer), the rest in 16 (specular colour "
                    "on a log scale); high: diffuse colour in 16 bits too.")
+@click.option("--silent", is_flag=True, help="Report no progress on standard error.")
 @home_option
-def publish(asset_id, version, output, tile, precision, home):
+def publish(asset_id, version, output, tile, precision, silent, home):
     """Write a static web viewer bundle: relight the painting in any browser, no server needed.
 
     \b
@@ -71,15 +72,17 @@ def publish(asset_id, version, output, tile, precision, home):
     """
     from catalog.api import Catalog
     from catalog.bundle import bundle_size, write_bundle
+    from workflow.progress import make_progress
 
     home_path = resolve_home(home)
     with Catalog(home_path, create=False) as cat:
         n = cat.resolve_version(asset_id, version)
-        asset = cat.load_asset(asset_id, n)
+        asset = cat.open_asset(asset_id, n)  # maps read band by band, never whole
         record = cat.get(asset_id, n).to_dict()
     out = output if output is not None else home_path / PUBLISHED / asset_id
-    man = write_bundle(asset, out, asset_id=asset_id, version=n, tile=tile, precision=precision,
-                       record=record)
+    with make_progress(silent) as progress:
+        man = write_bundle(asset, out, asset_id=asset_id, version=n, tile=tile, precision=precision,
+                           record=record, progress=progress)
     n_tiles = sum(lv["rows"] * lv["cols"] for lv in man["levels"])
     size = bundle_size(out)
     click.echo(

@@ -1,0 +1,216 @@
+r"""Render and export a painting of any size in bounded memory, band of rows by band of rows.
+
+The commands open a version with ``Catalog.open_asset`` (per-pixel maps stay in zarr and are read
+by window) and hand each band to the one renderer, ``paintlight.render.relight(asset, light,
+rows=...)``, or to the map flattening of ``catalog.exr``. Output is written as it is produced:
+PNG by :class:`PngStripWriter` (rows deflated as they come), OpenEXR by
+``catalog.exr.ExrStripWriter`` (16-line ZIP blocks). Peak memory is a band of rows of every map
+plus one output band, independent of the painting's height.
+
+Bands
+-----
+:func:`bands` cuts the rows so that each band is a whole number of the renderer's own blocks
+(``paintlight.render.DEFAULT_CHUNK_PIXELS // W`` rows): the render of a band is then bit for bit
+the matching rows of the whole-image render (the same blocks, the same arithmetic), so the
+tiled commands write exactly the pixels ``relight`` returns for the whole painting.
+
+Progress is reported as ``progress(stage, done, total)`` in rows (``workflow.progress`` draws it).
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from paintlight.errors import CatalogError
+
+#: pixels per band: a band of a paper-model asset with a few components is about 100 MB in
+#: float32 maps, intermediates and output together
+BAND_PIXELS = 1 << 20
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: bytes of deflated data per IDAT chunk
+_IDAT_BYTES = 1 << 20
+
+
+def _null_progress(stage: str, done: int, total: int) -> None:
+    pass
+
+
+def bands(height: int, width: int, band_pixels: int = BAND_PIXELS) -> Iterator[tuple[int, int]]:
+    """Row bands ``(r0, r1)`` covering ``0..height`` (module docstring: aligned to render blocks)."""
+    from paintlight.render import DEFAULT_CHUNK_PIXELS
+
+    step = max(1, DEFAULT_CHUNK_PIXELS // max(width, 1))
+    rows = step * max(1, band_pixels // (step * max(width, 1)))
+    for r0 in range(0, height, rows):
+        yield r0, min(height, r0 + rows)
+
+
+class PngStripWriter:
+    """Write an 8-bit grey or RGB PNG a band of rows at a time.
+
+    Every row gets the PNG "Up" filter (the difference with the row above, modulo 256, computed for
+    a whole band at once), which compresses smooth images about as well as the adaptive filters of
+    an encoder that sees the whole image. Deflated data goes out in IDAT chunks as it accumulates,
+    so memory is one band, not the image.
+
+    Parameters
+    ----------
+    path : path-like
+    width, height : int
+    channels : {1, 3}
+    level : int
+        zlib compression level.
+    """
+
+    def __init__(self, path, width: int, height: int, channels: int, level: int = 6):
+        if channels not in (1, 3):
+            raise CatalogError(f"a PNG needs 1 or 3 channels, got {channels}")
+        if width < 1 or height < 1:
+            raise CatalogError(f"PNG size must be positive, got {width} x {height}")
+        self.width, self.height, self.channels = int(width), int(height), int(channels)
+        self.rows_done = 0
+        self._prev = np.zeros((self.width * self.channels,), dtype=np.uint8)
+        self._z = zlib.compressobj(level)
+        self._buf = bytearray()
+        self._f = open(Path(path), "wb")  # noqa: SIM115 (closed by close())
+        self._f.write(_PNG_SIGNATURE)
+        colour_type = 2 if channels == 3 else 0
+        self._chunk(b"IHDR", struct.pack(">IIBBBBB", self.width, self.height, 8, colour_type, 0, 0, 0))
+
+    def _chunk(self, kind: bytes, data: bytes) -> None:
+        self._f.write(struct.pack(">I", len(data)) + kind + data)
+        self._f.write(struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+
+    def write_rows(self, rows: np.ndarray) -> None:
+        """Append ``(h, width)`` or ``(h, width, channels)`` uint8 rows."""
+        rows = np.asarray(rows)
+        if rows.ndim == 2:
+            rows = rows[..., None]
+        if rows.dtype != np.uint8 or rows.shape[1:] != (self.width, self.channels):
+            raise CatalogError(
+                f"PNG rows must be uint8 (h, {self.width}, {self.channels}), got {rows.dtype} {rows.shape}"
+            )
+        if self.rows_done + rows.shape[0] > self.height:
+            raise CatalogError(f"more than the {self.height} rows of this PNG were written")
+        if rows.shape[0] == 0:
+            return
+        flat = rows.reshape(rows.shape[0], -1)
+        above = np.concatenate([self._prev[None], flat[:-1]], axis=0)
+        filtered = np.empty((flat.shape[0], flat.shape[1] + 1), dtype=np.uint8)
+        filtered[:, 0] = 2  # filter type Up
+        filtered[:, 1:] = flat - above  # uint8 arithmetic wraps modulo 256, as the filter needs
+        self._prev = flat[-1].copy()
+        self.rows_done += rows.shape[0]
+        self._buf += self._z.compress(filtered.tobytes())
+        while len(self._buf) >= _IDAT_BYTES:
+            self._chunk(b"IDAT", bytes(self._buf[:_IDAT_BYTES]))
+            del self._buf[:_IDAT_BYTES]
+
+    def close(self) -> None:
+        """Flush the stream, write IEND and close; refuses a short image."""
+        if self._f.closed:
+            return
+        try:
+            if self.rows_done != self.height:
+                raise CatalogError(f"PNG closed after {self.rows_done} of {self.height} rows")
+            self._buf += self._z.flush()
+            for i in range(0, len(self._buf), _IDAT_BYTES):
+                self._chunk(b"IDAT", bytes(self._buf[i:i + _IDAT_BYTES]))
+            self._chunk(b"IEND", b"")
+        finally:
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        else:
+            self._f.close()
+        return False
+
+
+def render_file(
+    asset,
+    light,
+    path,
+    kind: str,
+    *,
+    attributes: dict | None = None,
+    progress: Callable[[str, int, int], None] = _null_progress,
+    band_pixels: int = BAND_PIXELS,
+) -> None:
+    """Render ``asset`` at ``light`` into ``path`` band by band.
+
+    Parameters
+    ----------
+    asset : paintlight.asset.Asset
+        Typically ``Catalog.open_asset(...)`` (maps read by window); an in-memory asset works too.
+    light : array (3,)
+        In the capture's convention, as ``paintlight.render.relight`` takes it.
+    kind : {"png", "exr"}
+        ``png``: 8-bit, encoded for ``asset.colorspace`` (``render_display``); ``exr``: linear float32
+        ``R, G, B`` (or ``Y``) channels with ``attributes`` in the header.
+    """
+    from paintlight import render
+    from paintlight.color import encode, to_uint8
+
+    H, W = asset.shape
+    writer = None
+    try:
+        for r0, r1 in bands(H, W, band_pixels):
+            img = render.relight(asset, light, rows=slice(r0, r1))  # (h, W, C) linear
+            if writer is None:
+                C = img.shape[2]
+                if kind == "png":
+                    writer = PngStripWriter(path, W, H, 3 if C == 3 else 1)
+                else:
+                    from catalog.exr import ExrStripWriter, image_channels
+
+                    writer = ExrStripWriter(path, list(image_channels(img[:1])), W, H, attributes)
+            if kind == "png":
+                writer.write_rows(to_uint8(encode(img, asset.colorspace)))
+            else:
+                writer.write_rows(image_channels(img))
+            progress("render", r1, H)
+        writer.close()
+    except BaseException:
+        if writer is not None:
+            writer._f.close()
+        raise
+
+
+def export_exr(
+    asset,
+    path,
+    attributes: dict | None = None,
+    *,
+    progress: Callable[[str, int, int], None] = _null_progress,
+    band_pixels: int = BAND_PIXELS,
+) -> list[str]:
+    """Write every parameter map of ``asset`` as named float32 channels (``catalog.exr`` table),
+    band by band; returns the channel names."""
+    from catalog.exr import ExrStripWriter, param_channels
+
+    H, W = asset.shape
+    writer = None
+    try:
+        for r0, r1 in bands(H, W, band_pixels):
+            chans = param_channels({name: arr[r0:r1] for name, arr in asset.params.items()})
+            if writer is None:
+                writer = ExrStripWriter(path, list(chans), W, H, attributes)
+            writer.write_rows(chans)
+            progress("export exr", r1, H)
+        writer.close()
+    except BaseException:
+        if writer is not None:
+            writer._f.close()
+        raise
+    return writer.names
