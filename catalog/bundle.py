@@ -284,12 +284,19 @@ def _level0_values(asset: Asset, chans: list[Channel], r0: int = 0, r1: int | No
 
 
 class _LevelWriter:
-    """Streams one pyramid level: buffers rows, writes each full band of tiles, and feeds row
-    pairs, reduced, to the next level. Memory is a band of ``tile`` rows per level, never a map."""
+    """Streams one pyramid level: encodes the rows it is given into a band of byte planes, writes
+    each full band of tiles, and feeds row pairs, reduced, to the next level.
+
+    Memory is one band of ``tile`` rows of *encoded bytes* per level (a few bytes per pixel, not
+    four per channel), plus the rows of one push: never a map.
+    """
 
     def __init__(self, level: int, info: dict, write_tile, chans, nxt=None):
         self.level, self.info, self.write_tile, self.chans, self.next = level, info, write_tile, chans, nxt
-        self.buf = None  # rows waiting for a full band
+        T = write_tile.tile
+        n_bytes = sum(c.bits // 8 for c in chans)
+        self.buf = np.zeros((min(T, info["height"]), info["width"], n_bytes), dtype=np.uint8)
+        self.fill = 0  # rows of the band buffer holding data
         self.pair = None  # rows waiting to be reduced for the next level (an odd one at most)
         self.band = 0
         self.rows_in = 0
@@ -302,10 +309,16 @@ class _LevelWriter:
         assert v.shape[1] == self.info["width"], (v.shape, self.info)
         self.rows_in += v.shape[0]
         T = self.write_tile.tile
-        self.buf = self._cat(self.buf, v)
-        while self.buf.shape[0] >= T:
-            self._emit(self.buf[:T])
-            self.buf = self.buf[T:]
+        enc = encode_bytes(v, self.chans)
+        i = 0
+        while i < enc.shape[0]:
+            n = min(T - self.fill, enc.shape[0] - i)
+            self.buf[self.fill:self.fill + n] = enc[i:i + n]
+            self.fill += n
+            i += n
+            if self.fill == T:
+                self._emit(self.buf)
+                self.fill = 0
         if self.next is not None:
             self.pair = self._cat(self.pair, v)
             even = self.pair.shape[0] - self.pair.shape[0] % 2
@@ -314,8 +327,8 @@ class _LevelWriter:
                 self.pair = self.pair[even:]
 
     def finish(self) -> None:
-        if self.buf is not None and self.buf.shape[0]:
-            self._emit(self.buf)
+        if self.fill:
+            self._emit(self.buf[:self.fill])
         assert self.rows_in == self.info["height"], (self.rows_in, self.info)
         if self.next is not None:
             if self.pair is not None and self.pair.shape[0]:
@@ -602,8 +615,8 @@ def write_bundle(
         shutil.rmtree(staging)
     staging.mkdir()
     try:
-        def write_tile(lvl, r, c, block):
-            js = _png_js(f"{lvl}/{r}_{c}", encode_bytes(block, chans), n_layers, compress_level)
+        def write_tile(lvl, r, c, planes):  # planes: the tile's encoded bytes
+            js = _png_js(f"{lvl}/{r}_{c}", planes, n_layers, compress_level)
             (staging / "tiles" / str(lvl) / f"{r}_{c}.js").write_bytes(js)
 
         write_tile.tile = tile
@@ -612,10 +625,12 @@ def write_bundle(
             (staging / "tiles" / str(lvl)).mkdir(parents=True)
             writers = _LevelWriter(lvl, man["levels"][lvl], write_tile, chans, writers)
         H = man["height"]
-        for r0 in range(0, H, tile):
-            writers.push(_level0_values(asset, chans, r0, min(H, r0 + tile)))
+        # small pushes: the float values of a push are the largest transient (4 bytes a channel)
+        step = max(2, min(tile, (1 << 18) // max(1, man["width"])))
+        for r0 in range(0, H, step):
+            writers.push(_level0_values(asset, chans, r0, min(H, r0 + step)))
             if progress is not None:
-                progress("publish", min(H, r0 + tile), H)
+                progress("publish", min(H, r0 + step), H)
         writers.finish()
         text = json.dumps(man, separators=(",", ":"), allow_nan=False)
         (staging / "manifest.json").write_text(text + "\n", encoding="utf-8")

@@ -38,7 +38,6 @@ import numpy as np
 from catalog.cliutil import home_option, resolve_home, version_option
 from paintlight.errors import CatalogError, InputError
 
-
 #: ``--silent``: no progress lines (progress goes to standard error, with the time left)
 silent_option = click.option("--silent", is_flag=True, help="Report no progress on standard error.")
 
@@ -399,7 +398,8 @@ def _preview_band(asset, name: str, value, ranges) -> list[tuple[str, np.ndarray
 
     v = np.asarray(value, dtype=np.float32)
     if name in ("kd", "ks") and v.ndim == 3:
-        return [(name, to_uint8(encode(np.clip(v, 0, 1), asset.colorspace)), f"colour encoded {asset.colorspace}")]
+        img = to_uint8(encode(np.clip(v, 0, 1), asset.colorspace))
+        return [(name, img, f"colour encoded {asset.colorspace}")]
     if name == "normal" and v.ndim == 3 and v.shape[2] == 3:
         return [(name, to_uint8((v + 1.0) / 2.0), "(n + 1) / 2 per axis (x->R, y->G, z->B)")]
     if name == "lobe" and v.ndim == 2:
@@ -440,7 +440,7 @@ def _export_previews(asset, folder: Path, progress) -> dict[str, str]:
             w.close()
     finally:
         for w in writers.values():
-            w._f.close()
+            w.abort()
     try:
         _renderer()
     except CatalogError:

@@ -219,9 +219,12 @@ class ExrStripWriter:
         if set(channels) != set(self.names):
             raise CatalogError(f"EXR strip has channels {sorted(channels)}, expected {self.names}")
         shapes = {np.shape(v) for v in channels.values()}
-        h = next(iter(shapes))[0] if len(shapes) == 1 and len(next(iter(shapes))) == 2 else -1
-        if h < 0 or next(iter(shapes))[1] != self.width:
-            raise CatalogError(f"EXR strip channels must share one (h, {self.width}) shape, got {sorted(shapes)}")
+        shape = next(iter(shapes))
+        if len(shapes) != 1 or len(shape) != 2 or shape[1] != self.width:
+            raise CatalogError(
+                f"EXR strip channels must share one (h, {self.width}) shape, got {sorted(shapes)}"
+            )
+        h = shape[0]
         if self.rows_done + self._pending_rows + h > self.height:
             raise CatalogError(f"more than the {self.height} rows of this EXR file were written")
         self._pending.append({n: np.asarray(channels[n], dtype="<f4") for n in self.names})
@@ -258,6 +261,10 @@ class ExrStripWriter:
         finally:
             self._f.close()
 
+    def abort(self) -> None:
+        """Close the file unfinished (the caller removes it)."""
+        self._f.close()
+
     def __enter__(self):
         return self
 
@@ -265,5 +272,5 @@ class ExrStripWriter:
         if exc_type is None:
             self.close()
         else:
-            self._f.close()
+            self.abort()
         return False

@@ -19,6 +19,7 @@ Progress is reported as ``progress(stage, done, total)`` in rows (``workflow.pro
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from collections.abc import Callable, Iterator
@@ -26,10 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from paintlight.errors import CatalogError
+from paintlight.errors import CatalogError, InputError
 
-#: pixels per band: a band of a paper-model asset with a few components is about 100 MB in
-#: float32 maps, intermediates and output together
+#: pixels per band (default): a band of a paper-model asset with a few components is about
+#: 100 MB in float32 maps, intermediates and output together. ``PAINTLIGHT_BAND_PIXELS`` overrides
+#: it (smaller for a machine short of memory, larger for fewer, bigger reads).
 BAND_PIXELS = 1 << 20
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -41,10 +43,26 @@ def _null_progress(stage: str, done: int, total: int) -> None:
     pass
 
 
-def bands(height: int, width: int, band_pixels: int = BAND_PIXELS) -> Iterator[tuple[int, int]]:
+def default_band_pixels() -> int:
+    """Pixels per band: ``PAINTLIGHT_BAND_PIXELS`` if set (a positive integer), else BAND_PIXELS."""
+    text = os.environ.get("PAINTLIGHT_BAND_PIXELS")
+    if text is None:
+        return BAND_PIXELS
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise InputError(f"PAINTLIGHT_BAND_PIXELS must be a positive integer, got {text!r}")
+    return value
+
+
+def bands(height: int, width: int, band_pixels: int | None = None) -> Iterator[tuple[int, int]]:
     """Row bands ``(r0, r1)`` covering ``0..height`` (module docstring: aligned to render blocks)."""
     from paintlight.render import DEFAULT_CHUNK_PIXELS
 
+    if band_pixels is None:
+        band_pixels = default_band_pixels()
     step = max(1, DEFAULT_CHUNK_PIXELS // max(width, 1))
     rows = step * max(1, band_pixels // (step * max(width, 1)))
     for r0 in range(0, height, rows):
@@ -126,6 +144,10 @@ class PngStripWriter:
         finally:
             self._f.close()
 
+    def abort(self) -> None:
+        """Close the file unfinished (the caller removes it)."""
+        self._f.close()
+
     def __enter__(self):
         return self
 
@@ -133,7 +155,7 @@ class PngStripWriter:
         if exc_type is None:
             self.close()
         else:
-            self._f.close()
+            self.abort()
         return False
 
 
@@ -145,7 +167,7 @@ def render_file(
     *,
     attributes: dict | None = None,
     progress: Callable[[str, int, int], None] = _null_progress,
-    band_pixels: int = BAND_PIXELS,
+    band_pixels: int | None = None,
 ) -> None:
     """Render ``asset`` at ``light`` into ``path`` band by band.
 
@@ -183,7 +205,7 @@ def render_file(
         writer.close()
     except BaseException:
         if writer is not None:
-            writer._f.close()
+            writer.abort()
         raise
 
 
@@ -193,7 +215,7 @@ def export_exr(
     attributes: dict | None = None,
     *,
     progress: Callable[[str, int, int], None] = _null_progress,
-    band_pixels: int = BAND_PIXELS,
+    band_pixels: int | None = None,
 ) -> list[str]:
     """Write every parameter map of ``asset`` as named float32 channels (``catalog.exr`` table),
     band by band; returns the channel names."""
@@ -211,6 +233,6 @@ def export_exr(
         writer.close()
     except BaseException:
         if writer is not None:
-            writer._f.close()
+            writer.abort()
         raise
     return writer.names
