@@ -53,7 +53,7 @@ run: $(STAMP)  ## fit every ingested capture that changed (local Dask cluster, W
 test: $(STAMP) browser  ## the whole test suite (what CI runs)
 	$(BIN)/python -m pytest -q
 
-bench: $(STAMP)  ## kernel and pipeline benchmarks -> $(BENCH_OUT)/*.json and charts
+bench: $(STAMP)  ## kernel, pipeline and scale (1-100 MP) benchmarks -> $(BENCH_OUT)/*.json and charts
 	$(BIN)/python -m bench.run -o $(BENCH_OUT)
 
 evaluate: $(STAMP)  ## held-out evaluation of every method on the synthetic set and the real captures -> docs/

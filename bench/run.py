@@ -1,4 +1,4 @@
-"""``make bench``: the kernel and pipeline benchmarks, in one run, written as JSON and charts.
+"""``make bench``: the kernel, pipeline and scale benchmarks, in one run, written as JSON and charts.
 
 Figures are reported as ratios measured in the same run (our kernel against scipy's per-pixel
 least squares; 2 workers against 1; the pipeline's rate against the kernel's), because the
@@ -20,12 +20,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("-o", "--out", default="bench-results", help="output folder")
     parser.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
-    parser.add_argument("--only", choices=["kernel", "pipeline"], help="run one benchmark")
+    parser.add_argument("--only", choices=["kernel", "pipeline", "scale"], help="run one benchmark")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    from bench import kernel, pipeline
+    from bench import kernel, pipeline, scale
 
     summary = {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
@@ -37,8 +37,12 @@ def main(argv=None) -> int:
         summary["kernel"] = kernel.run(out, quick=args.quick)
     if args.only in (None, "pipeline"):
         summary["pipeline"] = pipeline.run(out, quick=args.quick)
+    if args.only in (None, "scale"):
+        # time and peak memory of every command against megapixels (1 to 100 MP; long on 2 cores)
+        sizes, fits = ([0.25, 1], [0.25]) if args.quick else ([1, 4, 16, 64, 100], [1, 4, 16])
+        summary["scale"] = scale.run(out, sizes_mp=sizes, fit_sizes_mp=fits)["summary"]
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
-    print(f"bench: results in {out}/ (summary.json, kernel.json, pipeline.json, charts)")
+    print(f"bench: results in {out}/ (summary.json, kernel.json, pipeline.json, scale.json, charts)")
     return 0
 
 

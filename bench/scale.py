@@ -1,6 +1,7 @@
 """Scale benchmark: wall time and peak memory of every command against the painting's size.
 
-Two parts, each command timed in a fresh process (``bench.peak``: its own ``ru_maxrss``):
+Two parts, each command timed in a fresh process (``bench.peak``: its own ``ru_maxrss``), the fit
+first (it is the shorter part at the default sizes):
 
 - **consumers**: a 24-light paper-model asset with 8 residual components (smooth known fields,
   ``bench.pipeline.painting_params``) is written straight into a catalog tile by tile at each size,
@@ -128,22 +129,6 @@ def run(out_dir, *, sizes_mp, fit_sizes_mp, ptm_max_mp: float = 4.0, tile: int =
     root = Path(tempfile.mkdtemp(prefix="paintlight-scale-"))
     env = dict(os.environ, PAINTLIGHT_HOME=str(root / "home"))
     try:
-        for mp in sizes_mp:
-            H, W = size_for(mp)
-            home = root / "home"
-            shutil.rmtree(home, ignore_errors=True)
-            entry = {"megapixels": H * W / 1e6, "height": H, "width": W,
-                     "write_asset_seconds": write_asset(home, "scale", H, W, tile=tile), "commands": {}}
-            work = root / "out"
-            for label, args in consumer_commands("scale", work, mp, ptm_max_mp).items():
-                shutil.rmtree(work, ignore_errors=True)
-                work.mkdir()
-                r = _peak_run(root / "peak.json", *args, "--silent", env=env)
-                r["seconds_per_mp"] = r["seconds"] / entry["megapixels"]
-                entry["commands"][label] = r
-                print(f"scale: {mp} MP {label}: {r['seconds']:.1f} s, peak {r['peak_rss_mb']:.0f} MB", flush=True)
-            report["consumers"].append(entry)
-            _save(report, out_dir)
         for mp in fit_sizes_mp:
             from bench.pipeline import arc_directions, painting_fill, write_capture_store
 
@@ -165,6 +150,22 @@ def run(out_dir, *, sizes_mp, fit_sizes_mp, ptm_max_mp: float = 4.0, tile: int =
                   f"workers {[round(x) for x in r['worker_peak_rss_mb']]} MB", flush=True)
             _save(report, out_dir)
             shutil.rmtree(home, ignore_errors=True)
+        for mp in sizes_mp:
+            H, W = size_for(mp)
+            home = root / "home"
+            shutil.rmtree(home, ignore_errors=True)
+            entry = {"megapixels": H * W / 1e6, "height": H, "width": W,
+                     "write_asset_seconds": write_asset(home, "scale", H, W, tile=tile), "commands": {}}
+            work = root / "out"
+            for label, args in consumer_commands("scale", work, mp, ptm_max_mp).items():
+                shutil.rmtree(work, ignore_errors=True)
+                work.mkdir()
+                r = _peak_run(root / "peak.json", *args, "--silent", env=env)
+                r["seconds_per_mp"] = r["seconds"] / entry["megapixels"]
+                entry["commands"][label] = r
+                print(f"scale: {mp} MP {label}: {r['seconds']:.1f} s, peak {r['peak_rss_mb']:.0f} MB", flush=True)
+            report["consumers"].append(entry)
+            _save(report, out_dir)
     finally:
         shutil.rmtree(root, ignore_errors=True)
     report["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
