@@ -67,7 +67,8 @@ def write_asset(home: Path, asset_id: str, H: int, W: int, *, tile: int = 256) -
                 h, w = r1 - r0, c1 - c0
                 p = painting_params(r0, r1, c0, c1, H, W)
                 for name, v in p.items():
-                    store.write_param_tile(group, name, slice(r0, r1), slice(c0, c1), v.reshape(h, w, *v.shape[1:]))
+                    tile_values = v.reshape(h, w, *v.shape[1:])
+                    store.write_param_tile(group, name, slice(r0, r1), slice(c0, c1), tile_values)
                 y = np.arange(r0, r1)[:, None, None] / H
                 x = np.arange(c0, c1)[None, :, None] / W
                 q = 127.5 + 120.0 * np.sin((m + 1) * 9.0 * x + (m + 2) * 5.0 * y + m)
@@ -141,7 +142,8 @@ def run(out_dir, *, sizes_mp, fit_sizes_mp, ptm_max_mp: float = 4.0, tile: int =
                                 fill=painting_fill(H, W, lights, variants=8), metadata={"medium": "oil"})
             gen = time.perf_counter() - t0
             out = root / "fit.json"
-            subprocess.run([sys.executable, "-m", "bench.scale", "--fit-child", str(home), str(out)], check=True)
+            child = [sys.executable, "-m", "bench.scale", "--fit-child", str(home), str(out)]
+            subprocess.run(child, check=True)
             r = json.loads(out.read_text())
             r.update(megapixels=H * W / 1e6, height=H, width=W, write_capture_seconds=gen,
                      seconds_per_mp=r["wall_seconds"] / (H * W / 1e6))
@@ -163,7 +165,8 @@ def run(out_dir, *, sizes_mp, fit_sizes_mp, ptm_max_mp: float = 4.0, tile: int =
                 r = _peak_run(root / "peak.json", *args, "--silent", env=env)
                 r["seconds_per_mp"] = r["seconds"] / entry["megapixels"]
                 entry["commands"][label] = r
-                print(f"scale: {mp} MP {label}: {r['seconds']:.1f} s, peak {r['peak_rss_mb']:.0f} MB", flush=True)
+                print(f"scale: {mp} MP {label}: {r['seconds']:.1f} s, peak {r['peak_rss_mb']:.0f} MB",
+                      flush=True)
             report["consumers"].append(entry)
             _save(report, out_dir)
     finally:

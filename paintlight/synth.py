@@ -48,6 +48,8 @@ __all__ = [
     "arc_positions",
     "dome_directions",
     "dome_positions",
+    "large_params",
+    "render_window",
 ]
 
 
@@ -694,3 +696,97 @@ def make_collection(width=384, height=288, seed=0) -> list[SynthCapture]:
         make_watercolour(width, height, seed),
         make_dome(width, height, seed),
     ]
+
+
+# ------------------------------------------------------------------------------ any size, by window
+#: feature scale of :func:`large_params` in pixels: brush ridges repeat about every 2 pi * 40 px
+LARGE_SCALE_PX = 40.0
+#: pixels per patch of one paint colour in :func:`large_params`
+LARGE_PATCH_PX = 320
+
+
+def _large_height(rows: np.ndarray, cols: np.ndarray, seed: int) -> np.ndarray:
+    # A height field (in units of the relief) that is a closed-form function of the pixel position:
+    # wavy ridges whose direction drifts, like dragged brush strokes, plus a finer texture.
+    ph = 0.7 * seed
+    X, Y = cols / LARGE_SCALE_PX, rows / LARGE_SCALE_PX
+    ridges = np.sin(X + 0.9 * np.sin(0.21 * Y + ph) + 0.3 * Y) * np.cos(0.17 * X - 0.5 * Y + ph)
+    texture = 0.25 * np.sin(3.1 * X + 1.7 * ph) * np.sin(2.7 * Y - ph)
+    return ridges + texture
+
+
+def _hash01(a: np.ndarray, b: np.ndarray, seed: int, salt: int) -> np.ndarray:
+    # a deterministic value in [0, 1) per integer cell (a, b): the same in every tile
+    h = (a.astype(np.uint64) * np.uint64(73856093)) ^ (b.astype(np.uint64) * np.uint64(19349663))
+    h ^= np.uint64((seed * 83492791 + salt * 2654435761) & 0xFFFFFFFF)
+    h = (h ^ (h >> np.uint64(13))) * np.uint64(1274126177)
+    return ((h >> np.uint64(8)) & np.uint64(0xFFFF)).astype(np.float64) / 65536.0
+
+
+def large_params(r0: int, r1: int, c0: int, c1: int, seed: int = 0, relief: float = 0.6) -> dict:
+    r"""Ground truth of pixels ``[r0:r1, c0:c1]`` of a synthetic painting of any size.
+
+    Every value is a closed-form function of the global pixel position (and ``seed``), so a
+    painting of 100 megapixels is generated window by window, in any tiling, with the same pixels,
+    and its truth can be recomputed for any window instead of being stored.
+
+    Parameters
+    ----------
+    r0, r1, c0, c1 : int
+        The window (rows ``r0:r1``, columns ``c0:c1``).
+    seed : int
+    relief : float
+        Height scale: the normal is :math:`N \propto (-\text{relief}\,\partial_x h,\;
+        \text{relief}\,\partial_{row} h,\; 1)` (rows grow downwards, y upwards), with the
+        derivatives of the height field :math:`h` taken by central differences of the closed form.
+
+    Returns
+    -------
+    dict
+        ``kd`` (h, w, 3) in [0.04, 0.75], ``ks`` (h, w, 3) grey in [0.02, 0.35], ``shininess``
+        (h, w) in [10, 120], ``normal`` (h, w, 3) unit, all float32. Colours change by patches of
+        ``LARGE_PATCH_PX`` pixels (one paint each, from a hash of the patch), gloss by patch too.
+    """
+    rows = np.arange(r0, r1, dtype=np.float64)[:, None] + 0.5
+    cols = np.arange(c0, c1, dtype=np.float64)[None, :] + 0.5
+    rows, cols = np.broadcast_arrays(rows, cols)
+    dx = _large_height(rows, cols + 0.5, seed) - _large_height(rows, cols - 0.5, seed)
+    dr = _large_height(rows + 0.5, cols, seed) - _large_height(rows - 0.5, cols, seed)
+    n = np.stack([-relief * dx, relief * dr, np.ones_like(dx)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    pa = np.floor(rows / LARGE_PATCH_PX).astype(np.int64)
+    pb = np.floor(cols / LARGE_PATCH_PX).astype(np.int64)
+    hue = [_hash01(pa, pb, seed, s) for s in range(3)]
+    shade = 0.85 + 0.15 * np.sin(cols / 97.0 + rows / 131.0)
+    kd = np.stack([0.04 + 0.71 * h * shade for h in hue], axis=-1)
+    gloss = _hash01(pa, pb, seed, 7)
+    ks = np.repeat((0.02 + 0.33 * gloss)[..., None], 3, axis=-1)
+    shin = 10.0 + 110.0 * _hash01(pa, pb, seed, 11)
+    return {
+        "kd": kd.astype(np.float32),
+        "ks": ks.astype(np.float32),
+        "shininess": shin.astype(np.float32),
+        "normal": n.astype(np.float32),
+    }
+
+
+def render_window(params: dict, lights: np.ndarray, exposure: float = 1.0) -> np.ndarray:
+    r"""Render :func:`large_params` maps under unit directions ``lights (K, 3)``, seen from far away.
+
+    .. math:: I_k = \min\big(e\,[k_d \max(N \cdot L_k, 0) + k_s \max(N \cdot H_k, 0)^n
+              [N \cdot L_k > 0]],\ 1\big), \qquad H_k = \frac{L_k + V}{\lVert L_k + V \rVert},
+              \ V = (0, 0, 1)
+
+    (the model of :func:`render_truth`, without cast shadows or noise: each window is rendered on
+    its own). Returns ``(K, h, w, 3)`` float32, clipped at 1 (saturated).
+    """
+    L = _unit(np.asarray(lights, dtype=np.float64)).astype(np.float32)
+    half = L + np.array([0.0, 0.0, 1.0], np.float32)
+    # a light straight behind the painting has no half vector; it lights nothing (N.L <= 0) anyway
+    Hv = half / np.maximum(np.linalg.norm(half, axis=-1, keepdims=True), 1e-12)
+    N = params["normal"]
+    ndl = np.einsum("hwc,kc->khw", N, L)
+    ndh = np.maximum(np.einsum("hwc,kc->khw", N, Hv), 0.0)
+    lobe = np.where(ndl > 0, ndh ** params["shininess"][None], 0.0)
+    img = params["kd"][None] * np.maximum(ndl, 0.0)[..., None] + params["ks"][None] * lobe[..., None]
+    return np.minimum(np.float32(exposure) * img, 1.0).astype(np.float32)

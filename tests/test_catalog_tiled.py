@@ -116,7 +116,8 @@ def test_open_asset_windows_equal_the_loaded_asset(wide_home):
     with Catalog(wide_home) as cat:
         full, lazy = cat.load_asset("wide"), cat.open_asset("wide")
     for name, v in full.params.items():
-        for key in [(slice(3, 50), slice(100, 700)), (slice(60, 70),), (5,), (slice(None), slice(2000, None))]:
+        windows = [(slice(3, 50), slice(100, 700)), (slice(60, 70),), (5,), (slice(None), slice(2000, None))]
+        for key in windows:
             np.testing.assert_array_equal(lazy.params[name][key], v[key])
         assert lazy.params[name].dtype == v.dtype and lazy.params[name].shape == v.shape
     r, c = np.array([0, 31, 32, 69]), np.array([7, 2047, 1000])

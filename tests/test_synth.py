@@ -169,3 +169,57 @@ def test_synth_exr_format(tmp_path):
     assert r.exit_code == 0, r.output
     spec = validate_capture(tmp_path / "c" / "oil")
     assert spec.dtype == "float32" and spec.colorspace == "linear" and spec.saturation == 1.0
+
+
+def test_large_params_are_the_same_in_any_window():
+    whole = synth.large_params(0, 90, 0, 130, seed=3)
+    part = synth.large_params(40, 77, 61, 130, seed=3)
+    for k in whole:
+        np.testing.assert_array_equal(whole[k][40:77, 61:], part[k])
+    assert np.allclose(np.linalg.norm(whole["normal"], axis=-1), 1, atol=1e-6)
+    assert whole["kd"].min() >= 0.04 and whole["kd"].max() <= 0.75
+    assert not np.array_equal(synth.large_params(0, 5, 0, 5, seed=4)["kd"], whole["kd"][:5, :5])
+
+
+def test_render_window_of_a_flat_patch_is_lambert_plus_blinn_phong():
+    p = {"kd": np.full((1, 1, 3), 0.5, np.float32), "ks": np.full((1, 1, 3), 0.2, np.float32),
+         "shininess": np.full((1, 1), 10.0, np.float32), "normal": np.array([[[0, 0, 1.0]]], np.float32)}
+    L = np.array([[0.6, 0.0, 0.8], [0.0, 0.0, -1.0]])
+    img = synth.render_window(p, L)
+    h = np.array([0.6, 0, 1.8]) / np.linalg.norm([0.6, 0, 1.8])
+    np.testing.assert_allclose(img[0, 0, 0], 0.5 * 0.8 + 0.2 * h[2] ** 10, rtol=1e-5)
+    np.testing.assert_array_equal(img[1], 0)  # a light behind the painting: black
+
+
+def test_synth_large_capture_band_by_band_then_ingest(tmp_path, monkeypatch):
+    import json
+
+    import tifffile
+
+    from workflow import cmd_synth
+    from workflow.cli import main as workflow_main
+
+    monkeypatch.setattr(cmd_synth, "LARGE_BAND_PIXELS", 700)  # 7 rows a band: many bands
+    out = tmp_path / "big"
+    r = CliRunner().invoke(workflow_main, ["synth", str(out), "--size", "100", "45", "--lights", "7",
+                                           "--seed", "2", "--silent"])
+    assert r.exit_code == 0, r.output
+    assert r.stderr == ""
+    recipe = json.loads((tmp_path / "big.truth" / "painting.json").read_text())
+    lights = np.array(recipe["lights"])
+    assert lights.shape == (7, 3) and np.all(lights[:, 2] > 0)
+    expect = synth.render_window(synth.large_params(0, 45, 0, 100, seed=2), lights)
+    expect8 = np.clip(np.rint(255 * encode(expect, "srgb")), 0, 255).astype(np.uint8)
+    for k in (0, 6):
+        got = tifffile.imread(out / "painting" / f"painting_{k:03d}.tif")
+        np.testing.assert_array_equal(got, expect8[k])
+    home = tmp_path / "home"
+    r = CliRunner().invoke(workflow_main, ["ingest", str(out), "--home", str(home)])
+    assert r.exit_code == 0, r.output
+    from workflow.capture import capture_store_path, open_capture
+
+    cap = open_capture(capture_store_path(home, "painting"))
+    assert cap.images.shape == (45, 100, 7, 3)
+    np.testing.assert_array_equal(cap.images[:, :, 6], expect8[6])
+    r = CliRunner().invoke(workflow_main, ["synth", str(tmp_path / "x"), "--lights", "3"])
+    assert r.exit_code == 2 and "--lights must be between 6" in r.stderr

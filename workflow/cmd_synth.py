@@ -90,6 +90,65 @@ def write_truth(cap, path: Path, file_format: str | None = None) -> Path:
     return path
 
 
+#: rows of the large capture generated at once, as pixels (bounded memory: K x this x 12 bytes)
+LARGE_BAND_PIXELS = 1 << 17
+LARGE_ROWS_PER_STRIP = 64
+
+
+def write_large_capture(folder: Path, width: int, height: int, n_lights: int, seed: int, truth_path: Path,
+                        *, progress=None) -> Path:
+    """Write a capture of any size band by band: ``K`` uncompressed 8-bit sRGB TIFF files.
+
+    Each file is created empty (a sparse file with its strip table, ``LARGE_ROWS_PER_STRIP`` rows
+    a strip, so ``workflow ingest`` reads it band by band too); then, for every band of rows, the
+    truth maps (``paintlight.synth.large_params``) are computed once, rendered under all K lights
+    (``render_window``) and each light's rows are written at their offset in its file. Memory is
+    one band of K images, whatever the size.
+    """
+    import json
+    import os
+
+    import tifffile
+
+    from paintlight.color import encode, to_uint8
+    from paintlight.synth import dome_directions, large_params, render_window
+
+    folder.mkdir(parents=True, exist_ok=False)
+    lights = dome_directions(n_lights, spread_deg=70.0, n_rings=max(2, min(5, n_lights // 8)))
+    names = [f"painting_{k:03d}.tif" for k in range(n_lights)]
+    fds, offsets = [], []
+    try:
+        for name in names:
+            offset, _ = tifffile.imwrite(folder / name, shape=(height, width, 3), dtype="uint8",
+                                         photometric="rgb", rowsperstrip=LARGE_ROWS_PER_STRIP,
+                                         returnoffset=True)
+            fds.append(os.open(folder / name, os.O_WRONLY))
+            offsets.append(offset)
+        rows = max(1, LARGE_BAND_PIXELS // width)
+        for r0 in range(0, height, rows):
+            r1 = min(height, r0 + rows)
+            img = to_uint8(encode(render_window(large_params(r0, r1, 0, width, seed), lights), "srgb"))
+            for k, fd in enumerate(fds):
+                os.pwrite(fd, np.ascontiguousarray(img[k]).tobytes(), offsets[k] + r0 * width * 3)
+            if progress is not None:
+                progress("synth", r1, height)
+    finally:
+        for fd in fds:
+            os.close(fd)
+    lines = [str(n_lights)]
+    lines += [f"{n} {x:.6f} {y:.6f} {z:.6f}" for n, (x, y, z) in zip(names, lights, strict=True)]
+    (folder / "painting.lp").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    meta = {"title": f"Synthetic painting {width} x {height}", "medium": "oil", "lights": "directions",
+            "colorspace": "srgb", "width_mm": round(width * 0.05, 6), "height_mm": round(height * 0.05, 6)}
+    toml = "".join(f"{k} = {_toml_value(v)}\n" for k, v in meta.items())
+    (folder / "capture.toml").write_text(toml, "utf-8")
+    truth_path.write_text(json.dumps({
+        "generator": "paintlight.synth.large_params", "renderer": "paintlight.synth.render_window",
+        "seed": seed, "width": width, "height": height, "lights": lights.tolist(), "colorspace": "srgb",
+    }, indent=2))
+    return folder
+
+
 def _empty_or_new(p: Path, what: str) -> None:
     if p.exists() and (not p.is_dir() or any(p.iterdir())):
         raise InputError(f"{what} already exists and is not empty; remove it or choose another", path=str(p))
@@ -123,18 +182,47 @@ def _empty_or_new(p: Path, what: str) -> None:
     default=None,
     help="Write every capture in this format (default: oil png8, watercolour jpeg, dome tiff16).",
 )
-def synth(directory, size, seed, truth_dir, file_format):
-    """Write the sample collection (oil, watercolour, dome) to DIRECTORY, ground truth beside it."""
+@click.option(
+    "--lights",
+    "n_lights",
+    type=int,
+    default=None,
+    metavar="K",
+    help="Write one large capture 'painting' of K dome lights, band by band (any size, e.g. "
+    "--size 12248 8165 for 100 MP), instead of the sample collection.",
+)
+@click.option("--silent", is_flag=True, help="Report no progress on standard error.")
+def synth(directory, size, seed, truth_dir, file_format, n_lights, silent):
+    """Write the sample collection (oil, watercolour, dome) to DIRECTORY, ground truth beside it.
+
+    \b
+    With --lights K: one capture DIRECTORY/painting/ of K lights on a dome, 8-bit sRGB TIFF
+    files written band by band (memory does not grow with --size), and its truth recipe in
+    TRUTH/painting.json (paintlight.synth.large_params recomputes any window of it).
+    """
     from paintlight.synth import make_collection
 
     width, height = size
     if width < 8 or height < 8:
         raise InputError(f"--size must be at least 8 x 8 pixels, got {width} x {height}")
+    if n_lights is not None and not 6 <= n_lights <= 1000:
+        raise InputError(f"--lights must be between 6 and 1000, got {n_lights}")
+    if n_lights is not None and file_format is not None:
+        raise InputError("--lights writes 8-bit TIFF files; leave out --format")
     truth_dir = truth_dir or directory.with_name(directory.name + ".truth")
     _empty_or_new(directory, "collection folder")
     _empty_or_new(truth_dir, "truth folder")
     directory.mkdir(parents=True, exist_ok=True)
     truth_dir.mkdir(parents=True, exist_ok=True)
+    if n_lights is not None:
+        from workflow.progress import make_progress
+
+        with make_progress(silent) as progress:
+            folder = write_large_capture(directory / "painting", width, height, n_lights, seed,
+                                         truth_dir / "painting.json", progress=progress)
+        click.echo(f"painting: {n_lights} lights (directions), {width} x {height}, tiff8 -> {folder}")
+        click.echo(f"ground truth recipe -> {truth_dir / 'painting.json'}")
+        return
     for cap in make_collection(width, height, seed):
         folder = write_capture(cap, directory / cap.id, file_format)
         write_truth(cap, truth_dir / f"{cap.id}.npz", file_format)
