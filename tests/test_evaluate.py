@@ -172,3 +172,26 @@ def test_command_rejects_bad_input(tmp_path):
         main, ["evaluate", str(tmp_path / "c"), "--methods", "nope", "-o", str(tmp_path / "o")]
     )
     assert res.exit_code == 2 and "unknown method 'nope'" in res.output
+
+
+@pytest.mark.parametrize("kind", ["tiff", "png"])
+def test_large_capture_is_read_as_its_stated_sample(tmp_path, monkeypatch, kind):
+    """Reading only the sample (TIFF band by band) gives what subsampling the whole capture gives."""
+    from workflow import cmd_synth
+    from workflow.cmd_synth import write_capture, write_large_capture
+
+    folder = tmp_path / "c"
+    if kind == "tiff":
+        monkeypatch.setattr(cmd_synth, "LARGE_ROWS_PER_STRIP", 8)  # many strips: a real band read
+        write_large_capture(folder, 97, 61, 8, 1, tmp_path / "truth.json")
+    else:
+        write_capture(synth.make_dome(97, 61, seed=1), folder)
+    whole = ev.load_folder(folder)
+    for max_px in (900, 1500, 97 * 61 - 1):
+        expect = whole.subsample(max_px)
+        got = ev.load_folder(folder, max_pixels=max_px)
+        np.testing.assert_array_equal(got.images, expect.images)
+        np.testing.assert_array_equal(got.saturated, expect.saturated)
+        assert got.note == expect.note and "stride" in got.note
+        assert got.images.shape[1] * got.images.shape[2] <= max_px
+    assert ev.load_folder(folder, max_pixels=97 * 61).note == ""

@@ -17,6 +17,10 @@ from paintlight.errors import InputError
 QUICK_METHODS = ("ptm", "hsh3", "paper", "auto")
 QUICK_COMPONENTS = (0, "sel")
 QUICK_MAX_PIXELS = 96 * 72
+#: pixels a capture is scored on by default; larger captures are scored on a stated sample of
+#: every s-th row and column (the evaluation holds the sample's stacks, residuals and renders in
+#: memory: about 1 GB for 2 MP and 24 lights)
+DEFAULT_SAMPLE_PIXELS = 2_000_000
 QUICK_FIG12 = (0, 1, 2, 4, 8, 13)
 
 
@@ -82,7 +86,9 @@ def _progress(quiet: bool):
     type=click.IntRange(100, None),
     default=None,
     metavar="N",
-    help="Subsample each capture (every s-th row and column) to at most N pixels.",
+    help="Subsample each capture (every s-th row and column) to at most N pixels "
+    f"(default {DEFAULT_SAMPLE_PIXELS:,}: a larger capture is scored on that stated sample, read "
+    "band by band).",
 )
 @click.option("--only", multiple=True, metavar="ID", help="Evaluate only these captures of the collection.")
 @click.option(
@@ -149,7 +155,13 @@ def evaluate(
     report = _progress(quiet)
     written = {}
     if collection is not None:
-        captures = ev.load_collection(collection, source="collection", only=only or None)
+        max_pixels = max_pixels or DEFAULT_SAMPLE_PIXELS
+        # only the sample is read: a 100 MP capture never needs its whole stack in memory
+        captures = ev.load_collection(collection, source="collection", only=only or None,
+                                      max_pixels=max_pixels)
+        for cap in captures:
+            if cap.note:
+                click.echo(f"{cap.id}: {cap.note}")
         result = ev.run_evaluation(
             captures,
             specs,

@@ -155,16 +155,13 @@ class EvalCapture:
         light directions stay right.
         """
         H, W = self.shape
-        if not max_pixels or H * W <= max_pixels:
+        stride = sample_stride(H, W, max_pixels)
+        if stride is None:
             return self
-        s = int(math.ceil(math.sqrt(H * W / max_pixels)))
-        o = s // 2  # sample the middle of each s x s block
+        s, o = stride
         images = np.ascontiguousarray(self.images[:, o::s, o::s])
         sat = np.ascontiguousarray(self.saturated[:, o::s, o::s])
-        note = (self.note + "; " if self.note else "") + (
-            f"rows and columns subsampled with stride {s} "
-            f"({W} x {H} -> {images.shape[2]} x {images.shape[1]} px)"
-        )
+        note = (self.note + "; " if self.note else "") + sample_note(H, W, s)
         return EvalCapture(
             self.id,
             images,
@@ -179,6 +176,25 @@ class EvalCapture:
             self.source,
             note,
         )
+
+
+def sample_stride(H: int, W: int, max_pixels: int | None) -> tuple[int, int] | None:
+    """``(s, o)``: keep rows and columns ``o, o + s, ...`` so at most ``max_pixels`` remain.
+
+    ``s = ceil(sqrt(H W / max_pixels))`` and ``o = s // 2`` (the middle of each s x s block); None
+    when the capture is small enough to keep whole.
+    """
+    if not max_pixels or H * W <= max_pixels:
+        return None
+    s = int(math.ceil(math.sqrt(H * W / max_pixels)))
+    return s, s // 2
+
+
+def sample_note(H: int, W: int, s: int) -> str:
+    """The statement of the pixel sample that goes into the capture's note and the results."""
+    o = s // 2
+    h, w = len(range(o, H, s)), len(range(o, W, s))
+    return f"rows and columns subsampled with stride {s} ({W} x {H} -> {w} x {h} px)"
 
 
 def from_synth(sc, colorspace: str | None = None) -> EvalCapture:
@@ -223,8 +239,15 @@ def _capture_of(src, images: np.ndarray, saturated: np.ndarray, colorspace: str,
     )
 
 
-def load_folder(folder: Path, source: str = "real", *, drop_below_horizon: bool = False) -> EvalCapture:
+def load_folder(
+    folder: Path, source: str = "real", *, drop_below_horizon: bool = False, max_pixels: int | None = None
+) -> EvalCapture:
     """Read one capture folder (``.lp`` + images, optional ``capture.toml``) into memory.
+
+    With ``max_pixels``, a larger capture is read as the pixel sample :meth:`EvalCapture.subsample`
+    would keep (every s-th row and column, :func:`sample_stride`), and only the sample is ever
+    held: TIFF files are read band by band (``workflow.imageio.iter_bands``), other formats one
+    decoded image at a time. The capture's note states the sample.
 
     Validation is ``workflow.capture.validate_capture`` and decoding ``workflow.imageio.read_image``
     (the code ``workflow ingest`` runs), so a bad folder fails here with the message it would fail
@@ -238,21 +261,45 @@ def load_folder(folder: Path, source: str = "real", *, drop_below_horizon: bool 
     from workflow import imageio
 
     spec = wcap.validate_capture(Path(folder), drop_below_horizon=drop_below_horizon)
-    images = np.empty((spec.n_lights, spec.height, spec.width, spec.channels), np.float32)
+    H, W = spec.height, spec.width
+    stride = sample_stride(H, W, max_pixels)
+    s, o = stride or (1, 0)
+    rows, cols = range(o, H, s), range(o, W, s)
+    images = np.empty((spec.n_lights, len(rows), len(cols), spec.channels), np.float32)
     sat = np.empty(images.shape, bool)
     level = float(spec.saturation)
-    for i, path in enumerate(spec.image_paths):  # one image at a time: peak memory is one stack
-        a = imageio.read_image(path)[0]
-        sat[i] = a >= level
-        images[i] = decode(np.minimum(a.astype(np.float32) / level, 1.0), spec.colorspace)
+
+    def keep(i: int, r0: int, band: np.ndarray) -> None:
+        # the sampled rows of a band that starts at row r0, sampled columns
+        first = r0 + (-(r0 - o) % s) if r0 > o else o
+        sel = band[first - r0::s, o::s]
+        if sel.shape[0]:
+            out = slice((first - o) // s, (first - o) // s + sel.shape[0])
+            a = sel[..., None] if sel.ndim == 2 else sel
+            sat[i, out] = a >= level
+            images[i, out] = decode(np.minimum(a.astype(np.float32) / level, 1.0), spec.colorspace)
+
+    for i, path in enumerate(spec.image_paths):  # one image (or band) at a time
+        if stride is None:
+            keep(i, 0, imageio.read_image(path)[0])
+        else:
+            band_rows = s * max(1, 256 // s)
+            for r0, band in imageio.iter_bands(path, band_rows):
+                keep(i, r0, band)
     cap = _capture_of(spec, images, sat, spec.colorspace, source)
     if spec.dropped_lights:
         cap.note = "left out below the horizon: " + ", ".join(spec.dropped_lights)
+    if stride is not None:
+        cap.note = (cap.note + "; " if cap.note else "") + sample_note(H, W, s)
     return cap
 
 
-def load_collection(collection: Path, source: str = "real", only: Sequence[str] | None = None) -> list:
+def load_collection(
+    collection: Path, source: str = "real", only: Sequence[str] | None = None, max_pixels: int | None = None
+) -> list:
     """Every capture of a collection (``workflow.capture.discover_collection``), in name order.
+
+    ``max_pixels``: each larger capture is read as its stated pixel sample (:func:`load_folder`).
 
     A folder that looks like a capture but is not (images, no ``.lp``) is an error here, as in
     ``workflow ingest``.
@@ -268,7 +315,7 @@ def load_collection(collection: Path, source: str = "real", only: Sequence[str] 
             raise InputError(
                 f"none of the captures {', '.join(only)} is in the collection", path=str(collection)
             )
-    return [load_folder(p, source=source) for p in folders]
+    return [load_folder(p, source=source, max_pixels=max_pixels) for p in folders]
 
 
 # --------------------------------------------------------------------------------------------
