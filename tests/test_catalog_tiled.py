@@ -187,7 +187,11 @@ def test_bad_band_size_is_one_line_exit_2(wide_home, tmp_path):
 
 def _peak(tmp_path, home, *args, band="65536") -> float:
     out = tmp_path / "peak.json"
-    env = dict(os.environ, PAINTLIGHT_HOME=str(home), PAINTLIGHT_BAND_PIXELS=band)
+    # glibc serves freed large blocks again from its heap once it has raised its mmap threshold,
+    # so the peak of a long run carries heap fragmentation that depends on how many blocks were
+    # allocated; a fixed threshold returns them to the system and the peak measures what is held
+    env = dict(os.environ, PAINTLIGHT_HOME=str(home), PAINTLIGHT_BAND_PIXELS=band,
+               MALLOC_MMAP_THRESHOLD_="131072")
     proc = subprocess.run([sys.executable, "-m", "bench.peak", str(out), *args, "--silent"],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
@@ -195,8 +199,8 @@ def _peak(tmp_path, home, *args, band="65536") -> float:
 
 
 @pytest.mark.slow
-def test_render_and_export_memory_does_not_grow_with_the_painting(tmp_path):
-    """Peak RSS of render and export at 0.4 and 3.2 megapixels (8x the pixels, same width).
+def test_render_export_publish_memory_does_not_grow_with_the_painting(tmp_path):
+    """Peak RSS of render, export and publish at 0.4 and 3.2 megapixels (8x the pixels, same width).
 
     Loading the larger asset whole would add about 8 x 0.4 M x 65 bytes = 180 MB (float32 maps and
     the float output); by bands the peak may grow only by noise.
@@ -213,7 +217,8 @@ def test_render_and_export_memory_does_not_grow_with_the_painting(tmp_path):
                             "-o", str(tmp_path / "r.exr")),
             "export": _peak(tmp_path, home, "catalog", "export", "a", "--format", "exr",
                             "-o", str(tmp_path / f"m{H}.exr")),
+            "publish": _peak(tmp_path, home, "catalog", "publish", "a", "-o", str(tmp_path / f"b{H}")),
         }
-    for cmd in ("render", "export"):
+    for cmd in ("render", "export", "publish"):
         growth = peaks[3200][cmd] - peaks[400][cmd]
         assert growth < 40.0, (cmd, peaks)
