@@ -292,6 +292,39 @@ def _atomic_dir(out: Path):
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+@contextlib.contextmanager
+def _atomic_siblings(folder: Path):
+    """Yield a temporary folder; on success move each file in it into ``folder`` (none may exist)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError("the output folder does not exist", path=str(folder))
+    tmp = folder / f".export.tmp-{uuidlib.uuid4().hex[:12]}"
+    tmp.mkdir()
+    try:
+        yield tmp
+        names = sorted(p.name for p in tmp.iterdir())
+        clash = [n for n in names if (folder / n).exists()]
+        if clash:
+            raise InputError(f"would overwrite {len(clash)} existing file(s); remove them or choose "
+                             "another name", path=str(folder / clash[0]))
+        for n in names:
+            os.replace(tmp / n, folder / n)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def png_export_layout(output: Path) -> tuple[bool, str]:
+    """How ``export --format png -o OUTPUT`` names its files: ``(into a folder?, file prefix)``.
+
+    ``-o DIR`` (no ``.png`` suffix) makes the folder DIR holding ``<map>.png``; ``-o NAME.png``
+    writes ``NAME.<map>.png`` (and ``NAME.index.json``) next to it, since a folder named
+    ``NAME.png`` is never what was meant.
+    """
+    if Path(output).suffix.lower() == ".png":
+        return False, f"{Path(output).stem}."
+    return True, ""
+
+
 def _write_png(path: Path, image_u8: np.ndarray) -> None:
     from PIL import Image
 
@@ -323,6 +356,16 @@ def _renderer():
     except ImportError as exc:
         raise CatalogError(f"rendering is not available in this installation ({exc})") from None
     return render
+
+
+def check_light(asset_id: str, asset, light: np.ndarray) -> None:
+    """Refuse a light that cannot light the asset (exit 2); one warning line for a far one."""
+    from paintlight.lightcheck import check_render_light
+
+    warning = check_render_light(light, asset.light_kind, asset.light_dirs, asset.light_positions_mm,
+                                 asset_id=asset_id)
+    if warning:
+        click.echo(f"warning: {warning}", err=True)
 
 
 @click.command("render")
@@ -360,6 +403,7 @@ def render(asset_id, light, version, output, silent, home):
     with _catalog(home) as cat:
         n = cat.resolve_version(asset_id, version)
         asset = cat.open_asset(asset_id, n)
+    check_light(asset_id, asset, L)
     attributes = {
         "paintlight_asset": asset_id,
         "paintlight_version": str(n),
@@ -418,8 +462,9 @@ def _preview_band(asset, name: str, value, ranges) -> list[tuple[str, np.ndarray
     return [(f"{name}.{i}", to_uint8(norm[..., i]), how) for i in range(planes.shape[2])]
 
 
-def _export_previews(asset, folder: Path, progress) -> dict[str, str]:
-    """Write ``<map>.png`` for every map and ``relit.png``, band by band; {file: how scaled}."""
+def _export_previews(asset, folder: Path, progress, prefix: str = "") -> dict[str, str]:
+    """Write ``<prefix><map>.png`` for every map and ``<prefix>relit.png``, band by band;
+    returns {file name: how it was scaled}."""
     from catalog.tiled import PngStripWriter, bands, render_file
 
     H, W = asset.shape
@@ -432,8 +477,8 @@ def _export_previews(asset, folder: Path, progress) -> dict[str, str]:
                 for stem, img, how in _preview_band(asset, name, value[r0:r1], ranges):
                     if stem not in writers:
                         channels = 1 if img.ndim == 2 or img.shape[2] == 1 else 3
-                        writers[stem] = PngStripWriter(folder / f"{stem}.png", W, H, channels)
-                        files[f"{stem}.png"] = how
+                        writers[stem] = PngStripWriter(folder / f"{prefix}{stem}.png", W, H, channels)
+                        files[f"{prefix}{stem}.png"] = how
                     writers[stem].write_rows(img)
             progress("previews", r1, H)
         for w in writers.values():
@@ -446,8 +491,8 @@ def _export_previews(asset, folder: Path, progress) -> dict[str, str]:
     except CatalogError:
         return files
     L = _head_on_light(asset)
-    render_file(asset, L, folder / "relit.png", "png", progress=progress)
-    files["relit.png"] = f"render_display at light {L.tolist()}"
+    render_file(asset, L, folder / f"{prefix}relit.png", "png", progress=progress)
+    files[f"{prefix}relit.png"] = f"render_display at light {L.tolist()}"
     return files
 
 
@@ -475,7 +520,7 @@ def _head_on_light(asset) -> np.ndarray:
     "output",
     required=True,
     type=click.Path(path_type=Path),
-    help="OUT.exr, OUT.ptm, or a new (or empty) folder for png.",
+    help="OUT.exr, OUT.ptm; for png a new (or empty) folder DIR, or NAME.png for NAME.<map>.png files.",
 )
 @silent_option
 @home_option
@@ -484,9 +529,11 @@ def export(asset_id, fmt, version, output, silent, home):
 
     \b
     exr channels: kd.R kd.G kd.B ks.R ks.G ks.B normal.X normal.Y normal.Z shininess lobe
-    (paper-family models; other models: <map>[.<i>].R/G/B, see catalog.exr); header attributes
+    (paper-family models; other models: <map>.<i>.R/G/B ...); header attributes
     paintlight_model, paintlight_colorspace, paintlight_asset, paintlight_version.
-    png: <map>.png per map, relit.png (lit from the camera axis) and index.json (how each is scaled).
+    png: <map>.png per map, relit.png (lit from the camera axis) and index.json (how each is
+    scaled), in the folder DIR; with -o NAME.png, NAME.<map>.png ... next to NAME.png instead.
+    The formats are described in docs/catalog.md, section Exports.
     """
     from workflow.progress import make_progress
 
@@ -509,10 +556,15 @@ def export(asset_id, fmt, version, output, silent, home):
                 progress=progress,
             )
     elif fmt == "png":
-        with _atomic_dir(output) as tmp, make_progress(silent) as progress:
+        into_folder, prefix = png_export_layout(output)
+        with (
+            _atomic_dir(output) if into_folder else _atomic_siblings(output.parent)
+        ) as tmp, make_progress(silent) as progress:
             index = {"id": asset_id, "version": n, "model": asset.model, "files": {}}
-            index["files"] = _export_previews(asset, tmp, progress)
-            (tmp / "index.json").write_text(json.dumps(index, indent=2))
+            index["files"] = _export_previews(asset, tmp, progress, prefix)
+            (tmp / f"{prefix}index.json").write_text(json.dumps(index, indent=2))
+        if not into_folder:
+            output = output.parent / f"{prefix}<map>.png"
     else:
         try:
             from catalog.ptm import export_ptm

@@ -19,7 +19,8 @@ import click
 from catalog.cliutil import home_option, resolve_home
 from paintlight.errors import InputError
 
-MODEL_CHOICES = ("auto", "paper", "diffuse", "ptm", "hsh2", "hsh3")
+from workflow.pipeline import DEFAULT_MAX_BYTES
+from workflow.pipeline import MODELS as MODEL_CHOICES
 
 
 @contextlib.contextmanager
@@ -53,7 +54,9 @@ def make_executor(serial: bool, workers: int, scheduler: str | None):
         n_workers=workers,
         threads_per_worker=1,
         processes=True,
-        dashboard_address=None,
+        # any free port: None does not turn distributed's HTTP server off, it takes 8787, and on a
+        # shared machine where another cluster holds 8787 that is a warning on every run
+        dashboard_address=":0",
         # one thread per worker for numba too (distributed pins the BLAS pools, not numba's)
         env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
     )
@@ -77,6 +80,8 @@ def summary_rows(results) -> list[list[str]]:
             r.status,
             f"{r.pixels:,}",
             _fmt(r.seconds if r.status == "published" else None, ".1f"),
+            _fmt(r.pixels_per_second, ",.0f"),
+            _fmt(r.heldout_rms, ".2f"),
             _fmt(r.fit_rms, ".2f"),
             _fmt(r.bytes_per_pixel, ".1f"),
             _fmt(r.components, "d"),
@@ -87,15 +92,16 @@ def summary_rows(results) -> list[list[str]]:
     return rows
 
 
-HEADERS = ["capture", "status", "pixels", "seconds", "fit RMS", "bytes/px", "components", "version",
-           "tiles fitted"]
+HEADERS = ["capture", "status", "pixels", "seconds", "pixels/s", "held-out RMS", "fit RMS", "bytes/px",
+           "planes", "version", "tiles fitted"]
 
 
 def print_summary(results, seconds: float, tty: bool) -> None:
     rows = summary_rows(results)
     published = sum(r.status == "published" for r in results)
     pixels = sum(r.pixels for r in results if r.status == "published")
-    foot = f"{len(results)} captures, {published} published, {pixels:,} pixels fitted in {seconds:.1f} s"
+    rate = f" ({pixels / seconds:,.0f} pixels/s)" if pixels and seconds > 0 else ""
+    foot = f"{len(results)} captures, {published} published, {pixels:,} pixels fitted in {seconds:.1f} s{rate}"
     if tty:
         from rich.console import Console
         from rich.table import Table
@@ -114,7 +120,47 @@ def print_summary(results, seconds: float, tty: bool) -> None:
     click.echo(foot)
 
 
+def check_flag_conflicts(ctx, serial: bool, scheduler, components, target_rms) -> None:
+    """Refuse flag combinations where one flag would silently override the other.
+
+    ``--workers`` has a default, so only a ``--workers`` typed on the command line (or set
+    through click's default map) counts as given.
+    """
+    workers_given = ctx.get_parameter_source("workers") not in (
+        click.core.ParameterSource.DEFAULT, None)
+    if serial and scheduler:
+        raise InputError("--serial and --scheduler exclude each other: --serial runs without Dask")
+    if serial and workers_given:
+        raise InputError("--serial and --workers exclude each other: --serial runs in this process, "
+                         "without worker processes")
+    if scheduler and workers_given:
+        raise InputError("--scheduler and --workers exclude each other: the existing cluster at "
+                         f"{scheduler} already has its workers")
+    if components is not None and target_rms is not None:
+        raise InputError("--components and --target-rms exclude each other: --components K keeps "
+                         "exactly K components, --target-rms X chooses how many")
+
+
+def set_aside_older_matches(catalog, captures, settings, note):
+    """Drop the captures an older version already fitted with these settings; their summary rows.
+
+    Returns ``(captures to pass on, results for the dropped ones)``.
+    """
+    from workflow.pipeline import CaptureResult, older_matches
+
+    matches = older_matches(catalog, captures, settings)
+    dropped = {cap.id for cap, _, _ in matches}
+    rows = []
+    for cap, v, latest in matches:
+        note(f"{cap.id}: version {v} already has this capture revision and these settings (the latest, "
+             f"version {latest}, has others): nothing fitted; `catalog show {cap.id} --version {v}` reads "
+             f"it, `workflow run --refit {cap.id}` publishes it again as the latest")
+        rows.append(CaptureResult(cap.id, "matches older", version=v, pixels=cap.n_pixels))
+    return [c for c in captures if c.id not in dropped], rows
+
+
 @click.command("run")
+@click.argument("ids", nargs=-1, metavar="[ID]...")
 @home_option
 @click.option("--workers", type=click.IntRange(1, 1024), default=2, show_default=True,
               help="worker processes of the local Dask cluster (one thread each)")
@@ -122,35 +168,41 @@ def print_summary(results, seconds: float, tty: bool) -> None:
               help="use an existing Dask cluster (tcp://host:port) instead of a local one")
 @click.option("--serial", is_flag=True, help="run the same stages in this process, without Dask")
 @click.option("--model", type=click.Choice(MODEL_CHOICES), default="auto", show_default=True,
-              help="reflectance model")
+              help="representation: auto chooses per painting by held-out validation (README, 'Models')")
 @click.option("--components", type=click.IntRange(0, 4096), default=None,
-              help="keep exactly K residual components")
+              help="exactly K coefficient planes (auto, lightpca, rbf) or residual components (paper, diffuse)")
 @click.option("--target-rms", type=float, default=None, metavar="X",
-              help="keep the fewest components that reach X grey levels RMS (default 2.0)")
+              help="the fewest bytes whose held-out RMS (grey levels, validated on training lights) is <= X; "
+                   "paper/diffuse: training-light RMS of the residual (default 2.0)")
+@click.option("--max-bytes-per-pixel", type=float, default=DEFAULT_MAX_BYTES, show_default=True, metavar="B",
+              help="the byte budget auto and lightpca choose within")
 @click.option("--tile", type=click.IntRange(8, 8192), default=None,
               help="tile edge in pixels (default: the capture's chunk size)")
 @click.option("--coeff-bits", type=click.Choice(["8", "16"]), default="8", show_default=True,
               help="precision of the residual coefficient planes")
 @click.option("--silent", is_flag=True, help="no progress or notes (the summary still prints)")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON on stdout")
-def run(home, workers, scheduler, serial, model, components, target_rms, tile, coeff_bits, silent, as_json):
-    """Fit every ingested capture whose inputs or settings changed, and publish its asset.
+@click.option("--refit", is_flag=True,
+              help="fit again a capture whose older version has these settings, as a new latest version")
+@click.pass_context
+def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rms, max_bytes_per_pixel, tile,
+        coeff_bits, silent, as_json, refit):
+    """Fit the ingested captures ID... (default: all) whose inputs or settings changed; publish each.
 
-    Captures whose capture revision and settings are already published are skipped (and said so).
+    A capture whose latest version has its capture revision and these settings is up to date and
+    not fitted. One whose older version has them is not fitted either (that would duplicate the
+    older version): the run names that version, and --refit publishes the copy as the latest.
     A run killed part way reuses the tiles it finished when run again, and publishes once.
     """
     from workflow.pipeline import Settings, find_captures, pending, run_home
     from workflow.progress import make_progress
 
-    if serial and scheduler:
-        raise InputError("--serial and --scheduler exclude each other")
-    if components is not None and target_rms is not None:
-        raise InputError("give --components or --target-rms, not both")
+    check_flag_conflicts(ctx, serial, scheduler, components, target_rms)
     t0 = time.perf_counter()
     home = resolve_home(home).resolve()
     settings = Settings(model=model, components=components, target_rms=target_rms, tile=tile,
-                        coeff_bits=int(coeff_bits))
-    captures = find_captures(home)
+                        coeff_bits=int(coeff_bits), max_bytes_per_pixel=float(max_bytes_per_pixel))
+    captures = find_captures(home, ids)
     if not captures:
         raise InputError(
             "no ingested captures here: run `workflow ingest COLLECTION --home DIR` first",
@@ -161,13 +213,17 @@ def run(home, workers, scheduler, serial, model, components, target_rms, tile, c
     from catalog.api import Catalog
 
     with Catalog(home) as catalog:
+        set_aside = []
+        if not refit:
+            captures, set_aside = set_aside_older_matches(catalog, captures, settings, reporter.note)
         todo, done = pending(home, settings, catalog, captures)
     if not todo:
         results = run_home(home, settings, None, reporter, captures=captures, note=reporter.note)
-        reporter.note(f"nothing to do: all {len(done)} captures are up to date")
+        reporter.note(f"nothing to fit: {len(done)} up to date, {len(set_aside)} matching an older version")
     else:
         with make_executor(serial, workers, scheduler) as executor, reporter:
             results = run_home(home, settings, executor, reporter, captures=captures, note=reporter.note)
+    results = sorted(results + set_aside, key=lambda r: r.id)
     seconds = time.perf_counter() - t0
     if as_json:
         click.echo(json.dumps({
@@ -176,7 +232,8 @@ def run(home, workers, scheduler, serial, model, components, target_rms, tile, c
             "published": sum(r.status == "published" for r in results),
             "up_to_date": sum(r.status == "up to date" for r in results),
             "busy": sum(r.status == "busy" for r in results),
-            "captures": [r.to_dict() for r in results],
+            "matches_older": sum(r.status == "matches older" for r in results),
+            "captures": [{**r.to_dict(), "pixels_per_second": r.pixels_per_second} for r in results],
         }, indent=2))
     else:
         print_summary(results, seconds, sys.stdout.isatty())
