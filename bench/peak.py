@@ -2,9 +2,11 @@
 
 Usage: ``python -m bench.peak OUT.json catalog render ID --light 0,0,1 -o x.png``
 
-The peak is the process's own ``ru_maxrss`` (the kernel's high-water mark of resident memory),
-so each command is measured in a fresh interpreter, with nothing else in it. Writes
-``{"seconds", "peak_rss_mb", "exit_status", "argv"}`` to OUT.json.
+The peak is the kernel's high-water mark of this process's resident memory (``VmHWM`` in
+``/proc/self/status``), so each command is measured in a fresh interpreter, with nothing else in
+it. Not ``ru_maxrss``: Linux carries that over from the parent across ``exec`` (a child started by
+``posix_spawn`` shares its parent's memory until then), so a child of a large process reports at
+least its parent's peak. Writes ``{"seconds", "peak_rss_mb", "exit_status", "argv"}`` to OUT.json.
 """
 
 from __future__ import annotations
@@ -20,7 +22,14 @@ TOOLS = {"catalog": "catalog.cli", "workflow": "workflow.cli"}
 
 
 def peak_rss_mb() -> float:
-    """This process's peak resident memory so far, in MiB (Linux reports ``ru_maxrss`` in KiB)."""
+    """This process's peak resident memory so far, in MiB (``VmHWM``; ``ru_maxrss`` off Linux)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
