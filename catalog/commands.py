@@ -397,8 +397,7 @@ def render(asset_id, light, version, output, silent, home):
         raise InputError("the output must end in .png or .exr", path=str(output))
     L = parse_light(light)
     _renderer()
-    from catalog.tiled import render_file
-    from workflow.progress import make_progress
+    from catalog.tiled import BandProgress, render_file
 
     with _catalog(home) as cat:
         n = cat.resolve_version(asset_id, version)
@@ -409,7 +408,7 @@ def render(asset_id, light, version, output, silent, home):
         "paintlight_version": str(n),
         "paintlight_light": ",".join(f"{x:g}" for x in L),
     }
-    with _atomic_file(output) as tmp, make_progress(silent) as progress:
+    with _atomic_file(output) as tmp, BandProgress(silent) as progress:
         render_file(asset, L, tmp, suffix[1:], attributes=attributes, progress=progress)
     click.echo(f"{output}: {asset_id} v{n} lit from {','.join(f'{x:g}' for x in L)}")
 
@@ -535,7 +534,7 @@ def export(asset_id, fmt, version, output, silent, home):
     scaled), in the folder DIR; with -o NAME.png, NAME.<map>.png ... next to NAME.png instead.
     The formats are described in docs/catalog.md, section Exports.
     """
-    from workflow.progress import make_progress
+    from catalog.tiled import BandProgress
 
     with _catalog(home) as cat:
         n = cat.resolve_version(asset_id, version)
@@ -543,7 +542,7 @@ def export(asset_id, fmt, version, output, silent, home):
     if fmt == "exr":
         from catalog.tiled import export_exr
 
-        with _atomic_file(output) as tmp, make_progress(silent) as progress:
+        with _atomic_file(output) as tmp, BandProgress(silent) as progress:
             export_exr(
                 asset,
                 tmp,
@@ -559,7 +558,7 @@ def export(asset_id, fmt, version, output, silent, home):
         into_folder, prefix = png_export_layout(output)
         with (
             _atomic_dir(output) if into_folder else _atomic_siblings(output.parent)
-        ) as tmp, make_progress(silent) as progress:
+        ) as tmp, BandProgress(silent) as progress:
             index = {"id": asset_id, "version": n, "model": asset.model, "files": {}}
             index["files"] = _export_previews(asset, tmp, progress, prefix)
             (tmp / f"{prefix}index.json").write_text(json.dumps(index, indent=2))
@@ -570,7 +569,7 @@ def export(asset_id, fmt, version, output, silent, home):
             from catalog.ptm import export_ptm
         except ImportError as exc:
             raise CatalogError(f"PTM export is not available in this installation ({exc})") from None
-        with _atomic_file(output) as tmp, make_progress(silent) as progress:
+        with _atomic_file(output) as tmp, BandProgress(silent) as progress:
             info = export_ptm(asset, tmp, progress=progress)
         if isinstance(info, dict) and "quantisation_rms" in info:
             click.echo(

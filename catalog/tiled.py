@@ -14,7 +14,7 @@ Bands
 the matching rows of the whole-image render (the same blocks, the same arithmetic), so the
 tiled commands write exactly the pixels ``relight`` returns for the whole painting.
 
-Progress is reported as ``progress(stage, done, total)`` in rows (``workflow.progress`` draws it).
+Progress is reported as ``progress(stage, done, total)`` in rows; :class:`BandProgress` draws it.
 """
 
 from __future__ import annotations
@@ -41,6 +41,52 @@ _IDAT_BYTES = 1 << 20
 
 def _null_progress(stage: str, done: int, total: int) -> None:
     pass
+
+
+class BandProgress:
+    """Progress of a long catalog command on standard error: rows done, rate, time left.
+
+    Nothing is printed for a stage that finishes within ``delay`` seconds (a small painting's
+    render stays silent, so its standard error holds only warnings or the error); after that a
+    line about every ``every`` seconds and one when the stage ends. ``silent`` prints nothing.
+
+    Call it as ``progress(stage, done, total)``; use it as a context manager.
+    """
+
+    def __init__(self, silent: bool = False, stream=None, delay: float = 2.0, every: float = 5.0):
+        self.silent, self.stream, self.delay, self.every = silent, stream, delay, every
+        self._start: dict[str, float] = {}
+        self._last: dict[str, float] = {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        import sys
+        import time
+
+        now = time.perf_counter()
+        start = self._start.setdefault(stage, now)
+        if self.silent:
+            return
+        elapsed = now - start
+        printed = stage in self._last
+        if done < total and (elapsed < self.delay or (printed and now - self._last[stage] < self.every)):
+            return
+        if done >= total and not printed:
+            return  # finished before anything was worth saying
+        self._last[stage] = now
+        rate = done / elapsed if elapsed > 0 else 0.0
+        if done >= total:
+            text = f"{stage}: {done}/{total} rows done in {elapsed:.1f} s ({rate:.0f} rows/s)"
+        else:
+            left = (total - done) / rate if rate > 0 else float("inf")
+            share = 100 * done / max(total, 1)
+            text = f"{stage}: {done}/{total} rows ({share:.0f}%), about {left:.0f} s left"
+        print(text, file=self.stream or sys.stderr, flush=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 def default_band_pixels() -> int:

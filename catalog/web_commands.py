@@ -72,7 +72,7 @@ def publish(asset_id, version, output, tile, precision, silent, home):
     """
     from catalog.api import Catalog
     from catalog.bundle import bundle_size, write_bundle
-    from workflow.progress import make_progress
+    from catalog.tiled import BandProgress
 
     home_path = resolve_home(home)
     with Catalog(home_path, create=False) as cat:
@@ -80,7 +80,7 @@ def publish(asset_id, version, output, tile, precision, silent, home):
         asset = cat.open_asset(asset_id, n)  # maps read band by band, never whole
         record = cat.get(asset_id, n).to_dict()
     out = output if output is not None else home_path / PUBLISHED / asset_id
-    with make_progress(silent) as progress:
+    with BandProgress(silent) as progress:
         man = write_bundle(asset, out, asset_id=asset_id, version=n, tile=tile, precision=precision,
                            record=record, progress=progress)
     n_tiles = sum(lv["rows"] * lv["cols"] for lv in man["levels"])

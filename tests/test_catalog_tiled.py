@@ -149,7 +149,7 @@ def test_cli_render_export_publish_of_positions_asset_by_bands(wide_home, tmp_pa
     out = tmp_path / "p.exr"
     r = run(wide_home, "render", "pos", "--light", "30,-20,400", "-o", out, env=env)
     assert r.exit_code == 0, r.output
-    assert "render: 33/33" in r.stderr  # progress in rows, on standard error
+    assert r.stderr == ""  # a render this quick reports no progress
     full = Catalog(wide_home).load_asset("pos")
     got, _ = read_exr(out)
     np.testing.assert_allclose(
@@ -222,3 +222,26 @@ def test_render_export_publish_memory_does_not_grow_with_the_painting(tmp_path):
     for cmd in ("render", "export", "publish"):
         growth = peaks[3200][cmd] - peaks[400][cmd]
         assert growth < 40.0, (cmd, peaks)
+
+
+def test_band_progress_speaks_only_for_long_stages():
+    import io
+    import time
+
+    out = io.StringIO()
+    p = tiled.BandProgress(stream=out, delay=0.05, every=0.0)
+    p("quick", 5, 10)
+    p("quick", 10, 10)
+    assert out.getvalue() == ""  # done within the delay: nothing said
+    p("slow", 1, 4)
+    time.sleep(0.06)
+    p("slow", 2, 4)
+    p("slow", 4, 4)
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("slow: 2/4 rows (50%), about ") and lines[0].endswith(" s left")
+    assert lines[1].startswith("slow: 4/4 rows done in ")
+    silent = io.StringIO()
+    q = tiled.BandProgress(silent=True, stream=silent, delay=0.0, every=0.0)
+    q("x", 1, 2)
+    q("x", 2, 2)
+    assert silent.getvalue() == ""
