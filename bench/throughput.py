@@ -1,4 +1,4 @@
-"""Throughput benchmark: ``workflow ingest`` + ``workflow run`` as a user runs them, by image size and workers.
+"""Throughput benchmark: ``workflow ingest`` + ``workflow run`` as a user runs them, by size and workers.
 
 For each size (1, 4 and 16 megapixels; ``--quick``: 0.25 and 1), a dome capture of 43 JPEG
 photographs is written (a smooth painted surface lit by Lambert + Blinn-Phong, rendered one light
@@ -55,14 +55,14 @@ def write_collection(root: Path, megapixels: float, seed: int = 0) -> Path:
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
     # a smooth relief and colour field (a few sinusoids): enough structure for the PCA, no texture cost
-    h = sum(rng.uniform(0.5, 1.5) * np.sin(2 * np.pi * (xx * rng.uniform(2, 9) / W + yy * rng.uniform(2, 9) / H
-                                                         + rng.uniform()))
+    h = sum(rng.uniform(0.5, 1.5)
+            * np.sin(2 * np.pi * (xx * rng.uniform(2, 9) / W + yy * rng.uniform(2, 9) / H + rng.uniform()))
             for _ in range(4)).astype(np.float32)
     gy, gx = np.gradient(h * 0.02 * W / 100.0)
     n = np.stack([-gx, -gy, np.ones_like(h)], axis=-1)
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    kd = np.stack([0.35 + 0.25 * np.sin(2 * np.pi * (xx / W * f + p)) for f, p in ((3, 0.1), (5, 0.4), (2, 0.7))],
-                  axis=-1).astype(np.float32)
+    kd = np.stack([0.35 + 0.25 * np.sin(2 * np.pi * (xx / W * f + p))
+                   for f, p in ((3, 0.1), (5, 0.4), (2, 0.7))], axis=-1).astype(np.float32)
     ks = (0.15 * (np.sin(2 * np.pi * yy / H * 3) > 0)).astype(np.float32)[..., None]
     lights = dome_directions(N_LIGHTS, 75.0, 4)
     lines = [str(N_LIGHTS)]
@@ -72,7 +72,8 @@ def write_collection(root: Path, megapixels: float, seed: int = 0) -> Path:
         hv = (L + V) / np.linalg.norm(L + V)
         lobe = np.clip(n @ hv, 0.0, None) ** 30.0
         img = kd * ndl[..., None] + ks * lobe[..., None]
-        srgb = np.where(img <= 0.0031308, img * 12.92, 1.055 * np.power(np.clip(img, 0.0031308, 1), 1 / 2.4) - 0.055)
+        srgb = np.where(img <= 0.0031308, img * 12.92,
+                        1.055 * np.power(np.clip(img, 0.0031308, 1), 1 / 2.4) - 0.055)
         name = f"img{k:02d}.jpg"
         Image.fromarray(np.clip(np.rint(srgb * 255), 0, 255).astype(np.uint8)).save(folder / name, quality=92)
         lines.append(f"{name} {L[0]:.6f} {L[1]:.6f} {L[2]:.6f}")
@@ -195,7 +196,8 @@ def run(out: Path, quick: bool = False) -> dict:
     for mp in sizes:
         sel = {(r["model"], r["workers"]): r for r in rows if abs(r["megapixels"] - mp) / mp < 0.05}
         if ("auto", 1) in sel and ("auto", 2) in sel:
-            ratios[f"{mp:g}MP_two_workers_vs_one"] = sel[("auto", 1)]["run_seconds"] / sel[("auto", 2)]["run_seconds"]
+            ratios[f"{mp:g}MP_two_workers_vs_one"] = (sel[("auto", 1)]["run_seconds"]
+                                                      / sel[("auto", 2)]["run_seconds"])
         if ("paper", 2) in sel and ("auto", 2) in sel:
             ratios[f"{mp:g}MP_paper_vs_default_rate"] = (sel[("paper", 2)]["run_px_per_s"]
                                                         / sel[("auto", 2)]["run_px_per_s"])

@@ -416,6 +416,18 @@ class Catalog:
                     return integrity.Problem(name, key, *bad).describe()
         return None
 
+    def open_asset(self, asset_id: str, version=None) -> Asset:
+        """The asset of a version with its per-pixel maps left on disk, read window by window.
+
+        The same checks and values as :meth:`load_asset` (every window read checks its chunks:
+        ``catalog.store.open_asset``); what every command that renders, exports or publishes uses,
+        so that memory is bounded by the window it works on and not by the painting.
+        """
+        n = self.resolve_version(asset_id, version)
+        self.open_version(asset_id, n)  # folder, uuid and content hash
+        row = self._version_row(asset_id, n)
+        return store.open_asset(self.home / row["path"], expect_uuid=row["data_uuid"])
+
     def diff(self, asset_id: str, v1, v2) -> dict:
         """What changed from version ``v1`` to ``v2``: settings, metrics, inputs, model.
 

@@ -149,7 +149,8 @@ class LightBasis:
         ``ptm``: :math:`(l_x^2, l_y^2, l_x l_y, l_x, l_y, 1)`; ``hsh``: :func:`hsh_values` of
         ``order``; ``kernel``: Gaussians :math:`\\exp(-\\lVert l - l_j\\rVert^2 / (2\\sigma^2))` at
         ``centres``; ``nrbf``: relight's normalised weights
-        :math:`\\exp(-\\lVert l - l_j\\rVert^2/\\sigma^2) / \\sum_i \\exp(-\\lVert l - l_i\\rVert^2/\\sigma^2)`.
+        :math:`\\exp(-\\lVert l - l_j\\rVert^2/\\sigma^2)
+        / \\sum_i \\exp(-\\lVert l - l_i\\rVert^2/\\sigma^2)`.
     order : int
         HSH order (functions of degree < order); 0 otherwise.
     sigma : float
@@ -354,7 +355,7 @@ class Encoder:
 
 
 def predict(rep: Representation, q: np.ndarray, L: np.ndarray) -> np.ndarray:
-    """Display values ``(P, N, C)`` float32 (unclipped) of coefficients ``q`` (P, M) at directions ``L`` (N, 3).
+    """Display values ``(P, N, C)`` float32 (unclipped) of coefficients ``q`` (P, M) at directions ``L``.
 
     The one forward model of every light-basis representation: :math:`b(l)^T (c_0 + V q)`.
     """
@@ -483,7 +484,8 @@ class Candidate:
         return n_basis_channels
 
 
-def candidates(L: np.ndarray, *, orders=HSH_ORDERS, lambdas=RIDGE_LAMBDAS, widths=KERNEL_WIDTHS) -> list[Candidate]:
+def candidates(L: np.ndarray, *, orders=HSH_ORDERS, lambdas=RIDGE_LAMBDAS,
+               widths=KERNEL_WIDTHS) -> list[Candidate]:
     """The ``lightpca`` configurations validated for lights ``L`` (HSH orders x ridges, kernels x ridges).
 
     HSH orders whose basis has more than twice as many functions as there are lights are left out

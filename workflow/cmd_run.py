@@ -18,12 +18,11 @@ import click
 
 from catalog.cliutil import home_option, resolve_home
 from paintlight.errors import InputError
-
 from workflow.pipeline import DEFAULT_MAX_BYTES
+from workflow.pipeline import MODELS as MODEL_CHOICES
 
 #: below this many pixels to fit, and without --workers / --scheduler, the run stays in this process
 SERIAL_BELOW_PIXELS = 2_000_000
-from workflow.pipeline import MODELS as MODEL_CHOICES
 
 
 @contextlib.contextmanager
@@ -104,7 +103,8 @@ def print_summary(results, seconds: float, tty: bool) -> None:
     published = sum(r.status == "published" for r in results)
     pixels = sum(r.pixels for r in results if r.status == "published")
     rate = f" ({pixels / seconds:,.0f} pixels/s)" if pixels and seconds > 0 else ""
-    foot = f"{len(results)} captures, {published} published, {pixels:,} pixels fitted in {seconds:.1f} s{rate}"
+    foot = (f"{len(results)} captures, {published} published, {pixels:,} pixels fitted in "
+            f"{seconds:.1f} s{rate}")
     if tty:
         from rich.console import Console
         from rich.table import Table
@@ -173,7 +173,8 @@ def set_aside_older_matches(catalog, captures, settings, note):
 @click.option("--model", type=click.Choice(MODEL_CHOICES), default="auto", show_default=True,
               help="representation: auto chooses per painting by held-out validation (README, 'Models')")
 @click.option("--components", type=click.IntRange(0, 4096), default=None,
-              help="exactly K coefficient planes (auto, lightpca, rbf) or residual components (paper, diffuse)")
+              help="exactly K coefficient planes (auto, lightpca, rbf) or residual components "
+                   "(paper, diffuse)")
 @click.option("--target-rms", type=float, default=None, metavar="X",
               help="the fewest bytes whose held-out RMS (grey levels, validated on training lights) is <= X; "
                    "paper/diffuse: training-light RMS of the residual (default 2.0)")

@@ -940,7 +940,6 @@ def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels
     from paintlight import geometry
     from paintlight.color import encode
     from paintlight.lightbasis import inner_folds
-    from paintlight.models import get_model as _get
 
     obs = np.asarray(sample.arrays["observed"], dtype=np.float32)[:n_pixels]
     if len(obs) == 0:
@@ -954,7 +953,8 @@ def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels
         xy = geometry.pixel_positions_mm(rows, cols, capture.height, capture.width,
                                          capture.width_mm, capture.height_mm)
     lights = np.asarray(capture.lights, dtype=np.float64)
-    Lall = geometry.light_directions(lights, capture.light_kind, xy if capture.light_kind == "positions" else None)
+    per_pixel = xy if capture.light_kind == "positions" else None
+    Lall = geometry.light_directions(lights, capture.light_kind, per_pixel)
     V = None if capture.camera_mm is None else geometry.view_directions(np.asarray(capture.camera_mm), xy)
     model = get_model(settings.model, capture)
     target = encode(obs, capture.colorspace)
@@ -1350,7 +1350,8 @@ def run_home(home, settings: Settings, executor, progress, *, captures=None, not
                 if r.tiles_reused:
                     extra = f", {r.tiles_reused} of {r.tiles} tiles reused from an interrupted run"
                 if r.heldout_rms is not None:
-                    note(f"{cap.id}: published version {r.version} ({r.representation}, {r.components} planes, "
+                    note(f"{cap.id}: published version {r.version} ({r.representation}, "
+                         f"{r.components} planes, "
                          f"{r.bytes_per_pixel:g} B/px, held-out RMS {r.heldout_rms:.2f} grey levels "
                          f"(validation){extra})")
                 else:
