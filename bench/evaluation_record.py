@@ -148,6 +148,22 @@ def losses(result: dict) -> list[str]:
                 + (": " + "; ".join(facts) if facts else "")
                 + "."
             )
+        others = [r for r in rows if r["method"] not in CLASSIC and r["method"] != "default"
+                  and r["heldout_psnr"] is not None and r["heldout_psnr"] > default["heldout_psnr"]]
+        top = max(others, key=lambda r: r["heldout_psnr"], default=None)
+        if top is not None:
+            gap = top["heldout_psnr"] - default["heldout_psnr"]
+            budget = max((m["budget"] for m in s["margins"]), default=None)
+            over = budget is not None and top["bytes_per_pixel"] > budget
+            out.append(
+                f"{cap}: `{top['method']}` ({top['heldout_psnr']:.2f} dB, "
+                f"{top['bytes_per_pixel']:.0f} B/px) is {gap:.2f} dB above the default"
+                + (f"; it stores more than the {budget:g} B/px the default chooses within, so `auto` "
+                   "does not consider it" if over else "")
+                + (f" (it keeps a specular lobe on {100 * top['lobe_frac']:.0f} % of the pixels)"
+                   if top.get("lobe_frac") is not None else "")
+                + "."
+            )
     return out
 
 
