@@ -572,6 +572,15 @@ def export(asset_id, fmt, version, output, silent, home):
         if not into_folder:
             output = output.parent / f"{prefix}<map>.png"
     else:
+        family = (asset.light_model or {}).get("family")
+        if family is not None and family != "ptm":
+            # a light-basis function of higher order than PTM's biquadratic cannot be written as one
+            # without losing what it fitted; the PTM refit stays for the paper model, documented
+            raise InputError(
+                f"{asset_id} v{n} is a {family} asset ({asset.light_model['basis']['kind']} basis): not "
+                "PTM-expressible; export it as exr or png, or publish it (catalog publish), or fit it "
+                "with `workflow run --model ptm` for a PTM"
+            )
         try:
             from catalog.ptm import export_ptm
         except ImportError as exc:

@@ -255,6 +255,36 @@ def render_file(
         raise
 
 
+def light_basis_maps(asset, r0: int, r1: int) -> dict[str, np.ndarray]:
+    """Float maps of rows ``r0:r1`` of a light-basis asset: what its EXR export holds.
+
+    ``coefficients`` (the planes dequantised, float32), and the ``normal`` and ``albedo`` maps the
+    asset implies (Lambertian photometric stereo on its own predictions at the captured lights,
+    ``paintlight.lightbasis.surface_maps``; per-pixel light directions for lights given as positions).
+    """
+    from paintlight import geometry
+    from paintlight.lightbasis import surface_maps
+    from paintlight.render import model_for
+
+    H, W = asset.shape
+    model = model_for(asset)
+    planes = np.asarray(asset.params["planes"][r0:r1])
+    h = r1 - r0
+    q = planes.reshape(h * W, -1)
+    L_pixel = None
+    if asset.light_kind == "positions":
+        xy = geometry.pixel_positions_mm(np.arange(r0, r1)[:, None], np.arange(W)[None, :], H, W,
+                                         asset.width_mm, asset.height_mm)
+        L_pixel = geometry.light_directions(np.asarray(asset.light_positions_mm), "positions",
+                                            xy.reshape(-1, 2))
+    normal, albedo = surface_maps(model, q, np.asarray(asset.light_dirs), L_pixel)
+    return {
+        "coefficients": model.coefficients(q).reshape(h, W, -1),
+        "normal": normal.reshape(h, W, 3),
+        "albedo": albedo.reshape(h, W, -1),
+    }
+
+
 def export_exr(
     asset,
     path,
@@ -271,7 +301,10 @@ def export_exr(
     writer = None
     try:
         for r0, r1 in bands(H, W, band_pixels):
-            chans = param_channels({name: arr[r0:r1] for name, arr in asset.params.items()})
+            if asset.light_model is not None:
+                chans = param_channels(light_basis_maps(asset, r0, r1))
+            else:
+                chans = param_channels({name: arr[r0:r1] for name, arr in asset.params.items()})
             if writer is None:
                 writer = ExrStripWriter(path, list(chans), W, H, attributes)
             writer.write_rows(chans)

@@ -16,6 +16,7 @@ of the pixel's median) left out with weights :math:`w_k \in \{0, 1\}`:
     \rho_c = \frac{\sum_k w_k I_{kc} (N \cdot l_k)}{\sum_k w_k (N \cdot l_k)^2}.
 
 Pixels with fewer than 3 usable samples, or a singular system, get the view axis and zero albedo.
+When the lights lie in one plane (an arc), the normal's component out of that plane is held at 0.
 """
 
 from __future__ import annotations
@@ -53,6 +54,11 @@ def photometric_stereo(stack: np.ndarray, L: np.ndarray, *, shadow_fraction: flo
     w = (~sat.any(axis=2)) & (g > shadow_fraction * med)
     Lp = np.broadcast_to(L, (P, K, 3))
     A = np.einsum("pk,pki,pkj->pij", w, Lp, Lp)
+    # lights in one plane (an arc rig) leave the normal's component out of that plane unknown: it
+    # is held at 0 (the paper's one-angle arc geometry) by a ridge along the plane's normal
+    _, sv, vt = np.linalg.svd(L.reshape(-1, 3) if L.ndim == 2 else L.mean(axis=0), full_matrices=False)
+    if sv[2] < 0.05 * sv[0]:
+        A = A + (np.trace(A, axis1=1, axis2=2) / 3.0)[:, None, None] * np.outer(vt[2], vt[2])
     rhs = np.einsum("pk,pk,pki->pi", w, g, Lp)
     ok = (w.sum(axis=1) >= 3) & (np.abs(np.linalg.det(A)) > 1e-9)
     A[~ok] = np.eye(3)

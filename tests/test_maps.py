@@ -100,3 +100,33 @@ def test_the_peak_cap_keeps_lobes_below_the_brightest_photograph():
     stack = _stack(sc)
     fit = get_model("auto", rig="dome", peak_margin=1.25).fit(stack, sc.lights)
     assert np.all(fit.params["ks"] <= 1.25 * stack.max(axis=1) + 1e-6)
+
+
+def test_exr_export_of_a_light_basis_asset_is_float_maps_and_ptm_is_refused(tmp_path):
+    from click.testing import CliRunner
+
+    from catalog.cli import main as catalog_main
+    from catalog.exr import read_exr
+    from workflow.cmd_synth import write_capture
+    from workflow.ingest import ingest_collection
+    from workflow.pipeline import SerialExecutor, Settings, run_home
+
+    sc = synth.make_watercolour(64, 48, seed=6)
+    write_capture(sc, tmp_path / "coll" / sc.id)
+    home = tmp_path / "home"
+    ingest_collection(tmp_path / "coll", home)
+    run_home(home, Settings(), SerialExecutor(), lambda *a: None)
+    out = tmp_path / "w.exr"
+    res = CliRunner().invoke(catalog_main, ["export", sc.id, "--format", "exr", "-o", str(out), "--home", str(home)])
+    assert res.exit_code == 0, res.output
+    ch, _ = read_exr(out)
+    assert {"normal.X", "normal.Y", "normal.Z", "albedo.R", "albedo.G", "albedo.B", "coefficients.0"} <= set(ch)
+    assert ch["albedo.R"].dtype == np.float32
+    n = np.stack([ch["normal.X"], ch["normal.Y"], ch["normal.Z"]], axis=-1)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-5)
+    albedo = np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], axis=-1)
+    assert np.median(albedo / np.maximum(sc.truth["kd"], 1e-6)) == pytest.approx(1.0, abs=0.15)
+    res = CliRunner().invoke(catalog_main, ["export", sc.id, "--format", "ptm", "-o", str(tmp_path / "w.ptm"),
+                                            "--home", str(home)])
+    assert res.exit_code == 2 and "not PTM-expressible" in res.output
+    assert not (tmp_path / "w.ptm").exists()
