@@ -117,10 +117,12 @@ def test_exr_export_of_a_light_basis_asset_is_float_maps_and_ptm_is_refused(tmp_
     ingest_collection(tmp_path / "coll", home)
     run_home(home, Settings(), SerialExecutor(), lambda *a: None)
     out = tmp_path / "w.exr"
-    res = CliRunner().invoke(catalog_main, ["export", sc.id, "--format", "exr", "-o", str(out), "--home", str(home)])
+    res = CliRunner().invoke(catalog_main,
+                             ["export", sc.id, "--format", "exr", "-o", str(out), "--home", str(home)])
     assert res.exit_code == 0, res.output
     ch, _ = read_exr(out)
-    assert {"normal.X", "normal.Y", "normal.Z", "albedo.R", "albedo.G", "albedo.B", "coefficients.0"} <= set(ch)
+    assert {"normal.X", "normal.Y", "normal.Z", "albedo.R", "albedo.G", "albedo.B"} <= set(ch)
+    assert "coefficients.0" in ch
     assert ch["albedo.R"].dtype == np.float32
     n = np.stack([ch["normal.X"], ch["normal.Y"], ch["normal.Z"]], axis=-1)
     np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-5)
