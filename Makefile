@@ -16,7 +16,7 @@ WORKERS ?= 2
 # variables that `make help` shows with their values
 HELP_VARS := PAINTLIGHT_HOME DEMO_OUT COLLECTION BENCH_OUT WORKERS
 
-.PHONY: help install demo ingest run test bench evaluate lint clean browser
+.PHONY: help install demo ingest run test test-fast bench evaluate lint clean browser
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-22s %s\n", $$1, $$2}' \
@@ -60,6 +60,9 @@ run: $(STAMP)  ## fit every ingested capture that changed (local Dask cluster, W
 
 test: $(STAMP) browser  ## the whole test suite (what CI runs)
 	$(BIN)/python -m pytest -q
+
+test-fast: $(STAMP)  ## the inner loop: every test not marked slow (make test still runs them all)
+	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: $(STAMP)  ## kernel, pipeline and scale (1-100 MP) benchmarks -> $(BENCH_OUT)/*.json and charts
 	$(BIN)/python -m bench.run -o $(BENCH_OUT)

@@ -8,6 +8,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from catalog.api import Catalog
 from tests.test_catalog_support import REPO, make_asset
@@ -27,6 +28,7 @@ def _start(*args):
     )
 
 
+@pytest.mark.slow
 def test_concurrent_publishers_and_readers(tmp_path):
     home = tmp_path / "home"  # created by whichever process gets there first: creation races too
     stop = tmp_path / "stop"

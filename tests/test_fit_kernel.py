@@ -19,6 +19,7 @@ def _scene(P, rig="arc", seed=0, noise=0.005, **kw):
     return L, truth, stack, sat, clean
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rig", ["arc", "dome"])
 def test_cost_no_worse_than_scipy_multistart_reference(rig):
     P = 200 if rig == "arc" else 100

@@ -161,6 +161,7 @@ def test_serial_run_publishes_an_asset_that_reproduces_the_capture(serial_refere
     assert np.median(err) < 0.02
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_equals_serial(serial_reference, oil, dome, tmp_path):
     from distributed import Client, LocalCluster
 
@@ -177,6 +178,7 @@ def test_dask_local_cluster_equals_serial(serial_reference, oil, dome, tmp_path)
         assert ra.provenance["executor"] == "dask" and ra.provenance["workers"] == 2
 
 
+@pytest.mark.slow
 def test_worker_killed_mid_run_still_gives_the_clean_asset(serial_reference, oil, tmp_path):
     from distributed import Client, LocalCluster
 
@@ -219,6 +221,7 @@ def _wait_port(port: int, timeout: float = 30.0) -> None:
     raise TimeoutError(f"nothing listening on port {port}")
 
 
+@pytest.mark.slow
 def test_existing_cluster_from_another_working_directory(serial_reference, oil, tmp_path):
     port = _free_port()
     wd = tmp_path / "workers-cwd"
@@ -299,6 +302,7 @@ def test_rerun_does_nothing_and_new_settings_make_a_new_version(oil, tmp_path):
     assert not (home / "work" / "oil").exists()  # the work area is removed after publishing
 
 
+@pytest.mark.slow
 def test_kill_9_of_workflow_then_rerun_reuses_tiles_and_publishes_once(tmp_path):
     cap = make_oil(96, 84, seed=5)  # 6 x 6 = 36 tiles of 16 (ragged bottom row)
     home = make_home(tmp_path / "home", cap)
