@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from paintlight.asset import Asset, QuantizedPlanes
+from paintlight.asset import QuantizedPlanes
 from paintlight.errors import InputError
 
 #: default clamp of the variance rule, in standard deviations, by bits
@@ -214,41 +214,12 @@ def dequantize(planes: QuantizedPlanes) -> np.ndarray:
     return planes.dequantize()
 
 
-#: parameter maps that cost nothing at float16 (measured on the synthetic oil, paper model,
-#: render against float32, grey levels RMS): kd 0.014, shininess 0.001. Not ``normal`` (0.16:
-#: sharp lobes amplify the orientation error), ``ks`` (degenerate fits reach 1e6, beyond float16)
-#: or PTM/HSH ``coef`` (0.17).
-HALF_PRECISION_MAPS = ("kd", "shininess")
-
-
-def compact_params(
-    params: dict[str, np.ndarray], names=HALF_PRECISION_MAPS, dtype=np.float16
-) -> dict[str, np.ndarray]:
-    """Parameter maps at storage precision: the floating maps in ``names`` as ``dtype``, others unchanged.
-
-    float16 keeps 11 significant bits (5e-4 relative): below a tenth of a grey level for colours
-    and shininess (:data:`HALF_PRECISION_MAPS`; measured costs there and in
-    ``tests/test_quantize.py``). A map with values beyond the small type's range stays as it is.
-    """
-    out = {}
-    limit = float(np.finfo(dtype).max)
-    for name, a in params.items():
-        a = np.asarray(a)
-        fits = (
-            name in names
-            and np.issubdtype(a.dtype, np.floating)
-            and (a.size == 0 or float(np.max(np.abs(a))) < limit)
-        )
-        out[name] = a.astype(dtype) if fits else a
-    return out
-
-
 def per_pixel_bytes(layout) -> int:
     r"""Uncompressed bytes one pixel takes in arrays of shape ``(H, W, *trailing)``.
 
     :math:`\sum_a \text{itemsize}(a) \cdot \prod \text{trailing}(a)`: the one definition of
-    bytes per pixel (``catalog.store`` uses it at storage dtypes, :func:`bytes_per_pixel` at the
-    in-memory dtypes).
+    bytes per pixel, which ``catalog.store`` applies to every version at its stored dtypes (the
+    figure every record, query and evaluation reports, for every method alike).
 
     Parameters
     ----------
@@ -256,27 +227,3 @@ def per_pixel_bytes(layout) -> int:
         One entry per per-pixel array (parameter maps, coefficient planes ``(M,)``).
     """
     return sum(np.dtype(dt).itemsize * int(np.prod(trailing, dtype=np.int64)) for trailing, dt in layout)
-
-
-def bytes_per_pixel(asset: Asset, include_shared: bool = True) -> float:
-    """Storage of an asset per pixel: parameter maps + coefficient planes (+ shared arrays / P).
-
-    Counts uncompressed in-memory bytes: per-pixel maps at their dtype (:func:`per_pixel_bytes`),
-    and, when ``include_shared``, the residual mean and basis and the per-plane scale and bias
-    spread over the painting's pixels (negligible for real paintings; visible for thumbnails).
-    """
-    H, W = asset.shape
-    P = max(H * W, 1)
-    layout = [(np.shape(a)[2:], np.asarray(a).dtype) for a in asset.params.values()]
-    shared = 0
-    c = asset.coeffs
-    if isinstance(c, QuantizedPlanes):
-        layout.append((c.q.shape[2:], c.q.dtype))
-        shared += c.scale.nbytes + c.bias.nbytes
-    elif c is not None:
-        c = np.asarray(c)
-        layout.append((c.shape[2:], c.dtype))
-    for a in (asset.residual_mean, asset.residual_basis):
-        if a is not None:
-            shared += np.asarray(a).nbytes
-    return float(per_pixel_bytes(layout) + (shared / P if include_shared else 0.0))

@@ -8,11 +8,8 @@ import numpy as np
 import pytest
 
 from paintlight import metrics
-from paintlight.asset import QuantizedPlanes
 from paintlight.errors import InputError
 from paintlight.quantize import (
-    bytes_per_pixel,
-    compact_params,
     dequantize,
     quantize,
     scale_bias_from_bounds,
@@ -134,25 +131,3 @@ def test_quantised_asset_renders_like_the_float_asset(oil, bits, rule, limit):
     assert rms > 0.0  # quantisation does cost something: the test can see it
 
 
-def test_bytes_per_pixel_counts_maps_planes_and_shared_arrays(oil):
-    _, asset, _ = oil
-    H, W = asset.shape
-    M, K, C = asset.residual_basis.shape
-    shared = 4 * (K * C + M * K * C)
-    assert bytes_per_pixel(asset, include_shared=False) == 4 * 9 + 4 * M
-    assert bytes_per_pixel(asset) == pytest.approx(4 * 9 + 4 * M + shared / (H * W))
-    q = quantize(asset.coefficient_array(), 8)
-    small = dataclasses.replace(asset, params=compact_params(asset.params, names=("b",)), coeffs=q)
-    assert isinstance(small.coeffs, QuantizedPlanes)
-    assert bytes_per_pixel(small, include_shared=False) == 2 * 9 + M
-
-
-def test_float16_parameter_maps_cost_far_less_than_a_grey_level(oil):
-    scene, asset, _ = oil
-    assert compact_params(asset.params)["b"].dtype == np.float32  # not a map known to be safe
-    huge = compact_params({"kd": np.array([1.0, 1e6], np.float32)})["kd"]
-    assert huge.dtype == np.float32  # beyond float16's range: kept
-    half = dataclasses.replace(asset, params=compact_params(asset.params, names=("b",)))
-    assert half.params["b"].dtype == np.float16
-    for li in (scene["lights"][5], np.array([0.4, 0.0, 0.9])):
-        assert metrics.rms_grey(relight(half, li, model=MODEL), relight(asset, li, model=MODEL)) < 0.1

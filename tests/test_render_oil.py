@@ -16,7 +16,7 @@ from paintlight import geometry, metrics, synth
 from paintlight.asset import Asset
 from paintlight.fit import residuals
 from paintlight.models import get_model
-from paintlight.quantize import compact_params, quantize, scale_bias_from_bounds
+from paintlight.quantize import quantize, scale_bias_from_bounds
 from paintlight.render import component_curve, relight
 from paintlight.residual import choose_components, compress, reconstruction_curve
 
@@ -130,16 +130,6 @@ def test_quantised_asset_renders_like_the_float_asset(oil_heldout, oil, bits, li
     g = np.stack([relight(qasset, li, model=model) for li in lights])
     rms = metrics.rms_grey(g, f)
     assert 0.0 < rms < limit
-
-
-def test_half_precision_maps_cost_nothing_visible(oil_heldout, oil):
-    asset, model, *_ = oil_heldout
-    half = dataclasses.replace(asset, params=compact_params(asset.params))
-    assert half.params["kd"].dtype == np.float16 and half.params["normal"].dtype == np.float32
-    lights = [oil.lights[j] for j in range(1, oil.n_lights, 7)]
-    f = np.stack([relight(asset, li, model=model) for li in lights])
-    g = np.stack([relight(half, li, model=model) for li in lights])
-    assert metrics.rms_grey(g, f) < 0.05
 
 
 @pytest.mark.parametrize("name", ["paper", "diffuse", "auto", "ptm", "hsh2", "hsh3"])
