@@ -152,6 +152,50 @@ def timed(cmd: list[str], env: dict) -> dict:
     return {"seconds": seconds, "stdout": out, **sampler.summary()}
 
 
+def kernel_rates(repeats: int = 3) -> dict:
+    """Single-thread rates (pixels/s) of the per-tile work, in this process, on one 256 x 256 tile.
+
+    ``default``: the light-basis family's two passes over a pixel (its statistics, then its
+    encoding); ``paper``: the paper model's fit of the same tile (``PAPER_FIT_PIXELS`` of it), the
+    nonlinear kernel. Ratios of the two are measured in the same run.
+    """
+    from threadpoolctl import threadpool_limits
+
+    from paintlight import lightbasis as lb
+    from paintlight.models import get_model
+    from paintlight.residual import PCAState
+    from paintlight.synth import dome_directions
+
+    rng = np.random.default_rng(0)
+    L = dome_directions(N_LIGHTS, 75.0, 4)
+    N = rng.normal(size=(65536, 3)) * [0.3, 0.3, 0] + [0, 0, 1]
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    lin = (rng.uniform(0.1, 0.8, (65536, 1, 3)) * np.clip(N @ L.T, 0, None)[..., None]).astype(np.float32)
+    disp = np.clip(lin, 0, 1) ** (1 / 2.2)
+    X = disp.reshape(65536, -1).astype(np.float32)
+    with threadpool_limits(limits=1, user_api="blas"):
+        mean, cov = lb.moments(PCAState.empty(X.shape[1]).update(X))
+        rep, enc = lb.build("lightpca", mean, cov, L, 3, basis=lb.LightBasis("hsh", order=6), ridge=1e-3,
+                            n_planes=16)
+        t = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            PCAState.empty(X.shape[1]).update(X)
+            enc.encode(X)
+            t.append(time.perf_counter() - t0)
+        default = 65536 / min(t)
+        model = get_model("auto", rig="dome")
+        sub = lin[:PAPER_FIT_PIXELS]
+        model.fit(sub[:64], L)  # compiled before timing
+        t0 = time.perf_counter()
+        model.fit(sub, L)
+        paper = len(sub) / (time.perf_counter() - t0)
+    return {"default_px_per_s": default, "paper_px_per_s": paper, "default_vs_paper": default / paper}
+
+
+PAPER_FIT_PIXELS = 16384
+
+
 def run(out: Path, quick: bool = False) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -201,7 +245,7 @@ def run(out: Path, quick: bool = False) -> dict:
         if ("paper", 2) in sel and ("auto", 2) in sel:
             ratios[f"{mp:g}MP_paper_vs_default_rate"] = (sel[("paper", 2)]["run_px_per_s"]
                                                         / sel[("auto", 2)]["run_px_per_s"])
-    result = {"rows": rows, "ratios": ratios, "first_vs_second_run": first_second,
+    result = {"rows": rows, "ratios": ratios, "first_vs_second_run": first_second, "kernel": kernel_rates(),
               "machine": {"cpus": os.cpu_count(), "load_average": os.getloadavg()}}
     (out / "throughput.json").write_text(json.dumps(result, indent=2))
     _chart(rows, out / "throughput.png")
