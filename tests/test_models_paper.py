@@ -69,7 +69,9 @@ def test_evaluate_fit_round_trip_every_model(name):
         params = {"coef": rng.normal(0, 0.1, (40, M, 3)).astype(np.float32)}
         params["coef"][:, 0] = 0.4
     else:
-        params = random_truth(40, rig="dome", seed=4, ks_range=(0.0, 0.4) if name != "diffuse" else (0, 0))
+        # auto keeps a lobe only when it is a highlight (shininess >= 10): render only such lobes
+        params = random_truth(40, rig="dome", seed=4, ks_range=(0.0, 0.4) if name != "diffuse" else (0, 0),
+                              n_range=(12.0, 150.0) if name == "auto" else (5.0, 150.0))
     stack = model.evaluate(params, L)
     assert stack.max() < 1.0
     fit = model.fit(stack, L, saturated=np.zeros(stack.shape, bool))
@@ -105,7 +107,7 @@ def test_auto_keeps_the_lobe_only_where_the_scene_has_one():
     fit = get_model("auto").fit(stack, L, saturated=sat)
     assert np.mean(fit.params["lobe"] == 0) >= 0.95
     assert np.all(fit.params["ks"][fit.params["lobe"] == 0] == 0)
-    oil = random_truth(400, seed=13, ks_range=(0.0, 0.6))
+    oil = random_truth(400, seed=13, ks_range=(0.0, 0.6), n_range=(12.0, 150.0))
     stack, sat, _ = render_capture(oil, L, noise=0.004, seed=14)
     fit = get_model("auto").fit(stack, L, saturated=sat)
     strong = oil["ks"].mean(axis=1) > 0.2
@@ -113,6 +115,11 @@ def test_auto_keeps_the_lobe_only_where_the_scene_has_one():
     # the choice costs nothing where it matters: RMS of auto within 10% of the full model
     full = get_model("paper").fit(stack, L, saturated=sat)
     assert np.median(fit.diagnostics["fit_rms"]) < 1.1 * np.median(full.diagnostics["fit_rms"])
+    # a lobe as broad as Lambert's cosine (n = 3) is not a highlight: auto fits it as diffuse shading
+    broad = random_truth(400, seed=15, ks_range=(0.2, 0.4), n_range=(2.0, 4.0))
+    stack, sat, _ = render_capture(broad, L, noise=0.004, seed=16)
+    fit = get_model("auto").fit(stack, L, saturated=sat)
+    assert np.mean(fit.params["lobe"] == 0) >= 0.95
 
 
 def test_half_vector_lobe_predicts_held_out_lights_better_on_blinn_phong_truth():

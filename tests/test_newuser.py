@@ -307,9 +307,9 @@ def test_readme_says_which_commands_take_home():
              for tool, m in (("workflow", workflow_main), ("catalog", catalog_main))
              for sub in m.list_commands(None)}
     without = sorted(f"{t} {s}" for (t, s), h in helps.items() if "--home" not in h)
-    assert without == ["workflow evaluate", "workflow synth"]
-    readme = (REPO / "README.md").read_text()
-    assert "`workflow synth` and `workflow evaluate` work on a collection folder" in readme
+    assert without == ["workflow calibrate", "workflow evaluate", "workflow synth"]
+    readme = " ".join((REPO / "README.md").read_text().split())
+    assert "`workflow synth`, `workflow calibrate` and `workflow evaluate` work on a collection" in readme
 
 
 # ------------------------------------------------------------------------------ 7: real captures
