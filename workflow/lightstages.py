@@ -42,36 +42,22 @@ def read_display_tile(capture, tile) -> np.ndarray:
     """Display values ``(P, K, C)`` float32 in [0, 1] of a tile: ``clip(raw / saturation, 0, 1)``.
 
     For 8/16-bit sRGB captures these are the stored values the RTI tools fit; for linear (EXR)
-    captures, linear values clipped at the clip level, as the grey-level metric encodes them.
+    captures, linear values clipped at the clip level, as the grey-level metric encodes them. The
+    pipeline's one raw-to-linear rule (``workflow.pipeline.decode_raw``) with no decoding applied.
     """
     from workflow.capture import open_capture
+    from workflow.pipeline import decode_raw
 
     rows, cols = tile.slices
     # the checked reader: a damaged or missing chunk is refused, never fitted (catalog.integrity)
     raw = open_capture(capture.url).read_tile(rows, cols)
     h, w = tile.shape
-    raw = raw.reshape(h * w, capture.n_lights, capture.channels)
-    if raw.dtype in (np.uint8, np.uint16):
-        lut = _display_lut(raw.dtype, capture.saturation)
-        return lut[raw]
-    return np.clip(raw.astype(np.float32) / np.float32(capture.saturation), 0.0, 1.0)
-
-
-_LUTS: dict = {}
-
-
-def _display_lut(dtype, saturation: float) -> np.ndarray:
-    key = (np.dtype(dtype).str, float(saturation))
-    if key not in _LUTS:
-        levels = np.arange(np.iinfo(dtype).max + 1, dtype=np.float32)
-        _LUTS[key] = np.clip(levels / np.float32(saturation), 0.0, 1.0).astype(np.float32)
-    return _LUTS[key]
+    return decode_raw(raw.reshape(h * w, capture.n_lights, capture.channels), capture.saturation, "linear")[0]
 
 
 def observe_tile(job, tile):
     """Stage 1 of the light-basis family: statistics and sample of a tile's display values."""
-    from paintlight.residual import PCAState, PixelSample
-    from workflow.pipeline import TilePartial, _load_partial, _save_partial, tile_unmasked
+    from workflow.pipeline import TilePartial, _load_partial, _save_partial, tile_statistics
 
     reused = _load_partial(job, tile)
     if reused is not None:
@@ -82,16 +68,8 @@ def observe_tile(job, tile):
     K, C = cap.n_lights, cap.channels
     Y = read_display_tile(cap, tile)
     tk = time.perf_counter()
-    X = Y.reshape(h * w, K * C)
-    # a calibration sphere's pixels are encoded like any others but stay out of the painting's
-    # statistics and sample: a mirror's highlight is not the painting
-    unmasked = tile_unmasked(cap, tile)
-    pca = PCAState.empty(K * C).update(X if unmasked is None else X[unmasked])
+    pca, sample = tile_statistics(job, tile, Y.reshape(h * w, K * C), display=Y)
     kernel_seconds = time.perf_counter() - tk
-    gi = ((tile.r0 + np.arange(h))[:, None] * cap.width + (tile.c0 + np.arange(w))[None, :]).ravel()
-    on_grid = gi % job.sample_stride == 0
-    pick = np.nonzero(on_grid if unmasked is None else on_grid & unmasked)[0]
-    sample = PixelSample.empty(job.settings.sample_size, seed=0).update(gi[pick], display=Y[pick])
     part = TilePartial(
         pca=pca, sample=sample, n_tiles=1, n_fitted=1, n_reused=0, n_pixels=h * w, n_converged=h * w,
         n_saturated=int(np.count_nonzero(Y >= 1.0)), n_shadowed=0,

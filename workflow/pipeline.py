@@ -564,6 +564,30 @@ def _load_partial(job: TileJob, tile: Tile) -> TilePartial | None:
 # ------------------------------------------------------------------------------------ stage functions
 
 
+def tile_statistics(job: TileJob, tile: Tile, X: np.ndarray, **sample_arrays: np.ndarray):
+    """The tile's contribution to the painting's PCA state and its pixel sample.
+
+    ``X`` ``(P, F)`` is accumulated into a :class:`paintlight.residual.PCAState`; the pixels on the
+    sampling grid (global index divisible by ``job.sample_stride``) are offered to the
+    :class:`paintlight.residual.PixelSample` with ``sample_arrays`` (leading axis P). Pixels of a
+    calibration sphere stay out of both (they are fitted and encoded like any others): a mirror's
+    highlight is not the painting.
+    """
+    from paintlight.residual import PCAState, PixelSample
+
+    cap = job.capture
+    h, w = tile.shape
+    unmasked = tile_unmasked(cap, tile)
+    pca = PCAState.empty(X.shape[1]).update(X if unmasked is None else X[unmasked])
+    # global pixel indices of the tile, row-major over the whole image
+    gi = ((tile.r0 + np.arange(h))[:, None] * cap.width + (tile.c0 + np.arange(w))[None, :]).ravel()
+    on_grid = gi % job.sample_stride == 0
+    pick = np.nonzero(on_grid if unmasked is None else on_grid & unmasked)[0]
+    sample = PixelSample.empty(job.settings.sample_size, seed=0).update(
+        gi[pick], **{k: v[pick] for k, v in sample_arrays.items()})
+    return pca, sample
+
+
 def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     """Stage 1 for one tile (pure function of its inputs; idempotent; silent).
 
@@ -582,7 +606,6 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     import zarr
 
     from paintlight.fit import residuals
-    from paintlight.residual import PCAState, PixelSample
 
     t0 = time.perf_counter()
     cap = job.capture
@@ -610,17 +633,7 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     work["residual"][rows, cols] = res_stored.reshape(h, w, K, C)
 
     X = res_stored.reshape(h * w, K * C).astype(np.float32)
-    # pixels of a calibration sphere are fitted (every pixel has parameters) but kept out of the
-    # residual basis and the metrics sample: a mirror's highlight is not the painting
-    unmasked = tile_unmasked(cap, tile)
-    pca = PCAState.empty(K * C).update(X if unmasked is None else X[unmasked])
-    # global pixel indices of the tile, row-major over the whole image
-    gi = ((tile.r0 + np.arange(h))[:, None] * cap.width + (tile.c0 + np.arange(w))[None, :]).ravel()
-    on_grid = gi % job.sample_stride == 0
-    pick = np.nonzero(on_grid if unmasked is None else on_grid & unmasked)[0]
-    sample = PixelSample.empty(job.settings.sample_size, seed=0).update(
-        gi[pick], observed=stack[pick], residual=X[pick].reshape(-1, K, C)
-    )
+    pca, sample = tile_statistics(job, tile, X, observed=stack, residual=X.reshape(-1, K, C))
     d = fit.diagnostics
     part = TilePartial(
         pca=pca,
