@@ -8,9 +8,6 @@ settings; ``--model paper`` at the two smallest sizes). A sampler polls ``/proc`
 the run's process tree and keeps each process's peak resident set (``VmHWM``), so the record
 gives the peak of the main process and of every Dask worker.
 
-Also recorded: the first and the second ``workflow run`` of the same capture with default settings
-(``--refit``), the cost a fresh install pays on first use.
-
 Figures are rates (pixels per second) and ratios measured in the same run: 2 workers against 1,
 the paper model against the default. Writes ``DIR/throughput.json`` and ``DIR/throughput.png``.
 
@@ -202,7 +199,6 @@ def run(out: Path, quick: bool = False) -> dict:
     sizes = QUICK_SIZES_MP if quick else SIZES_MP
     env = {k: v for k, v in os.environ.items() if k != "PAINTLIGHT_HOME"}
     rows = []
-    first_second = None
     with tempfile.TemporaryDirectory(prefix="paintlight-throughput-") as tmp:
         tmp = Path(tmp)
         for mp in sizes:
@@ -231,10 +227,6 @@ def run(out: Path, quick: bool = False) -> dict:
                     print(f"throughput: {mp:g} MP {model} x{workers}: ingest {ing['seconds']:.1f} s, run "
                           f"{res['seconds']:.1f} s, {row['ingest_and_run_px_per_s']:,.0f} px/s end to end",
                           file=sys.stderr, flush=True)
-                    if mp == sizes[0] and model == "auto" and workers == 2:
-                        again = timed(args + ["--refit"], env)
-                        first_second = {"megapixels": pixels / 1e6, "first_run_seconds": res["seconds"],
-                                        "second_run_seconds": again["seconds"]}
                     shutil.rmtree(home, ignore_errors=True)
     ratios = {}
     for mp in sizes:
@@ -245,7 +237,7 @@ def run(out: Path, quick: bool = False) -> dict:
         if ("paper", 2) in sel and ("auto", 2) in sel:
             ratios[f"{mp:g}MP_paper_vs_default_rate"] = (sel[("paper", 2)]["run_px_per_s"]
                                                         / sel[("auto", 2)]["run_px_per_s"])
-    result = {"rows": rows, "ratios": ratios, "first_vs_second_run": first_second, "kernel": kernel_rates(),
+    result = {"rows": rows, "ratios": ratios, "kernel": kernel_rates(),
               "machine": {"cpus": os.cpu_count(), "load_average": os.getloadavg()}}
     (out / "throughput.json").write_text(json.dumps(result, indent=2))
     _chart(rows, out / "throughput.png")
