@@ -480,9 +480,6 @@ class Candidate:
             return f"lightpca/{self.basis.label}/lambda={self.ridge:g}"
         return self.family
 
-    def max_planes(self, n_basis_channels: int) -> int:
-        return n_basis_channels
-
 
 def candidates(L: np.ndarray, *, orders=HSH_ORDERS, lambdas=RIDGE_LAMBDAS,
                widths=KERNEL_WIDTHS) -> list[Candidate]:
