@@ -32,8 +32,8 @@ import numpy as np
 from paintlight import sphere as sph
 from paintlight.color import decode, encode
 from paintlight.errors import InputError
-from workflow.capture import MIN_LIGHTS, parse_capture_toml, parse_lp_text
-from workflow.imageio import IMAGE_SUFFIXES, ImageInfo, check_complete, check_size, read_header, read_image
+from workflow.capture import MIN_LIGHTS, check_image_headers, parse_capture_toml, parse_lp_text
+from workflow.imageio import IMAGE_SUFFIXES, ImageInfo, read_header, read_image
 
 DETECT_IMAGES = 9
 """Photographs whose median is searched for spheres (see :data:`BRIGHT`)."""
@@ -175,31 +175,6 @@ class Calibration:
 def capture_images(folder: Path) -> list[Path]:
     """The photographs of a capture folder without a ``.lp``: every image file in it, by name."""
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-
-
-def check_headers(paths: list[Path], max_pixels: int | None) -> list[ImageInfo]:
-    """Headers of every photograph; all must have one size (named file otherwise)."""
-    headers: list[ImageInfo] = []
-    for p in paths:
-        info = read_header(p)
-        check_size(info, max_pixels)
-        check_complete(info)
-        if headers:
-            first = headers[0]
-            if (info.height, info.width) != (first.height, first.width):
-                raise InputError(
-                    f"photograph is {info.width} x {info.height} but {Path(first.path).name} is "
-                    f"{first.width} x {first.height}; all photographs of a capture must be the same size",
-                    path=str(p),
-                )
-            if (info.channels, info.dtype) != (first.channels, first.dtype):
-                raise InputError(
-                    f"photograph has {info.channels} channel(s) of {info.dtype} but "
-                    f"{Path(first.path).name} has {first.channels} of {first.dtype}",
-                    path=str(p),
-                )
-        headers.append(info)
-    return headers
 
 
 def _dtype_max(dtype: str) -> float:
@@ -420,7 +395,7 @@ def calibrate_capture(
     for e in exclude:
         if e not in names:
             raise InputError(f"--exclude {e!r}: no such photograph in the capture", path=str(folder))
-    headers = check_headers(paths, max_pixels)
+    headers = check_image_headers(paths, max_pixels)
     info = headers[0]
     H, W = info.height, info.width
     saturation = float(meta.get("saturation", _dtype_max(info.dtype)))
@@ -586,7 +561,7 @@ def reuse_lp(
     for e in exclude:
         if e not in names:
             raise InputError(f"--exclude {e!r}: no such photograph in the capture", path=str(folder))
-    headers = check_headers(paths, max_pixels) if paths else []
+    headers = check_image_headers(paths, max_pixels) if paths else []
     if not paths:
         raise InputError("no photographs (JPEG, PNG, TIFF or EXR) in the capture folder", path=str(folder))
     used = [n for n in names if n not in set(exclude)]

@@ -446,6 +446,32 @@ def drop_lights_below_horizon(entries: list[LpEntry]) -> tuple[list[LpEntry], li
     return kept, dropped
 
 
+def check_image_headers(paths: list[Path], max_pixels: int | None) -> list[ImageInfo]:
+    """Headers of every image of a capture, refused (naming the file) unless all match in size,
+    channels and dtype, and each is within ``max_pixels`` and complete."""
+    headers: list[ImageInfo] = []
+    for p in paths:
+        info = read_header(p)
+        check_size(info, max_pixels)
+        check_complete(info)
+        if headers:
+            first = headers[0]
+            if (info.height, info.width) != (first.height, first.width):
+                raise InputError(
+                    f"image is {info.width} x {info.height} but {Path(first.path).name} is "
+                    f"{first.width} x {first.height}; all images of a capture must be the same size",
+                    path=str(p),
+                )
+            if (info.channels, info.dtype) != (first.channels, first.dtype):
+                raise InputError(
+                    f"image has {info.channels} channel(s) of {info.dtype} but {Path(first.path).name} has "
+                    f"{first.channels} of {first.dtype}; all images of a capture must match",
+                    path=str(p),
+                )
+        headers.append(info)
+    return headers
+
+
 def validate_capture(
     folder: str | Path,
     max_pixels: int | None = None,
@@ -538,26 +564,7 @@ def validate_capture(
         names.append(rel)
         paths.append(p)
 
-    headers: list[ImageInfo] = []
-    for p in paths:
-        info = read_header(p)
-        check_size(info, max_pixels)
-        check_complete(info)
-        if headers:
-            first = headers[0]
-            if (info.height, info.width) != (first.height, first.width):
-                raise InputError(
-                    f"image is {info.width} x {info.height} but {Path(first.path).name} is "
-                    f"{first.width} x {first.height}; all images of a capture must be the same size",
-                    path=str(p),
-                )
-            if (info.channels, info.dtype) != (first.channels, first.dtype):
-                raise InputError(
-                    f"image has {info.channels} channel(s) of {info.dtype} but {Path(first.path).name} has "
-                    f"{first.channels} of {first.dtype}; all images of a capture must match",
-                    path=str(p),
-                )
-        headers.append(info)
+    headers = check_image_headers(paths, max_pixels)
     first = headers[0]
 
     dtype_max = {"uint8": 255.0, "uint16": 65535.0, "float32": 1.0}[first.dtype]
