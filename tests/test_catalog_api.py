@@ -12,7 +12,7 @@ from catalog import db
 from catalog.api import Catalog, check_id, check_tag, settings_hash
 from catalog.query import compile_where
 from paintlight.errors import CatalogError
-from tests.test_catalog_support import REPO, make_asset, record
+from tests.catalog_support import REPO, make_asset, record
 
 
 @pytest.fixture()
@@ -215,7 +215,7 @@ def test_crash_between_rename_and_commit_leaves_no_visible_version(tmp_path):
     cat = Catalog(tmp_path)
     cat.write_asset("oil", make_asset(seed=1), record(seed=1))
     proc = subprocess.run(
-        [sys.executable, "-m", "tests.test_catalog_support", "crash", str(tmp_path), "2"],
+        [sys.executable, "-m", "tests.catalog_support", "crash", str(tmp_path), "2"],
         cwd=REPO,
         capture_output=True,
         text=True,

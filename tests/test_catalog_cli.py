@@ -19,7 +19,7 @@ from catalog.cli import main
 from catalog.exr import read_exr
 from paintlight import render as prender
 from paintlight.color import encode, to_uint8
-from tests.test_catalog_support import make_asset, record
+from tests.catalog_support import make_asset, record
 
 
 def run(home, *args):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from catalog.api import Catalog
-from tests.test_catalog_support import REPO, make_asset
+from tests.catalog_support import REPO, make_asset
 
 WRITERS = 4
 ROUNDS = 5
@@ -20,7 +20,7 @@ READERS = 2
 
 def _start(*args):
     return subprocess.Popen(
-        [sys.executable, "-m", "tests.test_catalog_support", *map(str, args)],
+        [sys.executable, "-m", "tests.catalog_support", *map(str, args)],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

@@ -12,7 +12,7 @@ import pytest
 from catalog import db, store
 from catalog.api import Catalog
 from paintlight.errors import CatalogError
-from tests.test_catalog_support import make_asset, record
+from tests.catalog_support import make_asset, record
 
 
 def _columns(conn, table):

@@ -12,7 +12,7 @@ from catalog.api import Catalog
 from paintlight.asset import QuantizedPlanes
 from paintlight.color import encode
 from paintlight.errors import CatalogError
-from tests.test_catalog_support import arc_dirs, make_asset, record
+from tests.catalog_support import arc_dirs, make_asset, record
 
 
 def test_publish_load_round_trip_keeps_every_field(tmp_path):

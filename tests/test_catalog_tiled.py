@@ -18,7 +18,7 @@ from catalog.cli import main
 from catalog.exr import ExrStripWriter, read_exr, write_exr
 from paintlight import render as prender
 from paintlight.errors import CatalogError
-from tests.test_catalog_support import REPO, make_asset, record
+from tests.catalog_support import REPO, make_asset, record
 
 
 def run(home, *args, env=None):

@@ -7,7 +7,7 @@ from paintlight import _kernel, _kernel_numba, _kernel_reference
 from paintlight.fit import censored_cost, residuals
 from paintlight.models import get_model
 from paintlight.models.paper import lobe_vectors
-from tests.test_fit_scenes import arc_lights, dome_lights, random_truth, render_capture
+from tests.scenes import arc_lights, dome_lights, random_truth, render_capture
 
 ENGINES = ["numpy"] + (["numba"] if _kernel_numba.AVAILABLE else [])
 
@@ -179,7 +179,7 @@ def test_numba_is_optional():
         "import numpy as np\n"
         "from paintlight import _kernel_numba\n"
         "from paintlight.models import get_model\n"
-        "from tests.test_fit_scenes import arc_lights, random_truth, render_capture\n"
+        "from tests.scenes import arc_lights, random_truth, render_capture\n"
         "L = arc_lights(); t = random_truth(20, seed=1)\n"
         "stack, sat, _ = render_capture(t, L, noise=0.002)\n"
         "m = get_model('paper'); f = m.fit(stack, L, saturated=sat)\n"

@@ -3,7 +3,7 @@ import pytest
 
 from paintlight import geometry
 from paintlight.errors import InputError
-from tests.test_fit_scenes import arc_lights, dome_lights
+from tests.scenes import arc_lights, dome_lights
 
 
 def test_pixel_positions_centre_and_corners():

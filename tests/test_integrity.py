@@ -21,7 +21,7 @@ from catalog import integrity, store
 from catalog.api import Catalog
 from catalog.cli import main as catalog_main
 from paintlight.synth import make_oil
-from tests.test_catalog_support import make_asset, record
+from tests.catalog_support import make_asset, record
 from workflow.cli import main as workflow_main
 
 

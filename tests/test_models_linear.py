@@ -6,7 +6,7 @@ import pytest
 from paintlight.errors import FitError
 from paintlight.models import get_model
 from paintlight.models.linear import hsh_basis, ptm_basis
-from tests.test_fit_scenes import dome_lights
+from tests.scenes import dome_lights
 
 
 @pytest.mark.parametrize("name,M", [("ptm", 6), ("hsh2", 4), ("hsh3", 9)])

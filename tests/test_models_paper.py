@@ -7,7 +7,7 @@ from paintlight import metrics
 from paintlight.errors import FitError, InputError
 from paintlight.models import MODEL_NAMES, get_model
 from paintlight.models.paper import LOBE_HALF, LOBE_NL
-from tests.test_fit_scenes import arc_lights, dome_lights, random_truth, render_capture
+from tests.scenes import arc_lights, dome_lights, random_truth, render_capture
 
 
 def _angles_deg(a, b):

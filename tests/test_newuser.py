@@ -25,7 +25,7 @@ from catalog.api import Catalog
 from catalog.cli import main as catalog_main
 from paintlight.lightcheck import FAR_ANGLE_DEG
 from paintlight.synth import make_dome, make_oil
-from tests.test_catalog_support import make_asset, record
+from tests.catalog_support import make_asset, record
 from workflow.cli import main as workflow_main
 from workflow.evaluate_charts import chart_psnr_vs
 

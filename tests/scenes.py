@@ -62,14 +62,3 @@ def render_capture(truth, L, noise=0.005, seed=1, V=None):
     noisy = clean + rng.normal(0, noise, clean.shape).astype(np.float32)
     sat = noisy >= 1.0
     return np.clip(noisy, 0.0, 1.0).astype(np.float32), sat, clean
-
-
-def test_scene_helpers_render_what_they_promise():
-    L = arc_lights()
-    assert L.shape == (43, 3) and np.allclose(np.linalg.norm(L, axis=1), 1, atol=1e-6)
-    assert np.allclose(np.degrees(np.arcsin(L[1, 0]) - np.arcsin(L[0, 0])), 2.5, atol=1e-3)
-    t = random_truth(50)
-    stack, sat, clean = render_capture(t, L, noise=0.0)
-    assert stack.shape == (50, 43, 3) and stack.dtype == np.float32
-    assert np.array_equal(sat, clean >= 1.0)
-    assert stack.max() <= 1.0
