@@ -432,3 +432,33 @@ def test_real_item7_ingests_with_horizon_lights_dropped(tmp_path):
     dropped = s.attrs["dropped_lights"]
     assert len(dropped) >= 1 and s.shape[2] == k_file - len(dropped)
     assert (s.light_dirs_nominal()[:, 2] > 0).all()
+
+
+@pytest.mark.parametrize("threads, band_bytes", [("1", None), ("3", 1)])
+def test_store_is_the_same_whatever_the_threads_and_band_size(tmp_path, monkeypatch, threads, band_bytes):
+    """Decoding in threads and cutting bands by column groups change nothing in the stored pixels."""
+    import workflow.ingest as ing
+
+    coll = tmp_path / "coll"
+    cap = make_capture(coll / "c", n=6, size=(37, 53), seed=12)
+    monkeypatch.setenv("PAINTLIGHT_INGEST_THREADS", threads)
+    if band_bytes is not None:  # one tile column per read: the per-row read path
+        monkeypatch.setattr(ing, "BAND_BYTES", band_bytes)
+    r = run_ingest(coll, tmp_path / "home", "--tile", "16")
+    assert r.exit_code == 0, r.output
+    s = open_capture(capture_store_path(tmp_path / "home", "c"))
+    full = np.stack([read_image(cap / n)[0] for n in s.attrs["image_files"]], axis=2)
+    np.testing.assert_array_equal(s.images[:, :], full)
+    assert s.images.chunks == (16, 16, 6, 3)
+    # every chunk is on disk and listed (none left out as "all fill value")
+    chunk_files = [p for p in (s.path / "images" / "c").rglob("*") if p.is_file()]
+    assert len(chunk_files) == 3 * 4
+    assert not list((tmp_path / "home" / "captures").glob(".staging/*"))
+
+
+def test_bad_thread_setting_is_one_clear_error(tmp_path, monkeypatch):
+    make_capture(tmp_path / "coll" / "c", n=6, seed=13)
+    monkeypatch.setenv("PAINTLIGHT_INGEST_THREADS", "many")
+    r = run_ingest(tmp_path / "coll", tmp_path / "home")
+    assert r.exit_code == 2 and "PAINTLIGHT_INGEST_THREADS" in r.output
+    assert not (tmp_path / "home" / "captures" / "c.zarr").exists()

@@ -5,11 +5,13 @@ the files' own dtype, chunked ``(T, T, K, C)`` so that one chunk is one spatial 
 light (what a fitting worker reads), plus the geometry, metadata and input hashes as attributes
 (docs/architecture.md, "Capture store").
 
-Memory. A capture is never read whole. Images are decoded one at a time (TIFF band by band,
-other formats whole: their codecs cannot stream) and streamed into a temporary array sharded by
-(image, band of T rows) with (T x T) inner chunks; then each output tile gathers its K inner
-chunks. Peak memory is about one decoded image (one band for TIFF)
-plus a few tile stacks (``T * T * K * C`` samples), independent of the number of lights.
+Memory. A capture is never read whole. Images are decoded a few at a time, side by side in
+threads (TIFF band by band, other formats whole: their codecs cannot stream), into a raw staging
+file ``(K, H, W, C)``; then each band of T rows is read back from it, cut into tile stacks and
+written. Peak memory is a few decoded images (bounded by ``DECODE_BYTES``) in the first pass and
+one band of every image (bounded by ``BAND_BYTES``) plus a few tile stacks in the second,
+independent of the image size beyond one image. The staging file costs the capture's raw size in
+temporary disk space.
 
 Atomicity. Everything is written under ``captures/.staging/<id>.<pid>.<token>/``; the
 ``complete`` attribute is set last; the finished store is then renamed into place. An interrupted
@@ -50,6 +52,10 @@ from workflow.imageio import iter_bands
 
 DEFAULT_TILE = 256
 MIN_TILE, MAX_TILE = 16, 8192
+#: bytes of images read back per block of ingest's second pass (a band of T rows, or part of one)
+BAND_BYTES = 256 << 20
+#: bytes of decoded images held at once in the first pass (fewer decoding threads for huge images)
+DECODE_BYTES = 640 << 20
 
 
 @dataclass
@@ -138,16 +144,113 @@ def store_attrs(spec: CaptureSpec, inputs: dict[str, str], revision: str, tile: 
     }
 
 
-def _compressors(dtype: str, fast: bool):
-    from zarr.codecs import BloscCodec
+def _compressors(dtype: str):
+    """The capture store's codecs: zstd at level 1, then the crc32c (catalog.integrity).
 
-    # Byte shuffle groups the high and low bytes of 16-bit / float samples, which compress far
-    # better apart; lz4 for the temporary array (speed), zstd for the store (size).
-    shuffle = "noshuffle" if dtype == "uint8" else "shuffle"
-    if fast:
-        return [BloscCodec(cname="lz4", clevel=1, shuffle=shuffle)]
+    8-bit samples go to zstd whole (its window spans a whole tile stack); 16-bit and float samples
+    first through a byte shuffle (Blosc), which puts the high bytes of neighbouring samples
+    together, in large blocks so that zstd still sees long runs. Level 1: the store is written
+    once and read twice per run, and higher levels cost several times the encode time for a few
+    per cent of size on photographs.
+    """
+    from zarr.codecs import BloscCodec, ZstdCodec
+
+    if np.dtype(dtype).itemsize == 1:
+        codec = ZstdCodec(level=1, checksum=False)
+    else:
+        codec = BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", blocksize=1 << 20)
     # the store's chunks end with a crc32c (catalog.integrity): damage is found, never fitted
-    return list(integrity.with_checksum([BloscCodec(cname="zstd", clevel=3, shuffle=shuffle)]))
+    return list(integrity.with_checksum([codec]))
+
+
+def ingest_threads() -> int:
+    """Threads that decode images and encode tiles: the CPUs this process may use (at most 8).
+
+    ``PAINTLIGHT_INGEST_THREADS`` overrides it (1 gives a fully serial ingest).
+    """
+    env = os.environ.get("PAINTLIGHT_INGEST_THREADS")
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise InputError(f"PAINTLIGHT_INGEST_THREADS must be an integer, got {env!r}") from None
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(8, n))
+
+
+class _StagedImages:
+    """The decoded images as one raw ``(K, H, W, C)`` file: written image by image, read band by band.
+
+    Written with ``pwrite`` and read with ``preadv`` rather than memory-mapped, so that the pages
+    stay in the kernel's page cache and out of this process's resident set: memory is one band
+    buffer, whatever the capture's size. Costs the raw size of the capture in temporary disk space.
+    """
+
+    def __init__(self, path: Path, shape: tuple[int, int, int, int], dtype: np.dtype):
+        self.path = path
+        self.K, self.H, self.W, self.C = shape
+        self.dtype = np.dtype(dtype)
+        self.row_bytes = self.W * self.C * self.dtype.itemsize
+        self.fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        os.ftruncate(self.fd, self.K * self.H * self.row_bytes)
+
+    def _offset(self, k: int, r0: int) -> int:
+        return (k * self.H + r0) * self.row_bytes
+
+    def write(self, k: int, r0: int, band: np.ndarray) -> None:
+        view = memoryview(np.ascontiguousarray(band, dtype=self.dtype)).cast("B")
+        offset = self._offset(k, r0)
+        while len(view):  # pwrite may write less than asked (large buffers)
+            n = os.pwrite(self.fd, view, offset)
+            view, offset = view[n:], offset + n
+
+    def read_block(self, r0: int, r1: int, c0: int, c1: int, out: np.ndarray) -> np.ndarray:
+        """Rows ``r0:r1``, columns ``c0:c1`` of every image into ``out``; returns the ``(K, h, w, C)`` view.
+
+        ``out`` is a buffer of at least ``K * h * w * C`` samples. Whole rows are one read per image;
+        a column range is one read per row.
+        """
+        h, w = r1 - r0, c1 - c0
+        block = out.reshape(-1)[: self.K * h * w * self.C].reshape(self.K, h, w, self.C)
+        item = self.dtype.itemsize
+        for k in range(self.K):
+            if w == self.W:
+                self._read_into(block[k], self._offset(k, r0))
+            else:
+                for i in range(h):
+                    self._read_into(block[k, i], self._offset(k, r0 + i) + c0 * self.C * item)
+        return block
+
+    def _read_into(self, dest: np.ndarray, offset: int) -> None:
+        view = memoryview(dest).cast("B")
+        while len(view):
+            n = os.preadv(self.fd, [view], offset)
+            if n <= 0:
+                raise OSError(f"short read from {self.path}")
+            view, offset = view[n:], offset + n
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+def _tile_stack(band: np.ndarray, c0: int, c1: int) -> np.ndarray:
+    """``(K, h, w, C)`` block -> the ``(h, c1 - c0, K, C)`` stack of its columns ``c0:c1``, contiguous.
+
+    The C samples of a pixel move as one opaque element: the copy then moves a few bytes per
+    element instead of one, which is what makes this transposition cheap.
+    """
+    K, h, _, C = band.shape
+    cols = band[:, :, c0:c1]
+    pix = np.dtype((np.void, C * band.dtype.itemsize))
+    packed = cols.view(pix)[..., 0] if band.flags.c_contiguous else None
+    if packed is None:  # (never for a block read by _StagedImages)
+        return np.ascontiguousarray(np.moveaxis(cols, 0, 2))
+    out = np.empty((h, c1 - c0, K), dtype=pix)
+    np.copyto(out, packed.transpose(1, 2, 0))
+    return out.view(band.dtype).reshape(h, c1 - c0, K, C)
 
 
 def _release_memory() -> None:
@@ -190,13 +293,18 @@ def write_store(
     tile: int,
     max_pixels: int | None = None,
     on_image: Callable[[int, int], None] | None = None,
+    threads: int | None = None,
 ) -> None:
-    """Write a complete capture store at ``dest`` (which must not exist), two-stage.
+    """Write a complete capture store at ``dest`` (which must not exist), in two passes.
 
-    Stage 1 streams each image into ``dest/../bands.zarr`` (shards = one image x T rows, inner
-    chunks T x T). Stage 2 reads, per output tile, the K inner chunks of that tile and writes one
-    ``(T, T, K, C)`` chunk (a few neighbouring tiles per round trip, at most ~64 MB).
-    ``attrs["complete"] = True`` is written last.
+    1. The images are decoded (``threads`` at a time) into a raw staging file next to ``dest``
+       (:class:`_StagedImages`), each as it comes.
+    2. For each band of T rows, the band of every image is read back and cut into the ``(T, T, K, C)``
+       tile stacks, which are compressed and written ``threads`` at a time.
+
+    Memory: ``threads`` decoded images (TIFF: bands) in pass 1; one band of every image (``K * T * W
+    * C`` samples) plus ``threads`` tile stacks in pass 2. ``attrs["complete"] = True`` is written
+    last.
     """
     import zarr
     from zarr.storage import LocalStore
@@ -204,55 +312,95 @@ def write_store(
     H, W, C, K = spec.height, spec.width, spec.channels, spec.n_lights
     T = tile
     dtype = np.dtype(spec.dtype)
-    tmp_path = dest.parent / "bands.zarr"
-    tmp = zarr.create_group(store=LocalStore(str(tmp_path))).create_array(
-        "bands",
-        shape=(K, H, W, C),
-        dtype=dtype,
-        chunks=(1, min(T, H), min(T, W), C),
-        shards=(1, min(T, H), -(-W // T) * min(T, W) if W > T else W, C),
-        compressors=_compressors(spec.dtype, fast=True),
-        fill_value=0,
-    )
-    # Whole shards per write (never a read-modify-write of a shard), several at once up to
-    # ~64 MB: fewer round trips through zarr's event loop, bounded extra memory.
-    step = T * max(1, (64 << 20) // max(1, T * W * C * dtype.itemsize))
-    for k, p in enumerate(spec.image_paths):
-        for r0, band in iter_bands(p, step, max_pixels):
-            if band.shape[1:] != (W, C) or band.dtype != dtype or r0 + band.shape[0] > H:
-                raise InputError(
-                    f"decoded image rows are {band.shape} {band.dtype}, expected {H} x {W} x {C} {dtype}",
-                    path=str(p),
-                )
-            tmp[k, r0 : r0 + band.shape[0]] = band
-            del band
-        _release_memory()
-        if on_image is not None:
-            on_image(k + 1, K)
-
-    group = zarr.create_group(store=LocalStore(str(dest)), attributes=attrs)
-    images = group.create_array(
-        "images",
-        shape=(H, W, K, C),
-        dtype=dtype,
-        chunks=(min(T, H), min(T, W), K, C),
-        compressors=_compressors(spec.dtype, fast=False),
-        fill_value=0,
-        dimension_names=("y", "x", "light", "channel"),
-    )
-    # A few whole tiles per round trip (up to ~64 MB of tile stacks): memory stays bounded by
-    # tiles, not by the image width.
-    span = T * max(1, (64 << 20) // max(1, T * T * K * C * dtype.itemsize))
-    for r0 in range(0, H, T):
-        for c0 in range(0, W, span):
-            block = tmp[:, r0 : r0 + T, c0 : c0 + span, :]  # (K, h, w, C): whole inner chunks
-            images[r0 : r0 + T, c0 : c0 + span] = np.moveaxis(block, 0, 2)
-            del block
-        _release_memory()
-    shutil.rmtree(tmp_path)
+    threads = threads or ingest_threads()
+    staged = _StagedImages(dest.parent / "images.raw", (K, H, W, C), dtype)
+    try:
+        _stage_images(spec, staged, T, max_pixels, on_image, threads)
+        group = zarr.create_group(store=LocalStore(str(dest)), attributes=attrs)
+        images = group.create_array(
+            "images",
+            shape=(H, W, K, C),
+            dtype=dtype,
+            chunks=(min(T, H), min(T, W), K, C),
+            compressors=_compressors(spec.dtype),
+            fill_value=0,
+            dimension_names=("y", "x", "light", "channel"),
+            # every chunk is written and listed (a tile of zeros included), and zarr skips its
+            # scan of each chunk for "all fill value"
+            config={"write_empty_chunks": True},
+        )
+        _write_tiles(staged, images, T, threads)
+    finally:
+        staged.close()
+        staged.path.unlink(missing_ok=True)
     # the chunk list (sizes and crc32c of every chunk), so that a lost chunk is found, not zero-filled
     group.attrs[integrity.INTEGRITY_ATTR] = integrity.build_manifest(dest)
     group.attrs["complete"] = True  # last: a store without it is never read
+
+
+def _stage_images(spec: CaptureSpec, staged: _StagedImages, T: int, max_pixels, on_image, threads) -> None:
+    """Pass 1 of :func:`write_store`: decode every image into the staging file (first error raised)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    H, W, C, dtype = spec.height, spec.width, spec.channels, np.dtype(spec.dtype)
+    # TIFF bands of ~64 MB (other formats decode whole and yield views)
+    step = T * max(1, (64 << 20) // max(1, T * W * C * dtype.itemsize))
+    # each thread holds one whole decoded image (TIFF: one band)
+    tiff = all(p.suffix.lower() in (".tif", ".tiff") for p in spec.image_paths)
+    held = min(step, H) * W * C * dtype.itemsize if tiff else H * W * C * dtype.itemsize
+    threads = max(1, min(threads, DECODE_BYTES // max(1, held)))
+
+    def decode(k: int, path: Path) -> None:
+        for r0, band in iter_bands(path, step, max_pixels):
+            if band.shape[1:] != (W, C) or band.dtype != dtype or r0 + band.shape[0] > H:
+                raise InputError(
+                    f"decoded image rows are {band.shape} {band.dtype}, expected {H} x {W} x {C} {dtype}",
+                    path=str(path),
+                )
+            staged.write(k, r0, band)
+            del band
+
+    # the codecs release the GIL while decoding: threads decode images side by side
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="ingest-decode") as pool:
+        futures = [pool.submit(decode, k, p) for k, p in enumerate(spec.image_paths)]
+        try:
+            for done, fut in enumerate(futures, start=1):
+                fut.result()
+                _release_memory()
+                if on_image is not None:
+                    on_image(done, len(futures))
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def _write_tiles(staged: _StagedImages, images, T: int, threads: int) -> None:
+    """Pass 2 of :func:`write_store`: every band of T rows cut into tile stacks and written.
+
+    A band is read whole when it is at most :data:`BAND_BYTES`, else in groups of tile columns.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    K, H, W, C = staged.K, staged.H, staged.W, staged.C
+    h_max = min(T, H)
+    stack_bytes = K * h_max * min(T, W) * C * staged.dtype.itemsize
+    span = min(W, T * max(1, BAND_BYTES // max(1, stack_bytes)))
+    buf = np.empty(K * h_max * span * C, dtype=staged.dtype)
+
+    def write(r0: int, g0: int, block: np.ndarray, c0: int) -> None:
+        c1 = min(c0 + T, g0 + block.shape[2])
+        images[r0 : r0 + block.shape[1], c0:c1] = _tile_stack(block, c0 - g0, c1 - g0)
+
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="ingest-tiles") as pool:
+        for r0 in range(0, H, T):
+            for g0 in range(0, W, span):
+                block = staged.read_block(r0, min(r0 + T, H), g0, min(g0 + span, W), buf)
+                # the buffer is reused: every tile of this block is written before the next is read
+                columns = range(g0, g0 + block.shape[2], T)
+                for fut in [pool.submit(write, r0, g0, block, c0) for c0 in columns]:
+                    fut.result()
+    _release_memory()
 
 
 def _existing(path: Path):
