@@ -346,9 +346,14 @@ class Encoder:
     projection: np.ndarray
 
     def encode(self, Y: np.ndarray) -> np.ndarray:
-        """Coefficients ``(P, M)`` float32 of display values ``Y`` ``(P, K, C)`` or ``(P, K * C)``."""
+        r"""Coefficients ``(P, M)`` float32 of display values ``Y`` ``(P, K, C)`` or ``(P, K * C)``.
+
+        Computed as :math:`T y_p - T \mu`: one product over the pixels, no centred copy of them.
+        """
         Y = np.asarray(Y, dtype=np.float32).reshape(np.shape(Y)[0], -1)
-        return (Y - self.offset) @ self.projection.T
+        q = Y @ self.projection.T
+        q -= self.projection @ self.offset
+        return q
 
     def truncate(self, m: int) -> Encoder:
         return Encoder(self.offset, self.projection[:m])
@@ -583,9 +588,9 @@ def _cumulative_errors(rep: Representation, q: np.ndarray, obs: np.ndarray, L: n
     r0 = (obs - mean_at[None]).astype(np.float64)
     q = q.astype(np.float64)
     g = comps_at.astype(np.float64)
-    base = np.einsum("pnc,pnc->n", r0, r0)  # (N,)
-    Z = np.einsum("pnc,pm->mnc", r0, q)  # (M, N, C)
-    lin = np.einsum("mnc,mnc->mn", Z, g)  # (M, N)
+    base = np.square(r0).sum(axis=(0, 2))  # (N,)
+    Z = (q.T @ r0.reshape(S, N * C)).reshape(-1, N, C)  # (M, N, C)
+    lin = (Z * g).sum(axis=2)  # (M, N)
     Q = q.T @ q  # (M, M)
     G = np.einsum("mnc,knc->nmk", g, g)  # (N, M, M)
     quad = Q[None] * G  # (N, M, M)
@@ -635,10 +640,13 @@ def validation_table(cands: list[Candidate], mean: np.ndarray, cov: np.ndarray, 
     sample = np.asarray(sample, dtype=np.float32)
     rows = []
     fold_moments = [_sub_moments(mean, cov, tr, C) for tr, _ in folds]
+    # the held-in and held-out columns of the sample, cut once for every candidate
+    fold_samples = [(np.ascontiguousarray(sample[:, tr]), np.ascontiguousarray(sample[:, te]))
+                    for tr, te in folds]
     for cand in cands:
         per_fold = []
         ok = True
-        for (tr, te), (mu, cv) in zip(folds, fold_moments, strict=True):
+        for (tr, te), (mu, cv), (held_in, obs) in zip(folds, fold_moments, fold_samples, strict=True):
             try:
                 if cand.family == "lightpca":
                     basis = cand.basis
@@ -652,8 +660,7 @@ def validation_table(cands: list[Candidate], mean: np.ndarray, cov: np.ndarray, 
             except (InputError, np.linalg.LinAlgError):
                 ok = False
                 break
-            q = enc.encode(sample[:, tr])
-            obs = sample[:, te]
+            q = enc.encode(held_in)
             if cand.family == "lightpca":
                 errs = _cumulative_errors(rep, q, obs, L[te])
             else:

@@ -245,27 +245,41 @@ class PCAState:
         return int(self.s1.shape[0])
 
     def update(self, X: np.ndarray) -> PCAState:
-        """A new state with the rows of ``X`` ``(N, F)`` (or a stack ``(N, K, C)``) added.
+        r"""A new state with the rows of ``X`` ``(N, F)`` (or a stack ``(N, K, C)``) added.
 
         Products are formed in ``X``'s precision (float32 unless it is float64), in blocks of
         32768 rows, and summed in float64.
+
+        Notes
+        -----
+        Each block :math:`Y = X_b - a` is extended by a column of ones, so that one product
+        :math:`[Y, 1]^T [Y, 1]` gives :math:`\sum y y^T`, :math:`\sum y` and the row count in a
+        single pass over the block. A NaN or infinity anywhere in ``X`` makes a diagonal entry of
+        :math:`\sum y y^T` non-finite, which is checked instead of every sample. A new state's
+        shift is the mean of a strided subsample: any value near the data keeps the sums well
+        conditioned.
         """
         X = _as_matrix(X, self.n_features)
-        N = X.shape[0]
+        N, F = X.shape
         if N == 0:
             return self
-        if not np.all(np.isfinite(X)):
-            raise InputError("residuals contain NaN or infinity")
         shift = self.shift
         if shift is None:
-            shift = _frozen(X.mean(axis=0, dtype=np.float64))
+            shift = _frozen(X[:: max(1, N // 1024)].mean(axis=0, dtype=np.float64))
         a = shift.astype(X.dtype)
         s1 = self.s1.copy()
         s2 = self.s2.copy()
+        block = np.empty((min(N, _BLOCK_ROWS), F + 1), dtype=X.dtype)
+        block[:, F] = 1.0
         for start in range(0, N, _BLOCK_ROWS):  # blocks of rows (not pixels one by one)
-            Y = X[start : start + _BLOCK_ROWS] - a
-            s1 += Y.sum(axis=0, dtype=np.float64)
-            s2 += _gram(Y)
+            rows = min(_BLOCK_ROWS, N - start)
+            Y = block[:rows]
+            np.subtract(X[start : start + rows], a, out=Y[:, :F])
+            G = _gram(Y)
+            if not np.all(np.isfinite(np.diagonal(G))):
+                raise InputError("residuals contain NaN or infinity")
+            s1 += G[:F, F]
+            s2 += G[:F, :F]
         xmin = np.minimum(self.xmin, X.min(axis=0))
         xmax = np.maximum(self.xmax, X.max(axis=0))
         return PCAState(self.n + N, shift, _frozen(s1), _frozen(s2), _frozen(xmin), _frozen(xmax))
