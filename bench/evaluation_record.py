@@ -197,7 +197,7 @@ def write_markdown(result: dict, stress: dict | None, path: Path, *, argv, secon
         "each method is fitted and published there by `workflow.pipeline.run_home` with the serial executor.",
         "- The held-out lights are rendered from the *published* asset by `Catalog.load_asset` + "
         "`paintlight.render.relight` (what `catalog render` draws), at the light in the capture's own "
-        "convention, and compared with the held-out photographs decoded by `workflow.pipeline.decode_raw` "
+        "convention, and compared with the held-out photographs decoded by `workflow.stages.decode_raw` "
         "(the pipeline's raw-to-linear rule).",
         "- Scores (`paintlight.metrics`): RMS in 8-bit grey levels after encoding (sRGB for 8/16-bit files), "
         "PSNR = 20 log10(255 / RMS), SSIM averaged over the held-out images.",

@@ -69,7 +69,8 @@ def _reset_catalog(home: Path) -> None:
 
 
 def _one_run(home: Path, settings) -> dict:
-    from workflow.pipeline import SerialExecutor, run_home
+    from workflow.executors import SerialExecutor
+    from workflow.pipeline import run_home
 
     _reset_catalog(home)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -132,7 +133,7 @@ def run(
     """Run the benchmark; write ``integrity.json`` into ``out_dir``; return the dict."""
     from catalog import integrity
     from catalog.verify import verify_catalog
-    from workflow.pipeline import Settings
+    from workflow.plan import Settings
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

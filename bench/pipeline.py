@@ -214,7 +214,8 @@ def _kernel_rate(store: Path, tile: int, model: str) -> dict:
     """Pixels/s of ``model.fit`` alone on one tile of the capture, one thread, in a fresh process."""
     code = f"""
 import json, time, sys
-from workflow.pipeline import CaptureInfo, read_tile, tile_geometry, get_model
+from workflow.plan import CaptureInfo
+from workflow.stages import get_model, read_tile, tile_geometry
 from workflow.tiles import tile_grid
 cap = CaptureInfo.open({str(store)!r})
 t = tile_grid(cap.height, cap.width, {tile})[0]
@@ -234,7 +235,8 @@ print(json.dumps({{"pixels": int(stack.shape[0]), "seconds": dt, "pixels_per_s":
 def _pipeline_run(home: Path, n_workers: int, settings) -> dict:
     from distributed import Client, LocalCluster
 
-    from workflow.pipeline import DaskExecutor, run_home
+    from workflow.executors import DaskExecutor
+    from workflow.pipeline import run_home
 
     # a fresh catalog and work area each time (the capture store is shared)
     for sub in ("assets", "work", "catalog.sqlite", "catalog.sqlite-wal", "catalog.sqlite-shm"):
@@ -286,7 +288,7 @@ def _pipeline_run(home: Path, n_workers: int, settings) -> dict:
 
 def run(out_dir, quick: bool = False, sizes=None, tile: int = 256, keep: bool = False) -> dict:
     """Run the benchmark; write ``pipeline.json`` and ``pipeline.png`` into ``out_dir``; return the dict."""
-    from workflow.pipeline import Settings
+    from workflow.plan import Settings
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

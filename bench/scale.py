@@ -113,7 +113,7 @@ def _fit_child(home: str, out: str) -> None:
     # runs in its own process: the pipeline on 2 local workers; own peak and the workers'
     from bench.peak import peak_rss_mb
     from bench.pipeline import _pipeline_run
-    from workflow.pipeline import Settings
+    from workflow.plan import Settings
 
     r = _pipeline_run(Path(home), 2, Settings(model="paper", components=N_COMPONENTS))
     r["main_peak_rss_mb"] = peak_rss_mb()

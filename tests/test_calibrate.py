@@ -326,7 +326,8 @@ def test_calibrate_will_not_add_a_second_lp_and_toml_keys_are_checked(capture, t
 
 
 def test_pipeline_reads_the_mask_and_leaves_the_sphere_out(capture, tmp_path):
-    from workflow.pipeline import CaptureInfo, tile_unmasked
+    from workflow.plan import CaptureInfo
+    from workflow.stages import tile_unmasked
     from workflow.tiles import Tile
 
     cap, folder = capture

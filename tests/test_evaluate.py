@@ -44,7 +44,7 @@ def test_default_equals_workflow_run_asset_rendered_by_catalog_render(tmp_path, 
     from catalog.exr import read_exr
     from workflow.cli import main as workflow_main
     from workflow.imageio import read_image
-    from workflow.pipeline import decode_raw
+    from workflow.stages import decode_raw
 
     split = ev.split_capture(oil)
     coll = tmp_path / "coll"
@@ -79,7 +79,7 @@ def test_default_equals_workflow_run_asset_rendered_by_catalog_render(tmp_path, 
 
 
 def test_methods_are_run_settings():
-    from workflow.pipeline import MODELS, Settings
+    from workflow.plan import MODELS, Settings
 
     ms = ev.parse_methods(None)
     assert [m.name for m in ms] == ["default", *MODELS]

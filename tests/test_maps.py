@@ -108,8 +108,10 @@ def test_exr_export_of_a_light_basis_asset_is_float_maps_and_ptm_is_refused(tmp_
     from catalog.cli import main as catalog_main
     from catalog.exr import read_exr
     from workflow.cmd_synth import write_capture
+    from workflow.executors import SerialExecutor
     from workflow.ingest import ingest_collection
-    from workflow.pipeline import SerialExecutor, Settings, run_home
+    from workflow.pipeline import run_home
+    from workflow.plan import Settings
 
     sc = synth.make_watercolour(64, 48, seed=6)
     write_capture(sc, tmp_path / "coll" / sc.id)

@@ -28,7 +28,9 @@ from paintlight import metrics
 from paintlight.render import relight
 from paintlight.synth import make_dome, make_oil
 from workflow.cli import main as workflow_main
-from workflow.pipeline import DaskExecutor, SerialExecutor, Settings, run_home
+from workflow.executors import DaskExecutor, SerialExecutor
+from workflow.pipeline import run_home
+from workflow.plan import Settings
 from workflow.progress import LogProgress, NullProgress
 from workflow.tiles import TreeAccumulator, reduction_tree, tile_grid
 

@@ -75,8 +75,10 @@ def test_no_highlight_is_invented_at_the_dome_zenith(tmp_path):
     from catalog.api import Catalog
     from paintlight.color import encode
     from paintlight.render import relight
+    from workflow.executors import SerialExecutor
     from workflow.ingest import ingest_collection
-    from workflow.pipeline import SerialExecutor, Settings, run_home
+    from workflow.pipeline import run_home
+    from workflow.plan import Settings
 
     sc = synth.make_dome(96, 72, seed=5, specular="ggx")
     src = ev.write_synthetic(sc, tmp_path / "coll")

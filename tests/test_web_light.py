@@ -41,7 +41,9 @@ def homes(tmp_path_factory):
     """One catalog home per case, fitted lazily (``auto`` validates candidates: tens of seconds)."""
     from bench.pipeline import store_from_synth
     from paintlight.synth import make_dome, make_oil
-    from workflow.pipeline import SerialExecutor, Settings, run_home
+    from workflow.executors import SerialExecutor
+    from workflow.pipeline import run_home
+    from workflow.plan import Settings
     from workflow.progress import NullProgress
 
     caps = {"dome": make_dome(40, 32, seed=4), "oil": make_oil(40, 30, seed=3)}

@@ -18,8 +18,8 @@ import click
 
 from catalog.cliutil import home_option, resolve_home
 from paintlight.errors import InputError
-from workflow.pipeline import DEFAULT_MAX_BYTES
-from workflow.pipeline import MODELS as MODEL_CHOICES
+from workflow.plan import DEFAULT_MAX_BYTES
+from workflow.plan import MODELS as MODEL_CHOICES
 
 #: below this many pixels to fit, and without --workers / --scheduler, the run stays in this process
 SERIAL_BELOW_PIXELS = 2_000_000
@@ -28,7 +28,7 @@ SERIAL_BELOW_PIXELS = 2_000_000
 @contextlib.contextmanager
 def make_executor(serial: bool, workers: int, scheduler: str | None):
     """The executor for the run: serial, an existing cluster, or a LocalCluster made here."""
-    from workflow.pipeline import DaskExecutor, SerialExecutor
+    from workflow.executors import DaskExecutor, SerialExecutor
 
     if serial:
         yield SerialExecutor()
@@ -198,7 +198,8 @@ def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rm
     older version): the run names that version, and --refit publishes the copy as the latest.
     A run killed part way reuses the tiles it finished when run again, and publishes once.
     """
-    from workflow.pipeline import Settings, find_captures, pending, run_home
+    from workflow.pipeline import find_captures, pending, run_home
+    from workflow.plan import Settings
     from workflow.progress import make_progress
 
     check_flag_conflicts(ctx, serial, scheduler, components, target_rms)

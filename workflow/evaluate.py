@@ -9,7 +9,7 @@ as ``workflow ingest`` does. Every method is then fitted and published by
 held-out score renders the *published* asset through the code ``catalog render`` uses
 (``Catalog.load_asset`` + ``paintlight.render.relight`` at the held-out light, in the capture's
 own convention) and compares it with the held-out photographs decoded by the pipeline's
-raw-to-linear rule (``workflow.pipeline.decode_raw``). So every number here is a number a user of
+raw-to-linear rule (``workflow.stages.decode_raw``). So every number here is a number a user of
 ``workflow run`` gets.
 
 Scores (``paintlight.metrics``): RMS in 8-bit grey levels of the encoded images, PSNR, mean SSIM.
@@ -69,7 +69,7 @@ class Method:
     """A named ``workflow run`` configuration: ``default``, a ``--model`` name, or ``<model>+k<M>``."""
 
     name: str
-    settings: object  # workflow.pipeline.Settings
+    settings: object  # workflow.plan.Settings
 
     @property
     def model(self) -> str:
@@ -77,8 +77,8 @@ class Method:
 
 
 def models() -> tuple[str, ...]:
-    """The ``--model`` names of ``workflow run`` (``workflow.pipeline.MODELS``), in its order."""
-    from workflow.pipeline import MODELS
+    """The ``--model`` names of ``workflow run`` (``workflow.plan.MODELS``), in its order."""
+    from workflow.plan import MODELS
 
     return tuple(MODELS)
 
@@ -94,7 +94,7 @@ def parse_method(word: str) -> Method:
     ``default`` is exactly ``Settings()`` (the defaults of ``workflow run``); ``<model>`` is
     ``Settings(model=<model>)``; ``<model>+k<M>`` adds ``components=M`` (``--components M``).
     """
-    from workflow.pipeline import Settings
+    from workflow.plan import Settings
 
     word = word.strip()
     if word == "default":
@@ -270,7 +270,7 @@ def write_training_capture(split: Split, collection: Path) -> Path:
 
 
 def ingest_training(split: Split, home: Path, collection: Path, drop_below_horizon: bool = False):
-    """Ingest the training capture into ``home``; its ``workflow.pipeline.CaptureInfo``."""
+    """Ingest the training capture into ``home``; its ``workflow.plan.CaptureInfo``."""
     from workflow.ingest import ingest_collection
     from workflow.pipeline import find_captures
 
@@ -342,11 +342,11 @@ def read_heldout(split: Split, grid: PixelGrid, band_rows: int = 256) -> tuple[n
     """The held-out photographs at the grid's pixels, linear ``(N, h, w, C)`` float32; the clipped fraction.
 
     One photograph at a time, band by band (``workflow.imageio.iter_bands``), converted by
-    ``workflow.pipeline.decode_raw``: memory is the scored sample plus one band (one image for
+    ``workflow.stages.decode_raw``: memory is the scored sample plus one band (one image for
     formats that cannot stream).
     """
     from workflow.imageio import iter_bands
-    from workflow.pipeline import decode_raw
+    from workflow.stages import decode_raw
 
     spec = split.spec
     h, w = grid.shape
@@ -494,7 +494,8 @@ class CaptureRun:
         the version).
         """
         from catalog.api import Catalog
-        from workflow.pipeline import SerialExecutor, run_home
+        from workflow.executors import SerialExecutor
+        from workflow.pipeline import run_home
 
         key = settings.hash()
         if key not in self._published:
@@ -569,7 +570,7 @@ class CaptureRun:
         The training RMS is the record's ``rms_by_components`` curve (on the pipeline's pixel
         sample, coefficients before quantisation).
         """
-        from workflow.pipeline import Settings
+        from workflow.plan import Settings
 
         spec = self.split.spec
         F = len(self.split.train) * spec.channels
@@ -751,7 +752,7 @@ def run_evaluation(
             "workflow.pipeline.run_home(Settings, SerialExecutor) -> published version",
             "render": "Catalog.load_asset + paintlight.render.relight at the held-out light "
             "(as catalog render)",
-            "photographs": "workflow.pipeline.decode_raw (the pipeline's raw-to-linear rule)",
+            "photographs": "workflow.stages.decode_raw (the pipeline's raw-to-linear rule)",
             "metrics": "RMS of 255*encode(clip(render)) - 255*encode(photo) over scored pixels, channels and "
             "held-out lights; PSNR = 20 log10(255/RMS); SSIM averaged over held-out images",
             "sample_pixels": sample_pixels,

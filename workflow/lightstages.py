@@ -15,7 +15,7 @@ The light-basis representations are linear in the photographs, so a run needs no
 3. **encode** (per tile, :func:`encode_tile`): ``q = T (y - mu)``, 8-bit planes, into the staging
    version, one tile per chunk.
 
-The stage functions follow ``workflow.pipeline``'s contract: pure functions of a picklable job and
+The stage functions follow ``workflow.stages``' contract: pure functions of a picklable job and
 a tile, idempotent, silent, with the same ``.done`` markers for resumed runs.
 """
 
@@ -43,10 +43,10 @@ def read_display_tile(capture, tile) -> np.ndarray:
 
     For 8/16-bit sRGB captures these are the stored values the RTI tools fit; for linear (EXR)
     captures, linear values clipped at the clip level, as the grey-level metric encodes them. The
-    pipeline's one raw-to-linear rule (``workflow.pipeline.decode_raw``) with no decoding applied.
+    pipeline's one raw-to-linear rule (``workflow.stages.decode_raw``) with no decoding applied.
     """
     from workflow.capture import open_capture
-    from workflow.pipeline import decode_raw
+    from workflow.stages import decode_raw
 
     rows, cols = tile.slices
     # the checked reader: a damaged or missing chunk is refused, never fitted (catalog.integrity)
@@ -57,7 +57,7 @@ def read_display_tile(capture, tile) -> np.ndarray:
 
 def observe_tile(job, tile):
     """Stage 1 of the light-basis family: statistics and sample of a tile's display values."""
-    from workflow.pipeline import TilePartial, _load_partial, _save_partial, tile_statistics
+    from workflow.stages import TilePartial, _load_partial, _save_partial, tile_statistics
 
     reused = _load_partial(job, tile)
     if reused is not None:
@@ -188,7 +188,7 @@ def encode_tile(job, proj: LightProjection, tile):
     """Stage 3 of the light-basis family: a tile's planes into the staging version (idempotent)."""
     from catalog.store import open_staging, write_param_tile
     from paintlight.quantize import quantize
-    from workflow.pipeline import ProjectPartial
+    from workflow.stages import ProjectPartial
 
     t0 = time.perf_counter()
     h, w = tile.shape

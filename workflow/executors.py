@@ -1,0 +1,102 @@
+"""Executors: what runs a stage function over the tiles and merges the results.
+
+Both run the same module-level functions (``workflow.stages``, ``workflow.lightstages``) and merge
+the per-tile partial states in the same fixed pairwise order (:func:`workflow.tiles.reduction_tree`),
+so the two agree to float rounding of the BLAS calls (bit for bit in practice).
+"""
+
+from __future__ import annotations
+
+import uuid
+
+from workflow.tiles import TreeAccumulator, reduction_tree
+
+
+class SerialExecutor:
+    """Runs the stages in this process, tile after tile: the oracle the Dask run must match.
+
+    Partial results are merged as they arrive (:class:`workflow.tiles.TreeAccumulator`), in the
+    same fixed tree as the Dask run, holding only O(log n) partials at a time.
+    """
+
+    name = "serial"
+    n_workers = 1
+
+    def map_reduce(self, stage: str, fn, const: tuple, items: list, merge, progress):
+        """``merge``-reduce ``fn(*const, item)`` over ``items`` (fixed tree), reporting each item."""
+        acc = TreeAccumulator(merge)
+        total = len(items)
+        progress(stage, 0, total)
+        for i, item in enumerate(items):
+            acc.push(fn(*const, item))
+            progress(stage, i + 1, total)
+        return acc.result()
+
+    def describe(self) -> dict:
+        return {"executor": "serial", "workers": 1}
+
+
+class DaskExecutor:
+    """Runs the stages as ``distributed`` futures on a cluster (local or remote).
+
+    Each tile is one task (the unit of retry): a task lost with its worker is re-run by the
+    scheduler, and the tile functions are idempotent (``.done`` markers), so a re-run costs a file
+    read. ``retries`` re-runs a task that raised (e.g. a transient I/O error on shared storage).
+    Merges run on the cluster in the same fixed tree as :class:`SerialExecutor`
+    (:func:`workflow.tiles.reduction_tree`); the client only ever receives the final result.
+    """
+
+    name = "dask"
+
+    def __init__(self, client, retries: int = 2):
+        self.client = client
+        self.retries = retries
+        self._token = uuid.uuid4().hex[:8]
+        self._calls = 0
+
+    @property
+    def n_workers(self) -> int:
+        return len(self.client.scheduler_info(n_workers=-1)["workers"])
+
+    def map_reduce(self, stage: str, fn, const: tuple, items: list, merge, progress):
+        """As :meth:`SerialExecutor.map_reduce`, on the cluster."""
+        from distributed import as_completed
+
+        self._calls += 1
+        # unique keys per call: a key that already exists on the scheduler would return the old task
+        prefix = f"{fn.__name__.replace('_', '-')}-{self._token}-{self._calls}"
+        total = len(items)
+        progress(stage, 0, total)
+        futures = [
+            self.client.submit(fn, *const, item, key=f"{prefix}-{i}", retries=self.retries, pure=False)
+            for i, item in enumerate(items)
+        ]
+        slots = list(futures)
+        for li, level in enumerate(reduction_tree(len(slots))):
+            for a, b in level:
+                slots[a] = self.client.submit(merge, slots[a], slots[b], key=f"{prefix}-merge-{li}-{a}",
+                                              retries=self.retries, pure=False)
+        final = slots[0]
+        del slots
+        done = 0
+        for fut in as_completed(futures):
+            if fut.status == "error":
+                fut.result()  # raises the task's exception here
+            done += 1
+            progress(stage, done, total)
+        # the client lets go of the tile results; the scheduler keeps (or recomputes) what the
+        # pending merges still need
+        del futures, fut
+        return final.result()
+
+    def describe(self) -> dict:
+        import dask
+        import distributed
+
+        return {
+            "executor": "dask",
+            "workers": self.n_workers,
+            "scheduler": self.client.scheduler.address,
+            "dask": dask.__version__,
+            "distributed": distributed.__version__,
+        }

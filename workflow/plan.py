@@ -1,0 +1,346 @@
+"""What ``workflow run`` fits with, and one capture's run as data.
+
+:class:`Settings` (the run's options, hashed into the catalog record) and :class:`CaptureInfo`
+(plain values read from an ingested capture store) describe a run; :func:`make_plan` turns them
+into a :class:`CapturePlan`: one picklable :class:`TileJob` (everything a tile stage needs, by
+value and by absolute path) and the tile grid. :func:`prepare_work` creates the run's work zarr.
+Nothing here runs a stage (``workflow.stages``) or holds a lock (``workflow.workarea``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from catalog.store import storage_dtype
+from paintlight.errors import InputError
+from workflow.stages import get_model, read_tile, tile_geometry
+from workflow.tiles import Tile, tile_grid
+from workflow.workarea import WORK_DIR
+
+#: bump when the work-area layout or the stage semantics change (part of the run key)
+PIPELINE_SCHEMA = 1
+MODELS = ("auto", "lightpca", "rbf", "ptm", "hsh2", "hsh3", "paper", "diffuse")
+#: ``--max-bytes-per-pixel`` default: the budget ``auto`` chooses within
+DEFAULT_MAX_BYTES = 16.0
+
+
+# ------------------------------------------------------------------------------------------ settings
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What a run fits with. Everything but ``tile`` is part of the settings hash.
+
+    Attributes
+    ----------
+    model : str
+        ``--model``: one of :data:`MODELS`. ``auto`` (the default), ``lightpca``, ``rbf``, ``ptm``,
+        ``hsh2`` and ``hsh3`` are light-basis representations (``workflow.lightstages``); ``paper``
+        and ``diffuse`` the paper's reflectance model plus residual PCA.
+    components : int or None
+        ``--components K``: light-basis family: exactly K planes (``lightpca``/``auto``/``rbf``);
+        paper family: exactly K residual components (capped at what the basis has).
+    target_rms : float or None
+        ``--target-rms X``: light-basis family: the fewest bytes whose *held-out* validation RMS
+        (grey levels) is at most X; paper family: the fewest components whose asset RMS on the
+        training lights is at most X (default ``paintlight.residual.DEFAULT_TARGET_RMS``).
+    max_bytes_per_pixel : float
+        ``--max-bytes-per-pixel B``: the budget ``auto`` and ``lightpca`` choose within.
+    max_components : int
+        Cap for the target rule.
+    coeff_bits : {8, 16}
+        Coefficient plane precision.
+    residual_dtype : {"float16", "float32"}
+        Precision of the residual tiles kept in the work area between the two passes. The PCA sums
+        are taken over exactly these stored values, so both passes see the same residual.
+    sample_size : int
+        Pixels in the uniform sample used for the component choice, quantisation range and metrics.
+    tile : int or None
+        Tile edge in pixels; ``None`` uses the capture's own chunk size. Not in the settings hash:
+        the asset does not depend on it (beyond float rounding in the PCA sums).
+    """
+
+    model: str = "auto"
+    components: int | None = None
+    target_rms: float | None = None
+    max_bytes_per_pixel: float = DEFAULT_MAX_BYTES
+    max_components: int = 16
+    coeff_bits: int = 8
+    residual_dtype: str = "float16"
+    sample_size: int = 20000
+    tile: int | None = None
+
+    def __post_init__(self):
+        if self.model not in MODELS:
+            raise InputError(f"unknown model {self.model!r}; choose one of {', '.join(MODELS)}")
+        if self.components is not None and self.target_rms is not None:
+            raise InputError("give --components or --target-rms, not both")
+        if self.components is not None and not (isinstance(self.components, int) and self.components >= 0):
+            raise InputError(f"--components must be a whole number >= 0, got {self.components!r}")
+        if self.target_rms is not None and not (np.isfinite(self.target_rms) and self.target_rms >= 0):
+            raise InputError(f"--target-rms must be a number of grey levels >= 0, got {self.target_rms!r}")
+        if not (np.isfinite(self.max_bytes_per_pixel) and self.max_bytes_per_pixel >= 1):
+            raise InputError(f"--max-bytes-per-pixel must be a number >= 1, got {self.max_bytes_per_pixel!r}")
+        if self.coeff_bits not in (8, 16):
+            raise InputError(f"coefficient bits must be 8 or 16, got {self.coeff_bits!r}")
+        if self.residual_dtype not in ("float16", "float32"):
+            raise InputError(f"residual dtype must be float16 or float32, got {self.residual_dtype!r}")
+        if self.tile is not None and not (isinstance(self.tile, int) and 8 <= self.tile <= 8192):
+            raise InputError(f"--tile must be a whole number of pixels in 8..8192, got {self.tile!r}")
+        if not (isinstance(self.sample_size, int) and self.sample_size >= 1):
+            raise InputError(f"sample size must be >= 1, got {self.sample_size!r}")
+
+    @property
+    def light_family(self) -> bool:
+        """True for the light-basis representations (``workflow.lightstages``)."""
+        from workflow.lightstages import is_light_model
+
+        return is_light_model(self.model)
+
+    def effective_target(self) -> float | None:
+        if self.components is not None:
+            return None
+        if self.light_family:
+            return None if self.target_rms is None else float(self.target_rms)
+        if self.target_rms is not None:
+            return float(self.target_rms)
+        from paintlight.residual import DEFAULT_TARGET_RMS
+
+        return float(DEFAULT_TARGET_RMS)
+
+    def record(self) -> dict:
+        """The settings as stored in the catalog record (and hashed)."""
+        return {
+            "model": self.model,
+            "components": self.components,
+            "target_rms": self.effective_target(),
+            "max_bytes_per_pixel": float(self.max_bytes_per_pixel),
+            "max_components": self.max_components,
+            "coeff_bits": self.coeff_bits,
+            "residual_dtype": self.residual_dtype,
+            "sample_size": self.sample_size,
+            "pipeline_schema": PIPELINE_SCHEMA,
+        }
+
+    def hash(self) -> str:
+        from catalog.api import settings_hash
+
+        return settings_hash(self.record())
+
+
+# ------------------------------------------------------------------------------------ the capture
+
+
+@dataclass(frozen=True)
+class CaptureInfo:
+    """What the stages need to know about one ingested capture: plain values and an absolute path."""
+
+    id: str
+    url: str
+    revision: str
+    height: int
+    width: int
+    n_lights: int
+    channels: int
+    dtype: str
+    saturation: float
+    colorspace: str
+    light_kind: str
+    lights: tuple
+    width_mm: float | None
+    height_mm: float | None
+    camera_mm: tuple | None
+    tile: int
+    inputs: dict = field(default_factory=dict, compare=False)
+    metadata: dict = field(default_factory=dict, compare=False)
+    # sphere calibration (workflow/calibrate.py): where the lights came from, and circles
+    # (x, y, r pixels) over the spheres, whose pixels stay out of the residual basis and metrics
+    lights_source: str = "lp"
+    mask: tuple = ()
+
+    @classmethod
+    def open(cls, path: str | Path) -> CaptureInfo:
+        """Read a capture store's attrs (``workflow.capture.open_capture``: complete stores only)."""
+        from workflow.capture import open_capture
+
+        path = Path(path).resolve()
+        store = open_capture(path)
+        a = store.attrs
+        if tuple(store.images.shape) != (a["height"], a["width"], len(a["lights"]), a["channels"]):
+            raise InputError(
+                f"capture store images have shape {tuple(store.images.shape)}, but its attrs say "
+                f"{a['height']} x {a['width']} pixels, {len(a['lights'])} lights, {a['channels']} channels; "
+                "re-ingest it",
+                path=str(path),
+            )
+        cam = a.get("camera_mm")
+        return cls(
+            id=str(a["id"]),
+            url=str(path),
+            revision=str(a["revision"]),
+            height=int(a["height"]),
+            width=int(a["width"]),
+            n_lights=len(a["lights"]),
+            channels=int(a["channels"]),
+            dtype=str(a["dtype"]),
+            saturation=float(a["saturation"]),
+            colorspace=str(a["colorspace"]),
+            light_kind=str(a["light_kind"]),
+            lights=tuple(tuple(float(v) for v in row) for row in a["lights"]),
+            width_mm=None if a.get("width_mm") is None else float(a["width_mm"]),
+            height_mm=None if a.get("height_mm") is None else float(a["height_mm"]),
+            camera_mm=None if cam is None else tuple(float(v) for v in cam),
+            tile=int(a["tile"]),
+            inputs=dict(a.get("inputs") or {}),
+            metadata=dict(a.get("metadata") or {}),
+            lights_source=str(a.get("lights_source") or "lp"),
+            mask=tuple(tuple(float(v) for v in c) for c in (a.get("mask") or {}).get("circles", [])),
+        )
+
+    @property
+    def n_pixels(self) -> int:
+        return self.height * self.width
+
+    def nominal_dirs(self) -> np.ndarray:
+        """Unit light directions (K, 3) from the painting's centre (what the asset is indexed by)."""
+        from paintlight.geometry import light_directions
+
+        return light_directions(np.asarray(self.lights), self.light_kind)
+
+
+# ------------------------------------------------------------------------------------ the plan
+
+
+@dataclass(frozen=True)
+class TileJob:
+    """Everything a tile stage needs, by value and by absolute path (picklable, no open handles).
+
+    Workers may run in any working directory on any machine that sees these paths: nothing here is
+    relative.
+    """
+
+    capture: CaptureInfo
+    settings: Settings
+    tile_size: int
+    work_url: str
+    param_shapes: dict
+    param_dtypes: dict
+    sample_stride: int
+
+    @property
+    def work_zarr(self) -> str:
+        return os.path.join(self.work_url, "work.zarr")
+
+    @property
+    def tiles_dir(self) -> str:
+        return os.path.join(self.work_url, "tiles")
+
+
+@dataclass(frozen=True)
+class CapturePlan:
+    """One capture's run, as data: the job, its tiles, its keys."""
+
+    job: TileJob
+    tiles: tuple[Tile, ...]
+    run_key: str
+    settings_hash: str
+
+    @property
+    def capture(self) -> CaptureInfo:
+        return self.job.capture
+
+
+def run_key(capture: CaptureInfo, settings: Settings, tile_size: int) -> str:
+    """``hash(capture revision, settings hash, tile size, package version, pipeline schema)``."""
+    import paintlight
+
+    text = json.dumps(
+        [capture.revision, settings.hash(), int(tile_size), paintlight.__version__, PIPELINE_SCHEMA]
+    )
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def sample_stride(n_pixels: int, sample_size: int) -> int:
+    """Offer only every s-th pixel (global index) to the sample: about 4 x ``sample_size`` candidates.
+
+    The sample is then a uniform random subset of a systematic subset of the painting, and each
+    tile carries a few hundred rows instead of up to ``sample_size`` of them.
+    """
+    return max(1, int(n_pixels) // (4 * int(sample_size)))
+
+
+def _probe_params(capture: CaptureInfo, settings: Settings) -> tuple[dict, dict]:
+    """Parameter shapes and dtypes the model produces, from a fit of a 2 x 2 corner of the capture.
+
+    The light-basis family has no per-pixel fit: its one map (``planes``) is sized at the choose stage.
+    """
+    if settings.light_family:
+        return {}, {}
+    h, w = min(2, capture.height), min(2, capture.width)
+    corner = Tile(0, 0, 0, 0, h, 0, w)
+    stack, sat = read_tile(capture, corner)
+    L, V = tile_geometry(capture, corner)
+    fit = get_model(settings.model, capture).fit(stack, L, V=V, saturated=sat)
+    shapes = {k: tuple(int(s) for s in np.shape(v)[1:]) for k, v in fit.params.items()}
+    dtypes = {k: np.asarray(v).dtype.str for k, v in fit.params.items()}
+    return shapes, dtypes
+
+
+def prepare_work(plan_args: dict, work: Path) -> None:
+    """Create the work zarr (parameter and residual arrays, chunk = tile) unless a resumed run has it."""
+    import zarr
+
+    if (work / "work.zarr" / "zarr.json").exists() and (work / "run.json").exists():
+        return
+    cap, T = plan_args["capture"], plan_args["tile_size"]
+    if plan_args["settings"].light_family:
+        # nothing per pixel survives the observe stage: only the tile markers and partial states
+        shutil.rmtree(work / "tiles", ignore_errors=True)
+        (work / "tiles").mkdir(parents=True, exist_ok=True)
+        zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
+        return
+    H, W, K, C = cap.height, cap.width, cap.n_lights, cap.channels
+    th, tw = min(T, H), min(T, W)
+    # markers vouch for chunks of the work zarr: a new work zarr starts with none
+    shutil.rmtree(work / "tiles", ignore_errors=True)
+    (work / "tiles").mkdir(parents=True, exist_ok=True)
+    g = zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
+    pg = g.require_group("params")
+    for name, trailing in plan_args["param_shapes"].items():
+        dt = storage_dtype(name, plan_args["param_dtypes"][name])
+        pg.create_array(name, shape=(H, W, *trailing), dtype=dt, chunks=(th, tw, *trailing), fill_value=0)
+    g.create_array(
+        "residual",
+        shape=(H, W, K, C),
+        dtype=plan_args["settings"].residual_dtype,
+        chunks=(th, tw, K, C),
+        fill_value=0,
+        # residuals are noise-like floats: heavy compression buys little and costs CPU per tile
+        compressors=None,
+    )
+
+
+def make_plan(capture: CaptureInfo, settings: Settings, home: Path) -> CapturePlan:
+    """The run of one capture as data (also creates nothing)."""
+    T = int(settings.tile or capture.tile)
+    key = run_key(capture, settings, T)
+    work = (home / WORK_DIR / capture.id / key).resolve()
+    shapes, dtypes = _probe_params(capture, settings)
+    job = TileJob(
+        capture=capture,
+        settings=settings,
+        tile_size=T,
+        work_url=str(work),
+        param_shapes=shapes,
+        param_dtypes=dtypes,
+        sample_stride=sample_stride(capture.n_pixels, settings.sample_size),
+    )
+    return CapturePlan(job=job, tiles=tuple(tile_grid(capture.height, capture.width, T)), run_key=key,
+                       settings_hash=settings.hash())

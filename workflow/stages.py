@@ -1,0 +1,505 @@
+"""The stage functions of the paper family, one tile at a time, and the client's finalize step.
+
+Every function here is a pure, module-level function of a picklable :class:`workflow.plan.TileJob`
+and a :class:`workflow.tiles.Tile` (idempotent, silent), so that any executor
+(``workflow.executors``) can run it anywhere. :func:`fit_tile` and :func:`project_tile` are the per
+tile stages; :func:`merge_partials` and :func:`merge_project` the reductions; :func:`finalize` the
+client step between them. :func:`decode_raw` is the one raw-to-linear rule, :func:`read_tile`,
+:func:`tile_geometry` and :func:`tile_unmasked` what a tile reads, and the partial state of a
+finished tile is kept as ``.npz`` + ``.done`` in the run's work area so a resumed run reads it back.
+
+Metrics
+-------
+``fit_rms`` is the RMS in grey levels (docs/architecture.md, "Metrics") of the *asset as stored*
+(model + residual mean + kept components, dequantised) against the photographs, at the captured
+lights, measured on a uniform sample of up to ``sample_size`` pixels (the whole image when it is
+smaller; the standard error of the estimate is about ``rms / sqrt(2 N K C)``). ``model_rms`` is
+the same for the reflectance model alone.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from catalog.store import as_loaded, as_stored
+from paintlight.errors import InputError
+from workflow.tiles import Tile
+from workflow.workarea import atomic_write
+
+if TYPE_CHECKING:
+    from workflow.plan import CaptureInfo, Settings, TileJob
+
+#: the paper model's cap on a lobe's peak, relative to the pixel's brightest photograph
+PEAK_MARGIN = 1.25
+
+
+# ------------------------------------------------------------------------------------ stage results
+
+
+@dataclass(frozen=True, eq=False)
+class TilePartial:
+    """A fit-stage result: PCA sums, pixel sample and counts of one tile or of merged tiles."""
+
+    pca: object  # paintlight.residual.PCAState
+    sample: object  # paintlight.residual.PixelSample
+    n_tiles: int = 1
+    n_fitted: int = 0
+    n_reused: int = 0
+    n_pixels: int = 0
+    n_converged: int = 0
+    n_saturated: int = 0
+    n_shadowed: int = 0
+    kernel_seconds: float = 0.0
+    tile_seconds: float = 0.0
+
+
+_COUNTS = ("n_tiles", "n_fitted", "n_reused", "n_pixels", "n_converged", "n_saturated", "n_shadowed")
+_SECONDS = ("kernel_seconds", "tile_seconds")
+
+
+def merge_partials(a: TilePartial, b: TilePartial) -> TilePartial:
+    """Merge two partials (the reduction's one operation: exact, order-independent up to rounding)."""
+    kw = {k: getattr(a, k) + getattr(b, k) for k in _COUNTS + _SECONDS}
+    return TilePartial(pca=a.pca.merge(b.pca), sample=a.sample.merge(b.sample), **kw)
+
+
+@dataclass(frozen=True)
+class ProjectPartial:
+    """A project-stage result: counts, summed."""
+
+    n_tiles: int = 1
+    n_pixels: int = 0
+    seconds: float = 0.0
+
+
+def merge_project(a: ProjectPartial, b: ProjectPartial) -> ProjectPartial:
+    return ProjectPartial(a.n_tiles + b.n_tiles, a.n_pixels + b.n_pixels, a.seconds + b.seconds)
+
+
+@dataclass(frozen=True)
+class Projection:
+    """What the projection pass needs beyond the job: the basis, k, the plane mapping, the staging path."""
+
+    basis: object  # paintlight.residual.ResidualBasis truncated to k components
+    k: int
+    bits: int
+    scale: np.ndarray | None
+    bias: np.ndarray | None
+    staging_url: str
+
+
+# ------------------------------------------------------------------------------------ tile helpers
+
+
+
+_LUTS: dict = {}
+
+
+def _decode_lut(dtype: np.dtype, saturation: float, colorspace: str) -> np.ndarray:
+    """``decode(min(v / saturation, 1))`` for every value ``v`` of an 8- or 16-bit dtype (cached).
+
+    Decoding by table costs one gather per sample instead of a power per sample (the sRGB curve
+    was a fifth of a tile's time outside the kernel).
+    """
+    from paintlight.color import decode
+
+    key = (np.dtype(dtype).str, float(saturation), colorspace)
+    if key not in _LUTS:
+        levels = np.arange(np.iinfo(dtype).max + 1, dtype=np.float32)
+        _LUTS[key] = decode(np.clip(levels / np.float32(saturation), 0.0, 1.0), colorspace).astype(np.float32)
+    return _LUTS[key]
+
+
+def decode_raw(raw: np.ndarray, saturation: float, colorspace: str) -> tuple[np.ndarray, np.ndarray]:
+    """The one raw-to-linear rule: file values -> linear float32 (1.0 = clip level), saturated mask.
+
+    Parameters
+    ----------
+    raw : ndarray, any shape
+        Values as stored in the files (uint8, uint16 or float).
+    saturation : float
+        The capture's clip level in raw units.
+    colorspace : str
+        The files' encoding (``paintlight.color.decode``).
+
+    Notes
+    -----
+    ``values = decode(clip(raw / saturation, 0, 1), colorspace)`` (by table for 8- and 16-bit
+    data); a sample is saturated where ``raw >= saturation`` (the sensor clipped: censored in the
+    fit). Negative float values clip to 0.
+    """
+    from paintlight.color import decode
+
+    raw = np.asarray(raw)
+    saturated = raw >= saturation
+    if raw.dtype in (np.uint8, np.uint16):
+        return _decode_lut(raw.dtype, saturation, colorspace)[raw], saturated
+    values = np.clip(raw.astype(np.float32) / np.float32(saturation), 0.0, 1.0)
+    return decode(values, colorspace).astype(np.float32, copy=False), saturated
+
+
+def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]:
+    """Linear stack ``(P, K, C)`` float32 (1.0 = clip level) and saturated mask ``(P, K, C)`` of a tile.
+
+    The raw values are converted by :func:`decode_raw`.
+    """
+    from workflow.capture import open_capture
+
+    # the checked reader: a damaged or missing chunk is an error naming it, never fitted pixels
+    rows, cols = tile.slices
+    raw = open_capture(capture.url).read_tile(rows, cols)
+    h, w = tile.shape
+    raw = raw.reshape(h * w, capture.n_lights, capture.channels)
+    return decode_raw(raw, capture.saturation, capture.colorspace)
+
+
+def tile_unmasked(capture: CaptureInfo, tile: Tile) -> np.ndarray | None:
+    """``(P,)`` bool, False on the capture's masked circles (the calibration spheres); None if none."""
+    if not capture.mask:
+        return None
+    rows, cols = tile.slices
+    yy = np.arange(rows.start, rows.stop, dtype=np.float64)[:, None]
+    xx = np.arange(cols.start, cols.stop, dtype=np.float64)[None, :]
+    keep = np.ones((yy.size, xx.size), bool)
+    for x, y, r in capture.mask:
+        keep &= (xx - x) ** 2 + (yy - y) ** 2 > r * r
+    return keep.ravel()
+
+
+def tile_geometry(capture: CaptureInfo, tile: Tile):
+    """Light directions ``(K, 3)`` or ``(P, K, 3)`` and view directions (None, ``(3,)`` or ``(P, 3)``)."""
+    from paintlight import geometry
+
+    lights = np.asarray(capture.lights, dtype=np.float64)
+    need_xy = capture.light_kind == "positions" or (
+        capture.camera_mm is not None and capture.width_mm is not None and capture.height_mm is not None
+    )
+    xy = None
+    if need_xy:
+        if capture.width_mm is None or capture.height_mm is None:
+            raise InputError("lights given as positions need width_mm and height_mm", path=capture.url)
+        rows, cols = tile.slices
+        xy = geometry.pixel_positions_mm(
+            range(rows.start, rows.stop), range(cols.start, cols.stop),
+            capture.height, capture.width, capture.width_mm, capture.height_mm,
+        )
+    per_pixel = xy if capture.light_kind == "positions" else None
+    L = geometry.light_directions(lights, capture.light_kind, per_pixel)
+    V = None
+    if capture.camera_mm is not None:
+        V = geometry.view_directions(np.asarray(capture.camera_mm), xy)
+    return L, V
+
+
+def get_model(name: str, capture: CaptureInfo):
+    """The reflectance model for a capture (``paintlight.models.get_model``).
+
+    The paper family is told the capture's rig (arc or dome, from the nominal light directions):
+    left to itself it would decide per tile, from that tile's mean per-pixel directions, and two
+    tiles of one painting could be fitted with different orientation models. ``paper`` is the
+    paper's model with the lobe where it pays (per-pixel BIC, ``PaperModel(mode="auto")``) and its
+    peak capped at 1.25 x the brightest photograph of the pixel, so that no light between the
+    captured ones makes a pixel flare brighter than every photograph of it.
+    """
+    from paintlight.geometry import rig_kind
+    from paintlight.models import get_model as _get
+
+    rig = rig_kind(capture.nominal_dirs())
+    if name == "paper":
+        return _get("auto", rig=rig, peak_margin=PEAK_MARGIN)
+    if name == "diffuse":
+        return _get("diffuse", rig=rig)
+    return _get(name)
+
+
+def _marker_paths(job: TileJob, tile: Tile) -> tuple[str, str]:
+    base = os.path.join(job.tiles_dir, tile.key)
+    return base + ".npz", base + ".done"
+
+
+def _prefixed(prefix: str, arrays: dict) -> dict[str, np.ndarray]:
+    return {prefix + k: v for k, v in arrays.items()}
+
+
+def _unprefixed(prefix: str, z) -> dict[str, np.ndarray]:
+    return {k[len(prefix):]: z[k] for k in z.files if k.startswith(prefix)}
+
+
+def _save_partial(job: TileJob, tile: Tile, part: TilePartial) -> None:
+    npz, done = _marker_paths(job, tile)
+    arrays = {
+        **_prefixed("pca.", part.pca.to_arrays()),
+        **_prefixed("sample.", part.sample.to_arrays()),
+        "counts": np.array([getattr(part, k) for k in _COUNTS], dtype=np.int64),
+        "seconds": np.array([getattr(part, k) for k in _SECONDS], dtype=np.float64),
+    }
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write(npz, buf.getvalue())
+    # the marker last: it says "params, residual and partial state of this tile are all on disk"
+    atomic_write(done, json.dumps({"tile": tile.key, "pixels": tile.n_pixels}).encode())
+
+
+def _load_partial(job: TileJob, tile: Tile) -> TilePartial | None:
+    """The stored partial of a finished tile, or None (no marker, or unreadable: fit it again)."""
+    from paintlight.residual import PCAState, PixelSample
+
+    npz, done = _marker_paths(job, tile)
+    if not (os.path.exists(done) and os.path.exists(npz)):
+        return None
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            pca = PCAState.from_arrays(_unprefixed("pca.", z))
+            sample = PixelSample.from_arrays(_unprefixed("sample.", z))
+            counts = dict(zip(_COUNTS, (int(v) for v in z["counts"]), strict=True))
+            seconds = dict(zip(_SECONDS, (float(v) for v in z["seconds"]), strict=True))
+    except (OSError, ValueError, KeyError, TypeError):
+        # written by another version of the code: refitting the tile is always safe
+        return None
+    counts.update(n_fitted=0, n_reused=1)
+    return TilePartial(pca=pca, sample=sample, **counts, **seconds)
+
+
+# ------------------------------------------------------------------------------------ stage functions
+
+
+def tile_statistics(job: TileJob, tile: Tile, X: np.ndarray, **sample_arrays: np.ndarray):
+    """The tile's contribution to the painting's PCA state and its pixel sample.
+
+    ``X`` ``(P, F)`` is accumulated into a :class:`paintlight.residual.PCAState`; the pixels on the
+    sampling grid (global index divisible by ``job.sample_stride``) are offered to the
+    :class:`paintlight.residual.PixelSample` with ``sample_arrays`` (leading axis P). Pixels of a
+    calibration sphere stay out of both (they are fitted and encoded like any others): a mirror's
+    highlight is not the painting.
+    """
+    from paintlight.residual import PCAState, PixelSample
+
+    cap = job.capture
+    h, w = tile.shape
+    unmasked = tile_unmasked(cap, tile)
+    pca = PCAState.empty(X.shape[1]).update(X if unmasked is None else X[unmasked])
+    # global pixel indices of the tile, row-major over the whole image
+    gi = ((tile.r0 + np.arange(h))[:, None] * cap.width + (tile.c0 + np.arange(w))[None, :]).ravel()
+    on_grid = gi % job.sample_stride == 0
+    pick = np.nonzero(on_grid if unmasked is None else on_grid & unmasked)[0]
+    sample = PixelSample.empty(job.settings.sample_size, seed=0).update(
+        gi[pick], **{k: v[pick] for k, v in sample_arrays.items()})
+    return pca, sample
+
+
+def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
+    """Stage 1 for one tile (pure function of its inputs; idempotent; silent).
+
+    Returns the stored partial if the tile's ``.done`` marker exists (a resumed run, or a task
+    that Dask re-runs after losing a worker), otherwise fits the tile and writes its outputs.
+
+    Notes
+    -----
+    Residual: ``r = I - f(theta_stored)`` (``paintlight.fit.residuals``; 0 where censored),
+    stored at ``job.settings.residual_dtype``; the PCA sums ``n, sum(x - a), sum (x - a)(x - a)^T``
+    are over the stored values, ``x = r.reshape(P, K * C)``.
+    """
+    reused = _load_partial(job, tile)
+    if reused is not None:
+        return reused
+    import zarr
+
+    from paintlight.fit import residuals
+
+    t0 = time.perf_counter()
+    cap = job.capture
+    h, w = tile.shape
+    K, C = cap.n_lights, cap.channels
+    stack, saturated = read_tile(cap, tile)
+    L, V = tile_geometry(cap, tile)
+    model = get_model(job.settings.model, cap)
+    tk = time.perf_counter()
+    fit = model.fit(stack, L, V=V, saturated=saturated)
+    kernel_seconds = time.perf_counter() - tk
+    # residuals against the parameters the renderer of the stored asset uses
+    stored = {name: as_stored(name, v) for name, v in fit.params.items()}
+    params = as_loaded(stored)
+    res = residuals(model, params, stack, L, V, saturated)
+    if job.settings.residual_dtype == "float16":
+        # a wild prediction (a baseline model far outside its range) must not become inf in float16
+        np.clip(res, -65000.0, 65000.0, out=res)
+    res_stored = res.astype(job.settings.residual_dtype)
+
+    work = zarr.open_group(store=job.work_zarr, mode="r+")
+    rows, cols = tile.slices
+    for name, v in stored.items():
+        work[f"params/{name}"][rows, cols] = v.reshape(h, w, *v.shape[1:])
+    work["residual"][rows, cols] = res_stored.reshape(h, w, K, C)
+
+    X = res_stored.reshape(h * w, K * C).astype(np.float32)
+    pca, sample = tile_statistics(job, tile, X, observed=stack, residual=X.reshape(-1, K, C))
+    d = fit.diagnostics
+    part = TilePartial(
+        pca=pca,
+        sample=sample,
+        n_tiles=1,
+        n_fitted=1,
+        n_reused=0,
+        n_pixels=h * w,
+        n_converged=int(np.count_nonzero(d["converged"])) if "converged" in d else h * w,
+        n_saturated=int(np.count_nonzero(saturated)),
+        n_shadowed=int(np.sum(d["n_shadowed"], dtype=np.int64)) if "n_shadowed" in d else 0,
+        kernel_seconds=kernel_seconds,
+        tile_seconds=time.perf_counter() - t0,
+    )
+    _save_partial(job, tile, part)
+    return part
+
+
+def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
+    """Stage 4 for one tile: residual -> coefficient planes, and the parameters, into the staging version.
+
+    Notes
+    -----
+    ``c = (x - mu) U_k^T`` (``paintlight.residual.project``), then ``q = clip(rint((c - bias) /
+    scale), 0, 2^b - 1)`` (``paintlight.quantize.quantize``). Idempotent: re-running a tile
+    rewrites the same chunks with the same bytes.
+    """
+    import zarr
+
+    from catalog.store import open_staging, write_param_tile
+    from paintlight.quantize import quantize
+    from paintlight.residual import project
+
+    t0 = time.perf_counter()
+    h, w = tile.shape
+    rows, cols = tile.slices
+    work = zarr.open_group(store=job.work_zarr, mode="r")
+    staging = open_staging(proj.staging_url)
+    for name in job.param_shapes:
+        write_param_tile(staging, name, rows, cols, work[f"params/{name}"][rows, cols])
+    if proj.k:
+        X = work["residual"][rows, cols].reshape(h * w, -1).astype(np.float32)
+        coeffs = project(X, proj.basis, proj.k).reshape(h, w, proj.k)
+        if proj.bits in (8, 16):
+            q = quantize(coeffs, proj.bits, proj.scale, proj.bias).q
+        else:
+            q = coeffs
+        staging["coeffs"][rows, cols] = q
+    return ProjectPartial(1, h * w, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------------------ finalize
+
+
+@dataclass(frozen=True)
+class Finalized:
+    """Stage 3's result: the kept basis, the plane mapping and the sample metrics."""
+
+    basis: object
+    k: int
+    scale: np.ndarray | None
+    bias: np.ndarray | None
+    fit_rms: float
+    model_rms: float
+    curve: list
+    heldout_rms: float | None = None
+
+
+def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels: int = 3000) -> float | None:
+    """Validation estimate of a paper-family asset's error at lights it was not fitted on (grey levels).
+
+    The reflectance model is fitted to a prefix of the pixel sample (uniform) on the held-in lights of
+    each of ``paintlight.lightbasis.inner_folds`` and scored at its held-out lights, as the light-basis
+    family is validated; the per-light errors are summarised the same way (the error of a typical
+    held-out light). Only the model term is scored: the residual components are known at captured
+    lights only and add little between them, so the estimate errs high.
+    """
+    from paintlight import geometry
+    from paintlight.color import encode
+    from paintlight.lightbasis import inner_folds
+
+    obs = np.asarray(sample.arrays["observed"], dtype=np.float32)[:n_pixels]
+    if len(obs) == 0:
+        return None
+    idx = np.asarray(sample.index[:n_pixels])
+    rows, cols = idx // capture.width, idx % capture.width
+    xy = None
+    if capture.light_kind == "positions" or capture.camera_mm is not None:
+        if capture.width_mm is None or capture.height_mm is None:
+            return None
+        xy = geometry.pixel_positions_mm(rows, cols, capture.height, capture.width,
+                                         capture.width_mm, capture.height_mm)
+    lights = np.asarray(capture.lights, dtype=np.float64)
+    per_pixel = xy if capture.light_kind == "positions" else None
+    Lall = geometry.light_directions(lights, capture.light_kind, per_pixel)
+    V = None if capture.camera_mm is None else geometry.view_directions(np.asarray(capture.camera_mm), xy)
+    model = get_model(settings.model, capture)
+    target = encode(obs, capture.colorspace)
+    logs = []
+    for tr, te in inner_folds(capture.nominal_dirs()):
+        Ltr = Lall[..., tr, :]
+        try:
+            fit = model.fit(obs[:, tr], Ltr, V=V, saturated=obs[:, tr] >= 1.0)
+        except InputError:
+            return None
+        pred = model.evaluate(fit.params, Lall[..., te, :], V)
+        d = 255.0 * (encode(np.clip(pred, 0.0, 1.0), capture.colorspace) - target[:, te])
+        logs.append(np.log(np.maximum(np.mean(np.square(d, dtype=np.float64), axis=(0, 2)), 1e-12)))
+    if not logs:
+        return None
+    return float(np.sqrt(np.exp(np.concatenate(logs).mean())))
+
+
+def _grey_rms(pred: np.ndarray, obs: np.ndarray, colorspace: str) -> float:
+    from paintlight.color import encode
+
+    if pred.size == 0:
+        return float("nan")
+    d = 255.0 * (encode(np.clip(pred, 0.0, 1.0), colorspace) - encode(np.clip(obs, 0.0, 1.0), colorspace))
+    return float(np.sqrt(np.mean(np.square(d, dtype=np.float64))))
+
+
+def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings) -> Finalized:
+    """Stage 3: basis, component count, quantisation range, and the asset's RMS on the pixel sample."""
+    from paintlight.quantize import quantize, scale_bias_from_bounds
+    from paintlight.residual import choose_components, project, reconstruct, reconstruction_curve
+
+    F = capture.n_lights * capture.channels
+    cap = settings.components if settings.components is not None else settings.max_components
+    basis = total.pca.finalize(max_components=min(int(cap), F))
+    obs = np.asarray(total.sample.arrays["observed"], dtype=np.float32)
+    res = np.asarray(total.sample.arrays["residual"], dtype=np.float32)
+    if settings.components is not None:
+        k = min(settings.components, basis.n_components)
+        curve = reconstruction_curve(basis, obs, res, capture.colorspace, k)
+    else:
+        k, curve = choose_components(
+            basis, settings.effective_target(), obs, res, colorspace=capture.colorspace,
+            max_components=min(settings.max_components, basis.n_components), return_curve=True,
+        )
+    basis = basis.truncate(k)
+    R = res.reshape(len(res), F)
+    scale = bias = None
+    coeffs = project(R, basis, k)
+    if k:
+        # bounds that hold for every pixel (from the PCA sums' per-feature min / max): nothing is
+        # clamped, and they are known without another pass (paintlight.quantize explains why a
+        # clamp learnt from a sample costs more)
+        scale, bias = scale_bias_from_bounds(basis.coeff_lo, basis.coeff_hi, settings.coeff_bits)
+        coeffs = quantize(coeffs, settings.coeff_bits, scale, bias).dequantize()
+    # the asset as stored: model + residual mean + k dequantised components
+    model_pred = obs - res
+    pred = model_pred + reconstruct(coeffs, basis).reshape(obs.shape)
+    return Finalized(
+        basis=basis,
+        k=int(k),
+        scale=scale,
+        bias=bias,
+        fit_rms=_grey_rms(pred, obs, capture.colorspace),
+        model_rms=_grey_rms(model_pred, obs, capture.colorspace),
+        curve=[float(v) for v in np.asarray(curve)],
+        heldout_rms=paper_heldout_rms(total.sample, capture, settings),
+    )
