@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from catalog.tiled import StripWriter
 from paintlight.errors import CatalogError, InputError
 
 _COLOUR_SUFFIXES = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
@@ -62,8 +63,12 @@ def param_channels(params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def image_channels(image: np.ndarray) -> dict[str, np.ndarray]:
-    """``(H, W, C)`` linear image -> ``R, G, B`` (C = 3) or ``Y`` (C = 1) float32 channels."""
-    image = np.asarray(image, dtype=np.float32)
+    """``(H, W, C)`` linear image -> ``R, G, B`` (C = 3) or ``Y`` (C = 1) channels.
+
+    float16 stays float16 (a half-float EXR); anything else becomes float32.
+    """
+    image = np.asarray(image)
+    image = image.astype(np.float16 if image.dtype == np.float16 else np.float32, copy=False)
     if image.ndim == 2:
         image = image[..., None]
     names = _COLOUR_SUFFIXES.get(image.shape[2])
@@ -80,9 +85,10 @@ def temp_sibling(path: Path) -> Path:
 def write_exr(
     path: str | Path, channels: dict[str, np.ndarray], attributes: dict[str, str] | None = None
 ) -> Path:
-    """Write float32 channels (all the same ``(H, W)``) to ``path`` atomically, ZIP-compressed.
+    """Write float channels (all the same ``(H, W)``) to ``path`` atomically, ZIP-compressed.
 
-    The file appears complete or not at all: it is written under a temporary name and renamed.
+    float16 channels are written as half floats, every other dtype as float32. The file appears
+    complete or not at all: it is written under a temporary name and renamed.
     """
     import OpenEXR
 
@@ -96,7 +102,11 @@ def write_exr(
     for key, value in (attributes or {}).items():
         header[str(key)] = str(value)
     # fresh contiguous copies: the constructor takes ownership of what it is given
-    data = {name: np.array(v, dtype=np.float32, copy=True, order="C") for name, v in channels.items()}
+    data = {
+        name: np.array(v, dtype=np.float16 if np.asarray(v).dtype == np.float16 else np.float32, copy=True,
+                       order="C")
+        for name, v in channels.items()
+    }
     tmp = temp_sibling(path)
     try:
         with OpenEXR.File(header, data) as f:
@@ -126,7 +136,7 @@ def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
             channels = {name: np.array(ch.pixels) for name, ch in f.channels().items()}
             header = dict(f.header())
     except Exception as exc:  # OpenEXR raises RuntimeError/ValueError for damaged files
-        raise InputError(f"not a readable OpenEXR file ({exc})", path=str(path)) from None
+        raise InputError(f"corrupt or unreadable OpenEXR file ({exc})", path=str(path)) from None
     return channels, header
 
 
@@ -159,7 +169,7 @@ def zip_block(raw: bytes) -> bytes:
     return packed if len(packed) < len(raw) else raw
 
 
-class ExrStripWriter:
+class ExrStripWriter(StripWriter):
     """Write a float32 scanline OpenEXR file a band of rows at a time, in bounded memory.
 
     Rows are given top to bottom with :meth:`write_rows` (any number at a time); they are buffered
@@ -260,17 +270,3 @@ class ExrStripWriter:
             os.fsync(self._f.fileno())
         finally:
             self._f.close()
-
-    def abort(self) -> None:
-        """Close the file unfinished (the caller removes it)."""
-        self._f.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, *exc):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-        return False

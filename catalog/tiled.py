@@ -115,7 +115,29 @@ def bands(height: int, width: int, band_pixels: int | None = None) -> Iterator[t
         yield r0, min(height, r0 + rows)
 
 
-class PngStripWriter:
+class StripWriter:
+    """What the band-by-band writers share: ``self._f`` is the open file, their ``close`` finishes it.
+
+    As a context manager a writer closes the file complete on success (refusing a short image) and
+    unfinished when the body raised.
+    """
+
+    def abort(self) -> None:
+        """Close the file unfinished (the caller removes it)."""
+        self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+        return False
+
+
+class PngStripWriter(StripWriter):
     """Write an 8-bit grey or RGB PNG a band of rows at a time.
 
     Every row gets the PNG "Up" filter (the difference with the row above, modulo 256, computed for
@@ -189,20 +211,6 @@ class PngStripWriter:
             self._chunk(b"IEND", b"")
         finally:
             self._f.close()
-
-    def abort(self) -> None:
-        """Close the file unfinished (the caller removes it)."""
-        self._f.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, *exc):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-        return False
 
 
 def render_file(

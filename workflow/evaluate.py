@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from paintlight.errors import InputError, PaintlightError
+from paintlight.lightbasis import CLASSIC as LIGHTBASIS_CLASSIC
 
 SCHEMA_VERSION = 2
 
@@ -48,7 +49,7 @@ FIG12_COMPONENTS = (0, 1, 2, 3, 4, 6, 8, 10, 13, 16, 20, 24)
 #: the model whose residual components the Figure 12 curve scans (the paper's)
 FIG12_MODEL = "paper"
 #: the representations RTI tools ship (and relight's PCA + RBF): the yardstick for the default
-CLASSIC = ("ptm", "hsh2", "hsh3", "rbf")
+CLASSIC = (*LIGHTBASIS_CLASSIC, "rbf")
 #: byte budgets at which the default is compared with the best classic
 BUDGETS = (9.0, 16.0)
 

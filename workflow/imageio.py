@@ -297,12 +297,11 @@ def _decode(path: Path, info: ImageInfo) -> np.ndarray:
             if arr.ndim == 3 and page.planarconfig == tifffile.PLANARCONFIG.SEPARATE:
                 arr = np.moveaxis(arr, 0, -1)
             return arr
-    import OpenEXR
+    from catalog.exr import read_exr
 
-    with OpenEXR.File(str(path), separate_channels=True) as f:
-        ch = f.channels()
-        names = ["R", "G", "B"] if all(n in ch for n in "RGB") else [sorted(ch)[0]]
-        return np.stack([np.asarray(ch[n].pixels) for n in names], axis=-1)
+    ch, _ = read_exr(path)
+    names = ["R", "G", "B"] if all(n in ch for n in "RGB") else [sorted(ch)[0]]
+    return np.stack([ch[n] for n in names], axis=-1)
 
 
 def read_image(path: str | os.PathLike, max_pixels: int | None = None) -> tuple[np.ndarray, ImageInfo]:
@@ -445,13 +444,7 @@ def write_image(path: str | os.PathLike, image: np.ndarray, *, quality: int = 95
         photometric = "rgb" if image.ndim == 3 else "minisblack"
         tifffile.imwrite(path, image, photometric=photometric, compression="zlib")
     else:
-        import OpenEXR
+        from catalog.exr import image_channels, write_exr
 
-        if image.ndim == 3:
-            channels = {n: image[:, :, i].copy() for i, n in enumerate("RGB")}
-        else:
-            channels = {"Y": image.copy()}
-        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-        with OpenEXR.File(header, channels) as f:
-            f.write(str(path))
+        write_exr(path, image_channels(image))
     return path

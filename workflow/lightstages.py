@@ -28,14 +28,8 @@ import numpy as np
 
 from paintlight.errors import InputError
 
-#: families this module runs (``--model`` names)
-LIGHT_MODELS = ("auto", "lightpca", "ptm", "hsh2", "hsh3", "rbf")
 #: pixels of the sample used for validation (a subset of the run's sample: validation cost grows with it)
 VALIDATION_PIXELS = 6000
-
-
-def is_light_model(name: str) -> bool:
-    return name in LIGHT_MODELS
 
 
 def read_display_tile(capture, tile) -> np.ndarray:

@@ -26,7 +26,12 @@ from workflow.workarea import WORK_DIR
 
 #: bump when the work-area layout or the stage semantics change (part of the run key)
 PIPELINE_SCHEMA = 1
-MODELS = ("auto", "lightpca", "rbf", "ptm", "hsh2", "hsh3", "paper", "diffuse")
+#: ``--model`` names of the light-basis representations (``workflow.lightstages``)
+LIGHT_MODELS = ("auto", "lightpca", "rbf", "ptm", "hsh2", "hsh3")
+#: ``--model`` names of the paper's reflectance model plus residual PCA (``workflow.stages``)
+PAPER_MODELS = ("paper", "diffuse")
+#: every ``--model`` name of ``workflow run``, in the order the CLI and the evaluation list them
+MODELS = LIGHT_MODELS + PAPER_MODELS
 #: ``--max-bytes-per-pixel`` default: the budget ``auto`` chooses within
 DEFAULT_MAX_BYTES = 16.0
 
@@ -100,9 +105,7 @@ class Settings:
     @property
     def light_family(self) -> bool:
         """True for the light-basis representations (``workflow.lightstages``)."""
-        from workflow.lightstages import is_light_model
-
-        return is_light_model(self.model)
+        return self.model in LIGHT_MODELS
 
     def effective_target(self) -> float | None:
         if self.components is not None:
