@@ -266,6 +266,7 @@ def create_staging(
             chunks=(th, tw, *trailing),
             fill_value=0,
             compressors=integrity.with_checksum(),
+            config=_EVERY_CHUNK,
         )
         params_meta[name] = {"trailing": list(trailing), "dtype": dt.name}
     if n_components:
@@ -277,6 +278,7 @@ def create_staging(
             chunks=(th, tw, int(n_components)),
             fill_value=0,
             compressors=integrity.with_checksum(),
+            config=_EVERY_CHUNK,
         )
     group.update_attributes(
         {
@@ -296,6 +298,11 @@ def create_staging(
         }
     )
     return path
+
+
+#: every chunk is written, a tile of zeros included: zarr then skips its scan of each chunk for
+#: "all fill value" (the slowest part of a tile write), and the chunk list holds every tile
+_EVERY_CHUNK = {"write_empty_chunks": True}
 
 
 def open_staging(path: str | Path):

@@ -472,3 +472,21 @@ def test_two_workflow_runs_publishing_at_once_lose_nothing(oil, dome, tmp_path):
         assert cat.versions("oil") == [1, 2, 3] and cat.versions("dome") == [1, 2, 3]
         assert sorted(cat.get("oil", v).components for v in (2, 3)) == [2, 3]
         assert cat.integrity_check() == "ok"
+
+
+@pytest.mark.parametrize("dtype, saturation", [(np.uint8, 255), (np.uint8, 250.5), (np.uint8, 17),
+                                               (np.uint16, 65535), (np.uint16, 4095), (np.uint16, 1000.3)])
+def test_raw_to_display_values_are_the_division_and_exactly_one_at_the_clip_level(dtype, saturation):
+    """The one-pass linear rule agrees with clip(raw / saturation, 0, 1) to one unit in the last place."""
+    from workflow.stages import decode_raw
+
+    levels = np.arange(np.iinfo(dtype).max + 1, dtype=dtype)
+    values, saturated = decode_raw(levels, saturation, "linear")
+    exact = np.clip(levels.astype(np.float64) / saturation, 0.0, 1.0)
+    assert values.dtype == np.float32
+    np.testing.assert_array_equal(saturated, levels >= saturation)
+    assert np.all(values[saturated] == 1.0) and np.all(values[~saturated] < 1.0)
+    assert np.max(np.abs(values - exact) / np.spacing(np.float32(1.0))) <= 1.0
+    # without the mask, the same values
+    again, none = decode_raw(levels, saturation, "linear", mask=False)
+    assert none is None and np.array_equal(again, values)

@@ -46,7 +46,8 @@ def read_display_tile(capture, tile) -> np.ndarray:
     # the checked reader: a damaged or missing chunk is refused, never fitted (catalog.integrity)
     raw = open_capture(capture.url).read_tile(rows, cols)
     h, w = tile.shape
-    return decode_raw(raw.reshape(h * w, capture.n_lights, capture.channels), capture.saturation, "linear")[0]
+    raw = raw.reshape(h * w, capture.n_lights, capture.channels)
+    return decode_raw(raw, capture.saturation, "linear", mask=False)[0]
 
 
 def observe_tile(job, tile):

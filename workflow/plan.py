@@ -311,6 +311,8 @@ def prepare_work(plan_args: dict, work: Path) -> None:
         return
     H, W, K, C = cap.height, cap.width, cap.n_lights, cap.channels
     th, tw = min(T, H), min(T, W)
+    # every tile is written whole: zarr's scan of each chunk for "all fill value" is wasted work
+    every_chunk = {"write_empty_chunks": True}
     # markers vouch for chunks of the work zarr: a new work zarr starts with none
     shutil.rmtree(work / "tiles", ignore_errors=True)
     (work / "tiles").mkdir(parents=True, exist_ok=True)
@@ -318,7 +320,8 @@ def prepare_work(plan_args: dict, work: Path) -> None:
     pg = g.require_group("params")
     for name, trailing in plan_args["param_shapes"].items():
         dt = storage_dtype(name, plan_args["param_dtypes"][name])
-        pg.create_array(name, shape=(H, W, *trailing), dtype=dt, chunks=(th, tw, *trailing), fill_value=0)
+        pg.create_array(name, shape=(H, W, *trailing), dtype=dt, chunks=(th, tw, *trailing), fill_value=0,
+                        config=every_chunk)
     g.create_array(
         "residual",
         shape=(H, W, K, C),
@@ -327,6 +330,7 @@ def prepare_work(plan_args: dict, work: Path) -> None:
         fill_value=0,
         # residuals are noise-like floats: heavy compression buys little and costs CPU per tile
         compressors=None,
+        config=every_chunk,
     )
 
 

@@ -117,7 +117,16 @@ def _decode_lut(dtype: np.dtype, saturation: float, colorspace: str) -> np.ndarr
     return _LUTS[key]
 
 
-def decode_raw(raw: np.ndarray, saturation: float, colorspace: str) -> tuple[np.ndarray, np.ndarray]:
+def _linear_scale(saturation: float) -> np.float32:
+    """``1 / saturation`` in float32, rounded up where needed so that ``saturation * scale >= 1``."""
+    scale = np.float32(1.0) / np.float32(saturation)
+    if np.float32(saturation) * scale < np.float32(1.0):
+        scale = np.nextafter(scale, np.float32(np.inf))
+    return scale
+
+
+def decode_raw(raw: np.ndarray, saturation: float, colorspace: str, *,
+               mask: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """The one raw-to-linear rule: file values -> linear float32 (1.0 = clip level), saturated mask.
 
     Parameters
@@ -128,18 +137,29 @@ def decode_raw(raw: np.ndarray, saturation: float, colorspace: str) -> tuple[np.
         The capture's clip level in raw units.
     colorspace : str
         The files' encoding (``paintlight.color.decode``).
+    mask : bool
+        Also return the saturated mask (else None in its place).
 
     Notes
     -----
-    ``values = decode(clip(raw / saturation, 0, 1), colorspace)`` (by table for 8- and 16-bit
-    data); a sample is saturated where ``raw >= saturation`` (the sensor clipped: censored in the
-    fit). Negative float values clip to 0.
+    ``values = decode(clip(raw / saturation, 0, 1), colorspace)``; a sample is saturated where
+    ``raw >= saturation`` (the sensor clipped: censored in the fit). Negative float values clip
+    to 0. 8- and 16-bit data are decoded by table, except with no curve to apply (``linear``),
+    where ``raw * (1 / saturation)`` in one pass is cheaper than a gather (the values agree with
+    the division to the last bit or one unit in it, and are exactly 1 at the clip level).
     """
     from paintlight.color import decode
 
     raw = np.asarray(raw)
-    saturated = raw >= saturation
+    saturated = raw >= saturation if mask else None
     if raw.dtype in (np.uint8, np.uint16):
+        if colorspace == "linear":
+            scale = _linear_scale(saturation)
+            values = np.multiply(raw, scale, dtype=np.float32)
+            top = np.iinfo(raw.dtype).max
+            if saturation < top or np.float32(top) * scale > np.float32(1.0):
+                np.minimum(values, np.float32(1.0), out=values)
+            return values, saturated
         return _decode_lut(raw.dtype, saturation, colorspace)[raw], saturated
     values = np.clip(raw.astype(np.float32) / np.float32(saturation), 0.0, 1.0)
     return decode(values, colorspace).astype(np.float32, copy=False), saturated
