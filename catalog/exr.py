@@ -165,8 +165,23 @@ def zip_block(raw: bytes) -> bytes:
     t = np.concatenate([b[0::2], b[1::2]]).astype(np.int16)
     if t.size:
         t[1:] = (t[1:] - t[:-1] + 128) & 0xFF
-    packed = zlib.compress(t.astype(np.uint8).tobytes(), 4)
+    # level 1: float maps deflate little better at higher levels, and several times slower
+    packed = zlib.compress(t.astype(np.uint8).tobytes(), 1)
     return packed if len(packed) < len(raw) else raw
+
+
+_ZIP_POOL = None
+
+
+def _zip_pool():
+    """The threads that deflate EXR blocks (one per CPU, made on first use)."""
+    global _ZIP_POOL
+    if _ZIP_POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _ZIP_POOL = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
+                                       thread_name_prefix="exr-zip")
+    return _ZIP_POOL
 
 
 class ExrStripWriter(StripWriter):
@@ -239,21 +254,25 @@ class ExrStripWriter(StripWriter):
             raise CatalogError(f"more than the {self.height} rows of this EXR file were written")
         self._pending.append({n: np.asarray(channels[n], dtype="<f4") for n in self.names})
         self._pending_rows += h
-        while self._pending_rows >= ZIP_LINES:
-            self._emit(ZIP_LINES)
+        if self._pending_rows < ZIP_LINES:
+            return
+        # one array per channel of every pending row, then whole blocks straight out of it
+        rows = {n: np.concatenate([p[n] for p in self._pending], axis=0) for n in self.names}
+        n_full = self._pending_rows // ZIP_LINES * ZIP_LINES
+        self._emit([{n: v[s : s + ZIP_LINES] for n, v in rows.items()} for s in range(0, n_full, ZIP_LINES)])
+        self._pending_rows -= n_full
+        self._pending = [{n: v[n_full:] for n, v in rows.items()}] if self._pending_rows else []
 
-    def _emit(self, lines: int) -> None:
-        block = {n: np.concatenate([p[n] for p in self._pending], axis=0) for n in self.names}
-        rest = {n: v[lines:] for n, v in block.items()}
+    def _emit(self, blocks: list[dict[str, np.ndarray]]) -> None:
+        """Compress blocks of rows (every channel ``(lines, width)``) side by side, write them in order."""
         # scanline-major, then channel: row y of every channel, then row y + 1
-        raw = np.stack([block[n][:lines] for n in self.names], axis=1).tobytes()
-        data = zip_block(raw)
-        self._offsets.append(self._f.tell())
-        self._f.write(struct.pack("<ii", self.rows_done, len(data)))
-        self._f.write(data)
-        self.rows_done += lines
-        self._pending_rows -= lines
-        self._pending = [rest] if self._pending_rows else []
+        raws = [np.stack([b[n] for n in self.names], axis=1).tobytes() for b in blocks]
+        # zlib releases the GIL: the blocks of one band deflate in parallel
+        for block, data in zip(blocks, _zip_pool().map(zip_block, raws), strict=True):
+            self._offsets.append(self._f.tell())
+            self._f.write(struct.pack("<ii", self.rows_done, len(data)))
+            self._f.write(data)
+            self.rows_done += len(next(iter(block.values())))
 
     def close(self) -> None:
         """Write the last block and the offset table, fsync and close; refuses a short image."""
@@ -261,7 +280,8 @@ class ExrStripWriter(StripWriter):
             return
         try:
             if self._pending_rows:
-                self._emit(self._pending_rows)
+                self._emit([{n: np.concatenate([p[n] for p in self._pending], axis=0) for n in self.names}])
+                self._pending, self._pending_rows = [], 0
             if self.rows_done != self.height:
                 raise CatalogError(f"EXR file closed after {self.rows_done} of {self.height} rows")
             self._f.seek(self._table_at)

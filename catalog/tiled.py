@@ -263,6 +263,25 @@ def render_file(
         raise
 
 
+def prefetched(fn: Callable, items: list) -> Iterator[tuple]:
+    """``(item, fn(item))`` in order, ``fn`` of the next item computed in a thread meanwhile.
+
+    The band after the one being written is computed while this one is compressed and written
+    (numpy and zlib release the GIL); memory is two bands.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    if not items:
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="band") as pool:
+        nxt = pool.submit(fn, items[0])
+        for i, item in enumerate(items):
+            result = nxt.result()
+            if i + 1 < len(items):
+                nxt = pool.submit(fn, items[i + 1])
+            yield item, result
+
+
 def light_basis_maps(asset, r0: int, r1: int) -> dict[str, np.ndarray]:
     """Float maps of rows ``r0:r1`` of a light-basis asset: what its EXR export holds.
 
@@ -306,13 +325,16 @@ def export_exr(
     from catalog.exr import ExrStripWriter, param_channels
 
     H, W = asset.shape
+
+    def band_channels(band: tuple[int, int]) -> dict[str, np.ndarray]:
+        r0, r1 = band
+        if asset.light_model is not None:
+            return param_channels(light_basis_maps(asset, r0, r1))
+        return param_channels({name: arr[r0:r1] for name, arr in asset.params.items()})
+
     writer = None
     try:
-        for r0, r1 in bands(H, W, band_pixels):
-            if asset.light_model is not None:
-                chans = param_channels(light_basis_maps(asset, r0, r1))
-            else:
-                chans = param_channels({name: arr[r0:r1] for name, arr in asset.params.items()})
+        for (_, r1), chans in prefetched(band_channels, list(bands(H, W, band_pixels))):
             if writer is None:
                 writer = ExrStripWriter(path, list(chans), W, H, attributes)
             writer.write_rows(chans)

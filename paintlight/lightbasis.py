@@ -788,5 +788,18 @@ def surface_maps(model: LightBasisModel, planes: np.ndarray, L: np.ndarray,
     from paintlight.maps import photometric_stereo
 
     L = np.asarray(L, dtype=np.float64).reshape(-1, 3)
-    lin = model.evaluate({"planes": planes}, L)
-    return photometric_stereo(lin, L if L_pixel is None else L_pixel)
+    planes = np.asarray(planes)
+    P = planes.shape[0]
+    normals, albedos = [], []
+    # pixels in blocks: the per-pixel systems hold float64 (P, K, C) stacks, bounded by the block
+    for p0 in range(0, max(P, 1), SURFACE_BLOCK):
+        p1 = min(P, p0 + SURFACE_BLOCK)
+        lin = model.evaluate({"planes": planes[p0:p1]}, L)
+        n, a = photometric_stereo(lin, L if L_pixel is None else L_pixel[p0:p1])
+        normals.append(n)
+        albedos.append(a)
+    return np.concatenate(normals), np.concatenate(albedos)
+
+
+#: pixels per block of :func:`surface_maps`
+SURFACE_BLOCK = 1 << 15

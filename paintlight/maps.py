@@ -41,7 +41,8 @@ def photometric_stereo(stack: np.ndarray, L: np.ndarray, *, shadow_fraction: flo
     saturated : ndarray (P, K, C) bool, optional
         Default ``stack >= 1``.
     """
-    stack = np.asarray(stack, dtype=np.float64)
+    # the (P, K, C) samples in float32 (normals need no more); the 3 x 3 systems in float64
+    stack = np.asarray(stack, dtype=np.float32)
     if stack.ndim != 3:
         raise InputError(f"stack must be (P, K, C), got shape {stack.shape}")
     P, K, C = stack.shape
@@ -52,14 +53,18 @@ def photometric_stereo(stack: np.ndarray, L: np.ndarray, *, shadow_fraction: flo
     g = stack.mean(axis=2)  # (P, K)
     med = np.median(g, axis=1, keepdims=True)
     w = (~sat.any(axis=2)) & (g > shadow_fraction * med)
-    Lp = np.broadcast_to(L, (P, K, 3))
-    A = np.einsum("pk,pki,pkj->pij", w, Lp, Lp)
+    shared = L.ndim == 2
+    if shared:  # one set of directions for every pixel: the sums over lights are matrix products
+        A = (w @ np.einsum("ki,kj->kij", L, L).reshape(K, 9)).reshape(P, 3, 3)
+        rhs = (w * g) @ L
+    else:
+        A = np.einsum("pk,pki,pkj->pij", w, L, L)
+        rhs = np.einsum("pk,pk,pki->pi", w, g, L)
     # lights in one plane (an arc rig) leave the normal's component out of that plane unknown: it
     # is held at 0 (the paper's one-angle arc geometry) by a ridge along the plane's normal
-    _, sv, vt = np.linalg.svd(L.reshape(-1, 3) if L.ndim == 2 else L.mean(axis=0), full_matrices=False)
+    _, sv, vt = np.linalg.svd(L if shared else L.mean(axis=0), full_matrices=False)
     if sv[2] < 0.05 * sv[0]:
         A = A + (np.trace(A, axis1=1, axis2=2) / 3.0)[:, None, None] * np.outer(vt[2], vt[2])
-    rhs = np.einsum("pk,pk,pki->pi", w, g, Lp)
     ok = (w.sum(axis=1) >= 3) & (np.abs(np.linalg.det(A)) > 1e-9)
     A[~ok] = np.eye(3)
     rhs[~ok] = (0.0, 0.0, 1.0)
@@ -67,7 +72,7 @@ def photometric_stereo(stack: np.ndarray, L: np.ndarray, *, shadow_fraction: flo
     norm = np.linalg.norm(b, axis=1, keepdims=True)
     N = np.where(norm > 1e-12, b / np.maximum(norm, 1e-12), (0.0, 0.0, 1.0))
     N[N[:, 2] < 0] *= -1.0  # a normal faces the camera
-    shade = np.einsum("pki,pi->pk", Lp, N) * w
+    shade = (N @ L.T if shared else np.einsum("pki,pi->pk", L, N)) * w
     albedo = np.einsum("pkc,pk->pc", stack, shade) / np.maximum(np.sum(shade * shade, axis=1), 1e-12)[:, None]
     albedo[~ok] = 0.0
     return N.astype(np.float32), np.maximum(albedo, 0.0).astype(np.float32)
