@@ -45,8 +45,8 @@ LIGHT = "0.3,0.1,0.95"
 
 
 def size_for(mp: float) -> tuple[int, int]:
-    """(W, H) of a 3:2 landscape painting of about ``mp`` megapixels."""
-    W = int(round(math.sqrt(mp * 1e6 * 1.5)))
+    """(W, H) of a 3:2 landscape painting of about ``mp`` megapixels (W a multiple of 8)."""
+    W = int(round(math.sqrt(mp * 1e6 * 1.5) / 8)) * 8
     return W, int(round(mp * 1e6 / W))
 
 
