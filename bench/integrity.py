@@ -96,6 +96,7 @@ def _direct_costs(home: Path, capture_store: Path) -> dict:
     from catalog import integrity
     from catalog.api import Catalog
     from workflow.capture import open_capture
+    from workflow.tiles import tile_grid
 
     (version,) = (home / "assets").glob("*/v1.zarr")
     chunks = [
@@ -118,8 +119,8 @@ def _direct_costs(home: Path, capture_store: Path) -> dict:
     out["content_hash_seconds"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     cap = open_capture(capture_store)
-    for rows, cols in cap.tile_slices():
-        cap.images.check((rows, cols))
+    for t in tile_grid(cap.shape[0], cap.shape[1], cap.tile):
+        cap.images.check(t.slices)
     with Catalog(home) as cat:
         cat.quick_check(cap.id, 1)
     out["read_checks_seconds"] = time.perf_counter() - t0

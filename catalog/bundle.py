@@ -465,34 +465,6 @@ def decode_bytes(planes: np.ndarray, chans: list[Channel]) -> np.ndarray:
     return out
 
 
-def decoded_asset(asset: Asset, precision: str = "standard") -> Asset:
-    """A copy of ``asset`` whose maps are what the browser decodes from the level-0 planes.
-
-    Rendering it with ``paintlight.render`` shows the cost of the bundle's quantisation alone.
-    """
-    chans = plan_channels(asset, precision)
-    vals = decode_bytes(encode_bytes(_level0_values(asset, chans), chans), chans)
-    params = {k: np.array(v, dtype=np.float32) for k, v in asset.params.items()}
-    for i, ch in enumerate(chans):
-        if ch.param in ("res", "planes"):  # stored integers, published exactly
-            continue
-        params[ch.param][(slice(None), slice(None), *ch.index)] = vals[..., i]
-    if "planes" in asset.params:
-        params["planes"] = np.array(asset.params["planes"])
-    if "normal" in params and asset_family(asset) == "paper":
-        n = params["normal"]
-        n[..., 2] = np.sqrt(np.maximum(0.0, 1.0 - n[..., 0] ** 2 - n[..., 1] ** 2))
-    if "lobe" in params:
-        params["lobe"] = params["lobe"].astype(asset.params["lobe"].dtype)
-    coeffs = asset.coeffs
-    if asset.n_components and not isinstance(asset.coeffs, QuantizedPlanes):
-        ri = [i for i, c in enumerate(chans) if c.param == "res"]
-        coeffs = vals[..., ri]
-    from dataclasses import replace
-
-    return replace(asset, params=params, coeffs=coeffs)
-
-
 # ---------------------------------------------------------------------------------------------
 # Writing
 

@@ -15,6 +15,7 @@ from tests.test_capture import make_capture
 from workflow.capture import capture_store_path, list_captures, open_capture
 from workflow.cli import main
 from workflow.imageio import read_image, write_image
+from workflow.tiles import tile_grid
 
 # the real captures: $PAINTLIGHT_REALRTI, else ../shared/data/realrti next to the repository
 REALRTI = Path(os.environ.get("PAINTLIGHT_REALRTI")
@@ -270,7 +271,7 @@ def test_store_layout_and_tiles_equal_source_pixels(tmp_path):
     assert a["inputs"]["img03.tif"] == hashlib.sha256((cap / "img03.tif").read_bytes()).hexdigest()
     np.testing.assert_allclose(np.linalg.norm(s.light_dirs_nominal(), axis=1), 1.0, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(a["lights"])[0], [400.0, 0.0, 640.0], atol=1e-3)
-    tiles = s.tile_slices()
+    tiles = [t.slices for t in tile_grid(s.shape[0], s.shape[1], s.tile)]
     assert len(tiles) == 3 * 4 and tiles[-1] == (slice(32, 40), slice(48, 50))
     full = np.stack([read_image(cap / n)[0] for n in a["image_files"]], axis=2)  # (H, W, K, C)
     for rows, cols in tiles:
@@ -381,7 +382,7 @@ def test_real_captures(tmp_path):
         first, info = read_image(REALRTI / cid / s.attrs["image_files"][0])
         assert s.shape[:2] == first.shape[:2]
         np.testing.assert_allclose(np.linalg.norm(s.light_dirs_nominal(), axis=1), 1.0, rtol=1e-6)
-        rows, cols = s.tile_slices()[-1]
+        rows, cols = tile_grid(s.shape[0], s.shape[1], s.tile)[-1].slices
         j = k // 2
         img, _ = read_image(REALRTI / cid / s.attrs["image_files"][j])
         np.testing.assert_array_equal(s.read_tile(rows, cols)[:, :, j], img[rows, cols])
@@ -410,7 +411,7 @@ def test_synth_collection_ingests_whole(tmp_path):
     for cid, (dtype, kind, k) in want.items():
         s = open_capture(capture_store_path(home, cid))
         assert (s.attrs["dtype"], s.attrs["light_kind"], s.shape) == (dtype, kind, (30, 40, k, 3))
-        rows, cols = s.tile_slices()[-1]
+        rows, cols = tile_grid(s.shape[0], s.shape[1], s.tile)[-1].slices
         img, _ = read_image(coll / cid / s.attrs["image_files"][k - 1])
         np.testing.assert_array_equal(s.read_tile(rows, cols)[:, :, k - 1], img[rows, cols])
     oil = open_capture(capture_store_path(home, "oil"))

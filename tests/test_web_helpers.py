@@ -168,11 +168,11 @@ def test_residual_coefficients_are_stored_losslessly():
 
 @pytest.mark.parametrize("kw", [dict(), dict(rig="arc", light_kind="positions"), dict(model="ptm"),
                                 dict(model="hsh3"), dict(colorspace="linear", C=1)])
-def test_bundle_quantisation_costs_under_half_a_grey_level(kw):
+def test_bundle_quantisation_costs_under_half_a_grey_level(kw, tmp_path):
     """Rendering the decoded level-0 planes with paintlight.render vs the original asset."""
     render = pytest.importorskip("paintlight.render")
     a = make_asset(**kw)
-    d = bundle.decoded_asset(a)
+    d = decoded_asset(a, tmp_path / "b")
     worst = 0.0
     for light in ([0.3, 0.2, 0.93], [-0.5, 0.1, 0.86], [0.0, 0.0, 1.0]):
         L = np.asarray(light) * (600 if a.light_kind == "positions" else 1)
@@ -212,6 +212,37 @@ def read_level(out, man, lvl) -> np.ndarray:
             tile = img.reshape(L, h, img.shape[1], 3).transpose(1, 2, 0, 3).reshape(h, img.shape[1], L * 3)
             planes[r * T:r * T + h, c * T:c * T + img.shape[1]] = tile
     return planes[..., : man["n_bytes"]]
+
+
+def decoded_asset(asset: Asset, out, precision: str = "standard") -> Asset:
+    """A copy of ``asset`` whose maps are what the browser decodes from a written bundle's level 0.
+
+    The bundle is written into ``out`` (``bundle.write_bundle``) and its tile scripts read back
+    (:func:`read_level`), so rendering the copy with ``paintlight.render`` shows the cost of the
+    bundle's quantisation alone, on the bytes the viewer receives.
+    """
+    from dataclasses import replace
+
+    man = bundle.write_bundle(asset, out, asset_id="decoded", precision=precision)
+    chans = bundle.plan_channels(asset, precision)
+    vals = bundle.decode_bytes(read_level(out, man, 0), chans)
+    params = {k: np.array(v, dtype=np.float32) for k, v in asset.params.items()}
+    for i, ch in enumerate(chans):
+        if ch.param in ("res", "planes"):  # stored integers, published exactly
+            continue
+        params[ch.param][(slice(None), slice(None), *ch.index)] = vals[..., i]
+    if "planes" in asset.params:
+        params["planes"] = np.array(asset.params["planes"])
+    if "normal" in params and bundle.asset_family(asset) == "paper":
+        n = params["normal"]
+        n[..., 2] = np.sqrt(np.maximum(0.0, 1.0 - n[..., 0] ** 2 - n[..., 1] ** 2))
+    if "lobe" in params:
+        params["lobe"] = params["lobe"].astype(asset.params["lobe"].dtype)
+    coeffs = asset.coeffs
+    if asset.n_components and not isinstance(asset.coeffs, QuantizedPlanes):
+        ri = [i for i, c in enumerate(chans) if c.param == "res"]
+        coeffs = vals[..., ri]
+    return replace(asset, params=params, coeffs=coeffs)
 
 
 def test_streamed_pyramid_equals_the_whole_map_pyramid(tmp_path):

@@ -20,7 +20,7 @@ from catalog import bundle
 from paintlight.errors import InputError
 from tests.test_web import Page, show_1to1
 from tests.test_web import browser as browser  # noqa: F401  (the module's chromium fixture)
-from tests.test_web_helpers import grey_rms, read_level
+from tests.test_web_helpers import decoded_asset, grey_rms, read_level
 
 TILE = 16  # a 40 x 32 painting gives three levels: (32, 40), (16, 20), (8, 10)
 
@@ -207,12 +207,12 @@ def test_relit_level1_is_the_box_mean_of_the_relit_image(homes):
     assert np.max(np.abs(y1 - box)) < 0.02 * np.ptp(y0)
 
 
-def test_decoded_asset_of_a_light_basis_asset_renders_the_same(homes):
+def test_decoded_asset_of_a_light_basis_asset_renders_the_same(homes, tmp_path):
     from paintlight.render import render_display
 
     home, aid = homes("oil-hsh3")
     asset = load(home, aid)
-    d = bundle.decoded_asset(asset)
+    d = decoded_asset(asset, tmp_path / "b")
     assert d.params["planes"].dtype == asset.params["planes"].dtype
     for light in between_lights(asset):
         np.testing.assert_array_equal(render_display(d, light), render_display(asset, light))

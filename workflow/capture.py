@@ -752,14 +752,6 @@ class CaptureStore:
         """Unit light directions ``(K, 3)`` float32 from the painting's centre."""
         return nominal_directions(self.attrs["lights"], self.attrs["light_kind"])
 
-    def tile_slices(self, tile: int | None = None) -> list[tuple[slice, slice]]:
-        """``(rows, cols)`` slices of every tile, row-major, edges cut short (one chunk each)."""
-        t = int(tile or self.tile)
-        h, w = int(self.attrs["height"]), int(self.attrs["width"])
-        return [
-            (slice(r, min(r + t, h)), slice(c, min(c + t, w))) for r in range(0, h, t) for c in range(0, w, t)
-        ]
-
     def read_tile(self, rows: slice, cols: slice) -> np.ndarray:
         """The raw pixels of one tile, ``(h, w, K, C)`` in the store's dtype (checked chunks only)."""
         return self.images[rows, cols]

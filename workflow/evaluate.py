@@ -30,7 +30,7 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +38,7 @@ import numpy as np
 
 from paintlight.errors import InputError, PaintlightError
 from paintlight.lightbasis import CLASSIC as LIGHTBASIS_CLASSIC
+from workflow.progress import ProgressCallback, no_progress
 
 SCHEMA_VERSION = 2
 
@@ -52,13 +53,6 @@ FIG12_MODEL = "paper"
 CLASSIC = (*LIGHTBASIS_CLASSIC, "rbf")
 #: byte budgets at which the default is compared with the best classic
 BUDGETS = (9.0, 16.0)
-
-Progress = Callable[[str, int, int], None]
-
-
-def _noop(stage: str, done: int, total: int) -> None:
-    return None
-
 
 # --------------------------------------------------------------------------------------------
 # methods
@@ -452,7 +446,7 @@ class CaptureRun:
     split: Split
     grid: PixelGrid
     test_split: Split | None = None
-    progress: Progress = _noop
+    progress: ProgressCallback = no_progress
     record_errors: bool = False
     _tmp: tempfile.TemporaryDirectory | None = None
     _home: Path | None = None
@@ -641,7 +635,7 @@ def evaluate_capture(
     fig12_components: Sequence[int] | None = FIG12_COMPONENTS,
     record_errors: bool = False,
     test_source: CaptureSource | None = None,
-    progress: Progress = _noop,
+    progress: ProgressCallback = no_progress,
 ) -> tuple[dict, list[dict], dict | None]:
     """Every method on one capture, through the pipeline; ``(capture info, rows, fig12 entry)``.
 
@@ -717,7 +711,7 @@ def run_evaluation(
     sample_pixels: int | None = DEFAULT_SAMPLE_PIXELS,
     fig12_components: Sequence[int] | None = FIG12_COMPONENTS,
     record_errors: bool = True,
-    progress: Progress = _noop,
+    progress: ProgressCallback = no_progress,
 ) -> dict:
     """Every method on every capture; the dict ``results.json`` holds."""
     from workflow import evaluate_report as rep

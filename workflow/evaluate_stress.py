@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from workflow import evaluate as ev
+from workflow.progress import ProgressCallback, no_progress
 
 FAIL_DROP_DB = 3.0
 FAIL_NONCONVERGED = 0.05
@@ -232,7 +233,7 @@ def run_stress(
     sweeps: Sequence[str] | None = None,
     quick: bool = False,
     holdout_every: int = 6,
-    progress: ev.Progress = ev._noop,
+    progress: ProgressCallback = no_progress,
 ) -> dict:
     """Run the sweeps through the pipeline's path; the dict ``stress.json`` holds.
 

@@ -12,8 +12,12 @@ import sys
 import time
 from collections.abc import Callable
 
-#: The callback the pipeline calls: ``progress(stage, done, total)``.
+#: The callback the pipeline and the evaluation call: ``progress(stage, done, total)``.
 ProgressCallback = Callable[[str, int, int], None]
+
+
+def no_progress(stage: str, done: int, total: int) -> None:
+    """The :data:`ProgressCallback` that reports nothing (the default of library calls)."""
 
 
 class NullProgress:
