@@ -215,6 +215,26 @@ def print_problem_lines(what: str, problems: list[dict]) -> None:
         click.echo(f"  DAMAGED {what}: {where}")
 
 
+def print_entry(what: str, entry: dict, *, written: str, repair: str = "") -> None:
+    """One store's lines of a verify report: ok, unchecked (``written`` before checksums), or damaged."""
+    if entry["status"] == "ok":
+        click.echo(f"{what}: ok ({entry['chunks']} chunks)")
+    elif entry["status"] == "unchecked":
+        click.echo(f"{what}: no checksums ({written} before checksums existed); not checked")
+    else:
+        click.echo(f"{what}: {entry['status'].upper()}{repair}")
+        print_problem_lines(what, entry["problems"])
+
+
+def print_summary(s: dict, count: int, noun: str) -> None:
+    """The last line of a verify report: stores checked (``count`` ``noun``), damage, bytes and rate."""
+    rate = "" if s["mb_per_s"] is None else f" at {s['mb_per_s']:.0f} MB/s"
+    click.echo(
+        f"{count} {noun}, {s['damaged']} damaged, {s['unchecked']} without checksums; "
+        f"{s['chunks']} chunks, {s['bytes'] / 1e6:.1f} MB checked in {s['seconds']:.2f} s{rate}"
+    )
+
+
 @click.command("verify")
 @click.argument("asset_ids", nargs=-1)
 @click.option("--version", "version", default=None, metavar="V", help="Only this version (one asset id).")
@@ -242,21 +262,9 @@ def verify(asset_ids, version, as_json, progress, home):
         db_line = "ok" if report["database"]["ok"] else f"DAMAGED: {report['database']['detail']}"
         click.echo(f"database: {db_line}")
         for v in report["versions"]:
-            what = f"{v['id']} v{v['version']}"
-            if v["status"] == "ok":
-                click.echo(f"{what}: ok ({v['chunks']} chunks)")
-            elif v["status"] == "unchecked":
-                click.echo(f"{what}: no checksums (published before checksums existed); not checked")
-            else:
-                click.echo(f"{what}: {v['status'].upper()}")
-                print_problem_lines(what, v["problems"])
+            print_entry(f"{v['id']} v{v['version']}", v, written="published")
         for rel in report["unregistered"]:
             click.echo(f"{rel}: a version folder no catalog row registers (never served)")
-        s = report["summary"]
-        rate = "" if s["mb_per_s"] is None else f" at {s['mb_per_s']:.0f} MB/s"
-        click.echo(
-            f"{s['versions']} version(s), {s['damaged']} damaged, {s['unchecked']} without checksums; "
-            f"{s['chunks']} chunks, {s['bytes'] / 1e6:.1f} MB checked in {s['seconds']:.2f} s{rate}"
-        )
+        print_summary(report["summary"], report["summary"]["versions"], "version(s)")
     if not report["ok"]:
         sys.exit(1)

@@ -32,7 +32,14 @@ import numpy as np
 from paintlight import sphere as sph
 from paintlight.color import decode, encode
 from paintlight.errors import InputError
-from workflow.capture import MIN_LIGHTS, check_image_headers, parse_capture_toml, parse_lp_text
+from workflow.capture import (
+    DTYPE_MAX,
+    MIN_LIGHTS,
+    check_image_headers,
+    parse_capture_toml,
+    parse_lp_text,
+    toml_value,
+)
 from workflow.imageio import IMAGE_SUFFIXES, ImageInfo, read_header, read_image
 
 DETECT_IMAGES = 9
@@ -175,10 +182,6 @@ class Calibration:
 def capture_images(folder: Path) -> list[Path]:
     """The photographs of a capture folder without a ``.lp``: every image file in it, by name."""
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-
-
-def _dtype_max(dtype: str) -> float:
-    return {"uint8": 255.0, "uint16": 65535.0, "float32": 1.0}[dtype]
 
 
 def _luminance(raw: np.ndarray, saturation: float, colorspace: str) -> np.ndarray:
@@ -398,7 +401,7 @@ def calibrate_capture(
     headers = check_image_headers(paths, max_pixels)
     info = headers[0]
     H, W = info.height, info.width
-    saturation = float(meta.get("saturation", _dtype_max(info.dtype)))
+    saturation = float(meta.get("saturation", DTYPE_MAX[info.dtype]))
     colorspace = meta.get("colorspace", "linear" if info.dtype == "float32" else "srgb")
     light_kind = meta.get("lights", "directions")
 
@@ -646,16 +649,6 @@ def read_toml(folder: Path) -> dict:
     return parse_capture_toml(text, str(p))
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return repr(v)
-
-
 def toml_with_record(text: str, record: dict) -> str:
     """``capture.toml`` text with its ``[calibration]`` table replaced by (or added as) ``record``.
 
@@ -670,7 +663,7 @@ def toml_with_record(text: str, record: dict) -> str:
         text = text[: m.start()] + text[end:]
     if text and not text.endswith("\n"):
         text += "\n"
-    body = "".join(f"{k} = {_toml_value(v)}\n" for k, v in record.items())
+    body = "".join(f"{k} = {toml_value(v)}\n" for k, v in record.items())
     return text + ("\n" if text.strip() else "") + "[calibration]\n" + body
 
 

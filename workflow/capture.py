@@ -32,6 +32,8 @@ STORE_SCHEMA_VERSION = 1
 
 LIGHT_KINDS = ("directions", "positions")
 COLORSPACES = ("srgb", "linear")
+#: the clip level of each file dtype, the default ``saturation``
+DTYPE_MAX = {"uint8": 255.0, "uint16": 65535.0, "float32": 1.0}
 
 
 # ----------------------------------------------------------------------------------------- .lp files
@@ -243,6 +245,21 @@ def _key_line(text: str, key: str) -> int | None:
         rf"^[ \t]*(?:[\"']?{k}[\"']?[ \t]*[=.]|\[+[ \t]*[\"']?{k}[\"']?[ \t]*[\].])", text, flags=re.MULTILINE
     )
     return text.count("\n", 0, m.start()) + 1 if m else None
+
+
+def toml_value(v) -> str:
+    """``v`` (a string, bool, number or list of them) written as a TOML value (``capture.toml``).
+
+    Floats are written by ``repr`` (round-trips exactly); other numbers, numpy scalars included,
+    by ``str``.
+    """
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return repr(float(v)) if isinstance(v, float) else str(v)
 
 
 def parse_capture_toml(text: str, path: str = "capture.toml") -> dict:
@@ -566,30 +583,19 @@ def validate_capture(
 
     headers = check_image_headers(paths, max_pixels)
     first = headers[0]
-
-    dtype_max = {"uint8": 255.0, "uint16": 65535.0, "float32": 1.0}[first.dtype]
-    saturation = float(meta.get("saturation", dtype_max))
+    fields = _image_fields(meta, first)
+    saturation, dtype_max = fields["saturation"], DTYPE_MAX[first.dtype]
     if first.dtype != "float32" and saturation > dtype_max:
         raise InputError(
             f"saturation = {saturation:g} is above the {first.dtype} maximum {dtype_max:g}",
             path=str(toml_path),
             line=_key_line(toml_path.read_text(encoding="utf-8"), "saturation") if toml_path else None,
         )
-    colorspace = meta.get("colorspace", "linear" if first.dtype == "float32" else "srgb")
-
-    width_mm = meta.get("width_mm")
-    height_mm = meta.get("height_mm")
-    # One side given: the other follows from the (square-pixel) image aspect ratio.
-    if width_mm is not None and height_mm is None:
-        height_mm = width_mm * first.height / first.width
-    elif height_mm is not None and width_mm is None:
-        width_mm = height_mm * first.width / first.height
-    if light_kind == "positions" and width_mm is None:
+    if light_kind == "positions" and fields["width_mm"] is None:
         raise InputError(
             'lights = "positions" needs width_mm (and height_mm): the painted area the image covers',
             path=str(toml_path),
         )
-    camera = meta.get("camera_mm")
     return CaptureSpec(
         id=Path(os.path.abspath(folder)).name,
         folder=folder,
@@ -599,15 +605,7 @@ def validate_capture(
         image_paths=paths,
         lights=lights,
         light_kind=light_kind,
-        width_mm=None if width_mm is None else float(width_mm),
-        height_mm=None if height_mm is None else float(height_mm),
-        camera_mm=None if camera is None else [float(c) for c in camera],
-        colorspace=colorspace,
-        saturation=saturation,
-        height=first.height,
-        width=first.width,
-        channels=first.channels,
-        dtype=first.dtype,
+        **fields,
         metadata=dict(meta),
         headers=headers,
         dropped_lights=[f"{e.name} (line {e.line}, z = {e.xyz[2]:g})" for e in dropped],
@@ -615,6 +613,32 @@ def validate_capture(
         calibration=dict(record) if from_sphere else None,
         mask=_mask_from_record(record) if from_sphere else [],
     )
+
+
+def _image_fields(meta: dict, first) -> dict:
+    """The :class:`CaptureSpec` fields that follow from ``capture.toml`` and the first photograph's header.
+
+    When one side of the painted area is given, the other follows from the (square-pixel) image
+    aspect ratio; saturation defaults to the dtype's maximum, the colour space to ``linear`` for
+    float files and ``srgb`` otherwise.
+    """
+    width_mm, height_mm = meta.get("width_mm"), meta.get("height_mm")
+    if width_mm is not None and height_mm is None:
+        height_mm = width_mm * first.height / first.width
+    elif height_mm is not None and width_mm is None:
+        width_mm = height_mm * first.width / first.height
+    camera = meta.get("camera_mm")
+    return {
+        "width_mm": None if width_mm is None else float(width_mm),
+        "height_mm": None if height_mm is None else float(height_mm),
+        "camera_mm": None if camera is None else [float(c) for c in camera],
+        "colorspace": meta.get("colorspace", "linear" if first.dtype == "float32" else "srgb"),
+        "saturation": float(meta.get("saturation", DTYPE_MAX[first.dtype])),
+        "height": first.height,
+        "width": first.width,
+        "channels": first.channels,
+        "dtype": first.dtype,
+    }
 
 
 def _mask_from_record(record: dict) -> list:
@@ -637,14 +661,6 @@ def _sphere_spec(folder: Path, max_pixels: int | None) -> CaptureSpec:
     check_calibration(cal, how_to_exclude="exclude = [...] in capture.toml")
     used = {p.name for p in cal.used}
     headers = [h for h, n in zip(cal.headers, cal.image_files, strict=True) if n in used]
-    first = headers[0]
-    dtype_max = {"uint8": 255.0, "uint16": 65535.0, "float32": 1.0}[first.dtype]
-    width_mm, height_mm = meta.get("width_mm"), meta.get("height_mm")
-    if width_mm is not None and height_mm is None:
-        height_mm = width_mm * first.height / first.width
-    elif height_mm is not None and width_mm is None:
-        width_mm = height_mm * first.width / first.height
-    camera = meta.get("camera_mm")
     record = cal.record(None)
     record["photographs"] = [p.to_dict() for p in cal.photos]
     return CaptureSpec(
@@ -656,15 +672,7 @@ def _sphere_spec(folder: Path, max_pixels: int | None) -> CaptureSpec:
         image_paths=[folder / p.name for p in cal.used],
         lights=cal.lights(),
         light_kind=cal.light_kind,
-        width_mm=None if width_mm is None else float(width_mm),
-        height_mm=None if height_mm is None else float(height_mm),
-        camera_mm=None if camera is None else [float(c) for c in camera],
-        colorspace=meta.get("colorspace", "linear" if first.dtype == "float32" else "srgb"),
-        saturation=float(meta.get("saturation", dtype_max)),
-        height=first.height,
-        width=first.width,
-        channels=first.channels,
-        dtype=first.dtype,
+        **_image_fields(meta, headers[0]),
         metadata=dict(meta),
         headers=headers,
         lights_source="sphere",
@@ -800,3 +808,19 @@ def list_captures(home: str | Path) -> list[str]:
             continue
         out.append(p.name[: -len(".zarr")])
     return out
+
+
+def select_ids(known: list[str], ids, *, noun: str, listed: str, path) -> list[str]:
+    """The ``known`` ids that are in ``ids`` (all of them when ``ids`` is empty), in ``known``'s order.
+
+    An id not in ``known`` is an InputError naming it and listing what exists:
+    ``no <noun> X (<listed>: a, b)``, about ``path``.
+    """
+    if not ids:
+        return list(known)
+    missing = sorted(set(ids) - set(known))
+    if missing:
+        raise InputError(
+            f"no {noun} {', '.join(missing)} ({listed}: {', '.join(known) or 'none'})", path=str(path)
+        )
+    return [k for k in known if k in set(ids)]

@@ -13,6 +13,7 @@ import click
 import numpy as np
 
 from paintlight.errors import InputError
+from workflow.capture import toml_value
 
 FORMATS = {"png8": ".png", "png16": ".png", "tiff16": ".tif", "jpeg": ".jpg", "exr": ".exr"}
 
@@ -31,16 +32,6 @@ def encode_images(images_linear: np.ndarray, file_format: str) -> tuple[np.ndarr
     if file_format in ("png16", "tiff16"):
         return np.clip(np.rint(srgb * 65535.0), 0, 65535).astype(np.uint16), "srgb"
     return np.clip(np.rint(srgb * 255.0), 0, 255).astype(np.uint8), "srgb"
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return repr(float(v)) if isinstance(v, float) else str(v)
 
 
 def write_capture(cap, folder: Path, file_format: str | None = None) -> Path:
@@ -70,7 +61,7 @@ def write_capture(cap, folder: Path, file_format: str | None = None) -> Path:
     if cap.camera_mm is not None:
         meta["camera_mm"] = [float(c) for c in cap.camera_mm]
     (folder / "capture.toml").write_text(
-        "".join(f"{k} = {_toml_value(v)}\n" for k, v in meta.items()), "utf-8"
+        "".join(f"{k} = {toml_value(v)}\n" for k, v in meta.items()), "utf-8"
     )
     return folder
 
@@ -140,7 +131,7 @@ def write_large_capture(folder: Path, width: int, height: int, n_lights: int, se
     (folder / "painting.lp").write_text("\n".join(lines) + "\n", encoding="utf-8")
     meta = {"title": f"Synthetic painting {width} x {height}", "medium": "oil", "lights": "directions",
             "colorspace": "srgb", "width_mm": round(width * 0.05, 6), "height_mm": round(height * 0.05, 6)}
-    toml = "".join(f"{k} = {_toml_value(v)}\n" for k, v in meta.items())
+    toml = "".join(f"{k} = {toml_value(v)}\n" for k, v in meta.items())
     (folder / "capture.toml").write_text(toml, "utf-8")
     truth_path.write_text(json.dumps({
         "generator": "paintlight.synth.large_params", "renderer": "paintlight.synth.render_window",

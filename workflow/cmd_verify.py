@@ -28,20 +28,13 @@ def verify_captures(home, ids=(), progress: bool = False) -> dict:
     """Check the capture stores of ``home`` (the named ones, or all); the ``--json`` document."""
     from catalog import integrity
     from catalog.verify import Progress
-    from paintlight.errors import InputError
-    from workflow.capture import captures_dir
+    from workflow.capture import captures_dir, select_ids
 
     t0 = time.perf_counter()
     root = captures_dir(home)
     stores = {p.name[: -len(".zarr")]: p for p in sorted(root.glob("*.zarr"))} if root.is_dir() else {}
-    if ids:
-        missing = sorted(set(ids) - set(stores))
-        if missing:
-            raise InputError(
-                f"no capture store {', '.join(missing)} (stores: {', '.join(stores) or 'none'})",
-                path=str(root),
-            )
-        stores = {k: v for k, v in stores.items() if k in set(ids)}
+    keep = select_ids(list(stores), ids, noun="capture store", listed="stores", path=root)
+    stores = {k: stores[k] for k in keep}
     bar = Progress(sum(integrity.store_size(p) for p in stores.values()), progress)
     out = []
     for cid, path in stores.items():
@@ -109,7 +102,7 @@ def verify(capture_ids, as_json, progress, home):
     Reports each damaged or missing chunk as capture, array and chunk; exit status 1 when anything
     is damaged, 0 when everything is whole. Repair: re-ingest the capture.
     """
-    from catalog.verify import print_problem_lines
+    from catalog.verify import print_entry, print_summary
 
     if progress is None:
         progress = sys.stderr.isatty()
@@ -118,20 +111,7 @@ def verify(capture_ids, as_json, progress, home):
         click.echo(json.dumps(report, indent=2))
     else:
         for c in report["captures"]:
-            if c["status"] == "ok":
-                click.echo(f"capture {c['id']}: ok ({c['chunks']} chunks)")
-            elif c["status"] == "unchecked":
-                click.echo(
-                    f"capture {c['id']}: no checksums (ingested before checksums existed); not checked"
-                )
-            else:
-                click.echo(f"capture {c['id']}: DAMAGED (re-ingest it to repair)")
-                print_problem_lines(f"capture {c['id']}", c["problems"])
-        s = report["summary"]
-        rate = "" if s["mb_per_s"] is None else f" at {s['mb_per_s']:.0f} MB/s"
-        click.echo(
-            f"{s['captures']} capture(s), {s['damaged']} damaged, {s['unchecked']} without checksums; "
-            f"{s['chunks']} chunks, {s['bytes'] / 1e6:.1f} MB checked in {s['seconds']:.2f} s{rate}"
-        )
+            print_entry(f"capture {c['id']}", c, written="ingested", repair=" (re-ingest it to repair)")
+        print_summary(report["summary"], report["summary"]["captures"], "capture(s)")
     if not report["ok"]:
         sys.exit(1)

@@ -51,7 +51,6 @@ from pathlib import Path
 
 import numpy as np
 
-from paintlight.errors import InputError
 from workflow.lightstages import LightProjection, encode_tile, finalize_light, light_meta, observe_tile
 from workflow.plan import CaptureInfo, CapturePlan, Settings, make_plan, prepare_work
 from workflow.stages import (
@@ -298,17 +297,9 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
 
 def find_captures(home: Path, ids=None) -> list[CaptureInfo]:
     """The complete ingested captures of a home (optionally only ``ids``), sorted by id."""
-    from workflow.capture import capture_store_path, list_captures
+    from workflow.capture import capture_store_path, list_captures, select_ids
 
-    known = list_captures(home)
-    if ids:
-        missing = sorted(set(ids) - set(known))
-        if missing:
-            raise InputError(
-                f"no ingested capture {', '.join(missing)} (ingested: {', '.join(known) or 'none'})",
-                path=str(home),
-            )
-        known = [k for k in known if k in set(ids)]
+    known = select_ids(list_captures(home), ids, noun="ingested capture", listed="ingested", path=home)
     return [CaptureInfo.open(capture_store_path(home, k)) for k in known]
 
 
