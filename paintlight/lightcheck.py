@@ -84,10 +84,9 @@ def check_render_light(light, light_kind: str, light_dirs, light_positions_mm=No
                 f"are positions in mm ({dist.min():.0f} to {dist.max():.0f} mm away), not directions; "
                 f"the same direction at the captured distance is --light {_fmt(example)}"
             )
-        far = _far_from_captured(L / norm, dirs)
+        far = _far_warning(L, norm, dirs, asset_id)
         if far is not None:
-            return f"--light {_fmt(L)} is {far:.0f} degrees from every captured light of {asset_id}: " \
-                   "the render extrapolates the fit"
+            return far
         if norm < 0.5 * float(dist.min()) or norm > 2.0 * float(dist.max()):
             return (f"--light {_fmt(L)} is {norm:.0f} mm from the painting's centre, far outside the "
                     f"captured {dist.min():.0f} to {dist.max():.0f} mm: the render extrapolates the fit")
@@ -98,11 +97,16 @@ def check_render_light(light, light_kind: str, light_dirs, light_positions_mm=No
             f"{asset_id}'s lights are directions with z > 0 toward the camera, e.g. "
             f"{_fmt(dirs[np.argmax(dirs[:, 2])])}"
         )
+    return _far_warning(L, norm, dirs, asset_id)
+
+
+def _far_warning(L: np.ndarray, norm: float, dirs: np.ndarray, asset_id: str) -> str | None:
+    """The warning line for a light beyond FAR_ANGLE_DEG of every captured direction, else None."""
     far = _far_from_captured(L / norm, dirs)
-    if far is not None:
-        return f"--light {_fmt(L)} is {far:.0f} degrees from every captured light of {asset_id}: " \
-               "the render extrapolates the fit"
-    return None
+    if far is None:
+        return None
+    return f"--light {_fmt(L)} is {far:.0f} degrees from every captured light of {asset_id}: " \
+           "the render extrapolates the fit"
 
 
 def _far_from_captured(direction: np.ndarray, dirs: np.ndarray) -> float | None:
