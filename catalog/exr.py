@@ -1,6 +1,6 @@
 """OpenEXR files: parameter maps as named float channels, relit images as linear float RGB.
 
-Uses the OpenEXR 3 Python API (``OpenEXR.File``); see the project's STACK-NOTES for its traps:
+Uses the OpenEXR 3 Python API (``OpenEXR.File``), which has two traps:
 the constructor replaces the arrays of the dict it is given (we pass fresh copies), and channels
 named ``X.R``/``X.G``/``X.B`` come back merged unless read with ``separate_channels=True``.
 

@@ -31,9 +31,9 @@ Storage dtypes
 [0, 1] that is under 0.05 of an 8-bit grey level after sRGB encoding. A unit normal moves by about
 :math:`4 \cdot 10^{-4}` rad (renormalised on load), and the Phong lobe :math:`\cos^n\theta`, whose
 slope in :math:`\theta` is at most about :math:`\sqrt{n/e}`, amplifies that most for sharp lobes.
-Measured (tests/test_catalog_store.py, Lambert + Blinn-Phong, n from 5 to 200, ks up to 0.5, 25
-lights): RMS change 0.02 grey levels, worst pixel 0.73 (below one 8-bit step, against fit errors of
-several grey levels). ``shininess`` and every other float map (PTM/HSH coefficients, which can be
+``tests/test_catalog_store.py`` bounds the effect (Lambert + Blinn-Phong, n from 5 to 200, ks up
+to 0.5): below 0.05 grey levels RMS and under one 8-bit step at the worst pixel, against fit errors
+of several grey levels. ``shininess`` and every other float map (PTM/HSH coefficients, which can be
 large and are multiplied by large basis values) stay float32; integer and boolean maps (``lobe``)
 keep their dtype.
 

@@ -9,7 +9,8 @@ an extra pass over the painting. Two sources, both available after the PCA reduc
 
 - :func:`scale_bias_from_bounds`: the range every pixel's coefficient is known to lie in, from the
   per-feature extremes the PCA state tracks (``ResidualBasis.coeff_lo``/``coeff_hi``): nothing is
-  clamped. The default, because residual coefficients are heavy-tailed (measured below);
+  clamped. The default, because residual coefficients are heavy-tailed (a cast shadow is a large
+  coefficient on a few pixels), so a clamp costs more than a coarser step;
 - :func:`scale_bias_from_variances`: ``+-z * sqrt(variance_m)`` from the PCA itself (coefficients
   have mean 0 over the painting, by construction);
 - :func:`scale_bias_from_sample`: the range that minimises clamping plus rounding error on the
@@ -85,9 +86,8 @@ def scale_bias_from_variances(
     z : float, optional
         Clamp in standard deviations; default :data:`DEFAULT_Z` for ``bits`` (8 for 8 bits, 16
         for 16 bits). Residual coefficients are heavy-tailed (a cast shadow is a large
-        coefficient on a few pixels), and clamping them costs far more than a coarser step: on
-        the synthetic oil, 8-bit planes cost 0.62 grey levels at z = 5, 0.54 at z = 8, 0.81 at
-        z = 12; 16-bit planes 0.53 at z = 5 and under 0.005 from z = 8 on.
+        coefficient on a few pixels), and clamping them costs far more than a coarser step, so
+        ``z`` is wide; with 16 bits the step stays fine even so.
 
     Returns
     -------

@@ -429,8 +429,8 @@ def relight(
             img = img + prep.mean_at[0]
             coeffs = _coeff_block(asset, rs, cs, prep.k)
             if coeffs is not None:
-                # (C, k) @ (k, p): the long axis last is the shape BLAS is fast at (6-30x
-                # faster, measured, than (p, k) @ (k, C) with C = 3).
+                # (C, k) @ (k, p): the long axis last is the shape BLAS is fast at; (p, k) @ (k, C)
+                # with C = 3 leaves it a three-column output.
                 img = img + (prep.basis_at[:, 0, :].T @ coeffs.T).T
         if out is None:
             out = np.empty((h, w, img.shape[-1]), dtype=np.float32)

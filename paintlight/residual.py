@@ -9,8 +9,8 @@ The painting is processed in tiles, so PCA is a reduction: each tile contributes
 :class:`PCAState` (count, shifted first moment, shifted Gram matrix), states :meth:`PCAState.merge`
 in any order (Dask tree-reduces them; a refitted tile swaps its part), and
 :meth:`PCAState.finalize` diagonalises the covariance once. A second pass, :func:`project`, gives
-the per-pixel coefficients. For a few hundred features and millions of pixels this is exact and
-10-30x faster than incremental SVD (``../shared/STACK-NOTES.md``).
+the per-pixel coefficients. For a few hundred features and millions of pixels this is exact, and
+one Gram matrix per tile is much cheaper than an incremental SVD.
 
 How many components to keep is decided from the error the user sees: grey levels of the
 sRGB-encoded 8-bit image, measured on a uniform sample of pixels (:class:`PixelSample`,
@@ -45,17 +45,16 @@ DEFAULT_TARGET_RMS = 2.0
 #: default cap on residual components (``choose_components``)
 DEFAULT_MAX_COMPONENTS = 16
 
-# Rows per BLAS call in ``update``: float32 products summed over at most this many rows keep a
-# relative error near 1e-6 before the float64 accumulation (STACK-NOTES: 4e-7 measured).
+# Rows per BLAS call in ``update``: float32 products summed over at most this many rows keep the
+# relative error of each block near float32's epsilon before the float64 accumulation.
 _BLOCK_ROWS = 1 << 15
 
 
 def _gram(Y: np.ndarray) -> np.ndarray:
     """``Y^T Y`` as float64, the product formed by BLAS in ``Y``'s precision.
 
-    (``syrk``, which forms one triangle, measured no faster than this single-threaded; with two
-    BLAS threads on a loaded 2-core machine either is 5-10x slower: the pipeline's workers run
-    BLAS single-threaded.)
+    (``syrk``, which forms one triangle, is no faster than this single-threaded; the pipeline's
+    workers run BLAS single-threaded, because threads of several workers compete for the cores.)
     """
     return np.dot(Y.T, Y).astype(np.float64)
 

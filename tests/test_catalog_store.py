@@ -136,7 +136,7 @@ def test_float16_storage_costs_under_one_grey_level():
         worst = max(worst, float(np.abs(g_exact - g_stored).max()))
         sq += float(np.mean((g_exact - g_stored) ** 2))
     rms = (sq / len(lights)) ** 0.5
-    # measured 0.019 RMS and 0.73 worst: invisible next to fit errors of several grey levels
+    # invisible next to fit errors of several grey levels
     assert rms < 0.05 and worst < 1.0, (rms, worst)
     assert rms > 0.001  # the maps really went through float16
 

@@ -432,7 +432,7 @@ def test_rich_progress_draws_a_bar_per_stage():
 
 
 def test_two_workflow_runs_publishing_at_once_lose_nothing(oil, dome, tmp_path):
-    """Issue 6, concurrency: real ``workflow run`` processes publish at once while readers query.
+    """Concurrency: real ``workflow run`` processes publish at once while readers query.
 
     Two runs with the same settings on the same home must publish each capture exactly once (the
     work-area lock plus the re-check under it); two runs with different settings of the same

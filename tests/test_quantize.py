@@ -106,7 +106,7 @@ def oil():
 
 
 # The stand-in Lambertian model leaves every specular highlight in the residual, a harder case
-# than the paper's model (tests/test_render_oil.py holds the 0.5 grey-level bound for it):
+# than the paper's model (tests/test_render_oil.py holds the 0.5 grey-level bound for it):
 # the guaranteed range is wide here, so 8 bits cost up to a grey level.
 @pytest.mark.parametrize(
     "bits,rule,limit", [(8, "bounds", 1.0), (16, "bounds", 0.01), (8, "data", 0.5), (16, "variances", 0.05)]

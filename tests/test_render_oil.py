@@ -1,8 +1,8 @@
-"""On the synthetic oil (paintlight.synth) with the paper's model: the issue's accuracy claims.
+"""On the synthetic oil (paintlight.synth) with the paper's model: the accuracy it must reach.
 
 The oil is made with ``relief=3`` so that cast shadows (which the model does not explain) give the
 residual something to carry; at the default relief the paper model already fits to the noise.
-Held-out protocol of DESIGN.md: every 6th light from the 3rd held out (``metrics.holdout_split``).
+Held-out protocol of docs/evaluation.md: every 6th light from the 3rd held out (``metrics.holdout_split``).
 """
 
 from __future__ import annotations
@@ -78,8 +78,7 @@ def test_residual_beats_the_model_alone_on_held_out_lights(oil, oil_heldout):
     asset, model, _, stack, _, _, test = oil_heldout
     res = component_curve(asset, oil.lights[test], stack[:, test], model=model)
     rms = np.array(res["rms"])
-    # Measured: model alone 3.06, k = 8: 2.14, k = 16: 1.98 grey levels. The cast shadows are
-    # about a grey level of held-out error that interpolating the residual basis recovers.
+    # The cast shadows are held-out error that interpolating the residual basis recovers.
     assert rms[8] < res["model_only"] - 0.5
     assert rms[16] < rms[4] < res["model_only"]
 

@@ -1,4 +1,4 @@
-"""Issue 11's acceptance: the default asset predicts lights it never saw better than the classic fits.
+"""The default asset predicts lights it never saw better than the classic fits.
 
 Every number here comes from ``workflow.evaluate``, which builds each asset with the pipeline's own
 stages (ingest of the training lights, ``workflow run --serial``) and renders the published asset as

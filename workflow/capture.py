@@ -1,9 +1,9 @@
 """Captures on disk: the ``.lp`` light file, ``capture.toml``, validation, and the ingested store.
 
 A collection is a folder; each subfolder holding one ``.lp`` file is a capture whose folder name is
-its id (DESIGN.md). :func:`validate_capture` checks everything that can be checked without decoding
-pixels (the light file, the metadata, every image header, sizes, pixel limit, truncation) and
-returns a :class:`CaptureSpec`; :func:`open_capture` opens what ``workflow ingest`` wrote.
+its id (README.md, "A collection"). :func:`validate_capture` checks everything that can be checked
+without decoding pixels (the light file, the metadata, every image header, sizes, pixel limit,
+truncation) and returns a :class:`CaptureSpec`; :func:`open_capture` opens what ``workflow ingest`` wrote.
 
 Every problem is a :class:`paintlight.errors.InputError` naming the file (and the line, for
 ``.lp`` and ``capture.toml``) and the value that is wrong.
@@ -263,7 +263,7 @@ def toml_value(v) -> str:
 
 
 def parse_capture_toml(text: str, path: str = "capture.toml") -> dict:
-    """Parse and type-check ``capture.toml`` (all keys optional; see DESIGN.md).
+    """Parse and type-check ``capture.toml`` (all keys optional; README.md, "A collection").
 
     Raises
     ------

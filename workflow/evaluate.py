@@ -1,6 +1,6 @@
 """Held-out evaluation on the pipeline's own path: captures, splits, methods, runs, scores.
 
-The protocol (DESIGN.md "Evaluation protocol"): for each capture, hold out every 6th light starting
+The protocol (docs/evaluation.md): for each capture, hold out every 6th light starting
 at index 2 (``paintlight.metrics.holdout_split``). The training lights become a real capture
 folder in a temporary collection (symlinks to the training photographs and a ``.lp`` listing only
 them), which ``workflow.ingest.ingest_collection`` ingests into a temporary paintlight home exactly

@@ -3,7 +3,7 @@
 Every reader returns the file's own pixel values in its own dtype (``uint8``, ``uint16`` or
 ``float32``) as an ``(H, W, C)`` array with ``C`` 1 or 3 (alpha is dropped: a capture is lit
 reflectance, not compositing). Pillow is deliberately not used: it silently reads 16-bit RGB PNG
-and TIFF as 8-bit (STACK-NOTES). PNG and JPEG go through imagecodecs, TIFF through tifffile,
+and TIFF as 8-bit. PNG and JPEG go through imagecodecs, TIFF through tifffile,
 EXR through OpenEXR 3.
 
 Decompression bombs: :func:`read_header` reads only the header, and :func:`read_image` refuses any

@@ -1,6 +1,6 @@
 """Progress for ``workflow run``: the pipeline reports ``(stage, done, total)``; these draw it.
 
-The stage functions and the kernel know nothing of terminals (STYLE.md, item 10): the pipeline
+The stage functions and the kernel know nothing of terminals: the pipeline
 calls a plain callback, and the command picks how to show it: a rich bar per stage on a terminal,
 one log line per step otherwise, nothing with ``--silent``. Progress goes to standard error so
 standard output carries only the summary (and ``--json``).

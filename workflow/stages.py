@@ -105,8 +105,7 @@ _LUTS: dict = {}
 def _decode_lut(dtype: np.dtype, saturation: float, colorspace: str) -> np.ndarray:
     """``decode(min(v / saturation, 1))`` for every value ``v`` of an 8- or 16-bit dtype (cached).
 
-    Decoding by table costs one gather per sample instead of a power per sample (the sRGB curve
-    was a fifth of a tile's time outside the kernel).
+    Decoding by table costs one gather per sample instead of a power per sample.
     """
     from paintlight.color import decode
 
