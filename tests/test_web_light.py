@@ -135,19 +135,25 @@ def test_manifest_carries_the_representation(homes, case):
     assert json.loads(js[js.index("{"):js.rindex("}") + 1]) == man
 
 
-@pytest.mark.parametrize("case", ["dome-rbf", "oil-hsh3", "dome-rbf-16bit"])
-def test_level0_planes_are_the_stored_integers(homes, case):
+def _published(homes, case):
+    """The asset of ``case``, its bundle folder written by ``catalog publish``, and the manifest."""
     home, aid = homes(case)
     asset = load(home, aid)
     out = publish_cli(home, aid)
-    man = bundle.read_manifest(out)
+    return asset, out, bundle.read_manifest(out)
+
+
+def _level_integers(out, man, lvl: int, dtype) -> np.ndarray:
+    """A level's planes as the integers they encode (16-bit planes: high byte, then low byte)."""
+    b = read_level(out, man, lvl).astype(np.int64)
+    return b[..., 0::2] * 256 + b[..., 1::2] if dtype == np.uint16 else b
+
+
+@pytest.mark.parametrize("case", ["dome-rbf", "oil-hsh3", "dome-rbf-16bit"])
+def test_level0_planes_are_the_stored_integers(homes, case):
+    asset, out, man = _published(homes, case)
     stored = np.asarray(asset.params["planes"])
-    b = read_level(out, man, 0).astype(np.int64)
-    if stored.dtype == np.uint16:
-        got = b[..., 0::2] * 256 + b[..., 1::2]
-    else:
-        got = b
-    np.testing.assert_array_equal(got, stored)
+    np.testing.assert_array_equal(_level_integers(out, man, 0, stored.dtype), stored)
 
 
 def _box_mean_of_integers(q: np.ndarray) -> np.ndarray:
@@ -166,15 +172,11 @@ def _box_mean_of_integers(q: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("case", ["dome-rbf", "oil-hsh3", "dome-rbf-16bit"])
 def test_pyramid_level1_is_the_dequantised_mean_requantised(homes, case):
-    home, aid = homes(case)
-    asset = load(home, aid)
-    out = publish_cli(home, aid)
-    man = bundle.read_manifest(out)
+    asset, out, man = _published(homes, case)
     assert [(lv["height"], lv["width"]) for lv in man["levels"]][:2] == [
         asset.shape, ((asset.shape[0] + 1) // 2, (asset.shape[1] + 1) // 2)]
-    b = read_level(out, man, 1).astype(np.int64)
-    got = b[..., 0::2] * 256 + b[..., 1::2] if asset.params["planes"].dtype == np.uint16 else b
     stored = np.asarray(asset.params["planes"])
+    got = _level_integers(out, man, 1, stored.dtype)
     mean = _box_mean_of_integers(stored)
     tie = (mean - np.floor(mean)) == 0.5
     # the nearest integer to the exact mean; a mean halfway between two goes to either (which
