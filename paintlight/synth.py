@@ -496,6 +496,22 @@ def _finish(
     )
 
 
+def _lit_painting(
+    cid, seed, truth, lights, light_kind, width_mm, height_mm, *, title, medium, specular,
+    diffuse_roughness, **finish,
+) -> SynthCapture:
+    """Render ``truth`` at ``lights`` (with cast shadows) and finish it as capture ``cid``.
+
+    ``finish`` holds :func:`_finish`'s keywords (saturate_fraction, exposure, noise, file_format).
+    """
+    truth.update(specular=str(specular), diffuse_roughness=float(diffuse_roughness))
+    clean, shad = render_truth(truth, lights, light_kind=light_kind, return_shadow=True)
+    meta = {"title": title, "artist": "paintlight.synth", "year": 2026, "medium": medium}
+    return _finish(
+        cid, seed, clean, shad, truth, lights, light_kind, width_mm, height_mm, metadata=meta, **finish
+    )
+
+
 _OIL_PALETTE = np.array(
     [
         [0.05, 0.08, 0.38],  # ultramarine
@@ -591,29 +607,11 @@ def make_oil(
     shin = (20.0 + 180.0 * _lowfreq(_rng(seed, 6), H, W, 4)).astype(np.float32)
     _gild(_rng(seed, 7), kd, ks, shin, metallic, H, W)
     truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
-    truth.update(specular=str(specular), diffuse_roughness=float(diffuse_roughness))
     lights = arc_positions(n_lights, spread_deg, 1000.0)
-    clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
-    meta = {
-        "title": "Synthetic oil study with impasto",
-        "artist": "paintlight.synth",
-        "year": 2026,
-        "medium": "oil",
-    }
-    return _finish(
-        "oil",
-        seed,
-        clean,
-        shad,
-        truth,
-        lights,
-        "positions",
-        width_mm,
-        H * px,
-        saturate_fraction=0.02,
-        exposure=exposure,
-        noise=noise,
-        metadata=meta,
+    return _lit_painting(
+        "oil", seed, truth, lights, "positions", width_mm, H * px,
+        title="Synthetic oil study with impasto", medium="oil", specular=specular,
+        diffuse_roughness=diffuse_roughness, saturate_fraction=0.02, exposure=exposure, noise=noise,
         file_format="png8",
     )
 
@@ -661,31 +659,12 @@ def make_watercolour(
     shin = np.ones((H, W), np.float32)
     _gild(_rng(seed, 22), kd, ks, shin, metallic, H, W)
     truth = _truth(kd, ks, shin, hgt, px)
-    truth.update(specular=str(specular), diffuse_roughness=float(diffuse_roughness))
     lights = dome_positions(n_lights, spread_deg, 900.0, n_rings=3)
-    clean, shad = render_truth(truth, lights, light_kind="positions", return_shadow=True)
-    meta = {
-        "title": "Synthetic watercolour washes",
-        "artist": "paintlight.synth",
-        "year": 2026,
-        "medium": "watercolour",
-    }
-    sat = 0.0 if metallic <= 0 else 0.01
-    return _finish(
-        "watercolour",
-        seed,
-        clean,
-        shad,
-        truth,
-        lights,
-        "positions",
-        width_mm,
-        H * px,
-        saturate_fraction=sat,
-        exposure=exposure,
-        noise=noise,
-        metadata=meta,
-        file_format="jpeg",
+    return _lit_painting(
+        "watercolour", seed, truth, lights, "positions", width_mm, H * px,
+        title="Synthetic watercolour washes", medium="watercolour", specular=specular,
+        diffuse_roughness=diffuse_roughness, saturate_fraction=0.0 if metallic <= 0 else 0.01,
+        exposure=exposure, noise=noise, file_format="jpeg",
     )
 
 
@@ -737,29 +716,11 @@ def make_dome(
     shin = (10.0 + 30.0 * _lowfreq(_rng(seed, 34), H, W, 4)).astype(np.float32)
     _gild(_rng(seed, 35), kd, ks, shin, metallic, H, W)
     truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
-    truth.update(specular=str(specular), diffuse_roughness=float(diffuse_roughness))
     lights = dome_directions(n_lights, spread_deg, 4)
-    clean, shad = render_truth(truth, lights, light_kind="directions", return_shadow=True)
-    meta = {
-        "title": "Synthetic gilded tempera panel",
-        "artist": "paintlight.synth",
-        "year": 2026,
-        "medium": "tempera",
-    }
-    return _finish(
-        "dome",
-        seed,
-        clean,
-        shad,
-        truth,
-        lights,
-        "directions",
-        width_mm,
-        H * px,
-        saturate_fraction=0.015,
-        exposure=exposure,
-        noise=noise,
-        metadata=meta,
+    return _lit_painting(
+        "dome", seed, truth, lights, "directions", width_mm, H * px,
+        title="Synthetic gilded tempera panel", medium="tempera", specular=specular,
+        diffuse_roughness=diffuse_roughness, saturate_fraction=0.015, exposure=exposure, noise=noise,
         file_format="tiff16",
     )
 
