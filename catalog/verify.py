@@ -235,15 +235,20 @@ def print_summary(s: dict, count: int, noun: str) -> None:
     )
 
 
+#: ``--progress/--no-progress`` of both verify commands; unset means "when stderr is a terminal"
+progress_option = click.option(
+    "--progress/--no-progress",
+    default=None,
+    callback=lambda ctx, param, value: sys.stderr.isatty() if value is None else value,
+    help="Progress on standard error (default: when it is a terminal).",
+)
+
+
 @click.command("verify")
 @click.argument("asset_ids", nargs=-1)
 @click.option("--version", "version", default=None, metavar="V", help="Only this version (one asset id).")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-@click.option(
-    "--progress/--no-progress",
-    default=None,
-    help="Progress on standard error (default: when it is a terminal).",
-)
+@progress_option
 @home_option
 def verify(asset_ids, version, as_json, progress, home):
     """Check every chunk of every version (or the named ones) and the catalog database.
@@ -253,8 +258,6 @@ def verify(asset_ids, version, as_json, progress, home):
     anything is damaged, 0 when everything is whole. Damage is recorded: `catalog show` marks the
     version, and `workflow run` publishes a new version from the capture.
     """
-    if progress is None:
-        progress = sys.stderr.isatty()
     report = verify_catalog(resolve_home(home), asset_ids, version, progress=progress)
     if as_json:
         click.echo(json.dumps(report, indent=2))

@@ -22,6 +22,7 @@ from pathlib import Path
 import click
 
 from catalog.cliutil import home_option, resolve_home
+from catalog.verify import progress_option
 
 
 def verify_captures(home, ids=(), progress: bool = False) -> dict:
@@ -89,11 +90,7 @@ def verify_captures(home, ids=(), progress: bool = False) -> dict:
 @click.command("verify")
 @click.argument("capture_ids", nargs=-1)
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-@click.option(
-    "--progress/--no-progress",
-    default=None,
-    help="Progress on standard error (default: when it is a terminal).",
-)
+@progress_option
 @home_option
 def verify(capture_ids, as_json, progress, home):
     """Check every chunk of every ingested capture store (or the named ones).
@@ -104,8 +101,6 @@ def verify(capture_ids, as_json, progress, home):
     """
     from catalog.verify import print_entry, print_summary
 
-    if progress is None:
-        progress = sys.stderr.isatty()
     report = verify_captures(resolve_home(home), capture_ids, progress=progress)
     if as_json:
         click.echo(json.dumps(report, indent=2))
