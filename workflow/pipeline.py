@@ -134,14 +134,12 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
         Called as each stage starts (tests use it to interrupt a run at a known point).
     """
     cap = plan.capture
-    job = plan.job
     t0 = time.perf_counter()
     existing = up_to_date(catalog, cap, plan.settings_hash)
     if existing is not None:
         return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels,
                              run_key=plan.run_key)
-    home = Path(catalog.home)
-    work = Path(job.work_url)
+    work = Path(plan.job.work_url)
     lock = RunLock(work / "lock")
     if not lock.acquire():
         return CaptureResult(cap.id, "busy", pixels=cap.n_pixels, run_key=plan.run_key)
@@ -151,145 +149,176 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
         if existing is not None:
             return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels,
                                  run_key=plan.run_key)
-        clean_dead_runs(home, cap.id, plan.run_key, catalog)
-        meta = read_run_json(work)
-        # staging folders of a dead attempt of this same run are never reused: the project stage
-        # is cheap and rewriting it avoids trusting chunks a killed process may have half-written
-        discard_stagings(catalog, meta.get("stagings", []))
-        prepare_work(
-            {"capture": cap, "settings": job.settings, "tile_size": job.tile_size,
-             "param_shapes": job.param_shapes, "param_dtypes": job.param_dtypes},
-            work,
-        )
-        meta = {"capture": cap.id, "revision": cap.revision, "settings": job.settings.record(),
-                "tile": job.tile_size, "stagings": []}
-        write_run_json(work, meta)
-
-        light = job.settings.light_family
-        # 1-2: fit (or observe) every tile, reduce the partial states on the cluster
-        stage = f"{cap.id}: fit"
-        if on_stage:
-            on_stage("fit")
-        tile_fn = observe_tile if light else fit_tile
-        total: TilePartial = executor.map_reduce(stage, tile_fn, (job,), list(plan.tiles), merge_partials,
-                                                 progress)
-
-        # 3: the representation (light family) or residual basis (paper family), plane mapping
-        if on_stage:
-            on_stage("finalize")
-        K, C = cap.n_lights, cap.channels
-        if light:
-            fin = finalize_light(total, cap, job.settings)
-            planes_dtype = np.dtype(np.uint8 if job.settings.coeff_bits == 8 else np.uint16)
-            staging = catalog.create_staging(
-                cap.id, shape=(cap.height, cap.width), model=job.settings.model,
-                param_shapes={"planes": (fin.n_planes,)}, channels=C, n_lights=K, n_components=0,
-                coeff_bits=job.settings.coeff_bits, tile=job.tile_size, param_dtypes={"planes": planes_dtype},
-            )
-        else:
-            fin = finalize(total, cap, job.settings)
-            staging = catalog.create_staging(
-                cap.id, shape=(cap.height, cap.width), model=job.settings.model,
-                param_shapes=job.param_shapes, channels=C, n_lights=K, n_components=fin.k,
-                coeff_bits=job.settings.coeff_bits, tile=job.tile_size,
-                param_dtypes={k: np.dtype(v) for k, v in job.param_dtypes.items()},
-            )
-        meta["stagings"].append(str(Path(staging).resolve()))
-        write_run_json(work, meta)
-
-        # 4: project (encode)
-        stage = f"{cap.id}: project"
-        if on_stage:
-            on_stage("project")
-        staging_url = str(Path(staging).resolve())
-        if light:
-            lproj = LightProjection(encoder=fin.encoder, bits=job.settings.coeff_bits, scale=fin.scale,
-                                    bias=fin.bias, staging_url=staging_url)
-            executor.map_reduce(stage, encode_tile, (job, lproj), list(plan.tiles), merge_project, progress)
-        else:
-            proj = Projection(basis=fin.basis, k=fin.k, bits=job.settings.coeff_bits, scale=fin.scale,
-                              bias=fin.bias, staging_url=staging_url)
-            executor.map_reduce(stage, project_tile, (job, proj), list(plan.tiles), merge_project, progress)
-
-        # 5: publish
-        if on_stage:
-            on_stage("publish")
-        seconds = time.perf_counter() - t0
-        light_dirs = cap.nominal_dirs()
-        from paintlight.geometry import rig_kind
-
-        asset_meta = {
-            "model": job.settings.model,
-            "light_dirs": light_dirs,
-            "light_kind": cap.light_kind,
-            "light_positions_mm": np.asarray(cap.lights) if cap.light_kind == "positions" else None,
-            "rig": rig_kind(light_dirs),
-            "width_mm": cap.width_mm,
-            "height_mm": cap.height_mm,
-            "camera_mm": None if cap.camera_mm is None else np.asarray(cap.camera_mm),
-            "colorspace": cap.colorspace,
-            "metadata": cap.metadata,
-        }
-        metrics = {
-            "fit_rms": fin.fit_rms,
-            "fit_seconds": seconds,
-            "kernel_seconds": total.kernel_seconds,
-            "tile_seconds": total.tile_seconds,
-            "pixels": cap.n_pixels,
-            "pixels_per_second": cap.n_pixels / max(seconds, 1e-9),
-            "converged_fraction": total.n_converged / max(total.n_pixels, 1),
-            "saturated_fraction": total.n_saturated / max(total.n_pixels * K * C, 1),
-            "tiles": total.n_tiles,
-            "tiles_fitted": total.n_fitted,
-            "tiles_reused": total.n_reused,
-            "sample_pixels": len(total.sample),
-        }
-        if light:
-            asset_meta.update(light_meta(fin))
-            metrics.update(heldout_rms=fin.heldout_rms,
-                           heldout_psnr=float(20 * np.log10(255.0 / max(fin.heldout_rms, 1e-9))),
-                           representation=fin.choice["representation"], planes=fin.n_planes,
-                           target_reached=fin.choice["target_reached"],
-                           validation_pixels=fin.choice["validation_pixels"])
-            n_components = fin.n_planes
-            model_rms = None
-        else:
-            res_mean, res_basis = fin.basis.for_asset(K, C, fin.k)
-            asset_meta.update(residual_mean=res_mean, residual_basis=res_basis if fin.k else None,
-                              coeff_scale=fin.scale, coeff_bias=fin.bias)
-            metrics.update(model_rms=fin.model_rms, rms_by_components=fin.curve)
-            if fin.heldout_rms is not None:
-                metrics.update(heldout_rms=fin.heldout_rms,
-                               heldout_psnr=float(20 * np.log10(255.0 / max(fin.heldout_rms, 1e-9))))
-            n_components = fin.k
-            model_rms = fin.model_rms
-        record = {
-            "settings": job.settings.record(),
-            "settings_hash": plan.settings_hash,
-            "capture_revision": cap.revision,
-            "inputs": dict(cap.inputs),
-            "metadata": cap.metadata,
-            "metrics": metrics,
-            "provenance": _provenance(cap, plan, executor),
-        }
-        version = catalog.publish(cap.id, staging, asset_meta, record)
-        bpp = catalog.get(cap.id, version).metrics.bytes_per_pixel
+        version, total, fin, metrics = _fit_and_publish(plan, executor, catalog, progress,
+                                                        on_stage or (lambda name: None), t0)
         lock.release()
         shutil.rmtree(work, ignore_errors=True)
         with contextlib.suppress(OSError):
             work.parent.rmdir()
-        return CaptureResult(
-            cap.id, "published", version=version, pixels=cap.n_pixels, seconds=seconds, fit_rms=fin.fit_rms,
-            model_rms=model_rms, bytes_per_pixel=bpp, components=n_components, tiles=total.n_tiles,
-            tiles_fitted=total.n_fitted, tiles_reused=total.n_reused, kernel_seconds=total.kernel_seconds,
-            tile_seconds=total.tile_seconds,
-            run_key=plan.run_key,
-            heldout_rms=metrics.get("heldout_rms"),
-            representation=metrics.get("representation", job.settings.model),
-            target_reached=metrics.get("target_reached"),
-        )
+        return _published_result(plan, catalog, version, total, fin, metrics)
     finally:
         lock.release()
+
+
+def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t0: float):
+    """Stages 1-5 of one capture under its lock: ``(version, merged partial, finalized, metrics)``."""
+    cap, job = plan.capture, plan.job
+    work = Path(job.work_url)
+    clean_dead_runs(Path(catalog.home), cap.id, plan.run_key, catalog)
+    meta = _start_work(catalog, job, work)
+    light = job.settings.light_family
+    # 1-2: fit (or observe) every tile, reduce the partial states on the cluster
+    on_stage("fit")
+    total: TilePartial = executor.map_reduce(f"{cap.id}: fit", observe_tile if light else fit_tile, (job,),
+                                             list(plan.tiles), merge_partials, progress)
+    # 3: the representation (light family) or residual basis (paper family), plane mapping
+    on_stage("finalize")
+    fin, staging = _finalize_and_stage(catalog, job, total)
+    meta["stagings"].append(str(Path(staging).resolve()))
+    write_run_json(work, meta)
+    # 4: project (encode)
+    on_stage("project")
+    fn, proj = _projection(job, fin, str(Path(staging).resolve()))
+    executor.map_reduce(f"{cap.id}: project", fn, (job, proj), list(plan.tiles), merge_project, progress)
+    # 5: publish
+    on_stage("publish")
+    seconds = time.perf_counter() - t0
+    asset_meta, metrics = _asset_meta(cap, job, fin), _metrics(cap, job, total, fin, seconds)
+    record = {
+        "settings": job.settings.record(),
+        "settings_hash": plan.settings_hash,
+        "capture_revision": cap.revision,
+        "inputs": dict(cap.inputs),
+        "metadata": cap.metadata,
+        "metrics": metrics,
+        "provenance": _provenance(cap, plan, executor),
+    }
+    return catalog.publish(cap.id, staging, asset_meta, record), total, fin, metrics
+
+
+def _start_work(catalog, job, work: Path) -> dict:
+    """Discard a dead attempt's stagings, make the work zarr (unless resumed), write ``run.json``."""
+    # staging folders of a dead attempt of this same run are never reused: the project stage
+    # is cheap and rewriting it avoids trusting chunks a killed process may have half-written
+    discard_stagings(catalog, read_run_json(work).get("stagings", []))
+    prepare_work(
+        {"capture": job.capture, "settings": job.settings, "tile_size": job.tile_size,
+         "param_shapes": job.param_shapes, "param_dtypes": job.param_dtypes},
+        work,
+    )
+    meta = {"capture": job.capture.id, "revision": job.capture.revision, "settings": job.settings.record(),
+            "tile": job.tile_size, "stagings": []}
+    write_run_json(work, meta)
+    return meta
+
+
+def _finalize_and_stage(catalog, job, total: TilePartial):
+    """Stage 3 and the staging version it sizes: ``(finalized, staging path)``."""
+    cap = job.capture
+    K, C = cap.n_lights, cap.channels
+    if job.settings.light_family:
+        fin = finalize_light(total, cap, job.settings)
+        planes_dtype = np.dtype(np.uint8 if job.settings.coeff_bits == 8 else np.uint16)
+        staging = catalog.create_staging(
+            cap.id, shape=(cap.height, cap.width), model=job.settings.model,
+            param_shapes={"planes": (fin.n_planes,)}, channels=C, n_lights=K, n_components=0,
+            coeff_bits=job.settings.coeff_bits, tile=job.tile_size, param_dtypes={"planes": planes_dtype},
+        )
+    else:
+        fin = finalize(total, cap, job.settings)
+        staging = catalog.create_staging(
+            cap.id, shape=(cap.height, cap.width), model=job.settings.model,
+            param_shapes=job.param_shapes, channels=C, n_lights=K, n_components=fin.k,
+            coeff_bits=job.settings.coeff_bits, tile=job.tile_size,
+            param_dtypes={k: np.dtype(v) for k, v in job.param_dtypes.items()},
+        )
+    return fin, staging
+
+
+def _projection(job, fin, staging_url: str):
+    """The stage-4 function of the run's family and its constant argument."""
+    bits = job.settings.coeff_bits
+    if job.settings.light_family:
+        return encode_tile, LightProjection(encoder=fin.encoder, bits=bits, scale=fin.scale, bias=fin.bias,
+                                            staging_url=staging_url)
+    return project_tile, Projection(basis=fin.basis, k=fin.k, bits=bits, scale=fin.scale, bias=fin.bias,
+                                    staging_url=staging_url)
+
+
+def _asset_meta(cap: CaptureInfo, job, fin) -> dict:
+    """The non-tile fields of the asset (``catalog.store.finish_staging``)."""
+    from paintlight.geometry import rig_kind
+
+    light_dirs = cap.nominal_dirs()
+    meta = {
+        "model": job.settings.model,
+        "light_dirs": light_dirs,
+        "light_kind": cap.light_kind,
+        "light_positions_mm": np.asarray(cap.lights) if cap.light_kind == "positions" else None,
+        "rig": rig_kind(light_dirs),
+        "width_mm": cap.width_mm,
+        "height_mm": cap.height_mm,
+        "camera_mm": None if cap.camera_mm is None else np.asarray(cap.camera_mm),
+        "colorspace": cap.colorspace,
+        "metadata": cap.metadata,
+    }
+    if job.settings.light_family:
+        meta.update(light_meta(fin))
+    else:
+        res_mean, res_basis = fin.basis.for_asset(cap.n_lights, cap.channels, fin.k)
+        meta.update(residual_mean=res_mean, residual_basis=res_basis if fin.k else None,
+                    coeff_scale=fin.scale, coeff_bias=fin.bias)
+    return meta
+
+
+def _metrics(cap: CaptureInfo, job, total: TilePartial, fin, seconds: float) -> dict:
+    """The version's ``metrics`` record: accuracy, time, counts, and the family's own figures."""
+    K, C = cap.n_lights, cap.channels
+    metrics = {
+        "fit_rms": fin.fit_rms,
+        "fit_seconds": seconds,
+        "kernel_seconds": total.kernel_seconds,
+        "tile_seconds": total.tile_seconds,
+        "pixels": cap.n_pixels,
+        "pixels_per_second": cap.n_pixels / max(seconds, 1e-9),
+        "converged_fraction": total.n_converged / max(total.n_pixels, 1),
+        "saturated_fraction": total.n_saturated / max(total.n_pixels * K * C, 1),
+        "tiles": total.n_tiles,
+        "tiles_fitted": total.n_fitted,
+        "tiles_reused": total.n_reused,
+        "sample_pixels": len(total.sample),
+    }
+    if job.settings.light_family:
+        metrics.update(heldout_rms=fin.heldout_rms,
+                       heldout_psnr=float(20 * np.log10(255.0 / max(fin.heldout_rms, 1e-9))),
+                       representation=fin.choice["representation"], planes=fin.n_planes,
+                       target_reached=fin.choice["target_reached"],
+                       validation_pixels=fin.choice["validation_pixels"])
+    else:
+        metrics.update(model_rms=fin.model_rms, rms_by_components=fin.curve)
+        if fin.heldout_rms is not None:
+            metrics.update(heldout_rms=fin.heldout_rms,
+                           heldout_psnr=float(20 * np.log10(255.0 / max(fin.heldout_rms, 1e-9))))
+    return metrics
+
+
+def _published_result(plan: CapturePlan, catalog, version: int, total: TilePartial, fin,
+                      m: dict) -> CaptureResult:
+    """The summary row of a capture just published as ``version`` with metrics ``m``."""
+    cap = plan.capture
+    light = plan.job.settings.light_family
+    return CaptureResult(
+        cap.id, "published", version=version, pixels=cap.n_pixels, seconds=m["fit_seconds"],
+        fit_rms=fin.fit_rms, model_rms=None if light else fin.model_rms,
+        bytes_per_pixel=catalog.get(cap.id, version).metrics.bytes_per_pixel,
+        components=fin.n_planes if light else fin.k, tiles=total.n_tiles,
+        tiles_fitted=total.n_fitted, tiles_reused=total.n_reused, kernel_seconds=total.kernel_seconds,
+        tile_seconds=total.tile_seconds,
+        run_key=plan.run_key,
+        heldout_rms=m.get("heldout_rms"),
+        representation=m.get("representation", plan.job.settings.model),
+        target_reached=m.get("target_reached"),
+    )
 
 
 # ------------------------------------------------------------------------------------ a whole home
