@@ -63,13 +63,11 @@ matches the zoom and that are on screen.
 from __future__ import annotations
 
 import base64
-import collections
 import io
 import json
 import os
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -691,20 +689,10 @@ def write_bundle(
     if staging.exists():
         shutil.rmtree(staging)
     staging.mkdir()
-    # tiles are PNG-encoded side by side (Pillow's encoder releases the GIL); a few in flight
-    threads = max(1, min(8, os.cpu_count() or 1))
-    encoders = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="bundle-png")
-    in_flight: collections.deque = collections.deque()
     try:
-        def encode_tile(lvl, r, c, planes):
+        def write_tile(lvl, r, c, planes):  # planes: the tile's encoded bytes
             js = _png_js(f"{lvl}/{r}_{c}", planes, n_layers, compress_level)
             (staging / "tiles" / str(lvl) / f"{r}_{c}.js").write_bytes(js)
-
-        def write_tile(lvl, r, c, planes):  # planes: the tile's encoded bytes
-            # a copy: the level writer reuses its buffers once this call returns
-            in_flight.append(encoders.submit(encode_tile, lvl, r, c, np.array(planes, copy=True)))
-            while len(in_flight) > 4 * threads:
-                in_flight.popleft().result()
 
         write_tile.tile = tile
         writers = None
@@ -719,8 +707,6 @@ def write_bundle(
             if progress is not None:
                 progress("publish", min(H, r0 + step), H)
         writers.finish()
-        while in_flight:
-            in_flight.popleft().result()
         text = json.dumps(man, separators=(",", ":"), allow_nan=False)
         (staging / "manifest.json").write_text(text + "\n", encoding="utf-8")
         (staging / "manifest.js").write_text(f"window.PAINTLIGHT_MANIFEST = {text};\n", encoding="utf-8")
@@ -734,12 +720,8 @@ def write_bundle(
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
-        # no encoder may still be writing into the staging folder when it is removed
-        encoders.shutdown(wait=True, cancel_futures=True)
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    finally:
-        encoders.shutdown(wait=True)
     return man
 
 

@@ -235,26 +235,25 @@ def render_file(
         ``png``: 8-bit, encoded for ``asset.colorspace`` (``render_display``); ``exr``: linear float32
         ``R, G, B`` (or ``Y``) channels with ``attributes`` in the header.
     """
+    from catalog.exr import ExrStripWriter, image_channels
     from paintlight import render
     from paintlight.color import encode, to_uint8
 
     H, W = asset.shape
+
+    def band_rows(band: tuple[int, int]):
+        img = render.relight(asset, light, rows=slice(*band))  # (h, W, C) linear
+        return to_uint8(encode(img, asset.colorspace)) if kind == "png" else image_channels(img)
+
     writer = None
     try:
-        for r0, r1 in bands(H, W, band_pixels):
-            img = render.relight(asset, light, rows=slice(r0, r1))  # (h, W, C) linear
+        for (_, r1), rows in prefetched(band_rows, list(bands(H, W, band_pixels))):
             if writer is None:
-                C = img.shape[2]
                 if kind == "png":
-                    writer = PngStripWriter(path, W, H, 3 if C == 3 else 1)
+                    writer = PngStripWriter(path, W, H, rows.shape[2])
                 else:
-                    from catalog.exr import ExrStripWriter, image_channels
-
-                    writer = ExrStripWriter(path, list(image_channels(img[:1])), W, H, attributes)
-            if kind == "png":
-                writer.write_rows(to_uint8(encode(img, asset.colorspace)))
-            else:
-                writer.write_rows(image_channels(img))
+                    writer = ExrStripWriter(path, list(rows), W, H, attributes)
+            writer.write_rows(rows)
             progress("render", r1, H)
         writer.close()
     except BaseException:
