@@ -193,10 +193,16 @@ def kernel_rates(repeats: int = 3) -> dict:
 PAPER_FIT_PIXELS = 16384
 
 
-def run(out: Path, quick: bool = False) -> dict:
+def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "paper")) -> dict:
+    """Time ingest + run at every size; ``models``: the default (``auto``) and/or ``paper``.
+
+    A run with ``models=("paper",)`` replaces the paper rows of an existing ``throughput.json`` in
+    ``out`` and keeps its default rows (so the paper model can be measured again alone).
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sizes = QUICK_SIZES_MP if quick else SIZES_MP
+    load_before = os.getloadavg()
     env = {k: v for k, v in os.environ.items() if k != "PAINTLIGHT_HOME"}
     rows = []
     with tempfile.TemporaryDirectory(prefix="paintlight-throughput-") as tmp:
@@ -204,8 +210,8 @@ def run(out: Path, quick: bool = False) -> dict:
         for mp in sizes:
             coll = write_collection(tmp / f"coll{mp:g}", mp)
             (cid,) = [p.name for p in coll.iterdir()]
-            models = ["auto"] + (["paper"] if mp in sizes[:2] else [])
-            for model in models:
+            todo = [m for m in models if m == "auto" or (m == "paper" and mp in sizes[:2])]
+            for model in todo:
                 for workers in (1, 2):
                     home = tmp / f"home-{mp:g}-{model}-{workers}"
                     ing = timed([_bin("workflow"), "ingest", str(coll), "--home", str(home)], env)
@@ -228,17 +234,25 @@ def run(out: Path, quick: bool = False) -> dict:
                           f"{res['seconds']:.1f} s, {row['ingest_and_run_px_per_s']:,.0f} px/s end to end",
                           file=sys.stderr, flush=True)
                     shutil.rmtree(home, ignore_errors=True)
+    kept = []
+    if "auto" not in models and (out / "throughput.json").exists():
+        previous = json.loads((out / "throughput.json").read_text())["rows"]
+        kept = [r for r in previous if r["model"] not in models]
+    rows = kept + rows
     ratios = {}
     for mp in sizes:
         sel = {(r["model"], r["workers"]): r for r in rows if abs(r["megapixels"] - mp) / mp < 0.05}
         if ("auto", 1) in sel and ("auto", 2) in sel:
             ratios[f"{mp:g}MP_two_workers_vs_one"] = (sel[("auto", 1)]["run_seconds"]
                                                       / sel[("auto", 2)]["run_seconds"])
+            e2e = {w: sel[("auto", w)]["ingest_and_run_px_per_s"] for w in (1, 2)}
+            ratios[f"{mp:g}MP_two_workers_vs_one_end_to_end"] = e2e[2] / e2e[1]
         if ("paper", 2) in sel and ("auto", 2) in sel:
             ratios[f"{mp:g}MP_paper_vs_default_rate"] = (sel[("paper", 2)]["run_px_per_s"]
                                                         / sel[("auto", 2)]["run_px_per_s"])
     result = {"rows": rows, "ratios": ratios, "kernel": kernel_rates(),
-              "machine": {"cpus": os.cpu_count(), "load_average": os.getloadavg()}}
+              "machine": {"cpus": os.cpu_count(), "load_average_before": load_before,
+                          "load_average": os.getloadavg()}}
     (out / "throughput.json").write_text(json.dumps(result, indent=2))
     _chart(rows, out / "throughput.png")
     return result
@@ -278,8 +292,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("-o", "--out", default="bench-results")
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--models", nargs="+", choices=["auto", "paper"], default=["auto", "paper"],
+                        help="paper alone replaces the paper rows of an existing record")
     args = parser.parse_args(argv)
-    run(Path(args.out), quick=args.quick)
+    run(Path(args.out), quick=args.quick, models=tuple(args.models))
     return 0
 
 
