@@ -34,6 +34,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench.scale import finish_time_memory_chart
 from bench.throughput import timed
 
 N_LIGHTS = 24
@@ -170,20 +171,10 @@ def _chart(report: dict, path: Path) -> None:
         mp = [p[0] for p in pts]
         ax_t.plot(mp, [r["seconds_per_mp"] for _, r in pts], "o-", label=label)
         ax_m.plot(mp, [max([r["main_peak_mb"], *r["worker_peaks_mb"]]) for _, r in pts], "o-", label=label)
-    ax_m.axhline(report["rss_target_mb"], color="r", lw=0.8, label="1.5 GB target")
-    for ax, ylabel in ((ax_t, "seconds per megapixel"), (ax_m, "peak RSS of any process (MB)")):
-        ax.set_xscale("log")
-        ax.set_xlabel("megapixels")
-        ax.set_ylabel(ylabel)
-        ax.grid(True, which="both", alpha=0.3)
-    ax_m.set_ylim(0, max(report["rss_target_mb"] * 1.1, ax_m.get_ylim()[1]))
-    ax_t.legend(fontsize=7)
-    ax_m.legend(fontsize=7)
-    fig.suptitle(f"{report['lights']}-light synthetic capture, ingest to publish, default settings, "
-                 f"{report['cpus']} cores: each command in its own process")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    finish_time_memory_chart(fig, ax_t, ax_m, report["rss_target_mb"], path,
+                             f"{report['lights']}-light synthetic capture, ingest to publish, default "
+                             f"settings, {report['cpus']} cores: each command in its own process",
+                             memory_label="peak RSS of any process (MB)")
 
 
 def main(argv=None) -> int:

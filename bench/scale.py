@@ -224,17 +224,26 @@ def _chart(report: dict, path: Path) -> None:
         ax_t.plot(mp, [f["seconds_per_mp"] for f in report["fit"]], "s--k", label="fit (2 workers)")
         ax_m.plot(mp, [f["main_peak_rss_mb"] for f in report["fit"]], "s--k", label="fit: main")
         ax_m.plot(mp, [max(f["worker_peak_rss_mb"]) for f in report["fit"]], "^:k", label="fit: worst worker")
-    ax_m.axhline(report["rss_target_mb"], color="r", lw=0.8, label="1.5 GB target")
-    for ax, ylabel in ((ax_t, "seconds per megapixel"), (ax_m, "peak RSS (MB)")):
+    finish_time_memory_chart(fig, ax_t, ax_m, report["rss_target_mb"], path,
+                             f"{report['lights']}-light paper asset, {report['components']} components, "
+                             f"{report['cpus']} cores: each command in its own process")
+
+
+def finish_time_memory_chart(fig, ax_t, ax_m, rss_target_mb: float, path: Path, title: str,
+                             memory_label: str = "peak RSS (MB)") -> None:
+    """Axes, target line, legends and title of a seconds-per-MP / peak-memory chart; saves it."""
+    import matplotlib.pyplot as plt
+
+    ax_m.axhline(rss_target_mb, color="r", lw=0.8, label="1.5 GB target")
+    for ax, ylabel in ((ax_t, "seconds per megapixel"), (ax_m, memory_label)):
         ax.set_xscale("log")
         ax.set_xlabel("megapixels")
         ax.set_ylabel(ylabel)
         ax.grid(True, which="both", alpha=0.3)
-    ax_m.set_ylim(0, max(report["rss_target_mb"] * 1.1, ax_m.get_ylim()[1]))
+    ax_m.set_ylim(0, max(rss_target_mb * 1.1, ax_m.get_ylim()[1]))
     ax_t.legend(fontsize=7)
     ax_m.legend(fontsize=7)
-    fig.suptitle(f"{report['lights']}-light paper asset, {report['components']} components, "
-                 f"{report['cpus']} cores: each command in its own process")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
