@@ -196,8 +196,8 @@ PAPER_FIT_PIXELS = 16384
 def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "paper")) -> dict:
     """Time ingest + run at every size; ``models``: the default (``auto``) and/or ``paper``.
 
-    A run with ``models=("paper",)`` replaces the paper rows of an existing ``throughput.json`` in
-    ``out`` and keeps its default rows (so the paper model can be measured again alone).
+    A run of one model replaces that model's rows of an existing ``throughput.json`` in ``out``
+    and keeps the other's (so either can be measured again alone).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -235,7 +235,7 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
                           file=sys.stderr, flush=True)
                     shutil.rmtree(home, ignore_errors=True)
     kept = []
-    if "auto" not in models and (out / "throughput.json").exists():
+    if set(models) != {"auto", "paper"} and (out / "throughput.json").exists():
         previous = json.loads((out / "throughput.json").read_text())["rows"]
         kept = [r for r in previous if r["model"] not in models]
     rows = kept + rows
@@ -293,7 +293,7 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--out", default="bench-results")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--models", nargs="+", choices=["auto", "paper"], default=["auto", "paper"],
-                        help="paper alone replaces the paper rows of an existing record")
+                        help="one model alone replaces its rows of an existing record")
     args = parser.parse_args(argv)
     run(Path(args.out), quick=args.quick, models=tuple(args.models))
     return 0
