@@ -193,6 +193,36 @@ def kernel_rates(repeats: int = 3) -> dict:
 PAPER_FIT_PIXELS = 16384
 
 
+def _gram_loop(_=None) -> float:
+    """Seconds for a fixed single-thread numpy workload (tile-sized Gram products)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        X = np.random.default_rng(0).random((65536, 129), dtype=np.float32)
+        t0 = time.perf_counter()
+        for _ in range(20):
+            X.T @ X
+            X * np.float32(2.0)
+        return time.perf_counter() - t0
+
+
+def parallel_ceiling() -> float:
+    """How much faster two processes get through two copies of a workload than one process (<= 2).
+
+    The machine is shared: when other jobs hold a core, a second worker cannot give 2x, and the
+    pipeline's worker ratio is only meaningful against this ceiling measured in the same run.
+    """
+    import multiprocessing
+
+    one = _gram_loop()
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        pool.map(_gram_loop, [0, 1])  # started and warm: the timed map is the work alone
+        t0 = time.perf_counter()
+        pool.map(_gram_loop, [0, 1])
+        two = time.perf_counter() - t0
+    return 2 * one / two
+
+
 def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "paper")) -> dict:
     """Time ingest + run at every size; ``models``: the default (``auto``) and/or ``paper``.
 
@@ -203,6 +233,7 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
     out.mkdir(parents=True, exist_ok=True)
     sizes = QUICK_SIZES_MP if quick else SIZES_MP
     load_before = os.getloadavg()
+    ceiling_before = parallel_ceiling()
     env = {k: v for k, v in os.environ.items() if k != "PAINTLIGHT_HOME"}
     rows = []
     with tempfile.TemporaryDirectory(prefix="paintlight-throughput-") as tmp:
@@ -252,7 +283,9 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
                                                         / sel[("auto", 2)]["run_px_per_s"])
     result = {"rows": rows, "ratios": ratios, "kernel": kernel_rates(),
               "machine": {"cpus": os.cpu_count(), "load_average_before": load_before,
-                          "load_average": os.getloadavg()}}
+                          "load_average": os.getloadavg(),
+                          "two_process_ceiling_before": ceiling_before,
+                          "two_process_ceiling_after": parallel_ceiling()}}
     (out / "throughput.json").write_text(json.dumps(result, indent=2))
     _chart(rows, out / "throughput.png")
     return result
