@@ -64,7 +64,7 @@ test: $(STAMP) browser  ## the whole test suite (what CI runs)
 test-fast: $(STAMP)  ## the inner loop: every test not marked slow (make test still runs them all)
 	$(BIN)/python -m pytest -q -m "not slow"
 
-bench: $(STAMP)  ## kernel, pipeline and scale (1-100 MP) benchmarks -> $(BENCH_OUT)/*.json and charts
+bench: $(STAMP)  ## kernel, pipeline, throughput, scale and chain (1-100 MP) benchmarks -> $(BENCH_OUT)/*.json and charts
 	$(BIN)/python -m bench.run -o $(BENCH_OUT)
 
 evaluate: $(STAMP)  ## held-out evaluation of every method on the synthetic set and the real captures -> docs/

@@ -21,13 +21,14 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--out", default="bench-results", help="output folder")
     parser.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
     parser.add_argument("--only",
-                        choices=["kernel", "pipeline", "integrity", "calibrate", "scale", "throughput"],
+                        choices=["kernel", "pipeline", "integrity", "calibrate", "scale", "throughput",
+                                 "chain"],
                         help="run one benchmark")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    from bench import calibrate, integrity, kernel, pipeline, scale, throughput
+    from bench import calibrate, chain, integrity, kernel, pipeline, scale, throughput
 
     summary = {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
@@ -49,6 +50,10 @@ def main(argv=None) -> int:
         # time and peak memory of every command against megapixels (1 to 100 MP; long on 2 cores)
         sizes, fits = ([0.25, 1], [0.25]) if args.quick else ([1, 4, 16, 64, 100], [1, 4, 16])
         summary["scale"] = scale.run(out, sizes_mp=sizes, fit_sizes_mp=fits)["summary"]
+    if args.only in (None, "chain"):
+        # ingest to publish as a user runs it, 1 to 100 MP (about 25 GB of temporary disk at 100 MP)
+        sizes = chain.QUICK_SIZES_MP if args.quick else chain.SIZES_MP
+        summary["chain"] = chain.run(out, sizes_mp=sizes)["summary"]
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     print(f"bench: results in {out}/ (summary.json and one JSON + chart per benchmark)")
     return 0
