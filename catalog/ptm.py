@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from paintlight.asset import Asset
+from paintlight.basis import ptm_basis
 from paintlight.color import encode
 from paintlight.errors import InputError
 
@@ -53,13 +54,6 @@ N_COEF = 6
 #: pixels rendered per block: the K-light stack of a block is K * BLOCK_PIXELS * C float32
 #: (43 lights: 135 MB); larger blocks mean fewer per-light set-ups in paintlight.render
 BLOCK_PIXELS = 1 << 18
-
-
-def ptm_basis(L: np.ndarray) -> np.ndarray:
-    """PTM basis ``(K, 6)``: ``[lu^2, lv^2, lu lv, lu, lv, 1]`` of unit directions ``L (K, 3)``."""
-    L = np.asarray(L, dtype=np.float64)
-    lu, lv = L[:, 0], L[:, 1]
-    return np.stack([lu * lu, lv * lv, lu * lv, lu, lv, np.ones_like(lu)], axis=1)
 
 
 def _ptm_setup(asset: Asset) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -50,11 +50,71 @@ are held there. Steps are projected onto the bounds ``|slope| <= tan(max_tilt)``
 
 from __future__ import annotations
 
+import os
+from dataclasses import dataclass
+
 import numpy as np
 
-from paintlight._kernel_params import KS_MAX
+from paintlight._kernel_params import (
+    KS_MAX,
+    LM_TOL,
+    MAX_LOGN_STEP,
+    MAX_SLOPE_STEP,
+    N_SPLIT,
+    PRED_TOL,
+    SECOND_START,
+)
 
 TINY = np.float32(1e-30)
+
+
+def _numba_engine():
+    """``paintlight._kernel_numba`` where numba is installed and ``PAINTLIGHT_NUMBA`` is not 0."""
+    if os.environ.get("PAINTLIGHT_NUMBA", "1") == "0":
+        return None
+    try:
+        from paintlight import _kernel_numba
+    except ImportError:  # numba is the optional extra "fast"
+        return None
+    return _kernel_numba
+
+
+#: the numba engine (module) or None; the one place that imports it
+NUMBA = _numba_engine()
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Settings of one paper-family fit (both engines); see ``models.paper.PaperModel``."""
+
+    lobe: str
+    censor: bool
+    n_min: float
+    n_max: float
+    shadow_fraction: float
+    shadow_floor: float
+    iters_naive: int
+    iters_censored: int
+
+    def n_grid(self):
+        """The nodes of ``N_GRID`` within ``[n_min, n_max]`` (or one clipped node)."""
+        g = tuple(n for n in N_GRID if self.n_min <= n <= self.n_max)
+        return g or (float(np.clip(6.0, self.n_min, self.n_max)),)
+
+
+def lobe(h, n, deriv: bool = False):
+    """The lobe ``s = max(h, 0)^n`` of ``h = N.X`` (any float dtype, broadcasting).
+
+    With ``deriv``, also its derivatives ``ds/dh = n s / h`` and ``ds/dlog n = n log(h) s``
+    (0 where ``h <= 0``): returns ``(s, ds_dh, ds_dlogn)``, else ``s``.
+    """
+    pos = h > 0
+    lh = np.log(np.maximum(h, TINY))
+    s = np.where(pos, np.exp(n * lh), np.zeros((), h.dtype))
+    if not deriv:
+        return s
+    zero = np.zeros((), s.dtype)
+    return s, np.where(pos, n * s / np.maximum(h, TINY), zero), np.where(pos, n * lh * s, zero)
 
 
 # --------------------------------------------------------------------------------------------
@@ -154,9 +214,7 @@ def features(theta, geo: Geometry, blk: Block, use_lobe: bool, deriv: bool):
         Xx, Xy, Xz = blk.Xc
         n = np.exp(theta[:, -1]).astype(np.float32)[:, None]
         h = N[:, 0:1] * Xx + N[:, 1:2] * Xy + N[:, 2:3] * Xz
-        pos = h > 0
-        lh = np.log(np.maximum(h, TINY))
-        s = np.where(pos, np.exp(n * lh), np.float32(0.0))
+        s, ds_dh, ds_dlogn = lobe(h, n, deriv=True)
         rows.append(s)
     if deriv:
         lit = c > 0
@@ -166,12 +224,11 @@ def features(theta, geo: Geometry, blk: Block, use_lobe: bool, deriv: bool):
             Ne = N[:, 0:1] * np.float32(e[0]) + N[:, 1:2] * np.float32(e[1])
             rows.append(np.where(lit, (Le - c * Ne) * inv, np.float32(0.0)))
         if use_lobe:
-            ns_h = np.where(pos, n * s / np.maximum(h, TINY), np.float32(0.0))
             for e in dirs:
                 Xe = Xx * np.float32(e[0]) + Xy * np.float32(e[1])
                 Ne = N[:, 0:1] * np.float32(e[0]) + N[:, 1:2] * np.float32(e[1])
-                rows.append(ns_h * (Xe - h * Ne) * inv)
-            rows.append(np.where(pos, n * lh * s, np.float32(0.0)))
+                rows.append(ds_dh * (Xe - h * Ne) * inv)
+            rows.append(ds_dlogn)
     P = theta.shape[0]
     K = blk.Y.shape[2]
     return np.stack([np.broadcast_to(r, (P, K)) for r in rows], axis=1)
@@ -348,17 +405,6 @@ def lm_step(ev: Eval, lam, M: int, m: int, use_lobe: bool):
     return step, pred
 
 
-MAX_SLOPE_STEP = 0.15
-#: LM stops when an accepted step changes the cost by less than this fraction
-LM_TOL = 1e-5
-#: ... or (naive stage), before trying it, when the step's predicted change is below
-#: PRED_TOL * LM_TOL relative
-PRED_TOL = 0.5
-#: shininess regions of the coarse search (broad lobes: n <= N_SPLIT); the best node of the
-#: other region is a second LM start where its cost is below SECOND_START x the first result
-N_SPLIT = 9.0
-SECOND_START = 2.0
-MAX_LOGN_STEP = 0.7
 
 # --------------------------------------------------------------------------------------------
 # the fit of one block
@@ -390,7 +436,7 @@ def initial_normals(blk: Block, geo: Geometry, sat_any):
     g = blk.Y.mean(axis=1)  # (P, K)
     P, K = g.shape
     # middle ranks without a full sort: the 15% and 80% order statistics by partition
-    lo, hi = int(np.floor(0.15 * K)), max(int(np.ceil(0.8 * K)) - 1, 0)
+    lo, hi = middle_ranks(K)
     part = np.partition(g, (lo, hi), axis=1)
     use = (g >= part[:, lo : lo + 1]) & (g <= part[:, hi : hi + 1])
     if sat_any is not None:
@@ -583,24 +629,7 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
     return theta, ev, conv
 
 
-def fit_block(
-    Y,
-    SAT,
-    Lc,
-    Xc,
-    geo: Geometry,
-    *,
-    use_lobe,
-    lobe,
-    censor,
-    n_min,
-    n_max,
-    shadow_fraction,
-    shadow_floor,
-    iters_naive,
-    iters_censored,
-    n_params,
-):
+def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool, n_params: int):
     """Fit one block. Y (P, C, K) float32; SAT (P, C, K) bool or None; Lc/Xc 3-tuples (P|1, K).
 
     Returns a dict with ``theta`` (P, M) float64, ``alpha``, ``beta`` (P, C) float64, ``cost``,
@@ -612,16 +641,17 @@ def fit_block(
         SAT, sat_any = None, None
     blk0 = Block(Y, SAT, np.ones((P, 1, K), np.float32), Lc, Xc)
     N0, use = initial_normals(blk0, geo, sat_any)
-    max_flag = min(K // 2, max(K - n_params, 0))
-    sh = detect_shadows(blk0, N0, use, sat_any, shadow_fraction, shadow_floor, max_flag)
+    max_flag = max_flags(K, n_params)
+    sh = detect_shadows(blk0, N0, use, sat_any, opts.shadow_fraction, opts.shadow_floor, max_flag)
     WSH = (~sh).astype(np.float32)[:, None, :]
     blk = Block(Y, SAT, WSH, Lc, Xc)
-    logn_lo, logn_hi = np.log(n_min), np.log(n_max)
-    n_grid = tuple(n for n in N_GRID if n_min <= n <= n_max) or (float(np.clip(6.0, n_min, n_max)),)
+    logn_lo, logn_hi = np.log(opts.n_min), np.log(opts.n_max)
+    n_grid = opts.n_grid()
+    iters_naive, iters_censored = opts.iters_naive, opts.iters_censored
 
     cands = [N0]
     if use_lobe:
-        Np = peak_normals(blk, geo, lobe)
+        Np = peak_normals(blk, geo, opts.lobe)
         # the truth lies between: broad lobes pull photometric stereo past the normal, and the
         # brightest sample sits short of the lobe's peak because of the diffuse cosine
         cands = [(1.0 - f) * N0 + f * Np for f in SEGMENT]
@@ -644,7 +674,7 @@ def fit_block(
             ev.W[j] = ev2.W[ok]
             conv[j] = cv2[ok]
     # stage 2: censored, only where there is something to censor
-    if censor and SAT is not None:
+    if opts.censor and SAT is not None:
         idx = np.flatnonzero(sat_any.any(axis=1))
         if idx.size:
             sub = blk.take(idx)
@@ -696,94 +726,80 @@ def grid_chain(n_grid):
     return np.asarray(out, np.int64)
 
 
-def fit_pixels_numba(
-    stack,
-    sat,
-    L,
-    V,
-    geo: Geometry,
-    *,
-    lobe,
-    do_lobe,
-    do_diffuse,
-    censor,
-    n_min,
-    n_max,
-    shadow_fraction,
-    shadow_floor,
-    iters_naive,
-    iters_censored,
-    n_params_lobe,
-    n_params_diffuse,
-):
+def max_flags(K: int, n_params: int) -> int:
+    """Most cast-shadow flags a pixel keeps: half its lights, and enough left to fit ``n_params``."""
+    return min(K // 2, max(K - n_params, 0))
+
+
+def middle_ranks(K: int) -> tuple[int, int]:
+    """Ranks of the grey values photometric stereo uses: the 15% to the 80% order statistic."""
+    return int(np.floor(0.15 * K)), max(int(np.ceil(0.8 * K)) - 1, 0)
+
+
+def _numba_data(stack, sat, L, V):
+    """The numba engine's ``Data`` record, in the model's layout (copies only to fix dtypes)."""
+    return NUMBA.Data(
+        np.ascontiguousarray(stack, dtype=np.float32),
+        np.ascontiguousarray(sat, dtype=bool),
+        np.ascontiguousarray(L if L.ndim == 3 else L[None], dtype=np.float32),
+        np.ascontiguousarray(np.asarray(V, np.float64).reshape(-1, 3)),
+    )
+
+
+def fit_pixels_numba(stack, sat, L, V, geo: Geometry, opts: FitOptions, *, do_lobe, do_diffuse, n_params):
     """``fit_block`` for every pixel at once with the fused numba kernel (the same algorithm).
 
     ``stack`` (P, K, C) float32, ``sat`` (P, K, C) bool, ``L`` (K, 3) or (P, K, 3), ``V`` (3,) or
-    (P, 3), all in the model's layout: nothing is transposed or copied per block. Returns
-    ``(lobe_result, diffuse_result, n_saturated, lm_iterations)``; each result is a dict like
-    ``fit_block``'s (``n_shadow`` counts instead of the per-sample ``shadow`` flags), or None.
+    (P, 3), all in the model's layout: nothing is transposed or copied per block. ``n_params``
+    is the (lobe, diffuse) parameter count. Returns ``(lobe_result, diffuse_result,
+    n_saturated, lm_iterations)``; each result is a dict like ``fit_block``'s (``n_shadow``
+    counts instead of the per-sample ``shadow`` flags), or None.
     """
-    from paintlight import _kernel_numba as nb
-
+    nb = NUMBA
     P, K, C = stack.shape
-    n_grid = tuple(n for n in N_GRID if n_min <= n <= n_max) or (float(np.clip(6.0, n_min, n_max)),)
-    L3 = L if L.ndim == 3 else L[None]
-    V2 = np.asarray(V, np.float64).reshape(-1, 3)
-    lo_r, hi_r = int(np.floor(0.15 * K)), max(int(np.ceil(0.8 * K)) - 1, 0)
-    out = nb.fit_fused(
-        np.ascontiguousarray(stack, dtype=np.float32),
-        np.ascontiguousarray(sat, dtype=bool),
-        np.ascontiguousarray(L3, dtype=np.float32),
-        np.ascontiguousarray(V2),
-        lobe == "half",
-        geo.m,
-        float(geo.axis[0]),
-        float(geo.axis[1]),
-        bool(do_lobe),
-        bool(do_diffuse),
-        bool(censor),
-        np.asarray(n_grid, np.float64),
-        grid_chain(n_grid),
-        np.asarray(SEGMENT, np.float64),
-        geo.max_slope,
-        float(np.log(n_min)),
-        float(np.log(n_max)),
-        int(iters_naive),
-        int(iters_censored),
-        LM_TOL,
-        PRED_TOL,
-        MAX_SLOPE_STEP,
-        MAX_LOGN_STEP,
-        N_SPLIT,
-        SECOND_START,
-        float(shadow_fraction),
-        float(shadow_floor),
-        min(K // 2, max(K - n_params_lobe, 0)),
-        min(K // 2, max(K - n_params_diffuse, 0)),
-        lo_r,
-        hi_r,
-        nb.chunk_order(P),
+    n_grid = opts.n_grid()
+    rank_lo, rank_hi = middle_ranks(K)
+    cfg = nb.Config(
+        half=opts.lobe == "half",
+        m=int(geo.m),
+        ux=float(geo.axis[0]),
+        uy=float(geo.axis[1]),
+        do_lobe=bool(do_lobe),
+        do_diffuse=bool(do_diffuse),
+        censor=bool(opts.censor),
+        n_grid=np.asarray(n_grid, np.float64),
+        chain=grid_chain(n_grid),
+        segment=np.asarray(SEGMENT, np.float64),
+        max_slope=float(geo.max_slope),
+        lo=float(np.log(opts.n_min)),
+        hi=float(np.log(opts.n_max)),
+        iters_naive=int(opts.iters_naive),
+        iters_censored=int(opts.iters_censored),
+        fraction=float(opts.shadow_fraction),
+        floor=float(opts.shadow_floor),
+        max_flag_l=max_flags(K, n_params[0]),
+        max_flag_d=max_flags(K, n_params[1]),
+        rank_lo=rank_lo,
+        rank_hi=rank_hi,
     )
-    th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter = out
-    res_l = res_d = None
-    if do_lobe:
-        res_l = {
-            "theta": th_l,
-            "alpha": al,
-            "beta": bl,
-            "cost": cl,
-            "converged": vl,
-            "active": actl,
-            "n_shadow": nsh_l,
-        }
-    if do_diffuse:
-        res_d = {
-            "theta": th_d,
-            "alpha": ad,
-            "beta": np.zeros_like(ad),
-            "cost": cd,
-            "converged": vd,
-            "active": actd,
-            "n_shadow": nsh_d,
-        }
+    data = _numba_data(stack, sat, L, V)
+    out_l = nb.outputs(P if do_lobe else 0, geo.m + 1, C)
+    out_d = nb.outputs(P if do_diffuse else 0, geo.m, C)
+    nsat, n_iter = np.zeros(P, np.int32), np.zeros(P, np.int32)
+    nb.fit_fused(data, cfg, out_l, out_d, nsat, n_iter, nb.chunk_order(P))
+    res_l = out_l._asdict() if do_lobe else None
+    res_d = out_d._asdict() if do_diffuse else None
     return res_l, res_d, nsat, n_iter
+
+
+def residuals_numba(stack, sat, L, V, params) -> np.ndarray:
+    """Censored residuals of paper-family ``params`` (``models.paper.render``) with the numba
+    engine: float32 (P, K, C), 0 where a saturated sample is predicted at or above its value."""
+    nb = NUMBA
+    P = stack.shape[0]
+    data = _numba_data(stack, sat, L, V)
+    kd, ks, N, n = (np.ascontiguousarray(params[k], np.float32) for k in ("kd", "ks", "normal", "shininess"))
+    out = np.empty(stack.shape, np.float32)
+    lobe_code = np.ascontiguousarray(params["lobe"], np.uint8)
+    nb.residuals(data, kd, ks, N, n.reshape(P), lobe_code, out, nb.chunk_order(P))
+    return out

@@ -2,3 +2,15 @@
 
 #: largest specular coefficient Cs (16 x the clip level): beyond it a lobe is not plausible
 KS_MAX = 16.0
+#: trust region of one LM step: at most this much in a slope, and in log n
+MAX_SLOPE_STEP = 0.15
+MAX_LOGN_STEP = 0.7
+#: LM stops when an accepted step changes the cost by less than this fraction
+LM_TOL = 1e-5
+#: ... or (naive stage), before trying it, when the step's predicted change is below
+#: PRED_TOL * LM_TOL relative
+PRED_TOL = 0.5
+#: shininess regions of the coarse search (broad lobes: n <= N_SPLIT); the best node of the
+#: other region is a second LM start where its cost is below SECOND_START x the first result
+N_SPLIT = 9.0
+SECOND_START = 2.0

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from paintlight._kernel import Geometry, normals_from_slopes
+from paintlight._kernel import Geometry, lobe, normals_from_slopes
 
 
 def _predict(x, L, X, geo: Geometry, C: int, jac: bool):
@@ -27,10 +27,7 @@ def _predict(x, L, X, geo: Geometry, C: int, jac: bool):
     ks = x[m + 1 + C : m + 1 + 2 * C]
     c = L @ N
     d = np.maximum(c, 0.0)
-    h = X @ N
-    pos = h > 0
-    lh = np.log(np.where(pos, h, 1.0))
-    s = np.where(pos, np.exp(n * lh), 0.0)
+    s, ds_dh, ds_dlogn = lobe(X @ N, n, deriv=True)
     pred = kd[:, None] * d[None, :] + ks[:, None] * s[None, :]  # (C, K)
     if not jac:
         return pred, None
@@ -39,9 +36,8 @@ def _predict(x, L, X, geo: Geometry, C: int, jac: bool):
     for j, e in enumerate(geo.directions()):
         dN = (np.array([e[0], e[1], 0.0]) - N * (N[0] * e[0] + N[1] * e[1])) * inv
         dd = np.where(c > 0, L @ dN, 0.0)
-        ds = np.where(pos, n * s / np.where(pos, h, 1.0) * (X @ dN), 0.0)
-        J[:, :, j] = kd[:, None] * dd + ks[:, None] * ds
-    J[:, :, m] = ks[:, None] * (n * lh * s)[None, :]
+        J[:, :, j] = kd[:, None] * dd + ks[:, None] * (ds_dh * (X @ dN))
+    J[:, :, m] = ks[:, None] * ds_dlogn[None, :]
     for ch in range(C):
         J[ch, :, m + 1 + ch] = d
         J[ch, :, m + 1 + C + ch] = s
@@ -113,20 +109,3 @@ def default_starts(y, geo: Geometry, slopes=(-0.35, 0.0, 0.35), shininess=(4.0, 
         for n in shininess:
             out.append(np.r_[g, np.log(n), mean, 0.5 * mean])
     return out
-
-
-def x_to_params(x, geo: Geometry, C: int) -> dict:
-    """The reference parameter vector as a one-pixel paper-family parameter dict."""
-    m = geo.m
-    if m == 1:
-        a, b = x[0] * geo.axis[0], x[0] * geo.axis[1]
-    else:
-        a, b = x[0], x[1]
-    N, _ = normals_from_slopes(np.float64(a), np.float64(b))
-    return {
-        "kd": x[m + 1 : m + 1 + C][None].astype(np.float32),
-        "ks": x[m + 1 + C :][None].astype(np.float32),
-        "normal": N[None].astype(np.float32),
-        "shininess": np.float32([np.exp(x[m])]),
-        "lobe": np.uint8([1]),
-    }

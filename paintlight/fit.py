@@ -8,25 +8,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from paintlight.errors import InputError
 from paintlight.models.base import Model
-from paintlight.models.common import check_stack
 
 
 def residuals(model: Model, params: dict, stack, L, V=None, saturated=None) -> np.ndarray:
-    """``stack - model.evaluate(params, L, V)`` as float32 (P, K, C), censored.
+    """``stack - model.evaluate(params, L, V)`` as float32 (P, K, C), censored (``Model.residuals``).
 
     Where a sample is saturated and the prediction is at or above the recorded value (the clip
     level 1.0) the residual is 0: the sensor could not have recorded more, so the model is not
-    wrong there (the fit's censoring rule). ``saturated=None`` means samples >= 1.0.
+    wrong there (the fit's censoring rule). ``saturated=None`` means samples >= 1.0. After a
+    fit, ``Model.fit_residual`` gives the same at the stored parameters in one call.
     """
-    stack, L, sat = check_stack(stack, L, saturated)
-    pred = model.evaluate(params, L, V)
-    if pred.shape != stack.shape:
-        raise InputError(f"model predicts shape {pred.shape} for a stack of shape {stack.shape}")
-    r = stack - pred
-    r[sat & (r <= 0)] = 0.0
-    return r.astype(np.float32, copy=False)
+    return model.residuals(params, stack, L, V, saturated)
 
 
 def censored_cost(model: Model, params: dict, stack, L, V=None, saturated=None, exclude=None) -> np.ndarray:

@@ -52,6 +52,7 @@ from math import factorial, pi, sqrt
 
 import numpy as np
 
+from paintlight.basis import hsh_basis, ptm_basis
 from paintlight.errors import InputError
 
 #: relight's default RBF width (unit light vectors; its default "for ~100 images")
@@ -99,13 +100,11 @@ def hsh_values(L: np.ndarray, order: int) -> np.ndarray:
 
     :math:`K_l^m = \sqrt{(2l + 1)(l - m)! / (2\pi (l + m)!)}`, ordered by ``l`` then ``m`` from
     ``-l`` to ``l``, except that orders 2 and 3 use the RTI tools' order and normalisation
-    (``paintlight.models.linear.hsh_basis``), so their coefficients are interchangeable with
+    (``paintlight.basis.hsh_basis``), so their coefficients are interchangeable with
     RTIBuilder's and relight's.
     """
     L = np.asarray(L, dtype=np.float64)
     if order in (2, 3):
-        from paintlight.models.linear import hsh_basis
-
         return hsh_basis(L, order)
     t = np.clip(L[..., 2], 0.0, 1.0)
     x = 2.0 * t - 1.0
@@ -209,8 +208,6 @@ class LightBasis:
 
     def _values(self, L: np.ndarray) -> np.ndarray:
         if self.kind == "ptm":
-            from paintlight.models.linear import ptm_basis
-
             return ptm_basis(L)
         if self.kind == "hsh":
             return hsh_values(L, self.order)

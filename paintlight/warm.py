@@ -13,10 +13,10 @@ import numpy as np
 
 def compile_kernels() -> int:
     """Fit tiny stacks through every numba entry point; returns the number of fits run (0 without numba)."""
-    from paintlight import _kernel_numba
+    from paintlight import _kernel
     from paintlight.models import get_model
 
-    if not _kernel_numba.AVAILABLE:
+    if _kernel.NUMBA is None:
         return 0
     rng = np.random.default_rng(0)
     P, K = 8, 12

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from paintlight import _kernel, _kernel_numba, _kernel_reference
+from paintlight import _kernel, _kernel_reference
 from paintlight.fit import censored_cost, residuals
 from paintlight.models import get_model
 from paintlight.models.paper import lobe_vectors
 from tests.scenes import arc_lights, dome_lights, random_truth, render_capture
 
-ENGINES = ["numpy"] + (["numba"] if _kernel_numba.AVAILABLE else [])
+ENGINES = ["numpy"] + ([] if _kernel.NUMBA is None else ["numba"])
 
 
 def _scene(P, rig="arc", seed=0, noise=0.005, **kw):
@@ -139,7 +139,7 @@ def test_duplicated_lights_and_a_noise_sweep():
         assert np.median(f.diagnostics["fit_rms"]) < max(1.5 * noise, 1e-3) + 1e-4
 
 
-@pytest.mark.skipif(not _kernel_numba.AVAILABLE, reason="numba is not installed")
+@pytest.mark.skipif(_kernel.NUMBA is None, reason="numba is not installed")
 @pytest.mark.parametrize("rig", ["arc", "dome"])
 def test_numpy_and_numba_engines_give_the_same_answers(rig):
     L, truth, stack, sat, _ = _scene(300, rig=rig, seed=80, ks_range=(0.0, 0.9))
@@ -163,7 +163,8 @@ def test_residuals_are_censored_where_the_sensor_clipped():
     assert r.dtype == np.float32 and r.shape == stack.shape
     assert sat.sum() > 50
     assert np.all(r[sat] == 0)  # truth predicts >= 1 wherever the sensor clipped
-    np.testing.assert_allclose(r[~sat], 0, atol=1e-6)
+    # the capture was rendered in float32, the residual is evaluated in float64 with numba
+    np.testing.assert_allclose(r[~sat], 0, atol=5e-6)
     # a prediction below the clip at a saturated sample is penalised
     low = dict(truth, ks=truth["ks"] * 0.5)
     r2 = residuals(model, low, stack, L, saturated=sat)
@@ -177,13 +178,13 @@ def test_numba_is_optional():
 
     code = (
         "import numpy as np\n"
-        "from paintlight import _kernel_numba\n"
+        "from paintlight import _kernel\n"
         "from paintlight.models import get_model\n"
         "from tests.scenes import arc_lights, random_truth, render_capture\n"
         "L = arc_lights(); t = random_truth(20, seed=1)\n"
         "stack, sat, _ = render_capture(t, L, noise=0.002)\n"
         "m = get_model('paper'); f = m.fit(stack, L, saturated=sat)\n"
-        "print(_kernel_numba.AVAILABLE, m.engine, float(np.median(f.diagnostics['fit_rms'])))\n"
+        "print(_kernel.NUMBA is not None, m.engine, float(np.median(f.diagnostics['fit_rms'])))\n"
     )
     env = dict(__import__("os").environ, PAINTLIGHT_NUMBA="0")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)

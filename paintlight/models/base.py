@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from paintlight.errors import InputError
+
 
 @dataclass
 class FitResult:
@@ -35,6 +37,8 @@ class FitResult:
 
     params: dict[str, np.ndarray]
     diagnostics: dict[str, np.ndarray] = field(default_factory=dict)
+    #: censored residual ``(P, K, C)`` float32 at the stored parameters (``Model.fit_residual``)
+    residual: np.ndarray | None = None
 
 
 class Model(abc.ABC):
@@ -63,3 +67,34 @@ class Model(abc.ABC):
     def param_shapes(self, channels: int) -> dict[str, tuple[int, ...]]:
         """Trailing per-pixel shape of each parameter map (for storage and the web viewer)."""
         raise NotImplementedError
+
+    def residuals(self, params, stack, L, V=None, saturated=None) -> np.ndarray:
+        """Censored residual ``stack - evaluate(params, L, V)`` as float32 (P, K, C).
+
+        Where a sample is saturated and the prediction is at or above the recorded value the
+        residual is 0 (the fit's censoring rule). ``saturated=None`` means samples >= 1.0.
+        """
+        from paintlight.models.common import check_stack
+
+        stack, L, sat = check_stack(stack, L, saturated)
+        pred = self.evaluate(params, L, V)
+        if pred.shape != stack.shape:
+            raise InputError(f"model predicts shape {pred.shape} for a stack of shape {stack.shape}")
+        r = stack - pred
+        r[sat & (r <= 0)] = 0.0
+        return r.astype(np.float32, copy=False)
+
+    def fit_residual(self, stack, L, *, V=None, saturated=None, stored=None) -> FitResult:
+        """``fit``, and its residual at the parameters as they will be stored.
+
+        ``stored`` maps the fitted parameter dict to the one a reader of the asset gets back
+        (the storage rounding, e.g. float16 maps); the residual ``I - f(stored(params))`` is
+        what the asset's residual layer must hold for its renderer to reproduce the capture.
+        Returns the fit with ``residual`` set and ``params`` replaced by ``stored(params)``.
+        The paper family computes that residual in one fused pass (no (P, K) temporaries).
+        """
+        fit = self.fit(stack, L, V=V, saturated=saturated)
+        params = fit.params if stored is None else stored(fit.params)
+        fit.params = params
+        fit.residual = self.residuals(params, stack, L, V, saturated)
+        return fit

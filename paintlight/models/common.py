@@ -4,7 +4,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from paintlight import _kernel
 from paintlight.errors import FitError, InputError
+
+ENGINES = ("auto", "numpy", "numba")
+
+
+def resolve_engine(engine: str) -> str:
+    """``"numpy"`` or ``"numba"`` for an ``engine`` option; ``"auto"`` is numba where installed."""
+    if engine not in ENGINES:
+        raise InputError(f"engine must be 'auto', 'numpy' or 'numba', got {engine!r}")
+    if engine == "numba" and _kernel.NUMBA is None:
+        raise InputError("engine 'numba' requested but numba is not installed (pip install numba)")
+    if engine == "auto":
+        return "numpy" if _kernel.NUMBA is None else "numba"
+    return engine
 
 
 def check_lights(L, P: int | None = None) -> np.ndarray:

@@ -5,66 +5,18 @@ Each is ``I_kc = sum_j coef_jc B_j(L_k)`` with one basis function ``B`` used by 
 censored at saturated samples (active-set: a saturated sample predicted at or above its recorded
 value is dropped and the system re-solved), off by default, as the classic baselines are plain LS.
 
-PTM (Malzbender, Gelb and Wolters 2001), with ``(lu, lv) = (L_x, L_y)``:
-
-.. math:: B(L) = (l_u^2, l_v^2, l_u l_v, l_u, l_v, 1)
-
-HSH (Gautron, Krivanek, Pattanaik and Bouatouch 2004), ``phi = atan2(L_y, L_x)``,
-``t = cos(theta) = L_z`` clipped to [0, 1], ``w = sqrt(t - t^2)``:
-
-.. math::
-   H_0 = 1/\\sqrt{2\\pi},\\; H_1 = \\sqrt{6/\\pi}\\cos\\phi\\, w,\\; H_2 = \\sqrt{3/(2\\pi)}(2t - 1),\\;
-   H_3 = \\sqrt{6/\\pi}\\sin\\phi\\, w
-
-and for order 3 additionally
-
-.. math::
-   H_4 = \\sqrt{30/\\pi}\\cos 2\\phi\\,(t^2 - t),\\; H_5 = \\sqrt{30/\\pi}\\cos\\phi\\,(2t-1) w,\\;
-   H_6 = \\sqrt{5/(2\\pi)}(1 - 6t + 6t^2),\\; H_7 = \\sqrt{30/\\pi}\\sin\\phi\\,(2t-1) w,\\;
-   H_8 = \\sqrt{30/\\pi}\\sin 2\\phi\\,(t^2 - t)
-
-(the normalisation of the RTI tools, e.g. RTIBuilder / relight, so that coefficients are
-interchangeable with theirs).
+The bases are ``paintlight.basis`` (PTM of Malzbender, Gelb and Wolters 2001; HSH of Gautron et
+al. 2004 with the RTI tools' normalisation), the same functions in both engines.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from paintlight import _kernel_numba
+from paintlight import _kernel
+from paintlight.basis import hsh_basis, ptm_basis
 from paintlight.models.base import FitResult, Model
-from paintlight.models.common import check_lights, check_stack, require_lights
-
-
-def ptm_basis(L: np.ndarray) -> np.ndarray:
-    """PTM basis ``(..., K, 6)`` float64 for unit directions ``L`` (..., K, 3)."""
-    L = np.asarray(L, dtype=np.float64)
-    u, v = L[..., 0], L[..., 1]
-    return np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=-1)
-
-
-def hsh_basis(L: np.ndarray, order: int) -> np.ndarray:
-    """HSH basis ``(..., K, order**2)`` float64 (order 2 or 3) for unit directions ``L``."""
-    L = np.asarray(L, dtype=np.float64)
-    t = np.clip(L[..., 2], 0.0, 1.0)
-    phi = np.arctan2(L[..., 1], L[..., 0])
-    w = np.sqrt(np.maximum(t - t * t, 0.0))
-    cp, sp = np.cos(phi), np.sin(phi)
-    b = [
-        np.full_like(t, 1.0 / np.sqrt(2 * np.pi)),
-        np.sqrt(6 / np.pi) * cp * w,
-        np.sqrt(3 / (2 * np.pi)) * (2 * t - 1),
-        np.sqrt(6 / np.pi) * sp * w,
-    ]
-    if order >= 3:
-        b += [
-            np.sqrt(30 / np.pi) * np.cos(2 * phi) * (t * t - t),
-            np.sqrt(30 / np.pi) * cp * (2 * t - 1) * w,
-            np.sqrt(5 / (2 * np.pi)) * (1 - 6 * t + 6 * t * t),
-            np.sqrt(30 / np.pi) * sp * (2 * t - 1) * w,
-            np.sqrt(30 / np.pi) * np.sin(2 * phi) * (t * t - t),
-        ]
-    return np.stack(b, axis=-1)
+from paintlight.models.common import check_lights, check_stack, require_lights, resolve_engine
 
 
 class LinearBasisModel(Model):
@@ -72,9 +24,10 @@ class LinearBasisModel(Model):
 
     n_basis = 0
 
-    def __init__(self, censor: bool = False, ridge: float = 1e-7):
+    def __init__(self, censor: bool = False, ridge: float = 1e-7, engine: str = "auto"):
         self.censor = bool(censor)
         self.ridge = float(ridge)
+        self.engine = resolve_engine(engine)
 
     def basis(self, L: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -97,11 +50,11 @@ class LinearBasisModel(Model):
         P, K, C = stack.shape
         M = self.n_basis
         require_lights(K, M, self.name)
-        if L.ndim == 3 and _kernel_numba.AVAILABLE and not (self.censor and sat.any()):
+        if L.ndim == 3 and self.engine == "numba" and not (self.censor and sat.any()):
             # per-pixel lights: the same normal equations, one fused parallel pass (numba)
-            coef, rms = _kernel_numba.fit_linear(
-                stack, np.ascontiguousarray(L), self.kind, M, self.ridge, _kernel_numba.chunk_order(P)
-            )
+            nb = _kernel.NUMBA
+            L = np.ascontiguousarray(L)
+            coef, rms = nb.fit_linear(stack, L, self.kind, M, self.ridge, nb.chunk_order(P))
             return self._result(coef, rms, sat)
         B = self.basis(L)  # (K, M) or (P, K, M)
         Y = stack.astype(np.float64)

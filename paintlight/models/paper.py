@@ -23,11 +23,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from paintlight import _kernel, _kernel_numba, geometry
+from paintlight import _kernel, geometry
 from paintlight.errors import InputError
 from paintlight.models.base import FitResult, Model
-from paintlight.models.common import check_lights, check_stack, check_view, require_lights
-from paintlight.select import bic, noise_floor_default
+from paintlight.models.common import check_lights, check_stack, check_view, require_lights, resolve_engine
+from paintlight.select import choose_lobe, noise_floor_default
 
 LOBE_NONE, LOBE_HALF, LOBE_NL = 0, 1, 2
 _LOBE_CODE = {"half": LOBE_HALF, "nl": LOBE_NL}
@@ -71,8 +71,7 @@ def render(params: dict, L: np.ndarray, V: np.ndarray | None = None) -> np.ndarr
         Ls = L if L.ndim == 2 else L[idx]
         Vs = V if V.ndim == 1 else V[idx]
         h = np.maximum(dot(N[idx], lobe_vectors(Ls, Vs, kind)), 0.0)
-        ni = np.maximum(n[idx], 1e-3)[:, None]
-        s = np.where(h > 0, np.exp(ni * np.log(np.maximum(h, _kernel.TINY))), np.float32(0.0))
+        s = _kernel.lobe(h, np.maximum(n[idx], 1e-3)[:, None])
         out[idx] += ks[idx][:, None, :] * s[:, :, None]
     return out.astype(np.float32)
 
@@ -155,11 +154,7 @@ class PaperModel(Model):
             raise InputError(f"need 0 < n_min < n_max, got {n_min}, {n_max}")
         if not (0 < max_tilt < 89):
             raise InputError(f"max_tilt must be in (0, 89) degrees, got {max_tilt}")
-        if engine not in ("auto", "numpy", "numba"):
-            raise InputError(f"engine must be 'auto', 'numpy' or 'numba', got {engine!r}")
-        if engine == "numba" and not _kernel_numba.AVAILABLE:
-            raise InputError("engine 'numba' requested but numba is not installed (pip install numba)")
-        self.engine = ("numba" if _kernel_numba.AVAILABLE else "numpy") if engine == "auto" else engine
+        self.engine = resolve_engine(engine)
         self.name = mode
         self.mode, self.lobe, self.rig, self.censor = mode, lobe, rig, bool(censor)
         self.n_min, self.n_max, self.max_tilt = float(n_min), float(n_max), float(max_tilt)
@@ -177,6 +172,13 @@ class PaperModel(Model):
 
     def evaluate(self, params, L, V=None) -> np.ndarray:
         return render(params, L, V)
+
+    def residuals(self, params, stack, L, V=None, saturated=None) -> np.ndarray:
+        if self.engine != "numba":
+            return super().residuals(params, stack, L, V, saturated)
+        stack, L, sat = check_stack(stack, L, saturated)
+        P = stack.shape[0]
+        return _kernel.residuals_numba(stack, sat, L, check_view(V, P), params)
 
     def n_params(self, C: int, m: int) -> int:
         return C + m if self.mode == "diffuse" else 2 * C + m + 1
@@ -200,7 +202,7 @@ class PaperModel(Model):
         rms = np.zeros(P, np.float32)
         conv = np.zeros(P, bool)
         n_sh = np.zeros(P, np.int16)
-        kw = dict(
+        opts = _kernel.FitOptions(
             lobe=self.lobe,
             censor=self.censor,
             n_min=self.n_min,
@@ -210,6 +212,7 @@ class PaperModel(Model):
             iters_naive=self.iters_naive,
             iters_censored=self.iters_censored,
         )
+        n_lobe, n_diffuse = 2 * C + m + 1, C + m
         do_lobe, do_diffuse = self.mode in ("paper", "auto"), self.mode in ("diffuse", "auto")
 
         counted = {}  # the numba pass counts the saturated lights itself
@@ -219,16 +222,8 @@ class PaperModel(Model):
             if self.engine == "numba":
                 # one fused parallel pass over every pixel: no per-block copies
                 rl, rd, nsat, _ = _kernel.fit_pixels_numba(
-                    stack,
-                    sat,
-                    L,
-                    V,
-                    geo,
-                    do_lobe=do_lobe,
-                    do_diffuse=do_diffuse,
-                    n_params_lobe=2 * C + m + 1,
-                    n_params_diffuse=C + m,
-                    **kw,
+                    stack, sat, L, V, geo, opts, do_lobe=do_lobe, do_diffuse=do_diffuse,
+                    n_params=(n_lobe, n_diffuse),
                 )
                 counted["n_sat"] = nsat
                 yield slice(0, P), rl, rd
@@ -241,17 +236,16 @@ class PaperModel(Model):
                 Lc, Xc = _components(L, sl, K), _components(X, sl, K)
                 rl = rd = None
                 if do_lobe:
-                    rl = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=True, n_params=2 * C + m + 1, **kw)
+                    rl = _kernel.fit_block(Y, S, Lc, Xc, geo, opts, use_lobe=True, n_params=n_lobe)
                 if do_diffuse:
-                    rd = _kernel.fit_block(Y, S, Lc, Xc, geo, use_lobe=False, n_params=C + m, **kw)
+                    rd = _kernel.fit_block(Y, S, Lc, Xc, geo, opts, use_lobe=False, n_params=n_diffuse)
                 yield sl, rl, rd
 
         for sl, rl, rd in blocks():
             Pb = sl.stop - sl.start
             if self.mode == "auto":
-                b_l = bic(rl["cost"], rl["active"], 2 * C + m + 1, self.noise_floor)
-                b_d = bic(rd["cost"], rl["active"], C + m, self.noise_floor)
-                keep = (b_l < b_d) & (rl["theta"][:, m] >= np.log(self.min_lobe_shininess))
+                keep = choose_lobe(rd["cost"], rl["cost"], rl["active"], n_diffuse, n_lobe, self.noise_floor)
+                keep &= rl["theta"][:, m] >= np.log(self.min_lobe_shininess)
             else:
                 keep = np.full(Pb, self.mode == "paper")
             pick = rl if rd is None else (rd if rl is None else None)

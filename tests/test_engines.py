@@ -1,0 +1,150 @@
+"""The numba and numpy engines agree: every mode, lobe and light / view geometry, and the linear
+models; and the kernel tests pass on the numpy engine alone (``PAINTLIGHT_NUMBA=0``)."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from paintlight import _kernel, basis
+from paintlight.fit import censored_cost
+from paintlight.models import get_model
+from tests.scenes import arc_lights, dome_lights, random_truth, render_capture
+
+needs_numba = pytest.mark.skipif(_kernel.NUMBA is None, reason="numba is not installed")
+
+
+def _geometry(kind, L, P, seed):
+    """Lights and view of a scene: shared lights, per-pixel lights, or a per-pixel view."""
+    rng = np.random.default_rng(seed)
+    if kind == "per_pixel_lights":
+        Lp = L[None] + rng.normal(0, 0.03, (P,) + L.shape)
+        return (Lp / np.linalg.norm(Lp, axis=2, keepdims=True)).astype(np.float32), None
+    if kind == "per_pixel_view":
+        V = np.array([0.0, 0.1, 1.0]) + rng.normal(0, 0.05, (P, 3))
+        return L, (V / np.linalg.norm(V, axis=1, keepdims=True)).astype(np.float32)
+    return L, None
+
+
+@needs_numba
+@pytest.mark.parametrize("geometry", ["shared", "per_pixel_lights", "per_pixel_view"])
+@pytest.mark.parametrize("lobe", ["half", "nl"])
+@pytest.mark.parametrize("mode", ["paper", "diffuse", "auto"])
+def test_numba_and_numpy_engines_agree(mode, lobe, geometry):
+    P = 160
+    rig = "dome" if geometry == "per_pixel_view" else "arc"
+    L0 = arc_lights(31) if rig == "arc" else dome_lights()
+    truth = random_truth(P, rig=rig, seed=11, ks_range=(0.0, 0.9))
+    L, V = _geometry(geometry, L0, P, seed=12)
+    stack, sat, _ = render_capture(truth, L, noise=0.004, seed=13, V=V)
+    assert sat.any(axis=(1, 2)).mean() > 0.05  # the censored stage runs
+    fits = {
+        e: get_model(mode, lobe=lobe, engine=e).fit(stack, L, V=V, saturated=sat) for e in ("numpy", "numba")
+    }
+    model = get_model(mode, lobe=lobe)
+    cost = {e: censored_cost(model, f.params, stack, L, V, sat) for e, f in fits.items()}
+    rel = np.abs(cost["numba"] - cost["numpy"]) / np.maximum(cost["numpy"], 1e-9)
+    assert np.mean(rel < 1e-3) >= 0.98, np.sort(rel)[-5:]
+    dot = (fits["numpy"].params["normal"] * fits["numba"].params["normal"]).sum(axis=1)
+    ang = np.degrees(np.arccos(np.clip(dot, -1, 1)))
+    assert np.mean(ang < 0.1) >= 0.98, np.sort(ang)[-5:]
+    lobes = {e: f.params["lobe"] for e, f in fits.items()}
+    assert np.mean(lobes["numpy"] == lobes["numba"]) >= 0.98
+    if mode == "diffuse":
+        assert not lobes["numba"].any()
+    else:
+        assert set(np.unique(lobes["numba"])) <= {0, {"half": 1, "nl": 2}[lobe]}
+    for key in ("n_saturated", "n_shadowed"):
+        assert np.mean(fits["numpy"].diagnostics[key] == fits["numba"].diagnostics[key]) >= 0.98
+
+
+@needs_numba
+@pytest.mark.parametrize("name", ["ptm", "hsh2", "hsh3"])
+def test_linear_engines_agree_with_per_pixel_lights(name):
+    P = 200
+    L, _ = _geometry("per_pixel_lights", dome_lights(), P, seed=21)
+    rng = np.random.default_rng(22)
+    stack = rng.uniform(0.05, 0.9, (P, L.shape[1], 3)).astype(np.float32)
+    fits = {e: get_model(name, engine=e).fit(stack, L) for e in ("numpy", "numba")}
+    a, b = fits["numpy"].params["coef"], fits["numba"].params["coef"]
+    assert np.abs(a - b).max() <= 1e-4 * np.abs(a).max()
+    rms = {e: f.diagnostics["fit_rms"] for e, f in fits.items()}
+    np.testing.assert_allclose(rms["numba"], rms["numpy"], rtol=1e-4)
+
+
+def test_the_engine_option_is_checked():
+    with pytest.raises(Exception, match="engine"):
+        get_model("ptm", engine="gpu")
+    assert get_model("hsh3", engine="numpy").engine == "numpy"
+
+
+def test_the_bases_are_one_definition_for_arrays_and_scalars():
+    """``paintlight.basis`` on scalars (what numba compiles) equals it on arrays, and its HSH
+    angles are those of ``atan2`` (the classic definition)."""
+    rng = np.random.default_rng(3)
+    L = rng.normal(size=(50, 3))
+    L[:, 2] = np.abs(L[:, 2])
+    L[0] = (0.0, 0.0, 1.0)  # atan2(0, 0): the flat case
+    L /= np.linalg.norm(L, axis=1, keepdims=True)
+    for terms, full in ((basis.ptm_terms, basis.ptm_basis(L)), (basis.hsh_terms, basis.hsh_basis(L, 3))):
+        scalar = np.array([terms(*map(float, row))[: full.shape[1]] for row in L])
+        np.testing.assert_allclose(scalar, full, rtol=1e-13, atol=1e-15)
+    t, phi = np.clip(L[:, 2], 0, 1), np.arctan2(L[:, 1], L[:, 0])
+    w = np.sqrt(t - t * t)
+    H = basis.hsh_basis(L, 3)
+    np.testing.assert_allclose(H[:, 1], np.sqrt(6 / np.pi) * np.cos(phi) * w, atol=1e-12)
+    np.testing.assert_allclose(H[:, 8], np.sqrt(30 / np.pi) * np.sin(2 * phi) * (t * t - t), atol=1e-12)
+    np.testing.assert_array_equal(basis.hsh_basis(L, 2), H[:, :4])
+
+
+@pytest.mark.slow
+def test_the_kernel_tests_pass_on_the_numpy_engine_alone():
+    """``PAINTLIGHT_NUMBA=0``: the numba engine is not even imported, every model fits with
+    numpy, and the kernel and paper-model tests pass on it."""
+    env = dict(os.environ, PAINTLIGHT_NUMBA="0")
+    probe = (
+        "import sys\n"
+        "from paintlight import _kernel\n"
+        "from paintlight.models import get_model\n"
+        "assert _kernel.NUMBA is None and 'paintlight._kernel_numba' not in sys.modules\n"
+        "assert {get_model(n).engine for n in ('paper', 'diffuse', 'auto', 'ptm', 'hsh3')} == {'numpy'}\n"
+    )
+    subprocess.run([sys.executable, "-c", probe], check=True, env=env)
+    run = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-m", "not slow",
+         "tests/test_fit_kernel.py", "tests/test_models_paper.py"],
+        capture_output=True, text=True, env=env,
+    )
+    assert run.returncode == 0, run.stdout[-3000:]
+    assert " passed" in run.stdout and " failed" not in run.stdout
+
+
+@pytest.mark.parametrize("engine", ["numpy"] + ([] if _kernel.NUMBA is None else ["numba"]))
+@pytest.mark.parametrize("geometry", ["shared", "per_pixel_lights", "per_pixel_view"])
+def test_fit_residual_is_the_censored_residual_at_the_stored_parameters(engine, geometry):
+    P = 120
+    L, V = _geometry(geometry, dome_lights(), P, seed=31)
+    truth = random_truth(P, rig="dome", seed=32, ks_range=(0.3, 1.2), n_range=(10, 60))
+    truth["ks"][: P // 3] = 0.0  # matte pixels: ``auto`` drops their lobe
+    stack, sat, _ = render_capture(truth, L, noise=0.003, seed=33, V=V)
+    assert sat.sum() > 50
+
+    def stored(params):  # storage rounding: float16 colours and normals
+        return {k: v.astype(np.float16).astype(v.dtype) if k in ("kd", "ks", "normal") else v
+                for k, v in params.items()}
+
+    model = get_model("auto", engine=engine)
+    fit = model.fit_residual(stack, L, V=V, saturated=sat, stored=stored)
+    assert fit.params["kd"].dtype == np.float32
+    np.testing.assert_array_equal(fit.params["kd"], fit.params["kd"].astype(np.float16))
+    assert set(np.unique(fit.params["lobe"])) == {0, 1}  # both branches of the lobe code
+    # the numpy definition: stack - render(params), 0 where saturated and over-predicted
+    pred = get_model("auto").evaluate(fit.params, L, V)
+    ref = stack - pred
+    ref[sat & (ref <= 0)] = 0
+    assert fit.residual.dtype == np.float32 and fit.residual.shape == stack.shape
+    # float32 rendering against the fused float64 pass: h^n amplifies rounding by n (<= 60 here)
+    np.testing.assert_allclose(fit.residual, ref, atol=1e-5)
+    assert np.all(fit.residual[sat] >= 0) and np.abs(fit.residual).max() > 1e-3
