@@ -1,14 +1,18 @@
 """Kernel benchmark: pixels per second of every model on a synthetic tile, against scipy.
 
 The tile is ``paintlight.synth.make_oil`` (43 lights on the paper's arc, positions in mm, so the
-light directions are per pixel, RGB, about 2 % of the samples saturated), at least 250,000 pixels
-(``quick``: about 20,000). In the same run, ``scipy.optimize.least_squares`` fits a sample of the
-same pixels one at a time with the same objective (``paintlight._kernel_reference``), from
-several starts (the accuracy reference) and from one start; the report gives both rates, the
-ratios, and how our cost compares with the reference's on the sample.
+light directions are per pixel, RGB, about 2 % of the samples saturated), 256 x 256 pixels
+(``quick``: 96 x 96), fitted on one numba thread (rates per core). In the same run,
+``scipy.optimize.least_squares`` fits a sample of the same pixels one at a time with the same
+objective (``paintlight._kernel_reference``), from several starts (the accuracy reference) and
+from one start; the report gives both rates, the ratios, and how our cost compares with the
+reference's on the sample.
 
 Machines are shared: besides wall-clock rates, rates per CPU-second of this process are given
-(``pixels_per_cpu_s``), and the load average at the start.
+(``pixels_per_cpu_s``), and the load average at the start. Also recorded: the residual of the
+paper fit at its parameters, fused (``Model.residuals``, numba) against the generic numpy
+evaluation, and the numba compile time of ``python -m paintlight.warm`` (what ``make install``
+pays) from an empty cache and from a full one, each in a fresh process.
 
 Usage: ``python -m bench.kernel -o DIR [--quick]`` (writes ``DIR/kernel.json``).
 """
@@ -33,7 +37,7 @@ def _timed(fn):
 def _tile(quick: bool):
     from paintlight import geometry, synth
 
-    W, H = (160, 128) if quick else (576, 448)
+    W, H = (96, 96) if quick else (256, 256)
     cap = synth.make_oil(width=W, height=H, seed=0)
     K, H, W, C = cap.images.shape
     stack = np.ascontiguousarray(cap.images.transpose(1, 2, 0, 3).reshape(H * W, K, C))
@@ -44,12 +48,33 @@ def _tile(quick: bool):
     return cap, stack, sat, L, V
 
 
+def _compile_seconds() -> dict:
+    """Wall seconds of ``python -m paintlight.warm`` with an empty numba cache, then a full one."""
+    import subprocess
+    import sys
+    import tempfile
+
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for label in ("cold_s", "warm_s"):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "paintlight.warm"], check=True, env=env)
+            out[label] = time.perf_counter() - t0
+    return out
+
+
 def run(out_dir, quick: bool = False) -> dict:
     """Run the benchmark, write ``out_dir/kernel.json``, print one line, return the record."""
-    from paintlight import _kernel, _kernel_numba, _kernel_reference, geometry
+    from paintlight import _kernel, _kernel_reference, geometry
     from paintlight.fit import censored_cost
     from paintlight.models import get_model
+    from paintlight.models.base import Model
     from paintlight.models.paper import lobe_vectors
+
+    nb = _kernel.NUMBA
+    if nb is not None:
+        nb.numba.set_num_threads(1)
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -66,12 +91,14 @@ def run(out_dir, quick: bool = False) -> dict:
             "per_pixel_lights": L.ndim == 3,
         },
         "load_average_1min": load,
-        "numba": {"available": _kernel_numba.AVAILABLE, "threads": _kernel_numba.threads()},
+        "numba": {"available": nb is not None, "threads": 0 if nb is None else nb.threads()},
         "models": {},
     }
     # warm the numba cache (compilation is not fitting)
     for name in ("paper", "diffuse", "auto", "ptm"):
-        get_model(name).fit(stack[:64], L[:64], V=None if V is None else V[:64], saturated=sat[:64])
+        m64 = get_model(name)
+        f64 = m64.fit(stack[:64], L[:64], V=None if V is None else V[:64], saturated=sat[:64])
+        m64.residuals(f64.params, stack[:64], L[:64], None if V is None else V[:64], sat[:64])
     fits = {}
     runs = [
         ("paper", {}),
@@ -122,17 +149,12 @@ def run(out_dir, quick: bool = False) -> dict:
     )
     rec["engines_normal_within_0.1deg_fraction"] = float(np.mean(ang < 0.1))
     # the linear baselines: numba normal equations against the numpy ones, same pixels
-    if _kernel_numba.AVAILABLE:
+    if nb is not None:
         lin = {}
         for name in ("ptm", "hsh2", "hsh3"):
             m_lin, f_lin = fits[name]
-            _kernel_numba.AVAILABLE = False
-            try:
-                f_ref, wall_ref, _ = _timed(
-                    lambda m_lin=m_lin: m_lin.fit(stack[sl], L[sl], saturated=sat[sl])
-                )
-            finally:
-                _kernel_numba.AVAILABLE = True
+            numpy_model = get_model(name, engine="numpy")
+            f_ref, wall_ref, _ = _timed(lambda numpy_model=numpy_model: numpy_model.fit(stack[sl], L[sl]))
             ref = f_ref.params["coef"]
             lin[name] = {
                 "max_coef_diff_relative": float(
@@ -144,6 +166,14 @@ def run(out_dir, quick: bool = False) -> dict:
                 "numpy_pixels_per_s": n_np / wall_ref,
             }
         rec["linear_engines_agree"] = lin
+    # the residual at the fitted parameters: fused (what the pipeline uses) against numpy
+    r_fused, w_fused, _ = _timed(lambda: model.residuals(fit.params, stack, L, V, sat))
+    r_numpy, w_numpy, _ = _timed(lambda: Model.residuals(model, fit.params, stack, L, V, sat))
+    rec["paper_residual"] = {
+        "fused_pixels_per_s": P / w_fused,
+        "numpy_pixels_per_s": P / w_numpy,
+        "max_abs_diff": float(np.abs(r_fused - r_numpy).max()),
+    }
 
     # scipy per pixel on a sample, same objective (shadow flags as the kernel found none/any)
     rng = np.random.default_rng(0)
@@ -200,10 +230,13 @@ def run(out_dir, quick: bool = False) -> dict:
             "single_start_fraction_within_1pct": float(np.mean(ref_single <= 1.01 * ref_multi)),
         },
     }
+    if nb is not None and not quick:
+        rec["numba"]["compile"] = _compile_seconds()
     (out_dir / "kernel.json").write_text(json.dumps(rec, indent=2, default=float))
     m = rec["models"]
     print(
-        f"kernel: paper {m['paper']['pixels_per_s']:,.0f} px/s (censored, {P:,} px, {K} lights, "
+        f"kernel: paper {m['paper']['pixels_per_s']:,.0f} px/s "
+        f"({m['paper']['pixels_per_cpu_s']:,.0f} per CPU-s; censored, {P:,} px, {K} lights, "
         f"{rec['numba']['threads']} threads, load {load if load is None else round(load, 1)}), "
         f"diffuse {m['diffuse']['pixels_per_s']:,.0f}, auto {m['auto']['pixels_per_s']:,.0f}, "
         f"ptm {m['ptm']['pixels_per_s']:,.0f}; "

@@ -759,36 +759,47 @@ def fit_pixels_numba(stack, sat, L, V, geo: Geometry, opts: FitOptions, *, do_lo
     P, K, C = stack.shape
     n_grid = opts.n_grid()
     rank_lo, rank_hi = middle_ranks(K)
-    cfg = nb.Config(
-        half=opts.lobe == "half",
-        m=int(geo.m),
-        ux=float(geo.axis[0]),
-        uy=float(geo.axis[1]),
-        do_lobe=bool(do_lobe),
-        do_diffuse=bool(do_diffuse),
-        censor=bool(opts.censor),
-        n_grid=np.asarray(n_grid, np.float64),
-        chain=grid_chain(n_grid),
-        segment=np.asarray(SEGMENT, np.float64),
-        max_slope=float(geo.max_slope),
-        lo=float(np.log(opts.n_min)),
-        hi=float(np.log(opts.n_max)),
-        iters_naive=int(opts.iters_naive),
-        iters_censored=int(opts.iters_censored),
-        fraction=float(opts.shadow_fraction),
-        floor=float(opts.shadow_floor),
-        max_flag_l=max_flags(K, n_params[0]),
-        max_flag_d=max_flags(K, n_params[1]),
-        rank_lo=rank_lo,
-        rank_hi=rank_hi,
-    )
     data = _numba_data(stack, sat, L, V)
-    out_l = nb.outputs(P if do_lobe else 0, geo.m + 1, C)
-    out_d = nb.outputs(P if do_diffuse else 0, geo.m, C)
-    nsat, n_iter = np.zeros(P, np.int32), np.zeros(P, np.int32)
-    nb.fit_fused(data, cfg, out_l, out_d, nsat, n_iter, nb.chunk_order(P))
-    res_l = out_l._asdict() if do_lobe else None
-    res_d = out_d._asdict() if do_diffuse else None
+    out = nb.fit_fused(
+        data.stack,
+        data.sat,
+        data.L,
+        data.V,
+        opts.lobe == "half",
+        geo.m,
+        float(geo.axis[0]),
+        float(geo.axis[1]),
+        bool(do_lobe),
+        bool(do_diffuse),
+        bool(opts.censor),
+        np.asarray(n_grid, np.float64),
+        grid_chain(n_grid),
+        np.asarray(SEGMENT, np.float64),
+        geo.max_slope,
+        float(np.log(opts.n_min)),
+        float(np.log(opts.n_max)),
+        int(opts.iters_naive),
+        int(opts.iters_censored),
+        LM_TOL,
+        PRED_TOL,
+        MAX_SLOPE_STEP,
+        MAX_LOGN_STEP,
+        N_SPLIT,
+        SECOND_START,
+        float(opts.shadow_fraction),
+        float(opts.shadow_floor),
+        max_flags(K, n_params[0]),
+        max_flags(K, n_params[1]),
+        rank_lo,
+        rank_hi,
+        nb.chunk_order(P),
+    )
+    th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter = out
+    keys = ("theta", "alpha", "beta", "cost", "converged", "active", "n_shadow")
+    res_l = dict(zip(keys, (th_l, al, bl, cl, vl, actl, nsh_l), strict=True)) if do_lobe else None
+    res_d = None
+    if do_diffuse:
+        res_d = dict(zip(keys, (th_d, ad, np.zeros_like(ad), cd, vd, actd, nsh_d), strict=True))
     return res_l, res_d, nsat, n_iter
 
 

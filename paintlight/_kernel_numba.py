@@ -18,17 +18,8 @@ arithmetic, not by a different answer:
 - the lobe ``h^n`` and ``log h`` come from a vectorisable exp/log (``_powlog``), the grid's
   chains from square roots and squares only (``_chain_lobe``);
 - the lights are padded to a multiple of 16 with zero weight (no scalar loop remainders);
-- the ``prange`` body is a plain function (``_fit_range``): numba compiles a ``prange`` body as
+- the ``prange`` body is a plain function (``_fused_range``): numba compiles a ``prange`` body as
   a parallel gufunc, which vectorises this code much worse.
-
-Records instead of argument lists (``typing.NamedTuple``, which numba compiles as structs):
-
-- ``Config``: the fit's settings, the same for every pixel;
-- ``Data``: the caller's stack, mask, lights and view;
-- ``Pixel``: one pixel's samples, weights and light / lobe vectors (padded);
-- ``Stage``: what one LM run does (lobe or not, censored or not, its budget);
-- ``Scratch``: every buffer, allocated once per range of pixels;
-- ``Fits``: one fit's outputs for every pixel.
 
 Every function is compiled with ``cache=True`` (once per machine, not once per process).
 """
@@ -41,7 +32,6 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from paintlight import _kernel_params as kp
 from paintlight import basis
 from paintlight._kernel_params import KS_MAX
 
@@ -53,156 +43,26 @@ LN2_LO = 1.90821492927058770002e-10
 _FM = {"reassoc", "contract", "arcp", "nsz", "afn"}
 
 
-class Config(NamedTuple):
-    """Settings of ``fit_fused`` (see ``_kernel.fit_pixels_numba`` for their values)."""
-
-    half: bool  # lobe vectors are half vectors (else the lights)
-    m: int  # slopes of the normal: 1 (arc) or 2 (dome)
-    ux: float  # arc axis (m = 1)
-    uy: float
-    do_lobe: bool
-    do_diffuse: bool
-    censor: bool
-    n_grid: np.ndarray  # (G,) shininess nodes of the coarse search
-    chain: np.ndarray  # (G,) int64 how each node's lobe is computed (``_kernel.grid_chain``)
-    segment: np.ndarray  # (S,) candidate normals on the segment N0 -> lobe-peak normal
-    max_slope: float
-    lo: float  # log n bounds
-    hi: float
-    iters_naive: int
-    iters_censored: int
-    fraction: float  # shadow test
-    floor: float
-    max_flag_l: int
-    max_flag_d: int
-    rank_lo: int  # middle ranks of photometric stereo
-    rank_hi: int
-    tol: float = kp.LM_TOL
-    ptol: float = kp.PRED_TOL
-    mss: float = kp.MAX_SLOPE_STEP
-    mls: float = kp.MAX_LOGN_STEP
-    n_split: float = kp.N_SPLIT
-    second: float = kp.SECOND_START
-
-
 class Data(NamedTuple):
+    """The caller's samples and geometry, in its layout (``_kernel._numba_data``)."""
+
     stack: np.ndarray  # (P, K, C) float32
     sat: np.ndarray  # (P, K, C) bool
     L: np.ndarray  # (1|P, K, 3) float32
     V: np.ndarray  # (1|P, 3) float64
 
 
-class Pixel(NamedTuple):
-    y: np.ndarray  # (C, Kp) observed
-    wy: np.ndarray  # (C, Kp) shadow-weighted observed
-    wsh: np.ndarray  # (Kp,) shadow weights (0 on padding)
-    Lx: np.ndarray  # (Kp,) light vectors
-    Ly: np.ndarray
-    Lz: np.ndarray
-    Xx: np.ndarray  # (Kp,) lobe vectors
-    Xy: np.ndarray
-    Xz: np.ndarray
-    sb: np.ndarray  # (C, K) saturated
-    satk: np.ndarray  # (K,) any channel saturated
-    sc: np.ndarray  # (C K,) channel and light of each saturated sample
-    sk: np.ndarray
-
-
-class Stage(NamedTuple):
-    use_lobe: bool
-    censor: bool  # censored loss (only saturated samples can drop out)
-    nss: int  # saturated samples considered (0 in the naive stage)
-    Syy: float  # sum of w y^2
-    M: int  # nonlinear parameters: slopes (+ log n)
-    nF: int  # feature rows
-    iters: int
-
-
-class Scratch(NamedTuple):
-    Fa: np.ndarray  # (nF, Kp) features at the current point
-    Fn: np.ndarray  # ... at the trial point
-    G: np.ndarray  # (nF, nF) Gram matrix F W F^T at the current point
-    Gn: np.ndarray
-    R: np.ndarray  # (C, nF) F W y_c
-    Rn: np.ndarray
-    an: np.ndarray  # (C,) trial colours
-    bn: np.ndarray
-    thn: np.ndarray  # (Ml,) trial point
-    step: np.ndarray
-    S: np.ndarray  # (Ml, Ml) reduced normal matrix
-    S0: np.ndarray
-    g0: np.ndarray  # (Ml,) reduced gradient
-    T: np.ndarray  # (nF, Ml) colours times feature derivatives
-    GT: np.ndarray
-    rr: np.ndarray  # (nF,)
-    Gc: np.ndarray  # (nF, nF) channel's downdated Gram matrix
-    wb: np.ndarray  # (5, Kp) lobe buffers
-    wi: np.ndarray  # (Kp,) int64
-    drop: np.ndarray  # (C K,) censored set
-    dn: np.ndarray
-    dtr: np.ndarray
-    dropb: np.ndarray
-    cnt: np.ndarray  # (1,) LM iterations of this pixel
-    g: np.ndarray  # (K,) grey values
-    gs: np.ndarray
-    use: np.ndarray  # (K,) photometric-stereo samples
-    sh: np.ndarray  # (K,) shadow flags
-    N0: np.ndarray  # (3,)
-    cands: np.ndarray  # (S, 3) candidate normals
-    d: np.ndarray  # (Kp,) grid buffers
-    s: np.ndarray
-    h: np.ndarray
-    wd: np.ndarray
-    Rdc: np.ndarray  # (C,)
-    Rsc: np.ndarray
-    t0: np.ndarray  # (Ml,) best node per shininess region
-    t1: np.ndarray
-    th: np.ndarray  # (Ml,) answer, best start
-    thb: np.ndarray  # (Ml,) grid's best node, then the naive answer
-    th2: np.ndarray  # (Ml,) second start
-    a: np.ndarray  # (C,) colours of th
-    b: np.ndarray
-    a2: np.ndarray  # ... of th2
-    b2: np.ndarray
-    ab: np.ndarray  # ... of the naive answer
-    bb: np.ndarray
-
-
-class Fits(NamedTuple):
-    """One fit (lobe or diffuse) of every pixel: arrays with leading axis P (0 when not run)."""
-
-    theta: np.ndarray
-    alpha: np.ndarray
-    beta: np.ndarray
-    cost: np.ndarray
-    converged: np.ndarray
-    active: np.ndarray
-    n_shadow: np.ndarray
-
-
-# --------------------------------------------------------------------------------------------
-# small algebra
-# --------------------------------------------------------------------------------------------
-
 
 @njit(cache=True, inline="always", fastmath=_FM)
-def _normal(th, m, ux, uy):
-    """Unit normal ``(a, b, 1) / |.|`` of the slopes in ``th`` and ``1 / |(a, b, 1)|``."""
+def _normal(th0, th1, m, ux, uy):
     if m == 1:
-        a = th[0] * ux
-        b = th[0] * uy
+        a = th0 * ux
+        b = th0 * uy
     else:
-        a = th[0]
-        b = th[1]
+        a = th0
+        b = th1
     inv = 1.0 / np.sqrt(1.0 + a * a + b * b)
     return a * inv, b * inv, inv, inv
-
-
-@njit(cache=True, inline="always")
-def _n_features(m, use_lobe):
-    """Feature rows: d, [s], dd_j (m), [ds_j (m), ds/dlog n]."""
-    return (2 if use_lobe else 1) + m + (m + 1 if use_lobe else 0)
-
 
 @njit(cache=True, inline="always", fastmath=_FM)
 def _nnls2_free(Sdd, Sds, Sss, Rd, Rs):
@@ -220,16 +80,13 @@ def _nnls2_free(Sdd, Sds, Sss, Rd, Rs):
         return ad, 0.0
     return 0.0, bs
 
-
 @njit(cache=True, inline="always", fastmath=_FM)
 def _nnls2(Sdd, Sds, Sss, Rd, Rs):
-    """``_kernel.nnls2`` for one channel (the same active sets and ``KS_MAX`` guard)."""
     a, b = _nnls2_free(Sdd, Sds, Sss, Rd, Rs)
-    if b > KS_MAX:
+    if b > KS_MAX:  # the same guard as the numpy engine
         b = KS_MAX
         a = max(Rd - KS_MAX * Sds, 0.0) / Sdd if Sdd > 0 else 0.0
     return a, b
-
 
 @njit(cache=True, fastmath=_FM)
 def _solve(S, b, M):
@@ -256,45 +113,23 @@ def _solve(S, b, M):
             acc -= S[i, c] * b[c]
         b[i] = acc / S[i, i]
 
-
 @njit(cache=True, fastmath=_FM)
-def _clip(th, cfg, use_lobe):
-    """Project ``th`` onto the bounds: ``|slope| <= max_slope``, ``log n`` in ``[lo, hi]``."""
-    for j in range(cfg.m):
-        th[j] = min(max(th[j], -cfg.max_slope), cfg.max_slope)
+def _clip(th, m, use_lobe, max_slope, lo, hi):
+    for j in range(m):
+        th[j] = min(max(th[j], -max_slope), max_slope)
     if use_lobe:
-        th[cfg.m] = min(max(th[cfg.m], cfg.lo), cfg.hi)
-
-
-@njit(cache=True, inline="always", fastmath=_FM)
-def _row_col(A, i, B, j, n):
-    """``sum_l A[i, l] B[l, j]`` over the first n terms."""
-    acc = 0.0
-    for l2 in range(n):
-        acc += A[i, l2] * B[l2, j]
-    return acc
-
-
-@njit(cache=True, inline="always")
-def _copy(src, dst, n):
-    for j in range(n):
-        dst[j] = src[j]
-
-
-# --------------------------------------------------------------------------------------------
-# the lobe
-# --------------------------------------------------------------------------------------------
-
+        th[m] = min(max(th[m], lo), hi)
 
 @njit(cache=True, fastmath=_FM)
 def _powlog(h, n, s, lh, ib, mb, eb):
     """``s = h^n`` and ``lh = log h`` (both 0 where ``h <= 0``) in loops the compiler vectorises.
 
-    ``log`` splits ``h = m 2^e`` with ``m`` in [sqrt(1/2), sqrt(2)) by bit operations and sums
-    ``2 atanh((m-1)/(m+1))`` to ``f^21`` (|f| <= 0.172: error below 1e-16); ``exp`` reduces
-    ``x = k ln 2 + r``, |r| <= ln2/2, and sums the Taylor series of ``e^r`` to ``r^13`` (error below
-    1e-16), times ``2^k`` built from bits. ``h`` below 1e-300 is treated as 1e-300 (``s``
-    underflows to 0 long before)."""
+    libm's scalar exp and log were most of an LM iteration. Here ``log`` splits ``h = m 2^e``
+    with ``m`` in [sqrt(1/2), sqrt(2)) by bit operations and sums ``2 atanh((m-1)/(m+1))`` to
+    ``f^21`` (|f| <= 0.172: error below 1e-16); ``exp`` reduces ``x = k ln 2 + r``, |r| <= ln2/2,
+    and sums the Taylor series of ``e^r`` to ``r^13`` (error below 1e-16), times ``2^k`` built
+    from bits. Measured against libm: relative error of ``s`` below 1e-13 for n up to 500.
+    ``h`` below 1e-300 is treated as 1e-300 (``s`` underflows to 0 long before)."""
     K = h.shape[0]
     for k in range(K):
         hk = h[k]
@@ -315,8 +150,16 @@ def _powlog(h, n, s, lh, ib, mb, eb):
         f = (mm - 1.0) / (mm + 1.0)
         f2 = f * f
         p = 1.0 / 21.0
-        for odd in range(19, 0, -2):
-            p = p * f2 + 1.0 / odd
+        p = p * f2 + 1.0 / 19.0
+        p = p * f2 + 1.0 / 17.0
+        p = p * f2 + 1.0 / 15.0
+        p = p * f2 + 1.0 / 13.0
+        p = p * f2 + 1.0 / 11.0
+        p = p * f2 + 1.0 / 9.0
+        p = p * f2 + 1.0 / 7.0
+        p = p * f2 + 1.0 / 5.0
+        p = p * f2 + 1.0 / 3.0
+        p = p * f2 + 1.0
         lh[k] = e * LN2_HI + (2.0 * f * p + e * LN2_LO)
     for k in range(K):
         lh[k] = lh[k] if h[k] > 0.0 else 0.0
@@ -346,62 +189,20 @@ def _powlog(h, n, s, lh, ib, mb, eb):
     for k in range(K):
         s[k] = s[k] * mf[k] if h[k] > 0.0 else 0.0
 
-
 @njit(cache=True, fastmath=_FM)
-def lobe(h, n, s, ds_dh, ds_dlogn, wb, wi):
-    """The lobe ``s = max(h, 0)^n`` and its derivatives, for every light at once.
-
-    ``ds_dh = n s / h`` and ``ds_dlogn = n log(h) s`` (all 0 where ``h <= 0``); ``wb`` (>= 3, K)
-    and ``wi`` (K,) are scratch."""
-    _powlog(h, n, s, ds_dlogn, wi, wb[0], wb[1])
-    for k in range(h.shape[0]):
-        hk = h[k]
-        sv = s[k]
-        ds_dh[k] = n * sv / hk if hk > 0.0 else 0.0
-        ds_dlogn[k] = n * ds_dlogn[k] * sv
-
-
-@njit(cache=True, fastmath=_FM)
-def _chain_lobe(code, nn, h, s):
-    """The grid's lobe ``s = h^nn`` from the previous node's (``_kernel.grid_chain`` codes):
-    0 squares it (the chain doubles n), 1 ``h sqrt(h)``, 2 ``h^2 sqrt(sqrt(h))``, 3 exp/log."""
-    K = h.shape[0]
-    if code == 0:
-        for k in range(K):
-            s[k] = s[k] * s[k]
-    elif code == 1:
-        for k in range(K):
-            s[k] = h[k] * np.sqrt(h[k])
-    elif code == 2:
-        for k in range(K):
-            s[k] = h[k] * h[k] * np.sqrt(np.sqrt(h[k]))
-    else:
-        for k in range(K):
-            s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
-
-
-# --------------------------------------------------------------------------------------------
-# features, moments, colours
-# --------------------------------------------------------------------------------------------
-
-
-@njit(cache=True, fastmath=_FM)
-def _rows(th, px, cfg, use_lobe, Fb, w):
-    """Basis rows and derivatives into ``Fb`` (nF, Kp), the layout of ``_kernel.features``.
-
-    With ``N = (a, b, 1) / |.|``: ``d(N.L)/da = (L.e - (N.L) N.e) / |.|`` along the slope's
-    in-plane direction ``e``, ``ds/da = n s / h d(N.X)/da``."""
-    m = cfg.m
-    K = px.Lx.shape[0]
-    Nx, Ny, Nz, inv = _normal(th, m, cfg.ux, cfg.uy)
+def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
+    """Basis rows and derivatives into ``Fb`` (nF, K), the layout of ``_kernel.features``:
+    d, [s], dd_j (m), [ds_j (m), ds/dlog n]."""
+    K = Lx.shape[0]
+    th1 = th[1] if m == 2 else 0.0
+    Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
     nb = 2 if use_lobe else 1
     if m == 1:
-        e0x, e0y = cfg.ux, cfg.uy
+        e0x, e0y = ux, uy
     else:
         e0x, e0y = 1.0, 0.0
     Ne0 = Nx * e0x + Ny * e0y
     Ne1 = Ny
-    Lx, Ly, Lz = px.Lx, px.Ly, px.Lz
     for k in range(K):
         c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
         lit = c > 0.0
@@ -409,24 +210,27 @@ def _rows(th, px, cfg, use_lobe, Fb, w):
         Fb[nb, k] = (Lx[k] * e0x + Ly[k] * e0y - c * Ne0) * inv if lit else 0.0
         if m == 2:
             Fb[nb + 1, k] = (Ly[k] - c * Ne1) * inv if lit else 0.0
-    if not use_lobe:
-        return
-    Xx, Xy, Xz = px.Xx, px.Xy, px.Xz
-    hb = w.wb[2]
-    for k in range(K):
-        hb[k] = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
-    nsh = w.wb[3]
-    lobe(hb, np.exp(th[m]), Fb[1], nsh, Fb[nb + 2 * m], w.wb, w.wi)
-    for k in range(K):
-        Fb[nb + m, k] = nsh[k] * (Xx[k] * e0x + Xy[k] * e0y - hb[k] * Ne0) * inv
-        if m == 2:
-            Fb[nb + m + 1, k] = nsh[k] * (Xy[k] - hb[k] * Ne1) * inv
-
+    if use_lobe:
+        n = np.exp(th[m])
+        hb = wb[0]
+        lhb = wb[1]
+        sb = wb[2]
+        for k in range(K):
+            hb[k] = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+        _powlog(hb, n, sb, lhb, wi, wb[3], wb[4])
+        for k in range(K):
+            hk = hb[k]
+            sv = sb[k]
+            nsh = n * sv / hk if hk > 0.0 else 0.0
+            Fb[1, k] = sv
+            Fb[nb + m, k] = nsh * (Xx[k] * e0x + Xy[k] * e0y - hk * Ne0) * inv
+            if m == 2:
+                Fb[nb + m + 1, k] = nsh * (Xy[k] - hk * Ne1) * inv
+            Fb[nb + 2 * m, k] = n * lhb[k] * sv
 
 @njit(cache=True, fastmath=_FM)
-def _gram(Fb, nF, px, G, R):
+def _gram(Fb, nF, wsh, wy, G, R):
     """``G = F diag(w) F^T`` (nF x nF) and ``R_c = F diag(w) y_c`` (C x nF)."""
-    wsh, wy = px.wsh, px.wy
     C, K = wy.shape
     for i in range(nF):
         for j in range(i, nF):
@@ -441,178 +245,189 @@ def _gram(Fb, nF, px, G, R):
                 acc += wy[c, k] * Fb[i, k]
             R[c, i] = acc
 
-
 @njit(cache=True, fastmath=_FM)
-def _colour_solve(c, G, R, Fb, px, st, drop):
-    """Channel c's colours on the active set ``drop`` (the shared moments minus the dropped
-    samples' terms) and the full shadow-weighted quadratic at them."""
-    Sdd = G[0, 0]
-    Rd = R[c, 0]
-    Sds = 0.0
-    Sss = 0.0
-    Rs = 0.0
-    if st.use_lobe:
-        Sds = G[0, 1]
-        Sss = G[1, 1]
-        Rs = R[c, 1]
-    for i in range(st.nss):
-        if drop[i] and px.sc[i] == c:
-            k = px.sk[i]
-            dk = Fb[0, k]
-            yv = px.y[c, k]
-            Sdd -= dk * dk
-            Rd -= yv * dk
-            if st.use_lobe:
-                sv = Fb[1, k]
-                Sds -= dk * sv
-                Sss -= sv * sv
-                Rs -= yv * sv
-    if st.use_lobe:
-        a, b = _nnls2(Sdd, Sds, Sss, Rd, Rs)
-    else:
-        a = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
-        b = 0.0
-    q = a * a * G[0, 0] - 2 * a * R[c, 0]
-    if st.use_lobe:
-        q += 2 * a * b * G[0, 1] + b * b * G[1, 1] - 2 * b * R[c, 1]
-    return a, b, q
+def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe, alpha, beta):
+    """Colours and cost of ``_colours`` from the shared moments ``G``, ``R`` (shadow weights)
+    with the censored samples taken out by downdating.
 
-
-@njit(cache=True, fastmath=_FM)
-def _colours_mom(G, R, Fb, px, st, drop, dnew, alpha, beta):
-    """Colours and cost of ``_kernel.evaluate_theta`` from the shared moments ``G``, ``R`` with
-    the censored samples taken out by downdating.
-
-    The same three active-set passes as the numpy engine (solve on the current set ``drop``,
-    then re-test every saturated sample: censored when predicted at or above its value), stopped
-    early once the set is stable. Returns the cost; ``drop`` holds the final set."""
+    Only saturated samples can leave the active set, and there are few of them: channel c's
+    moments are the shared ones minus the dropped samples' terms, the cost is the shared
+    quadratic minus their squared residuals. ``drop`` (the active set in) and the same
+    three passes as ``_colours``: solve on the current set, then re-test every saturated
+    sample (censored when predicted at or above its value). Returns the cost; ``drop``
+    holds the final set."""
     C = R.shape[0]
-    passes = 3 if st.censor else 1
-    cost = st.Syy
+    passes = 3 if censor_on else 1
+    cost = Syy
     for _ in range(passes):
-        cost = st.Syy
+        cost = Syy
         for c in range(C):
-            a, b, q = _colour_solve(c, G, R, Fb, px, st, drop)
+            Sdd = G[0, 0]
+            Rd = R[c, 0]
+            Sds = 0.0
+            Sss = 0.0
+            Rs = 0.0
+            if use_lobe:
+                Sds = G[0, 1]
+                Sss = G[1, 1]
+                Rs = R[c, 1]
+            for i in range(nss):
+                if drop[i] and sc[i] == c:
+                    k = sk[i]
+                    dk = Fb[0, k]
+                    yv = y[c, k]
+                    Sdd -= dk * dk
+                    Rd -= yv * dk
+                    if use_lobe:
+                        sv = Fb[1, k]
+                        Sds -= dk * sv
+                        Sss -= sv * sv
+                        Rs -= yv * sv
+            if use_lobe:
+                a, b = _nnls2(Sdd, Sds, Sss, Rd, Rs)
+            else:
+                a = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
+                b = 0.0
             alpha[c] = a
             beta[c] = b
+            # the full (shadow-weighted) quadratic at these colours
+            Sdd0 = G[0, 0]
+            Rd0 = R[c, 0]
+            q = a * a * Sdd0 - 2 * a * Rd0
+            if use_lobe:
+                q += 2 * a * b * G[0, 1] + b * b * G[1, 1] - 2 * b * R[c, 1]
             cost += q
         same = True
-        for i in range(st.nss):
-            c = px.sc[i]
-            k = px.sk[i]
-            r = px.y[c, k] - alpha[c] * Fb[0, k] - (beta[c] * Fb[1, k] if st.use_lobe else 0.0)
-            dn = st.censor and r <= 0.0
+        for i in range(nss):
+            c = sc[i]
+            k = sk[i]
+            r = y[c, k] - alpha[c] * Fb[0, k] - (beta[c] * Fb[1, k] if use_lobe else 0.0)
+            dn = censor_on and r <= 0.0
             dnew[i] = dn
             if dn:
                 cost -= r * r
             if dn != drop[i]:
                 same = False
-        _copy(dnew, drop, st.nss)
+        for i in range(nss):
+            drop[i] = dnew[i]
         if same:
             # the set is stable: a further pass would repeat this one exactly
             break
     return max(cost, 0.0)
 
-
-# --------------------------------------------------------------------------------------------
-# the Levenberg-Marquardt step and loop
-# --------------------------------------------------------------------------------------------
-
-
 @njit(cache=True, fastmath=_FM)
-def _channel_system(c, G, R, Fb, px, st, m, drop, a, bb, w):
-    """Channel c's Gram matrix ``Gc`` and residual moments ``rr`` on its active set, the map
-    ``T`` from feature rows to the columns ``g_j = alpha dd_j + beta ds_j`` and ``GT = Gc T``."""
-    nF, M, nb = st.nF, st.M, (2 if st.use_lobe else 1)
-    Gc, rr, T, GT = w.Gc, w.rr, w.T, w.GT
-    for i in range(nF):
-        rr[i] = R[c, i]
-        for j in range(nF):
-            Gc[i, j] = G[i, j]
-    for i2 in range(st.nss):
-        if drop[i2] and px.sc[i2] == c:
-            k = px.sk[i2]
-            yv = px.y[c, k]
-            for i in range(nF):
-                fi = Fb[i, k]
-                rr[i] -= yv * fi
-                for j in range(nF):
-                    Gc[i, j] -= fi * Fb[j, k]
-    for i in range(nF):
+def _step_mom(
+    G,
+    R,
+    Fb,
+    y,
+    sc,
+    sk,
+    nss,
+    drop,
+    alpha,
+    beta,
+    m,
+    M,
+    use_lobe,
+    lam,
+    mss,
+    mls,
+    out,
+    S,
+    T,
+    GT,
+    rr,
+    Gc,
+    S0,
+    g0,
+):
+    """``_step`` from the moments: channel c's Gram matrix is the shared one downdated by
+    the censored samples of c; the same Schur complement, damping and trust region."""
+    C = R.shape[0]
+    nb = 2 if use_lobe else 1
+    nF = nb + m + (m + 1 if use_lobe else 0)
+    for i in range(M):
+        out[i] = 0.0
         for j in range(M):
-            T[i, j] = 0.0
-    for j in range(m):
-        T[nb + j, j] = a
-        if st.use_lobe:
-            T[nb + m + j, j] = bb
-    if st.use_lobe:
-        T[nb + 2 * m, m] = bb
-    for i in range(nF):
-        rr[i] -= a * Gc[0, i] + (bb * Gc[1, i] if st.use_lobe else 0.0)
-        for j in range(M):
-            GT[i, j] = _row_col(Gc, i, T, j, nF)
-
-
-@njit(cache=True, fastmath=_FM)
-def _eliminate_colours(st, a, bb, w):
-    """Add channel's ``T^T Gc T`` to ``S`` and ``T^T rr`` to the step, minus the Schur complement
-    of its colours (per channel 2 x 2, or 1 x 1 without the lobe; colours at 0 held there)."""
-    nF, M = st.nF, st.M
-    S, out, T, GT, Gc, rr = w.S, w.step, w.T, w.GT, w.Gc, w.rr
-    for j in range(M):
-        accf = 0.0
+            S[i, j] = 0.0
+    for c in range(C):
+        a = alpha[c]
+        bb = beta[c]
         for i in range(nF):
-            accf += T[i, j] * rr[i]
-        out[j] += accf
-        for l2 in range(M):
-            acc = 0.0
+            rr[i] = R[c, i]
+            for j in range(nF):
+                Gc[i, j] = G[i, j]
+        for i2 in range(nss):
+            if drop[i2] and sc[i2] == c:
+                k = sk[i2]
+                yv = y[c, k]
+                for i in range(nF):
+                    fi = Fb[i, k]
+                    rr[i] -= yv * fi
+                    for j in range(nF):
+                        Gc[i, j] -= fi * Fb[j, k]
+        for i in range(nF):
+            for j in range(M):
+                T[i, j] = 0.0
+        for j in range(m):
+            T[nb + j, j] = a
+            if use_lobe:
+                T[nb + m + j, j] = bb
+        if use_lobe:
+            T[nb + 2 * m, m] = bb
+        for i in range(nF):
+            rr[i] -= a * Gc[0, i] + (bb * Gc[1, i] if use_lobe else 0.0)
+            for j in range(M):
+                acc = 0.0
+                for l2 in range(nF):
+                    acc += Gc[i, l2] * T[l2, j]
+                GT[i, j] = acc
+        for j in range(M):
+            accf = 0.0
             for i in range(nF):
-                acc += T[i, j] * GT[i, l2]
-            S[j, l2] += acc
-    fa = 1.0 if a > 0 else 0.0
-    if st.use_lobe:
-        fb = 1.0 if bb > 0 else 0.0
-        a00 = Gc[0, 0] * fa + (1.0 - fa)
-        a11 = Gc[1, 1] * fb + (1.0 - fb)
-        a01 = Gc[0, 1] * fa * fb
-        ridge = 1e-9 * (a00 + a11)
-        a00 += ridge
-        a11 += ridge
-        det = a00 * a11 - a01 * a01
-        if abs(det) < 1e-300:
-            det = 1e-300
-        i00 = a11 / det
-        i11 = a00 / det
-        i01 = -a01 / det
-        e0 = rr[0] * fa
-        e1 = rr[1] * fb
-        for j in range(M):
-            B0j = GT[0, j] * fa
-            B1j = GT[1, j] * fb
-            AiB0 = i00 * B0j + i01 * B1j
-            AiB1 = i01 * B0j + i11 * B1j
-            out[j] -= AiB0 * e0 + AiB1 * e1
+                accf += T[i, j] * rr[i]
+            out[j] += accf
             for l2 in range(M):
-                S[l2, j] -= GT[0, l2] * fa * AiB0 + GT[1, l2] * fb * AiB1
-    else:
-        a00 = Gc[0, 0] * fa + (1.0 - fa)
-        if a00 < 1e-300:
-            a00 = 1e-300
-        e0 = rr[0] * fa
-        for j in range(M):
-            AiB0 = GT[0, j] * fa / a00
-            out[j] -= AiB0 * e0
-            for l2 in range(M):
-                S[l2, j] -= GT[0, l2] * fa * AiB0
-
-
-@njit(cache=True, fastmath=_FM)
-def _damped_step(st, cfg, lam, w):
-    """Solve ``(S + lam (diag S + floor)) step = rhs`` in place of the rhs, scale the step into
-    the trust region and return the Gauss-Newton model's cost reduction
-    ``2 step.rhs - step^T S step``."""
-    M = st.M
-    S, out, S0, g0 = w.S, w.step, w.S0, w.g0
+                acc = 0.0
+                for i in range(nF):
+                    acc += T[i, j] * GT[i, l2]
+                S[j, l2] += acc
+        fa = 1.0 if a > 0 else 0.0
+        if use_lobe:
+            fb = 1.0 if bb > 0 else 0.0
+            a00 = Gc[0, 0] * fa + (1.0 - fa)
+            a11 = Gc[1, 1] * fb + (1.0 - fb)
+            a01 = Gc[0, 1] * fa * fb
+            ridge = 1e-9 * (a00 + a11)
+            a00 += ridge
+            a11 += ridge
+            det = a00 * a11 - a01 * a01
+            if abs(det) < 1e-300:
+                det = 1e-300
+            i00 = a11 / det
+            i11 = a00 / det
+            i01 = -a01 / det
+            e0 = rr[0] * fa
+            e1 = rr[1] * fb
+            for j in range(M):
+                B0j = GT[0, j] * fa
+                B1j = GT[1, j] * fb
+                AiB0 = i00 * B0j + i01 * B1j
+                AiB1 = i01 * B0j + i11 * B1j
+                out[j] -= AiB0 * e0 + AiB1 * e1
+                for l2 in range(M):
+                    S[l2, j] -= GT[0, l2] * fa * AiB0 + GT[1, l2] * fb * AiB1
+        else:
+            a00 = Gc[0, 0] * fa + (1.0 - fa)
+            if a00 < 1e-300:
+                a00 = 1e-300
+            e0 = rr[0] * fa
+            for j in range(M):
+                AiB0 = GT[0, j] * fa / a00
+                out[j] -= AiB0 * e0
+                for l2 in range(M):
+                    S[l2, j] -= GT[0, l2] * fa * AiB0
     dmax = 0.0
     for j in range(M):
         dmax = max(dmax, abs(S[j, j]))
@@ -627,303 +442,415 @@ def _damped_step(st, cfg, lam, w):
     for j in range(M):
         if not np.isfinite(out[j]):
             out[j] = 0.0
-        lim = cfg.mls if (st.use_lobe and j == cfg.m) else cfg.mss
+        lim = mls if (use_lobe and j == m) else mss
         scale = max(scale, abs(out[j]) / lim)
     pred = 0.0
     for j in range(M):
         out[j] = out[j] / scale
+    # the Gauss-Newton model's cost reduction: 2 step.rhs - step^T S step
     for j in range(M):
         pred += 2.0 * out[j] * g0[j]
         for l2 in range(M):
             pred -= out[j] * S0[j, l2] * out[l2]
     return pred
 
-
 @njit(cache=True, fastmath=_FM)
-def _step_mom(G, R, Fb, px, st, cfg, drop, alpha, beta, lam, w):
-    """``_kernel.lm_step`` from the moments into ``w.step``; returns the predicted reduction.
-
-    Channel c's Gram matrix is the shared one downdated by the censored samples of c; the same
-    Schur complement, damping and trust region as the numpy engine."""
-    M = st.M
-    for i in range(M):
-        w.step[i] = 0.0
-        for j in range(M):
-            w.S[i, j] = 0.0
-    for c in range(R.shape[0]):
-        _channel_system(c, G, R, Fb, px, st, cfg.m, drop, alpha[c], beta[c], w)
-        _eliminate_colours(st, alpha[c], beta[c], w)
-    return _damped_step(st, cfg, lam, w)
-
-
-@njit(cache=True, fastmath=_FM)
-def _evaluate(th, px, st, cfg, w, F, G, R, drop, dnew, alpha, beta):
-    """Features, moments, colours and cost at ``th`` (the active set starts from ``drop``)."""
-    _rows(th, px, cfg, st.use_lobe, F, w)
-    _gram(F, st.nF, px, G, R)
-    return _colours_mom(G, R, F, px, st, drop, dnew, alpha, beta)
-
-
-@njit(cache=True, fastmath=_FM)
-def _accept(st, C, K, alpha, beta, w):
-    """Make the trial point (colours, moments, features, active set) the current one."""
-    for c in range(C):
-        alpha[c] = w.an[c]
-        beta[c] = w.bn[c]
-    for i in range(st.nF):
-        for j in range(st.nF):
-            w.G[i, j] = w.Gn[i, j]
-        for c in range(C):
-            w.R[c, i] = w.Rn[c, i]
-        for k in range(K):
-            w.Fa[i, k] = w.Fn[i, k]
-    _copy(w.dtr, w.drop, st.nss)
-
-
-@njit(cache=True, fastmath=_FM)
-def _lm_mom(th, alpha, beta, px, st, cfg, w):
-    """``_kernel.levenberg_marquardt`` on moments for one pixel from ``th``.
-
-    Per iteration one feature evaluation and one shadow-weighted Gram matrix; colours, cost and
-    step are small algebra on it, the censored samples enter as downdates. The same iteration,
-    acceptance and stopping rules. ``th``, ``alpha``, ``beta`` and ``w.drop`` (the censored set)
-    out, ``w.Fa`` the features there; returns (cost, converged)."""
-    C = px.wy.shape[0]
-    M = st.M
-    for i in range(st.nss):
-        w.drop[i] = False
-    cost = _evaluate(th, px, st, cfg, w, w.Fa, w.G, w.R, w.drop, w.dn, alpha, beta)
+def _lm_mom(
+    th,
+    y,
+    wsh,
+    wy,
+    Syy,
+    Lx,
+    Ly,
+    Lz,
+    Xx,
+    Xy,
+    Xz,
+    m,
+    ux,
+    uy,
+    use_lobe,
+    censor_on,
+    iters,
+    max_slope,
+    lo,
+    hi,
+    alpha,
+    beta,
+    sc,
+    sk,
+    nss,
+    drop,
+    dn,
+    dtr,
+    Fa,
+    Fn,
+    G,
+    R,
+    Gn,
+    Rn,
+    an,
+    bn,
+    thn,
+    step,
+    S,
+    T,
+    GT,
+    rr,
+    Gc,
+    S0,
+    g0,
+    wb,
+    wi,
+    tol,
+    ptol,
+    mss,
+    mls,
+    cnt,
+):
+    """``_lm`` on moments: per iteration one feature evaluation and one shadow-weighted Gram
+    matrix (vectorised over lights); colours, cost and step are small algebra on it, the
+    censored samples enter as downdates. The same iteration, acceptance and stopping rules.
+    ``th``, ``alpha``, ``beta``, ``drop`` (the censored set) out; returns (cost, converged).
+    ``Fa`` holds the features of the returned point."""
+    C = wy.shape[0]
+    M = th.shape[0]
+    nb = 2 if use_lobe else 1
+    nF = nb + m + (m + 1 if use_lobe else 0)
+    _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
+    _gram(Fa, nF, wsh, wy, G, R)
+    for i in range(nss):
+        drop[i] = False
+    cost = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, drop, dn, censor_on, use_lobe, alpha, beta)
     lam = 1e-3
-    for _ in range(st.iters):
-        w.cnt[0] += 1
-        pred = _step_mom(w.G, w.R, w.Fa, px, st, cfg, w.drop, alpha, beta, lam, w)
-        if not st.censor and pred <= cfg.ptol * cfg.tol * cost + 1e-14:
+    conv = False
+    for _ in range(iters):
+        cnt[0] += 1
+        pred = _step_mom(
+            G,
+            R,
+            Fa,
+            y,
+            sc,
+            sk,
+            nss,
+            drop,
+            alpha,
+            beta,
+            m,
+            M,
+            use_lobe,
+            lam,
+            mss,
+            mls,
+            step,
+            S,
+            T,
+            GT,
+            rr,
+            Gc,
+            S0,
+            g0,
+        )
+        if not censor_on and pred <= ptol * tol * cost + 1e-14:
             # the model predicts a change below the tolerance: converged, trial skipped
             # (naive stage only: under censoring the active set can change, the model not)
-            return cost, True
+            conv = True
+            break
         moved = 0.0
         for j in range(M):
-            w.thn[j] = th[j] + w.step[j]
-        _clip(w.thn, cfg, st.use_lobe)
+            thn[j] = th[j] + step[j]
+        _clip(thn, m, use_lobe, max_slope, lo, hi)
         for j in range(M):
-            moved = max(moved, abs(w.thn[j] - th[j]))
-        _copy(w.drop, w.dtr, st.nss)
-        cn = _evaluate(w.thn, px, st, cfg, w, w.Fn, w.Gn, w.Rn, w.dtr, w.dn, w.an, w.bn)
-        small = abs(cost - cn) <= cfg.tol * cost + 1e-14 or moved < 1e-7
-        if cn < cost:
+            moved = max(moved, abs(thn[j] - th[j]))
+        _rows(thn, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fn, wb, wi)
+        _gram(Fn, nF, wsh, wy, Gn, Rn)
+        for i in range(nss):
+            dtr[i] = drop[i]
+        cn = _colours_mom(Gn, Rn, Syy, Fn, y, sc, sk, nss, dtr, dn, censor_on, use_lobe, an, bn)
+        acc = cn < cost
+        small = abs(cost - cn) <= tol * cost + 1e-14 or moved < 1e-7
+        if acc:
             lam = max(lam / 3.0, 1e-7)
-            _copy(w.thn, th, M)
-            _accept(st, C, w.Fa.shape[1], alpha, beta, w)
+            for j in range(M):
+                th[j] = thn[j]
+            for c in range(C):
+                alpha[c] = an[c]
+                beta[c] = bn[c]
+            for i in range(nF):
+                for j in range(nF):
+                    G[i, j] = Gn[i, j]
+                for c in range(C):
+                    R[c, i] = Rn[c, i]
+            for i in range(nF):
+                for k in range(Fa.shape[1]):
+                    Fa[i, k] = Fn[i, k]
+            for i in range(nss):
+                drop[i] = dtr[i]
             cost = cn
         else:
             lam = min(lam * 8.0, 1e8)
         if small or lam >= 1e8:
-            return cost, True
-    return cost, False
-
-
-# --------------------------------------------------------------------------------------------
-# coarse search
-# --------------------------------------------------------------------------------------------
-
+            conv = True
+            break
+    return cost, conv
 
 @njit(cache=True, fastmath=_FM)
-def _rescan_mom(th, px, st, cfg, w):
+def _rescan_mom(
+    th,
+    m,
+    ux,
+    uy,
+    Lx,
+    Ly,
+    Lz,
+    Xx,
+    Xy,
+    Xz,
+    y,
+    wsh,
+    wy,
+    Syy,
+    n_grid,
+    chain,
+    sc,
+    sk,
+    nss,
+    drop,
+    dn,
+    Fr,
+    G,
+    R,
+    a,
+    b,
+):
     """Best ``log n`` on the grid at the normal of ``th`` under the censored loss (stage 2's
-    re-scan); the lobe per node by the grid's chains (``w.Fn`` rows: d, s, h)."""
-    K = px.Lx.shape[0]
-    Fr = w.Fn
-    Nx, Ny, Nz, inv = _normal(th, cfg.m, cfg.ux, cfg.uy)
+    re-scan); the lobe per node by the grid's chains (``Fr`` rows: d, s, h)."""
+    K = Lx.shape[0]
+    th1 = th[1] if m == 2 else 0.0
+    Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
     for k in range(K):
-        c = Nx * px.Lx[k] + Ny * px.Ly[k] + Nz * px.Lz[k]
+        c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
         Fr[0, k] = c if c > 0.0 else 0.0
-        hk = Nx * px.Xx[k] + Ny * px.Xy[k] + Nz * px.Xz[k]
+        hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
         Fr[2, k] = hk if hk > 0.0 else 0.0
     bestc = np.inf
-    bestn = th[cfg.m]
-    for gi in range(cfg.n_grid.shape[0]):
-        _chain_lobe(cfg.chain[gi], cfg.n_grid[gi], Fr[2], Fr[1])
-        _gram(Fr, 2, px, w.G, w.R)
-        for i in range(st.nss):
-            w.drop[i] = False
-        cc = _colours_mom(w.G, w.R, Fr, px, st, w.drop, w.dn, w.a, w.b)
+    bestn = th[m]
+    for gi in range(n_grid.shape[0]):
+        code = chain[gi]
+        if code == 0:
+            for k in range(K):
+                Fr[1, k] = Fr[1, k] * Fr[1, k]
+        elif code == 1:
+            for k in range(K):
+                Fr[1, k] = Fr[2, k] * np.sqrt(Fr[2, k])
+        elif code == 2:
+            for k in range(K):
+                Fr[1, k] = Fr[2, k] * Fr[2, k] * np.sqrt(np.sqrt(Fr[2, k]))
+        else:
+            nn = n_grid[gi]
+            for k in range(K):
+                Fr[1, k] = np.exp(nn * np.log(Fr[2, k])) if Fr[2, k] > 0.0 else 0.0
+        _gram(Fr, 2, wsh, wy, G, R)
+        for i in range(nss):
+            drop[i] = False
+        cc = _colours_mom(G, R, Syy, Fr, y, sc, sk, nss, drop, dn, True, True, a, b)
         if cc < bestc:
             bestc = cc
-            bestn = np.log(cfg.n_grid[gi])
+            bestn = np.log(n_grid[gi])
     return bestn
 
-
 @njit(cache=True, fastmath=_FM)
-def _candidate_theta(N, th, cfg):
-    """Slopes of the unit normal ``N`` (clipped; facing the camera when ``N_z <= 0``) into ``th``."""
-    if N[2] > 1e-6:
-        sa = min(max(N[0] / N[2], -cfg.max_slope), cfg.max_slope)
-        sb = min(max(N[1] / N[2], -cfg.max_slope), cfg.max_slope)
-    else:
-        sa = 0.0
-        sb = 0.0
-    if cfg.m == 1:
-        th[0] = min(max(sa * cfg.ux + sb * cfg.uy, -cfg.max_slope), cfg.max_slope)
-    else:
-        th[0] = sa
-        th[1] = sb
-
-
-@njit(cache=True, fastmath=_FM)
-def _diffuse_moments(th, px, cfg, use_lobe, w):
-    """At the normal of ``th``: ``d = max(N.L, 0)``, ``w d``, ``h = max(N.X, 0)``, the moments
-    ``R_d`` per channel into the scratch; returns ``S_dd``."""
-    C, K = px.y.shape
-    Nx, Ny, Nz, inv = _normal(th, cfg.m, cfg.ux, cfg.uy)
-    Sdd = 0.0
-    for k in range(K):
-        c = Nx * px.Lx[k] + Ny * px.Ly[k] + Nz * px.Lz[k]
-        dk = c if c > 0.0 else 0.0
-        w.d[k] = dk
-        w.wd[k] = px.wsh[k] * dk
-        Sdd += w.wd[k] * dk
-        if use_lobe:
-            hk = Nx * px.Xx[k] + Ny * px.Xy[k] + Nz * px.Xz[k]
-            w.h[k] = hk if hk > 0.0 else 0.0
-    for c in range(C):
-        acc = 0.0
-        for k in range(K):
-            acc += px.wy[c, k] * w.d[k]
-        w.Rdc[c] = acc
-    return Sdd
-
-
-@njit(cache=True, fastmath=_FM)
-def _lobe_moments(px, w):
-    """``S_ds``, ``S_ss`` and ``R_s`` per channel (into the scratch) of the lobe in ``w.s``."""
-    C, K = px.y.shape
-    s, wy = w.s, px.wy
-    Sds = 0.0
-    Sss = 0.0
-    if C == 3:
-        # one pass for every lobe moment (the common RGB case)
-        r0 = 0.0
-        r1 = 0.0
-        r2 = 0.0
-        for k in range(K):
-            sv = s[k]
-            Sds += w.wd[k] * sv
-            Sss += px.wsh[k] * sv * sv
-            r0 += wy[0, k] * sv
-            r1 += wy[1, k] * sv
-            r2 += wy[2, k] * sv
-        w.Rsc[0] = r0
-        w.Rsc[1] = r1
-        w.Rsc[2] = r2
-        return Sds, Sss
-    for k in range(K):
-        Sds += w.wd[k] * s[k]
-        Sss += px.wsh[k] * s[k] * s[k]
-    for c in range(C):
-        acc = 0.0
-        for k in range(K):
-            acc += wy[c, k] * s[k]
-        w.Rsc[c] = acc
-    return Sds, Sss
-
-
-@njit(cache=True, fastmath=_FM)
-def _node_cost(Sdd, Sds, Sss, Syy, use_lobe, w):
-    """Naive cost at one grid node with closed-form colours (``_nnls2`` with the 2 x 2 inverse
-    shared by the channels)."""
-    tot = Syy
-    iSdd = 1.0 / Sdd if Sdd > 0 else 0.0
-    det = Sdd * Sss - Sds * Sds
-    okdet = det > 1e-9 * max(Sdd * Sss, 1e-300)
-    idet = 1.0 / det if okdet else 0.0
-    iSss = 1.0 / Sss if Sss > 0 else 0.0
-    for c in range(w.Rdc.shape[0]):
-        Rd = w.Rdc[c]
-        if not use_lobe:
-            aa = max(Rd, 0.0) * iSdd
-            tot += aa * aa * Sdd - 2 * aa * Rd
-            continue
-        Rs = w.Rsc[c]
-        a2 = (Sss * Rd - Sds * Rs) * idet
-        b2 = (Sdd * Rs - Sds * Rd) * idet
-        if okdet and a2 >= 0.0 and b2 >= 0.0:
-            aa = a2
-            bv = b2
-        else:
-            rd = max(Rd, 0.0)
-            rs = max(Rs, 0.0)
-            ad = rd * iSdd
-            bs = rs * iSss
-            if -ad * rd <= -bs * rs:
-                aa = ad
-                bv = 0.0
-            else:
-                aa = 0.0
-                bv = bs
-        if bv > KS_MAX:
-            bv = KS_MAX
-            aa = max(Rd - KS_MAX * Sds, 0.0) * iSdd
-        tot += aa * aa * Sdd + 2 * aa * bv * Sds + bv * bv * Sss - 2 * (aa * Rd + bv * Rs)
-    return tot
-
-
-@njit(cache=True, fastmath=_FM)
-def _grid_fast(ncand, px, st, cfg, w):
-    """The coarse search of ``_kernel.grid_search`` over ``w.cands`` x the n grid.
+def _grid_fast(
+    cands,
+    ncand,
+    y,
+    wy,
+    wsh,
+    Syy,
+    Lx,
+    Ly,
+    Lz,
+    Xx,
+    Xy,
+    Xz,
+    m,
+    ux,
+    uy,
+    use_lobe,
+    n_grid,
+    chain,
+    max_slope,
+    d,
+    s,
+    h,
+    wd,
+    Rdc,
+    Rsc,
+    th,
+    t0,
+    t1,
+    thb,
+    tha,
+    n_split,
+):
+    """The coarse search of ``_grid`` without transcendental functions where the n grid allows.
 
     The lobe at the chain starts 1.5 and 2.25 is ``h sqrt(h)`` and ``h^2 sqrt(sqrt(h))``, the
-    doubling steps square it (``s(2n) = s(n)^2``): the grid costs square roots and products only.
-    The diffuse sums are shared by every ``n`` of a candidate normal. The best node goes to
-    ``w.thb``, the best of the other shininess region to ``w.th2``; returns both costs."""
-    M, m = st.M, cfg.m
-    th = w.th
+    doubling steps square it (``s(2n) = s(n)^2``): the whole grid costs square roots and
+    products only (a generic start falls back to ``exp(n log h)``). The diffuse sums and the
+    weighted observations are shared by every ``n`` of a candidate normal."""
+    C, K = y.shape
+    M = th.shape[0]
     bc0 = 1e300
     bc1 = 1e300
-    n_ng = cfg.n_grid.shape[0] if st.use_lobe else 1
+    n_ng = n_grid.shape[0] if use_lobe else 1
+    lgrid = np.log(n_grid)
     for ci in range(ncand):
-        _candidate_theta(w.cands[ci], th, cfg)
-        Sdd = _diffuse_moments(th, px, cfg, st.use_lobe, w)
-        Sds = 0.0
-        Sss = 0.0
+        Nx0 = cands[ci, 0]
+        Ny0 = cands[ci, 1]
+        Nz0 = cands[ci, 2]
+        if Nz0 > 1e-6:
+            sa = min(max(Nx0 / Nz0, -max_slope), max_slope)
+            sb = min(max(Ny0 / Nz0, -max_slope), max_slope)
+        else:
+            sa = 0.0
+            sb = 0.0
+        if m == 1:
+            th[0] = min(max(sa * ux + sb * uy, -max_slope), max_slope)
+        else:
+            th[0] = sa
+            th[1] = sb
+        th1 = th[1] if m == 2 else 0.0
+        Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
+        Sdd = 0.0
+        for k in range(K):
+            c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
+            dk = c if c > 0.0 else 0.0
+            d[k] = dk
+            wd[k] = wsh[k] * dk
+            Sdd += wd[k] * dk
+            if use_lobe:
+                hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+                h[k] = hk if hk > 0.0 else 0.0
+        for c in range(C):
+            acc = 0.0
+            for k in range(K):
+                acc += wy[c, k] * d[k]
+            Rdc[c] = acc
+        iSdd = 1.0 / Sdd if Sdd > 0 else 0.0
         for gi in range(n_ng):
-            if st.use_lobe:
-                th[m] = np.log(cfg.n_grid[gi])
-                _chain_lobe(cfg.chain[gi], cfg.n_grid[gi], w.h, w.s)
-                Sds, Sss = _lobe_moments(px, w)
-            tot = _node_cost(Sdd, Sds, Sss, st.Syy, st.use_lobe, w)
-            if st.use_lobe and cfg.n_grid[gi] > cfg.n_split:
+            if use_lobe:
+                th[m] = lgrid[gi]
+                code = chain[gi]
+                if code == 0:
+                    for k in range(K):
+                        s[k] = s[k] * s[k]
+                elif code == 1:
+                    for k in range(K):
+                        s[k] = h[k] * np.sqrt(h[k])
+                elif code == 2:
+                    for k in range(K):
+                        s[k] = h[k] * h[k] * np.sqrt(np.sqrt(h[k]))
+                else:
+                    nn = n_grid[gi]
+                    for k in range(K):
+                        s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
+                Sds = 0.0
+                Sss = 0.0
+                if C == 3:
+                    # one pass for every lobe moment (the common RGB case)
+                    r0 = 0.0
+                    r1 = 0.0
+                    r2 = 0.0
+                    for k in range(K):
+                        sv = s[k]
+                        Sds += wd[k] * sv
+                        Sss += wsh[k] * sv * sv
+                        r0 += wy[0, k] * sv
+                        r1 += wy[1, k] * sv
+                        r2 += wy[2, k] * sv
+                    Rsc[0] = r0
+                    Rsc[1] = r1
+                    Rsc[2] = r2
+                else:
+                    for k in range(K):
+                        Sds += wd[k] * s[k]
+                        Sss += wsh[k] * s[k] * s[k]
+                    for c in range(C):
+                        acc = 0.0
+                        for k in range(K):
+                            acc += wy[c, k] * s[k]
+                        Rsc[c] = acc
+            tot = Syy
+            if use_lobe:
+                # the 2 x 2 matrix is shared by the channels: its inverses once per node
+                det = Sdd * Sss - Sds * Sds
+                okdet = det > 1e-9 * max(Sdd * Sss, 1e-300)
+                idet = 1.0 / det if okdet else 0.0
+                iSss = 1.0 / Sss if Sss > 0 else 0.0
+            for c in range(C):
+                Rd = Rdc[c]
+                if use_lobe:
+                    Rs = Rsc[c]
+                    # _nnls2 with the shared reciprocals (same active-set enumeration)
+                    a2 = (Sss * Rd - Sds * Rs) * idet
+                    b2 = (Sdd * Rs - Sds * Rd) * idet
+                    if okdet and a2 >= 0.0 and b2 >= 0.0:
+                        aa = a2
+                        bv = b2
+                    else:
+                        rd = max(Rd, 0.0)
+                        rs = max(Rs, 0.0)
+                        ad = rd * iSdd
+                        bs = rs * iSss
+                        if -ad * rd <= -bs * rs:
+                            aa = ad
+                            bv = 0.0
+                        else:
+                            aa = 0.0
+                            bv = bs
+                    if bv > KS_MAX:
+                        bv = KS_MAX
+                        aa = max(Rd - KS_MAX * Sds, 0.0) * iSdd
+                    tot += aa * aa * Sdd + 2 * aa * bv * Sds + bv * bv * Sss - 2 * (aa * Rd + bv * Rs)
+                else:
+                    aa = max(Rd, 0.0) * iSdd
+                    tot += aa * aa * Sdd - 2 * aa * Rd
+            if use_lobe and n_grid[gi] > n_split:
                 if tot < bc1:
                     bc1 = tot
-                    _copy(th, w.t1, M)
+                    for j in range(M):
+                        t1[j] = th[j]
             elif tot < bc0:
                 bc0 = tot
-                _copy(th, w.t0, M)
+                for j in range(M):
+                    t0[j] = th[j]
     if bc1 < bc0:
-        _copy(w.t1, w.thb, M)
-        _copy(w.t0, w.th2, M)
+        for j in range(M):
+            thb[j] = t1[j]
+            tha[j] = t0[j]
         return bc1, bc0
-    _copy(w.t0, w.thb, M)
-    _copy(w.t1, w.th2, M)
+    for j in range(M):
+        thb[j] = t0[j]
+        tha[j] = t1[j]
     return bc0, bc1
 
-
-# --------------------------------------------------------------------------------------------
-# preparation: initial normal, shadows, candidates
-# --------------------------------------------------------------------------------------------
-
-
 @njit(cache=True, fastmath=_FM)
-def _middle_ranks(px, K, cfg, w):
-    """Grey values ``w.g`` and the photometric-stereo samples ``w.use``: ranks ``rank_lo`` to
-    ``rank_hi`` of the grey value, unsaturated (insertion sort: K is a few dozen)."""
-    C = px.y.shape[0]
-    g, gs = w.g, w.gs
+def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0):
+    """Initial normal and cast shadows of one pixel (``initial_normals`` + ``detect_shadows``)
+    on its first ``K`` lights (the buffers may be padded).
+
+    Returns the number of flagged samples; ``sh`` holds the flags, ``N0`` the normal."""
+    C = y.shape[0]
     for k in range(K):
         acc = 0.0
         for c in range(C):
-            acc += px.y[c, k]
+            acc += y[c, k]
         g[k] = acc / C
         gs[k] = g[k]
+    # the rank_lo-th and rank_hi-th order statistics (insertion sort: K is a few dozen)
     for i in range(1, K):
         v = gs[i]
         j = i - 1
@@ -931,47 +858,32 @@ def _middle_ranks(px, K, cfg, w):
             gs[j + 1] = gs[j]
             j -= 1
         gs[j + 1] = v
-    glo = gs[cfg.rank_lo]
-    ghi = gs[cfg.rank_hi]
+    glo = gs[rank_lo]
+    ghi = gs[rank_hi]
+    # unclamped Lambert by least squares on the middle ranks, unsaturated
+    M00 = 0.0
+    M01 = 0.0
+    M02 = 0.0
+    M11 = 0.0
+    M12 = 0.0
+    M22 = 0.0
+    r0 = 0.0
+    r1 = 0.0
+    r2 = 0.0
     for k in range(K):
-        w.use[k] = g[k] >= glo and g[k] <= ghi and not px.satk[k]
-
-
-@njit(cache=True, fastmath=_FM)
-def _stereo_arc(px, K, cfg, w):
-    """Unclamped Lambert ``g ~ b0 (L.u) + b1 L_z`` by least squares on ``w.use``: the normal
-    ``(b0 u, b1)`` (not normalised)."""
-    ux, uy = cfg.ux, cfg.uy
-    M00 = M01 = M11 = r0 = r1 = 0.0
-    for k in range(K):
-        if w.use[k]:
-            c0 = px.Lx[k] * ux + px.Ly[k] * uy
-            c1 = px.Lz[k]
+        u = g[k] >= glo and g[k] <= ghi and not satk[k]
+        use[k] = u
+        if not u:
+            continue
+        if m == 1:
+            c0 = Lx[k] * ux + Ly[k] * uy
+            c1 = Lz[k]
             M00 += c0 * c0
             M01 += c0 * c1
             M11 += c1 * c1
-            r0 += w.g[k] * c0
-            r1 += w.g[k] * c1
-    rg = 1e-9 * (M00 + M11) + 1e-30
-    a00 = M00 + rg
-    a11 = M11 + rg
-    det = a00 * a11 - M01 * M01
-    b0 = b1 = 0.0
-    if det != 0.0:
-        b0 = (a11 * r0 - M01 * r1) / det
-        b1 = (a00 * r1 - M01 * r0) / det
-    if not (np.isfinite(b0) and np.isfinite(b1)):
-        b0 = b1 = 0.0
-    return b0 * ux, b0 * uy, b1
-
-
-@njit(cache=True, fastmath=_FM)
-def _stereo_dome(px, K, w):
-    """Unclamped Lambert ``g ~ b.L`` by least squares on ``w.use`` (Cramer's rule): ``b``."""
-    Lx, Ly, Lz, g = px.Lx, px.Ly, px.Lz, w.g
-    M00 = M01 = M02 = M11 = M12 = M22 = r0 = r1 = r2 = 0.0
-    for k in range(K):
-        if w.use[k]:
+            r0 += g[k] * c0
+            r1 += g[k] * c1
+        else:
             M00 += Lx[k] * Lx[k]
             M01 += Lx[k] * Ly[k]
             M02 += Lx[k] * Lz[k]
@@ -981,42 +893,53 @@ def _stereo_dome(px, K, w):
             r0 += g[k] * Lx[k]
             r1 += g[k] * Ly[k]
             r2 += g[k] * Lz[k]
-    rg = 1e-9 * (M00 + M11 + M22) + 1e-30
-    a00 = M00 + rg
-    a11 = M11 + rg
-    a22 = M22 + rg
-    c00 = a11 * a22 - M12 * M12
-    c01 = M02 * M12 - M01 * a22
-    c02 = M01 * M12 - M02 * a11
-    det = a00 * c00 + M01 * c01 + M02 * c02
-    nx = ny = nz = 0.0
-    if det != 0.0:
-        c11 = a00 * a22 - M02 * M02
-        c12 = M01 * M02 - a00 * M12
-        c22 = a00 * a11 - M01 * M01
-        nx = (c00 * r0 + c01 * r1 + c02 * r2) / det
-        ny = (c01 * r0 + c11 * r1 + c12 * r2) / det
-        nz = (c02 * r0 + c12 * r1 + c22 * r2) / det
-    if not (np.isfinite(nx) and np.isfinite(ny) and np.isfinite(nz)):
-        nx = ny = nz = 0.0
-    return nx, ny, nz
-
-
-@njit(cache=True, fastmath=_FM)
-def _prepare(px, K, cfg, w):
-    """Initial normal ``w.N0`` and cast-shadow flags ``w.sh`` of one pixel on its first ``K``
-    lights (``_kernel.initial_normals`` + ``detect_shadows``); returns the number flagged."""
-    _middle_ranks(px, K, cfg, w)
-    if cfg.m == 1:
-        nx, ny, nz = _stereo_arc(px, K, cfg, w)
+    if m == 1:
+        rg = 1e-9 * (M00 + M11) + 1e-30
+        a00 = M00 + rg
+        a11 = M11 + rg
+        det = a00 * a11 - M01 * M01
+        if det != 0.0:
+            b0 = (a11 * r0 - M01 * r1) / det
+            b1 = (a00 * r1 - M01 * r0) / det
+        else:
+            b0 = 0.0
+            b1 = 0.0
+        if not (np.isfinite(b0) and np.isfinite(b1)):
+            b0 = 0.0
+            b1 = 0.0
+        nx = b0 * ux
+        ny = b0 * uy
+        nz = b1
     else:
-        nx, ny, nz = _stereo_dome(px, K, w)
+        rg = 1e-9 * (M00 + M11 + M22) + 1e-30
+        a00 = M00 + rg
+        a11 = M11 + rg
+        a22 = M22 + rg
+        # Cramer's rule on the symmetric 3 x 3 system
+        c00 = a11 * a22 - M12 * M12
+        c01 = M02 * M12 - M01 * a22
+        c02 = M01 * M12 - M02 * a11
+        det = a00 * c00 + M01 * c01 + M02 * c02
+        if det != 0.0:
+            c11 = a00 * a22 - M02 * M02
+            c12 = M01 * M02 - a00 * M12
+            c22 = a00 * a11 - M01 * M01
+            nx = (c00 * r0 + c01 * r1 + c02 * r2) / det
+            ny = (c01 * r0 + c11 * r1 + c12 * r2) / det
+            nz = (c02 * r0 + c12 * r1 + c22 * r2) / det
+        else:
+            nx = 0.0
+            ny = 0.0
+            nz = 0.0
+        if not (np.isfinite(nx) and np.isfinite(ny) and np.isfinite(nz)):
+            nx = 0.0
+            ny = 0.0
+            nz = 0.0
     if not nz > 1e-9:
         nx = 0.0
         ny = 0.0
         nz = 1.0
     nn = np.sqrt(nx * nx + ny * ny + nz * nz)
-    N0 = w.N0
     N0[0] = nx / nn
     N0[1] = ny / nn
     N0[2] = nz / nn
@@ -1024,349 +947,684 @@ def _prepare(px, K, cfg, w):
     Sdd = 0.0
     Sdg = 0.0
     for k in range(K):
-        dk = N0[0] * px.Lx[k] + N0[1] * px.Ly[k] + N0[2] * px.Lz[k]
+        dk = N0[0] * Lx[k] + N0[1] * Ly[k] + N0[2] * Lz[k]
         dk = dk if dk > 0.0 else 0.0
-        w.gs[k] = dk
-        if w.use[k]:
+        gs[k] = dk
+        if use[k]:
             Sdd += dk * dk
-            Sdg += dk * w.g[k]
+            Sdg += dk * g[k]
     alb = Sdg / Sdd if Sdd > 0.0 else 0.0
     n_sh = 0
     for k in range(K):
-        pred = alb * w.gs[k]
-        f = w.g[k] < cfg.fraction * pred and pred - w.g[k] > cfg.floor and not px.satk[k]
-        w.sh[k] = f
+        pred = alb * gs[k]
+        f = g[k] < fraction * pred and pred - g[k] > floor and not satk[k]
+        sh[k] = f
         if f:
             n_sh += 1
     return n_sh
 
-
 @njit(cache=True, fastmath=_FM)
-def _candidates(px, K, cfg, w):
-    """Candidate normals ``w.cands`` on the segment from ``N0`` to the normal that puts the
-    lobe's peak on the brightest unshadowed sample; returns how many."""
-    C = px.y.shape[0]
-    kmax = 0
-    gmax = -1e300
-    for k in range(K):
-        acc = 0.0
-        for c in range(C):
-            acc += px.y[c, k] * px.wsh[k]
-        if acc > gmax:
-            gmax = acc
-            kmax = k
-    px_, py_, pz_ = px.Xx[kmax], px.Xy[kmax], px.Xz[kmax]
-    pn = max(np.sqrt(px_ * px_ + py_ * py_ + pz_ * pz_), 1e-12)
-    px_ /= pn
-    py_ /= pn
-    pz_ /= pn
-    N0 = w.N0
-    for i in range(cfg.segment.shape[0]):
-        f = cfg.segment[i]
-        cx = (1.0 - f) * N0[0] + f * px_
-        cy = (1.0 - f) * N0[1] + f * py_
-        cz = (1.0 - f) * N0[2] + f * pz_
-        cn = max(np.sqrt(cx * cx + cy * cy + cz * cz), 1e-12)
-        w.cands[i, 0] = cx / cn
-        w.cands[i, 1] = cy / cn
-        w.cands[i, 2] = cz / cn
-    return cfg.segment.shape[0]
-
-
-@njit(cache=True, fastmath=_FM)
-def _load_pixel(p, data, cfg, px, K):
-    """Pixel ``p``'s samples, saturation and light / lobe vectors into ``px``; returns the number
-    of lights with a saturated channel and the number of saturated samples (listed in sc, sk)."""
-    C = px.y.shape[0]
-    q = p if data.L.shape[0] > 1 else 0
-    qv = p if data.V.shape[0] > 1 else 0
-    Vx, Vy, Vz = data.V[qv, 0], data.V[qv, 1], data.V[qv, 2]
-    ns = 0
-    for k in range(K):
-        lx = np.float64(data.L[q, k, 0])
-        ly = np.float64(data.L[q, k, 1])
-        lz = np.float64(data.L[q, k, 2])
-        px.Lx[k] = lx
-        px.Ly[k] = ly
-        px.Lz[k] = lz
-        if cfg.half:
-            hx = lx + Vx
-            hy = ly + Vy
-            hz = lz + Vz
-            hn = np.sqrt(hx * hx + hy * hy + hz * hz)
-            if hn > 1e-6:
-                px.Xx[k] = hx / hn
-                px.Xy[k] = hy / hn
-                px.Xz[k] = hz / hn
-            else:  # L = -V: no half vector (see paper.lobe_vectors)
-                px.Xx[k] = 0.0
-                px.Xy[k] = 0.0
-                px.Xz[k] = 1.0
-        else:
-            px.Xx[k] = lx
-            px.Xy[k] = ly
-            px.Xz[k] = lz
-        anys = False
-        for c in range(C):
-            px.y[c, k] = data.stack[p, k, c]
-            sv = data.sat[p, k, c]
-            px.sb[c, k] = sv
-            anys = anys or sv
-        px.satk[k] = anys
-        if anys:
-            ns += 1
-    nss = 0
-    if ns > 0:
-        for k in range(K):
-            for c in range(C):
-                if px.sb[c, k]:
-                    px.sc[nss] = c
-                    px.sk[nss] = k
-                    nss += 1
-    return ns, nss
-
-
-@njit(cache=True, fastmath=_FM)
-def _shadow_weights(px, K, keep_sh, w):
-    """Weights ``wsh`` (0 on the flagged shadows when they are kept), ``wy = wsh y``; returns
-    (flagged, ``S_yy``)."""
-    C = px.y.shape[0]
-    nfl = 0
-    for k in range(K):
-        if keep_sh and w.sh[k]:
-            px.wsh[k] = 0.0
-            nfl += 1
-        else:
-            px.wsh[k] = 1.0
-    Syy = 0.0
-    for c in range(C):
-        for k in range(K):
-            px.wy[c, k] = px.wsh[k] * px.y[c, k]
-            Syy += px.wy[c, k] * px.y[c, k]
-    return nfl, Syy
-
-
-# --------------------------------------------------------------------------------------------
-# one pixel's fits
-# --------------------------------------------------------------------------------------------
-
-
-@njit(cache=True, fastmath=_FM)
-def _naive_stage(px, K, st, cfg, w):
-    """Stage 1: grid, LM from the best node into ``w.th`` / ``w.a``, ``w.b``, and (lobe) the
-    second start from the other shininess region; returns (cost, converged)."""
-    C = px.y.shape[0]
-    M = st.M
-    ncand = 1
-    if st.use_lobe:
-        ncand = _candidates(px, K, cfg, w)
-    else:
-        for j in range(3):
-            w.cands[0, j] = w.N0[j]
-    best, alt = _grid_fast(ncand, px, st, cfg, w)
-    _copy(w.thb, w.th, M)
-    _clip(w.th, cfg, st.use_lobe)
-    cst, cv = _lm_mom(w.th, w.a, w.b, px, st, cfg, w)
-    if st.use_lobe and alt < cfg.second * cst:
-        # second start: the best node of the other shininess region
-        _clip(w.th2, cfg, st.use_lobe)
-        c2, cv2 = _lm_mom(w.th2, w.a2, w.b2, px, st, cfg, w)
-        if c2 < cst:
-            cst, cv = c2, cv2
-            _copy(w.th2, w.th, M)
-            _copy(w.a2, w.a, C)
-            _copy(w.b2, w.b, C)
-    return cst, cv
-
-
-@njit(cache=True, fastmath=_FM)
-def _censored_stage(px, st, cfg, w, cst, cv):
-    """Stage 2 from the naive answer in ``w.th``: (lobe) re-scan n under censoring, LM under the
-    censored loss, keep the better of the two answers under that loss; returns (cost, conv)."""
-    C = px.y.shape[0]
-    M = st.M
-    _copy(w.th, w.thb, M)
-    for i in range(st.nss):
-        w.dropb[i] = False
-    st0 = Stage(st.use_lobe, True, st.nss, st.Syy, M, 2 if st.use_lobe else 1, 0)
-    c_naive = _evaluate(w.thb, px, st0, cfg, w, w.Fa, w.G, w.R, w.dropb, w.dn, w.ab, w.bb)
-    if st.use_lobe:
-        w.th[cfg.m] = _rescan_mom(w.th, px, st, cfg, w)
-    cs, cvs = _lm_mom(w.th, w.a, w.b, px, st, cfg, w)
-    if cs <= c_naive:
-        return cs, cvs
-    _copy(w.thb, w.th, M)
-    _copy(w.ab, w.a, C)
-    _copy(w.bb, w.b, C)
-    _copy(w.dropb, w.drop, st.nss)
-    return c_naive, False
-
-
-@njit(cache=True, fastmath=_FM)
-def _store(p, out, M, C, th, a, b, cost, conv, active, nfl):
-    for j in range(M):
-        out.theta[p, j] = th[j]
-    for c in range(C):
-        out.alpha[p, c] = a[c]
-        out.beta[p, c] = b[c]
-    out.cost[p] = cost
-    out.converged[p] = conv
-    out.active[p] = active
-    out.n_shadow[p] = nfl
-
-
-@njit(cache=True, fastmath=_FM)
-def _fit_pixel(p, px, K, nss, n_flag, cfg, w, out_l, out_d):
-    """Pixel ``p``'s lobe and / or diffuse fit from its prepared samples into the outputs."""
-    C = px.y.shape[0]
-    for fitk in range(2):
-        use_lobe = fitk == 0
-        if (use_lobe and not cfg.do_lobe) or (not use_lobe and not cfg.do_diffuse):
-            continue
-        keep_sh = n_flag <= (cfg.max_flag_l if use_lobe else cfg.max_flag_d)
-        nfl, Syy = _shadow_weights(px, K, keep_sh, w)
-        M = cfg.m + 1 if use_lobe else cfg.m
-        nF = _n_features(cfg.m, use_lobe)
-        st = Stage(use_lobe, False, 0, Syy, M, nF, cfg.iters_naive)
-        cst, cv = _naive_stage(px, K, st, cfg, w)
-        act = 0.0
-        for k in range(K):
-            act += px.wsh[k]
-        act *= C
-        if cfg.censor and nss > 0:
-            st2 = Stage(use_lobe, True, nss, Syy, M, nF, cfg.iters_censored)
-            cst, cv = _censored_stage(px, st2, cfg, w, cst, cv)
-            for i in range(nss):
-                if w.drop[i]:
-                    act -= 1.0
-        _store(p, out_l if use_lobe else out_d, M, C, w.th, w.a, w.b, cst, cv, act, nfl)
-
-
-@njit(cache=True)
-def _scratch(C, K, Kp, m, nseg):
-    """Every buffer of ``_fit_range`` (one allocation per range of pixels)."""
-    Ml = m + 1
-    nF = 2 * m + 3
-    CK = C * K
-    px = Pixel(
-        np.zeros((C, Kp)),
-        np.zeros((C, Kp)),
-        np.zeros(Kp),
-        np.zeros(Kp),
-        np.zeros(Kp),
-        np.ones(Kp),  # padding: light and lobe vectors (0, 0, 1) at zero weight
-        np.zeros(Kp),
-        np.zeros(Kp),
-        np.ones(Kp),
-        np.zeros((C, K), dtype=np.bool_),
-        np.zeros(K, dtype=np.bool_),
-        np.zeros(CK, dtype=np.int64),
-        np.zeros(CK, dtype=np.int64),
-    )
-    w = Scratch(
-        np.zeros((nF, Kp)),
-        np.zeros((nF, Kp)),
-        np.zeros((nF, nF)),
-        np.zeros((nF, nF)),
-        np.zeros((C, nF)),
-        np.zeros((C, nF)),
-        np.zeros(C),
-        np.zeros(C),
-        np.zeros(Ml),
-        np.zeros(Ml),
-        np.zeros((Ml, Ml)),
-        np.zeros((Ml, Ml)),
-        np.zeros(Ml),
-        np.zeros((nF, Ml)),
-        np.zeros((nF, Ml)),
-        np.zeros(nF),
-        np.zeros((nF, nF)),
-        np.zeros((5, Kp)),
-        np.zeros(Kp, dtype=np.int64),
-        np.zeros(CK, dtype=np.bool_),
-        np.zeros(CK, dtype=np.bool_),
-        np.zeros(CK, dtype=np.bool_),
-        np.zeros(CK, dtype=np.bool_),
-        np.zeros(1, dtype=np.int64),
-        np.zeros(K),
-        np.zeros(K),
-        np.zeros(K, dtype=np.bool_),
-        np.zeros(K, dtype=np.bool_),
-        np.zeros(3),
-        np.zeros((max(nseg, 1), 3)),
-        np.zeros(Kp),
-        np.zeros(Kp),
-        np.zeros(Kp),
-        np.zeros(Kp),
-        np.zeros(C),
-        np.zeros(C),
-        np.zeros(Ml),
-        np.zeros(Ml),
-        np.zeros(Ml),
-        np.zeros(Ml),
-        np.zeros(Ml),
-        np.zeros(C),
-        np.zeros(C),
-        np.zeros(C),
-        np.zeros(C),
-        np.zeros(C),
-        np.zeros(C),
-    )
-    return px, w
-
-
-@njit(cache=True, fastmath=_FM)
-def _fit_range(p0, p1, data, cfg, out_l, out_d, nsat, n_iter):
-    """Pixels ``p0 .. p1`` of ``fit_fused`` (its loop body, in a plain function)."""
-    P, K, C = data.stack.shape
-    # lights padded to a multiple of 16 with zero weight: the vectorised loops over lights
-    # then have no scalar remainder
-    Kp = ((K + 15) // 16) * 16
-    px, w = _scratch(C, K, Kp, cfg.m, cfg.segment.shape[0])
+def _fused_range(
+    p0,
+    p1,
+    stack,
+    satm,
+    Lall,
+    Vall,
+    half,
+    m,
+    ux,
+    uy,
+    do_lobe,
+    do_diffuse,
+    censor,
+    n_grid,
+    chain,
+    segment,
+    max_slope,
+    lo,
+    hi,
+    iters_naive,
+    iters_censored,
+    tol,
+    ptol,
+    mss,
+    mls,
+    n_split,
+    second,
+    fraction,
+    floor,
+    max_flag_l,
+    max_flag_d,
+    rank_lo,
+    rank_hi,
+    th_l,
+    al,
+    bl,
+    cl,
+    vl,
+    actl,
+    th_d,
+    ad,
+    cd,
+    vd,
+    actd,
+    nsh_l,
+    nsh_d,
+    nsat,
+    n_iter,
+    P,
+    K,
+    C,
+    Ml,
+    per_L,
+    per_V,
+    nseg,
+    Kp,
+):
+    """Pixels ``p0 .. p1`` of ``fit_fused`` (its loop body, in a plain function: numba
+    compiles a ``prange`` body as a parallel gufunc, measured 4x slower for this code)."""
+    # lights padded to a multiple of 16 with zero weight: the vectorised loops over
+    # lights then have no scalar remainder (43 lights would leave 11 of 43 scalar)
+    y = np.zeros((C, Kp))
+    wy = np.zeros((C, Kp))
+    sb = np.zeros((C, K), dtype=np.bool_)
+    satk = np.zeros(K, dtype=np.bool_)
+    Lx = np.zeros(Kp)
+    Ly = np.zeros(Kp)
+    Lz = np.zeros(Kp)
+    Xx = np.zeros(Kp)
+    Xy = np.zeros(Kp)
+    Xz = np.zeros(Kp)
+    g = np.zeros(K)
+    gs = np.zeros(K)
+    use = np.zeros(K, dtype=np.bool_)
+    sh = np.zeros(K, dtype=np.bool_)
+    wsh = np.zeros(Kp)
+    N0 = np.zeros(3)
+    cands = np.zeros((max(nseg, 1), 3))
+    d = np.zeros(Kp)
+    s = np.zeros(Kp)
+    h = np.zeros(Kp)
+    wd = np.zeros(Kp)
+    Rdc = np.zeros(C)
+    Rsc = np.zeros(C)
+    a = np.zeros(C)
+    b = np.zeros(C)
+    ab = np.zeros(C)
+    bbv = np.zeros(C)
+    a2 = np.zeros(C)
+    b2 = np.zeros(C)
+    th = np.zeros(Ml)
+    thb = np.zeros(Ml)
+    th2 = np.zeros(Ml)
+    t0 = np.zeros(Ml)
+    t1 = np.zeros(Ml)
+    cnt = np.zeros(1, dtype=np.int64)
+    nFx = 2 * m + 3
+    Fa = np.zeros((nFx, Kp))
+    Fn = np.zeros((nFx, Kp))
+    G = np.zeros((nFx, nFx))
+    Gn = np.zeros((nFx, nFx))
+    R = np.zeros((C, nFx))
+    Rn = np.zeros((C, nFx))
+    an = np.zeros(C)
+    bn = np.zeros(C)
+    thn = np.zeros(Ml)
+    step = np.zeros(Ml)
+    S = np.zeros((Ml, Ml))
+    T = np.zeros((nFx, Ml))
+    GT = np.zeros((nFx, Ml))
+    rr = np.zeros(nFx)
+    Gc = np.zeros((nFx, nFx))
+    S0 = np.zeros((Ml, Ml))
+    wb = np.zeros((5, Kp))
+    wi = np.zeros(Kp, dtype=np.int64)
+    g0 = np.zeros(Ml)
+    sc = np.zeros(C * K, dtype=np.int64)
+    sk = np.zeros(C * K, dtype=np.int64)
+    drop = np.zeros(C * K, dtype=np.bool_)
+    dropb = np.zeros(C * K, dtype=np.bool_)
+    dn = np.zeros(C * K, dtype=np.bool_)
+    dtr = np.zeros(C * K, dtype=np.bool_)
+    for k in range(K, Kp):
+        Lz[k] = 1.0
+        Xz[k] = 1.0
     for p in range(p0, p1):
-        ns, nss = _load_pixel(p, data, cfg, px, K)
+        q = p if per_L else 0
+        qv = p if per_V else 0
+        ns = 0
+        for k in range(K):
+            lx = np.float64(Lall[q, k, 0])
+            ly = np.float64(Lall[q, k, 1])
+            lz = np.float64(Lall[q, k, 2])
+            Lx[k] = lx
+            Ly[k] = ly
+            Lz[k] = lz
+            if half:
+                hx = lx + Vall[qv, 0]
+                hy = ly + Vall[qv, 1]
+                hz = lz + Vall[qv, 2]
+                hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+                if hn > 1e-6:
+                    Xx[k] = hx / hn
+                    Xy[k] = hy / hn
+                    Xz[k] = hz / hn
+                else:  # L = -V: no half vector (see paper.lobe_vectors)
+                    Xx[k] = 0.0
+                    Xy[k] = 0.0
+                    Xz[k] = 1.0
+            else:
+                Xx[k] = lx
+                Xy[k] = ly
+                Xz[k] = lz
+            anys = False
+            for c in range(C):
+                y[c, k] = stack[p, k, c]
+                sv = satm[p, k, c]
+                sb[c, k] = sv
+                anys = anys or sv
+            satk[k] = anys
+            if anys:
+                ns += 1
         nsat[p] = ns
-        n_flag = _prepare(px, K, cfg, w)
-        w.cnt[0] = 0
-        _fit_pixel(p, px, K, nss, n_flag, cfg, w, out_l, out_d)
-        n_iter[p] = w.cnt[0]
-
-
-def outputs(P: int, M: int, C: int) -> Fits:
-    """Zeroed ``Fits`` of P pixels with M nonlinear parameters and C channels."""
-    return Fits(
-        np.zeros((P, M)),
-        np.zeros((P, C)),
-        np.zeros((P, C)),
-        np.zeros(P),
-        np.zeros(P, dtype=np.bool_),
-        np.zeros(P),
-        np.zeros(P, dtype=np.int32),
-    )
-
+        has_sat = ns > 0
+        # the saturated samples: the only ones the censoring can take out
+        nss = 0
+        if has_sat:
+            for k in range(K):
+                for c in range(C):
+                    if sb[c, k]:
+                        sc[nss] = c
+                        sk[nss] = k
+                        nss += 1
+        n_flag = _prepare(
+            y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
+        )
+        cnt[0] = 0
+        for fitk in range(2):
+            use_lobe = fitk == 0
+            if use_lobe and not do_lobe:
+                continue
+            if (not use_lobe) and not do_diffuse:
+                continue
+            max_flag = max_flag_l if use_lobe else max_flag_d
+            keep_sh = n_flag <= max_flag
+            nfl = 0
+            for k in range(K):
+                if keep_sh and sh[k]:
+                    wsh[k] = 0.0
+                    nfl += 1
+                else:
+                    wsh[k] = 1.0
+            Syy = 0.0
+            for c in range(C):
+                for k in range(K):
+                    wy[c, k] = wsh[k] * y[c, k]
+                    Syy += wy[c, k] * y[c, k]
+            M = m + 1 if use_lobe else m
+            thv = th[:M]
+            thbv = thb[:M]
+            th2v = th2[:M]
+            if use_lobe:
+                # peak normal: the lobe's peak on the brightest unshadowed sample
+                kmax = 0
+                gmax = -1e300
+                for k in range(K):
+                    acc = 0.0
+                    for c in range(C):
+                        acc += y[c, k] * wsh[k]
+                    if acc > gmax:
+                        gmax = acc
+                        kmax = k
+                px = Xx[kmax]
+                py = Xy[kmax]
+                pz = Xz[kmax]
+                pn = max(np.sqrt(px * px + py * py + pz * pz), 1e-12)
+                px /= pn
+                py /= pn
+                pz /= pn
+                for i in range(nseg):
+                    f = segment[i]
+                    cx = (1.0 - f) * N0[0] + f * px
+                    cy = (1.0 - f) * N0[1] + f * py
+                    cz = (1.0 - f) * N0[2] + f * pz
+                    cn = max(np.sqrt(cx * cx + cy * cy + cz * cz), 1e-12)
+                    cands[i, 0] = cx / cn
+                    cands[i, 1] = cy / cn
+                    cands[i, 2] = cz / cn
+                ncand = nseg
+            else:
+                cands[0, 0] = N0[0]
+                cands[0, 1] = N0[1]
+                cands[0, 2] = N0[2]
+                ncand = 1
+            best, alt = _grid_fast(
+                cands,
+                ncand,
+                y,
+                wy,
+                wsh,
+                Syy,
+                Lx,
+                Ly,
+                Lz,
+                Xx,
+                Xy,
+                Xz,
+                m,
+                ux,
+                uy,
+                use_lobe,
+                n_grid,
+                chain,
+                max_slope,
+                d,
+                s,
+                h,
+                wd,
+                Rdc,
+                Rsc,
+                thv,
+                t0[:M],
+                t1[:M],
+                thbv,
+                th2v,
+                n_split,
+            )
+            for j in range(M):
+                thv[j] = thbv[j]
+            _clip(thv, m, use_lobe, max_slope, lo, hi)
+            cst, cv = _lm_mom(
+                thv,
+                y,
+                wsh,
+                wy,
+                Syy,
+                Lx,
+                Ly,
+                Lz,
+                Xx,
+                Xy,
+                Xz,
+                m,
+                ux,
+                uy,
+                use_lobe,
+                False,
+                iters_naive,
+                max_slope,
+                lo,
+                hi,
+                a,
+                b,
+                sc,
+                sk,
+                0,
+                drop,
+                dn,
+                dtr,
+                Fa,
+                Fn,
+                G,
+                R,
+                Gn,
+                Rn,
+                an,
+                bn,
+                thn[:M],
+                step[:M],
+                S[:M, :M],
+                T[:, :M],
+                GT[:, :M],
+                rr,
+                Gc,
+                S0,
+                g0,
+                wb,
+                wi,
+                tol,
+                ptol,
+                mss,
+                mls,
+                cnt,
+            )
+            if use_lobe and alt < second * cst:
+                # second start: the best node of the other shininess region
+                _clip(th2v, m, use_lobe, max_slope, lo, hi)
+                c2, cv2 = _lm_mom(
+                    th2v,
+                    y,
+                    wsh,
+                    wy,
+                    Syy,
+                    Lx,
+                    Ly,
+                    Lz,
+                    Xx,
+                    Xy,
+                    Xz,
+                    m,
+                    ux,
+                    uy,
+                    use_lobe,
+                    False,
+                    iters_naive,
+                    max_slope,
+                    lo,
+                    hi,
+                    a2,
+                    b2,
+                    sc,
+                    sk,
+                    0,
+                    drop,
+                    dn,
+                    dtr,
+                    Fa,
+                    Fn,
+                    G,
+                    R,
+                    Gn,
+                    Rn,
+                    an,
+                    bn,
+                    thn[:M],
+                    step[:M],
+                    S[:M, :M],
+                    T[:, :M],
+                    GT[:, :M],
+                    rr,
+                    Gc,
+                    S0,
+                    g0,
+                    wb,
+                    wi,
+                    tol,
+                    ptol,
+                    mss,
+                    mls,
+                    cnt,
+                )
+                if c2 < cst:
+                    cst, cv = c2, cv2
+                    for j in range(M):
+                        thv[j] = th2v[j]
+                    for c in range(C):
+                        a[c] = a2[c]
+                        b[c] = b2[c]
+            if censor and has_sat:
+                # censored cost of the naive answer (the same colour solve as numpy's)
+                for j in range(M):
+                    thbv[j] = thv[j]
+                _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
+                _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
+                for i in range(nss):
+                    dropb[i] = False
+                c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
+                if use_lobe:
+                    # stage 2: re-scan n under censoring at the naive normal, then LM
+                    thv[m] = _rescan_mom(
+                        thv,
+                        m,
+                        ux,
+                        uy,
+                        Lx,
+                        Ly,
+                        Lz,
+                        Xx,
+                        Xy,
+                        Xz,
+                        y,
+                        wsh,
+                        wy,
+                        Syy,
+                        n_grid,
+                        chain,
+                        sc,
+                        sk,
+                        nss,
+                        drop,
+                        dn,
+                        Fn,
+                        G,
+                        R,
+                        a,
+                        b,
+                    )
+                cs, cvs = _lm_mom(
+                    thv,
+                    y,
+                    wsh,
+                    wy,
+                    Syy,
+                    Lx,
+                    Ly,
+                    Lz,
+                    Xx,
+                    Xy,
+                    Xz,
+                    m,
+                    ux,
+                    uy,
+                    use_lobe,
+                    True,
+                    iters_censored,
+                    max_slope,
+                    lo,
+                    hi,
+                    a,
+                    b,
+                    sc,
+                    sk,
+                    nss,
+                    drop,
+                    dn,
+                    dtr,
+                    Fa,
+                    Fn,
+                    G,
+                    R,
+                    Gn,
+                    Rn,
+                    an,
+                    bn,
+                    thn[:M],
+                    step[:M],
+                    S[:M, :M],
+                    T[:, :M],
+                    GT[:, :M],
+                    rr,
+                    Gc,
+                    S0,
+                    g0,
+                    wb,
+                    wi,
+                    tol,
+                    ptol,
+                    mss,
+                    mls,
+                    cnt,
+                )
+                if cs <= c_naive:
+                    cst, cv = cs, cvs
+                else:
+                    for j in range(M):
+                        thv[j] = thbv[j]
+                    for c in range(C):
+                        a[c] = ab[c]
+                        b[c] = bbv[c]
+                    for i in range(nss):
+                        drop[i] = dropb[i]
+                    cst, cv = c_naive, False
+                act = 0.0
+                for k in range(K):
+                    act += wsh[k]
+                act *= C
+                for i in range(nss):
+                    if drop[i]:
+                        act -= 1.0
+            else:
+                act = 0.0
+                for k in range(K):
+                    act += wsh[k]
+                act *= C
+            if use_lobe:
+                for j in range(M):
+                    th_l[p, j] = thv[j]
+                for c in range(C):
+                    al[p, c] = a[c]
+                    bl[p, c] = b[c]
+                cl[p] = cst
+                vl[p] = cv
+                actl[p] = act
+                nsh_l[p] = nfl
+            else:
+                for j in range(M):
+                    th_d[p, j] = thv[j]
+                for c in range(C):
+                    ad[p, c] = a[c]
+                cd[p] = cst
+                vd[p] = cv
+                actd[p] = act
+                nsh_d[p] = nfl
+        n_iter[p] = cnt[0]
 
 @njit(cache=True, parallel=True)
-def fit_fused(data, cfg, out_l, out_d, nsat, n_iter, order):
+def fit_fused(
+    stack,
+    satm,
+    Lall,
+    Vall,
+    half,
+    m,
+    ux,
+    uy,
+    do_lobe,
+    do_diffuse,
+    censor,
+    n_grid,
+    chain,
+    segment,
+    max_slope,
+    lo,
+    hi,
+    iters_naive,
+    iters_censored,
+    tol,
+    ptol,
+    mss,
+    mls,
+    n_split,
+    second,
+    fraction,
+    floor,
+    max_flag_l,
+    max_flag_d,
+    rank_lo,
+    rank_hi,
+    order,
+):
     """The whole fit of the paper family, one pixel per iteration, parallel over pixels.
 
-    Reads ``data`` (stack and mask ``(P, K, C)``, lights ``(1|P, K, 3)``, view ``(1|P, 3)``) in
-    the caller's layout and does, per pixel, what ``_kernel.fit_block`` does per block: lobe
-    vectors, initial normal, cast shadows, candidate normals, coarse search, LM, second start,
-    censored stage. With ``do_lobe`` and ``do_diffuse`` both set (``auto``) the two fits share
-    the preparation.
+    Reads the stack ``(P, K, C)``, the mask ``(P, K, C)``, lights ``(1|P, K, 3)`` and view
+    ``(1|P, 3)`` in the caller's layout (no transposed copies) and does, per pixel and without
+    temporaries, what ``_kernel.fit_block`` does per block: lobe vectors, initial normal,
+    cast shadows, candidate normals, coarse search, LM, second start, censored stage. With
+    ``do_lobe`` and ``do_diffuse`` both set (``auto``) the two fits share the preparation.
 
-    Writes the lobe fit ``out_l`` (theta (P, m+1)), the diffuse fit ``out_d`` (theta (P, m),
-    beta 0; ``outputs``), the number of lights with a saturated channel per pixel ``nsat`` and
-    the LM iterations spent ``n_iter`` (diagnostic).
+    Returns lobe fit ``(theta (P, m+1), alpha, beta (P, C), cost, converged, active)``, the
+    same for the diffuse fit (``theta (P, m)``, ``beta`` 0), shadow counts of each fit, the
+    number of lights with a saturated channel, and the LM iterations spent (diagnostic).
     """
-    P = data.stack.shape[0]
+    P, K, C = stack.shape
+    Ml = m + 1
+    Pl = P if do_lobe else 0
+    Pd = P if do_diffuse else 0
+    th_l = np.zeros((Pl, Ml))
+    al = np.zeros((Pl, C))
+    bl = np.zeros((Pl, C))
+    cl = np.zeros(Pl)
+    vl = np.zeros(Pl, dtype=np.bool_)
+    actl = np.zeros(Pl)
+    th_d = np.zeros((Pd, m))
+    ad = np.zeros((Pd, C))
+    cd = np.zeros(Pd)
+    vd = np.zeros(Pd, dtype=np.bool_)
+    actd = np.zeros(Pd)
+    nsh_l = np.zeros(P, dtype=np.int32)
+    nsh_d = np.zeros(P, dtype=np.int32)
+    nsat = np.zeros(P, dtype=np.int32)
+    n_iter = np.zeros(P, dtype=np.int32)
+    per_L = Lall.shape[0] > 1
+    per_V = Vall.shape[0] > 1
+    nseg = segment.shape[0]
     # contiguous chunks (the inputs stream through the caches in order), visited in the
     # scrambled ``order``: numba's static schedule gives each thread a run of iterations, so
     # this spreads every thread over the whole tile and saturated regions do not pile up on one
     n_chunks = order.shape[0]
+    Kp = ((K + 15) // 16) * 16
     for i in prange(n_chunks):
         ch = order[i]
-        _fit_range(ch * P // n_chunks, (ch + 1) * P // n_chunks, data, cfg, out_l, out_d, nsat, n_iter)
+        _fused_range(
+            ch * P // n_chunks,
+            (ch + 1) * P // n_chunks,
+            stack,
+            satm,
+            Lall,
+            Vall,
+            half,
+            m,
+            ux,
+            uy,
+            do_lobe,
+            do_diffuse,
+            censor,
+            n_grid,
+            chain,
+            segment,
+            max_slope,
+            lo,
+            hi,
+            iters_naive,
+            iters_censored,
+            tol,
+            ptol,
+            mss,
+            mls,
+            n_split,
+            second,
+            fraction,
+            floor,
+            max_flag_l,
+            max_flag_d,
+            rank_lo,
+            rank_hi,
+            th_l,
+            al,
+            bl,
+            cl,
+            vl,
+            actl,
+            th_d,
+            ad,
+            cd,
+            vd,
+            actd,
+            nsh_l,
+            nsh_d,
+            nsat,
+            n_iter,
+            P,
+            K,
+            C,
+            Ml,
+            per_L,
+            per_V,
+            nseg,
+            Kp,
+        )
+    return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter
 
 
 # --------------------------------------------------------------------------------------------
@@ -1377,30 +1635,34 @@ def fit_fused(data, cfg, out_l, out_d, nsat, n_iter, order):
 @njit(cache=True, fastmath=_FM)
 def _residual_range(p0, p1, data, kd, ks, N, n, lobe_code, out):
     """Pixels ``p0 .. p1`` of ``residuals``."""
-    P, K, C = data.stack.shape
+    data_stack = data.stack
+    data_L = data.L
+    data_V = data.V
+    data_sat = data.sat
+    P, K, C = data_stack.shape
     for p in range(p0, p1):
-        q = p if data.L.shape[0] > 1 else 0
-        qv = p if data.V.shape[0] > 1 else 0
+        q = p if data_L.shape[0] > 1 else 0
+        qv = p if data_V.shape[0] > 1 else 0
         Nx, Ny, Nz = np.float64(N[p, 0]), np.float64(N[p, 1]), np.float64(N[p, 2])
         code = lobe_code[p]
         nn = max(np.float64(n[p]), 1e-3)
         for k in range(K):
-            lx = np.float64(data.L[q, k, 0])
-            ly = np.float64(data.L[q, k, 1])
-            lz = np.float64(data.L[q, k, 2])
+            lx = np.float64(data_L[q, k, 0])
+            ly = np.float64(data_L[q, k, 1])
+            lz = np.float64(data_L[q, k, 2])
             d = max(Nx * lx + Ny * ly + Nz * lz, 0.0)
             s = 0.0
             if code != 0:
                 xx, xy, xz = lx, ly, lz
                 if code == 1:
-                    hx, hy, hz = lx + data.V[qv, 0], ly + data.V[qv, 1], lz + data.V[qv, 2]
+                    hx, hy, hz = lx + data_V[qv, 0], ly + data_V[qv, 1], lz + data_V[qv, 2]
                     hn = np.sqrt(hx * hx + hy * hy + hz * hz)
                     xx, xy, xz = (hx / hn, hy / hn, hz / hn) if hn > 1e-6 else (0.0, 0.0, 1.0)
                 h = Nx * xx + Ny * xy + Nz * xz
                 s = np.exp(nn * np.log(h)) if h > 0.0 else 0.0
             for c in range(C):
-                r = data.stack[p, k, c] - (kd[p, c] * d + ks[p, c] * s)
-                out[p, k, c] = 0.0 if (data.sat[p, k, c] and r <= 0.0) else r
+                r = data_stack[p, k, c] - (kd[p, c] * d + ks[p, c] * s)
+                out[p, k, c] = 0.0 if (data_sat[p, k, c] and r <= 0.0) else r
 
 
 @njit(cache=True, parallel=True)
@@ -1408,7 +1670,8 @@ def residuals(data, kd, ks, N, n, lobe_code, out, order):
     """Censored residuals ``I - f(params)`` of the paper family into ``out`` (P, K, C) float32,
     in one pass over the samples (``models.paper.render`` builds several (P, K) temporaries):
     0 where a saturated sample is predicted at or above its value."""
-    P = data.stack.shape[0]
+    data_stack = data.stack
+    P = data_stack.shape[0]
     n_chunks = order.shape[0]
     for i in prange(n_chunks):
         ch = order[i]
@@ -1489,7 +1752,7 @@ def _cholesky_solve(G, rhs, Lc):
 
 @njit(cache=True, fastmath=_FM)
 def _linear_range(p0, p1, stack, L, kind, M, ridge, coef, rms):
-    """Pixels ``p0 .. p1`` of ``fit_linear`` (a plain function: see ``_fit_range``)."""
+    """Pixels ``p0 .. p1`` of ``fit_linear`` (a plain function: see ``_fused_range``)."""
     P, K, C = stack.shape
     B = np.zeros((K, M))
     G = np.zeros((M, M))
