@@ -190,6 +190,39 @@ def _powlog(h, n, s, lh, ib, mb, eb):
         s[k] = s[k] * mf[k] if h[k] > 0.0 else 0.0
 
 @njit(cache=True, fastmath=_FM)
+def lobe(h, n, s, ds_dh, ds_dlogn, ib, mb, eb):
+    """The lobe ``s = max(h, 0)^n`` of ``h = N.X`` and its derivatives, for every light at once.
+
+    ``ds_dh = n s / h`` and ``ds_dlogn = n log(h) s`` (all 0 where ``h <= 0``); ``ib`` (int64),
+    ``mb`` and ``eb`` are scratch of the same length (``_powlog``)."""
+    _powlog(h, n, s, ds_dlogn, ib, mb, eb)
+    for k in range(h.shape[0]):
+        hk = h[k]
+        sv = s[k]
+        ds_dh[k] = n * sv / hk if hk > 0.0 else 0.0
+        ds_dlogn[k] = n * ds_dlogn[k] * sv
+
+
+@njit(cache=True, fastmath=_FM)
+def _chain_lobe(code, nn, h, s):
+    """The grid's lobe ``s = h^nn`` from the previous node's (``_kernel.grid_chain`` codes):
+    0 squares it (the chain doubles n), 1 ``h sqrt(h)``, 2 ``h^2 sqrt(sqrt(h))``, 3 exp/log."""
+    K = h.shape[0]
+    if code == 0:
+        for k in range(K):
+            s[k] = s[k] * s[k]
+    elif code == 1:
+        for k in range(K):
+            s[k] = h[k] * np.sqrt(h[k])
+    elif code == 2:
+        for k in range(K):
+            s[k] = h[k] * h[k] * np.sqrt(np.sqrt(h[k]))
+    else:
+        for k in range(K):
+            s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
+
+
+@njit(cache=True, fastmath=_FM)
 def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
     """Basis rows and derivatives into ``Fb`` (nF, K), the layout of ``_kernel.features``:
     d, [s], dd_j (m), [ds_j (m), ds/dlog n]."""
@@ -212,21 +245,17 @@ def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
             Fb[nb + 1, k] = (Ly[k] - c * Ne1) * inv if lit else 0.0
     if use_lobe:
         n = np.exp(th[m])
-        hb = wb[0]
-        lhb = wb[1]
-        sb = wb[2]
+        hb, sb, nsh, dln = wb[0], wb[2], wb[5], wb[1]
         for k in range(K):
             hb[k] = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
-        _powlog(hb, n, sb, lhb, wi, wb[3], wb[4])
+        lobe(hb, n, sb, nsh, dln, wi, wb[3], wb[4])
         for k in range(K):
             hk = hb[k]
-            sv = sb[k]
-            nsh = n * sv / hk if hk > 0.0 else 0.0
-            Fb[1, k] = sv
-            Fb[nb + m, k] = nsh * (Xx[k] * e0x + Xy[k] * e0y - hk * Ne0) * inv
+            Fb[1, k] = sb[k]
+            Fb[nb + m, k] = nsh[k] * (Xx[k] * e0x + Xy[k] * e0y - hk * Ne0) * inv
             if m == 2:
-                Fb[nb + m + 1, k] = nsh * (Xy[k] - hk * Ne1) * inv
-            Fb[nb + 2 * m, k] = n * lhb[k] * sv
+                Fb[nb + m + 1, k] = nsh[k] * (Xy[k] - hk * Ne1) * inv
+            Fb[nb + 2 * m, k] = dln[k]
 
 @njit(cache=True, fastmath=_FM)
 def _gram(Fb, nF, wsh, wy, G, R):
@@ -638,20 +667,7 @@ def _rescan_mom(
     bestc = np.inf
     bestn = th[m]
     for gi in range(n_grid.shape[0]):
-        code = chain[gi]
-        if code == 0:
-            for k in range(K):
-                Fr[1, k] = Fr[1, k] * Fr[1, k]
-        elif code == 1:
-            for k in range(K):
-                Fr[1, k] = Fr[2, k] * np.sqrt(Fr[2, k])
-        elif code == 2:
-            for k in range(K):
-                Fr[1, k] = Fr[2, k] * Fr[2, k] * np.sqrt(np.sqrt(Fr[2, k]))
-        else:
-            nn = n_grid[gi]
-            for k in range(K):
-                Fr[1, k] = np.exp(nn * np.log(Fr[2, k])) if Fr[2, k] > 0.0 else 0.0
+        _chain_lobe(chain[gi], n_grid[gi], Fr[2], Fr[1])
         _gram(Fr, 2, wsh, wy, G, R)
         for i in range(nss):
             drop[i] = False
@@ -743,20 +759,7 @@ def _grid_fast(
         for gi in range(n_ng):
             if use_lobe:
                 th[m] = lgrid[gi]
-                code = chain[gi]
-                if code == 0:
-                    for k in range(K):
-                        s[k] = s[k] * s[k]
-                elif code == 1:
-                    for k in range(K):
-                        s[k] = h[k] * np.sqrt(h[k])
-                elif code == 2:
-                    for k in range(K):
-                        s[k] = h[k] * h[k] * np.sqrt(np.sqrt(h[k]))
-                else:
-                    nn = n_grid[gi]
-                    for k in range(K):
-                        s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
+                _chain_lobe(chain[gi], n_grid[gi], h, s)
                 Sds = 0.0
                 Sss = 0.0
                 if C == 3:
@@ -1078,7 +1081,7 @@ def _fused_range(
     rr = np.zeros(nFx)
     Gc = np.zeros((nFx, nFx))
     S0 = np.zeros((Ml, Ml))
-    wb = np.zeros((5, Kp))
+    wb = np.zeros((6, Kp))
     wi = np.zeros(Kp, dtype=np.int64)
     g0 = np.zeros(Ml)
     sc = np.zeros(C * K, dtype=np.int64)

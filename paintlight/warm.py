@@ -2,8 +2,9 @@
 
 The kernels are compiled with ``cache=True`` into the package's ``__pycache__``; a fit of a few
 pixels per call signature the pipeline uses (RGB and grey, shared and per-pixel light directions,
-distant and per-pixel view directions, every model) fills that cache, so the first ``workflow run``
-after installing does not wait for the compiler. Without numba this does nothing.
+distant and per-pixel view directions, every model, and the paper family's fused residual) fills
+that cache, so the first ``workflow run`` after installing does not wait for the compiler.
+Without numba this does nothing.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def compile_kernels() -> int:
             for L in (lights, per_pixel):
                 for V in (None, np.array([0.0, 0.1, 0.99]), np.tile([0.0, 0.1, 0.99], (P, 1))):
                     for name in ("auto", "paper", "diffuse"):
-                        get_model(name, rig=rig).fit(stack, L, V=V)
+                        get_model(name, rig=rig).fit_residual(stack, L, V=V)
                         runs += 1
                 for name in ("ptm", "hsh2", "hsh3"):
                     get_model(name).fit(stack, L)
