@@ -69,7 +69,8 @@ def _reset_catalog(home: Path) -> None:
 
 
 def _one_run(home: Path, settings) -> dict:
-    from workflow.pipeline import SerialExecutor, run_home
+    from workflow.executors import SerialExecutor
+    from workflow.pipeline import run_home
 
     _reset_catalog(home)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -95,6 +96,7 @@ def _direct_costs(home: Path, capture_store: Path) -> dict:
     from catalog import integrity
     from catalog.api import Catalog
     from workflow.capture import open_capture
+    from workflow.tiles import tile_grid
 
     (version,) = (home / "assets").glob("*/v1.zarr")
     chunks = [
@@ -117,8 +119,8 @@ def _direct_costs(home: Path, capture_store: Path) -> dict:
     out["content_hash_seconds"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     cap = open_capture(capture_store)
-    for rows, cols in cap.tile_slices():
-        cap.images.check((rows, cols))
+    for t in tile_grid(cap.shape[0], cap.shape[1], cap.tile):
+        cap.images.check(t.slices)
     with Catalog(home) as cat:
         cat.quick_check(cap.id, 1)
     out["read_checks_seconds"] = time.perf_counter() - t0
@@ -132,7 +134,7 @@ def run(
     """Run the benchmark; write ``integrity.json`` into ``out_dir``; return the dict."""
     from catalog import integrity
     from catalog.verify import verify_catalog
-    from workflow.pipeline import Settings
+    from workflow.plan import Settings
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """OpenEXR files: parameter maps as named float channels, relit images as linear float RGB.
 
-Uses the OpenEXR 3 Python API (``OpenEXR.File``); see the project's STACK-NOTES for its traps:
+Uses the OpenEXR 3 Python API (``OpenEXR.File``), which has two traps:
 the constructor replaces the arrays of the dict it is given (we pass fresh copies), and channels
 named ``X.R``/``X.G``/``X.B`` come back merged unless read with ``separate_channels=True``.
 
@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from catalog.tiled import StripWriter
 from paintlight.errors import CatalogError, InputError
 
 _COLOUR_SUFFIXES = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
@@ -62,8 +63,12 @@ def param_channels(params: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def image_channels(image: np.ndarray) -> dict[str, np.ndarray]:
-    """``(H, W, C)`` linear image -> ``R, G, B`` (C = 3) or ``Y`` (C = 1) float32 channels."""
-    image = np.asarray(image, dtype=np.float32)
+    """``(H, W, C)`` linear image -> ``R, G, B`` (C = 3) or ``Y`` (C = 1) channels.
+
+    float16 stays float16 (a half-float EXR); anything else becomes float32.
+    """
+    image = np.asarray(image)
+    image = image.astype(np.float16 if image.dtype == np.float16 else np.float32, copy=False)
     if image.ndim == 2:
         image = image[..., None]
     names = _COLOUR_SUFFIXES.get(image.shape[2])
@@ -80,9 +85,10 @@ def temp_sibling(path: Path) -> Path:
 def write_exr(
     path: str | Path, channels: dict[str, np.ndarray], attributes: dict[str, str] | None = None
 ) -> Path:
-    """Write float32 channels (all the same ``(H, W)``) to ``path`` atomically, ZIP-compressed.
+    """Write float channels (all the same ``(H, W)``) to ``path`` atomically, ZIP-compressed.
 
-    The file appears complete or not at all: it is written under a temporary name and renamed.
+    float16 channels are written as half floats, every other dtype as float32. The file appears
+    complete or not at all: it is written under a temporary name and renamed.
     """
     import OpenEXR
 
@@ -96,7 +102,11 @@ def write_exr(
     for key, value in (attributes or {}).items():
         header[str(key)] = str(value)
     # fresh contiguous copies: the constructor takes ownership of what it is given
-    data = {name: np.array(v, dtype=np.float32, copy=True, order="C") for name, v in channels.items()}
+    data = {
+        name: np.array(v, dtype=np.float16 if np.asarray(v).dtype == np.float16 else np.float32, copy=True,
+                       order="C")
+        for name, v in channels.items()
+    }
     tmp = temp_sibling(path)
     try:
         with OpenEXR.File(header, data) as f:
@@ -126,7 +136,7 @@ def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
             channels = {name: np.array(ch.pixels) for name, ch in f.channels().items()}
             header = dict(f.header())
     except Exception as exc:  # OpenEXR raises RuntimeError/ValueError for damaged files
-        raise InputError(f"not a readable OpenEXR file ({exc})", path=str(path)) from None
+        raise InputError(f"corrupt or unreadable OpenEXR file ({exc})", path=str(path)) from None
     return channels, header
 
 
@@ -155,11 +165,26 @@ def zip_block(raw: bytes) -> bytes:
     t = np.concatenate([b[0::2], b[1::2]]).astype(np.int16)
     if t.size:
         t[1:] = (t[1:] - t[:-1] + 128) & 0xFF
-    packed = zlib.compress(t.astype(np.uint8).tobytes(), 4)
+    # level 1: float maps deflate little better at higher levels, and several times slower
+    packed = zlib.compress(t.astype(np.uint8).tobytes(), 1)
     return packed if len(packed) < len(raw) else raw
 
 
-class ExrStripWriter:
+_ZIP_POOL = None
+
+
+def _zip_pool():
+    """The threads that deflate EXR blocks (one per CPU, made on first use)."""
+    global _ZIP_POOL
+    if _ZIP_POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _ZIP_POOL = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)),
+                                       thread_name_prefix="exr-zip")
+    return _ZIP_POOL
+
+
+class ExrStripWriter(StripWriter):
     """Write a float32 scanline OpenEXR file a band of rows at a time, in bounded memory.
 
     Rows are given top to bottom with :meth:`write_rows` (any number at a time); they are buffered
@@ -229,21 +254,25 @@ class ExrStripWriter:
             raise CatalogError(f"more than the {self.height} rows of this EXR file were written")
         self._pending.append({n: np.asarray(channels[n], dtype="<f4") for n in self.names})
         self._pending_rows += h
-        while self._pending_rows >= ZIP_LINES:
-            self._emit(ZIP_LINES)
+        if self._pending_rows < ZIP_LINES:
+            return
+        # one array per channel of every pending row, then whole blocks straight out of it
+        rows = {n: np.concatenate([p[n] for p in self._pending], axis=0) for n in self.names}
+        n_full = self._pending_rows // ZIP_LINES * ZIP_LINES
+        self._emit([{n: v[s : s + ZIP_LINES] for n, v in rows.items()} for s in range(0, n_full, ZIP_LINES)])
+        self._pending_rows -= n_full
+        self._pending = [{n: v[n_full:] for n, v in rows.items()}] if self._pending_rows else []
 
-    def _emit(self, lines: int) -> None:
-        block = {n: np.concatenate([p[n] for p in self._pending], axis=0) for n in self.names}
-        rest = {n: v[lines:] for n, v in block.items()}
+    def _emit(self, blocks: list[dict[str, np.ndarray]]) -> None:
+        """Compress blocks of rows (every channel ``(lines, width)``) side by side, write them in order."""
         # scanline-major, then channel: row y of every channel, then row y + 1
-        raw = np.stack([block[n][:lines] for n in self.names], axis=1).tobytes()
-        data = zip_block(raw)
-        self._offsets.append(self._f.tell())
-        self._f.write(struct.pack("<ii", self.rows_done, len(data)))
-        self._f.write(data)
-        self.rows_done += lines
-        self._pending_rows -= lines
-        self._pending = [rest] if self._pending_rows else []
+        raws = [np.stack([b[n] for n in self.names], axis=1).tobytes() for b in blocks]
+        # zlib releases the GIL: the blocks of one band deflate in parallel
+        for block, data in zip(blocks, _zip_pool().map(zip_block, raws), strict=True):
+            self._offsets.append(self._f.tell())
+            self._f.write(struct.pack("<ii", self.rows_done, len(data)))
+            self._f.write(data)
+            self.rows_done += len(next(iter(block.values())))
 
     def close(self) -> None:
         """Write the last block and the offset table, fsync and close; refuses a short image."""
@@ -251,7 +280,8 @@ class ExrStripWriter:
             return
         try:
             if self._pending_rows:
-                self._emit(self._pending_rows)
+                self._emit([{n: np.concatenate([p[n] for p in self._pending], axis=0) for n in self.names}])
+                self._pending, self._pending_rows = [], 0
             if self.rows_done != self.height:
                 raise CatalogError(f"EXR file closed after {self.rows_done} of {self.height} rows")
             self._f.seek(self._table_at)
@@ -260,17 +290,3 @@ class ExrStripWriter:
             os.fsync(self._f.fileno())
         finally:
             self._f.close()
-
-    def abort(self) -> None:
-        """Close the file unfinished (the caller removes it)."""
-        self._f.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, *exc):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-        return False

@@ -31,9 +31,9 @@ Storage dtypes
 [0, 1] that is under 0.05 of an 8-bit grey level after sRGB encoding. A unit normal moves by about
 :math:`4 \cdot 10^{-4}` rad (renormalised on load), and the Phong lobe :math:`\cos^n\theta`, whose
 slope in :math:`\theta` is at most about :math:`\sqrt{n/e}`, amplifies that most for sharp lobes.
-Measured (tests/test_catalog_store.py, Lambert + Blinn-Phong, n from 5 to 200, ks up to 0.5, 25
-lights): RMS change 0.02 grey levels, worst pixel 0.73 (below one 8-bit step, against fit errors of
-several grey levels). ``shininess`` and every other float map (PTM/HSH coefficients, which can be
+``tests/test_catalog_store.py`` bounds the effect (Lambert + Blinn-Phong, n from 5 to 200, ks up
+to 0.5): below 0.05 grey levels RMS and under one 8-bit step at the worst pixel, against fit errors
+of several grey levels. ``shininess`` and every other float map (PTM/HSH coefficients, which can be
 large and are multiplied by large basis values) stay float32; integer and boolean maps (``lobe``)
 keep their dtype.
 
@@ -266,6 +266,7 @@ def create_staging(
             chunks=(th, tw, *trailing),
             fill_value=0,
             compressors=integrity.with_checksum(),
+            config=_EVERY_CHUNK,
         )
         params_meta[name] = {"trailing": list(trailing), "dtype": dt.name}
     if n_components:
@@ -277,6 +278,7 @@ def create_staging(
             chunks=(th, tw, int(n_components)),
             fill_value=0,
             compressors=integrity.with_checksum(),
+            config=_EVERY_CHUNK,
         )
     group.update_attributes(
         {
@@ -296,6 +298,11 @@ def create_staging(
         }
     )
     return path
+
+
+#: every chunk is written, a tile of zeros included: zarr then skips its scan of each chunk for
+#: "all fill value" (the slowest part of a tile write), and the chunk list holds every tile
+_EVERY_CHUNK = {"write_empty_chunks": True}
 
 
 def open_staging(path: str | Path):

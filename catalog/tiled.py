@@ -115,7 +115,29 @@ def bands(height: int, width: int, band_pixels: int | None = None) -> Iterator[t
         yield r0, min(height, r0 + rows)
 
 
-class PngStripWriter:
+class StripWriter:
+    """What the band-by-band writers share: ``self._f`` is the open file, their ``close`` finishes it.
+
+    As a context manager a writer closes the file complete on success (refusing a short image) and
+    unfinished when the body raised.
+    """
+
+    def abort(self) -> None:
+        """Close the file unfinished (the caller removes it)."""
+        self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+        return False
+
+
+class PngStripWriter(StripWriter):
     """Write an 8-bit grey or RGB PNG a band of rows at a time.
 
     Every row gets the PNG "Up" filter (the difference with the row above, modulo 256, computed for
@@ -190,20 +212,6 @@ class PngStripWriter:
         finally:
             self._f.close()
 
-    def abort(self) -> None:
-        """Close the file unfinished (the caller removes it)."""
-        self._f.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, *exc):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-        return False
-
 
 def render_file(
     asset,
@@ -227,32 +235,50 @@ def render_file(
         ``png``: 8-bit, encoded for ``asset.colorspace`` (``render_display``); ``exr``: linear float32
         ``R, G, B`` (or ``Y``) channels with ``attributes`` in the header.
     """
+    from catalog.exr import ExrStripWriter, image_channels
     from paintlight import render
     from paintlight.color import encode, to_uint8
 
     H, W = asset.shape
+
+    def band_rows(band: tuple[int, int]):
+        img = render.relight(asset, light, rows=slice(*band))  # (h, W, C) linear
+        return to_uint8(encode(img, asset.colorspace)) if kind == "png" else image_channels(img)
+
     writer = None
     try:
-        for r0, r1 in bands(H, W, band_pixels):
-            img = render.relight(asset, light, rows=slice(r0, r1))  # (h, W, C) linear
+        for (_, r1), rows in prefetched(band_rows, list(bands(H, W, band_pixels))):
             if writer is None:
-                C = img.shape[2]
                 if kind == "png":
-                    writer = PngStripWriter(path, W, H, 3 if C == 3 else 1)
+                    writer = PngStripWriter(path, W, H, rows.shape[2])
                 else:
-                    from catalog.exr import ExrStripWriter, image_channels
-
-                    writer = ExrStripWriter(path, list(image_channels(img[:1])), W, H, attributes)
-            if kind == "png":
-                writer.write_rows(to_uint8(encode(img, asset.colorspace)))
-            else:
-                writer.write_rows(image_channels(img))
+                    writer = ExrStripWriter(path, list(rows), W, H, attributes)
+            writer.write_rows(rows)
             progress("render", r1, H)
         writer.close()
     except BaseException:
         if writer is not None:
             writer.abort()
         raise
+
+
+def prefetched(fn: Callable, items: list) -> Iterator[tuple]:
+    """``(item, fn(item))`` in order, ``fn`` of the next item computed in a thread meanwhile.
+
+    The band after the one being written is computed while this one is compressed and written
+    (numpy and zlib release the GIL); memory is two bands.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    if not items:
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="band") as pool:
+        nxt = pool.submit(fn, items[0])
+        for i, item in enumerate(items):
+            result = nxt.result()
+            if i + 1 < len(items):
+                nxt = pool.submit(fn, items[i + 1])
+            yield item, result
 
 
 def light_basis_maps(asset, r0: int, r1: int) -> dict[str, np.ndarray]:
@@ -298,13 +324,16 @@ def export_exr(
     from catalog.exr import ExrStripWriter, param_channels
 
     H, W = asset.shape
+
+    def band_channels(band: tuple[int, int]) -> dict[str, np.ndarray]:
+        r0, r1 = band
+        if asset.light_model is not None:
+            return param_channels(light_basis_maps(asset, r0, r1))
+        return param_channels({name: arr[r0:r1] for name, arr in asset.params.items()})
+
     writer = None
     try:
-        for r0, r1 in bands(H, W, band_pixels):
-            if asset.light_model is not None:
-                chans = param_channels(light_basis_maps(asset, r0, r1))
-            else:
-                chans = param_channels({name: arr[r0:r1] for name, arr in asset.params.items()})
+        for (_, r1), chans in prefetched(band_channels, list(bands(H, W, band_pixels))):
             if writer is None:
                 writer = ExrStripWriter(path, list(chans), W, H, attributes)
             writer.write_rows(chans)

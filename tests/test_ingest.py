@@ -15,6 +15,7 @@ from tests.test_capture import make_capture
 from workflow.capture import capture_store_path, list_captures, open_capture
 from workflow.cli import main
 from workflow.imageio import read_image, write_image
+from workflow.tiles import tile_grid
 
 # the real captures: $PAINTLIGHT_REALRTI, else ../shared/data/realrti next to the repository
 REALRTI = Path(os.environ.get("PAINTLIGHT_REALRTI")
@@ -270,7 +271,7 @@ def test_store_layout_and_tiles_equal_source_pixels(tmp_path):
     assert a["inputs"]["img03.tif"] == hashlib.sha256((cap / "img03.tif").read_bytes()).hexdigest()
     np.testing.assert_allclose(np.linalg.norm(s.light_dirs_nominal(), axis=1), 1.0, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(a["lights"])[0], [400.0, 0.0, 640.0], atol=1e-3)
-    tiles = s.tile_slices()
+    tiles = [t.slices for t in tile_grid(s.shape[0], s.shape[1], s.tile)]
     assert len(tiles) == 3 * 4 and tiles[-1] == (slice(32, 40), slice(48, 50))
     full = np.stack([read_image(cap / n)[0] for n in a["image_files"]], axis=2)  # (H, W, K, C)
     for rows, cols in tiles:
@@ -381,7 +382,7 @@ def test_real_captures(tmp_path):
         first, info = read_image(REALRTI / cid / s.attrs["image_files"][0])
         assert s.shape[:2] == first.shape[:2]
         np.testing.assert_allclose(np.linalg.norm(s.light_dirs_nominal(), axis=1), 1.0, rtol=1e-6)
-        rows, cols = s.tile_slices()[-1]
+        rows, cols = tile_grid(s.shape[0], s.shape[1], s.tile)[-1].slices
         j = k // 2
         img, _ = read_image(REALRTI / cid / s.attrs["image_files"][j])
         np.testing.assert_array_equal(s.read_tile(rows, cols)[:, :, j], img[rows, cols])
@@ -410,7 +411,7 @@ def test_synth_collection_ingests_whole(tmp_path):
     for cid, (dtype, kind, k) in want.items():
         s = open_capture(capture_store_path(home, cid))
         assert (s.attrs["dtype"], s.attrs["light_kind"], s.shape) == (dtype, kind, (30, 40, k, 3))
-        rows, cols = s.tile_slices()[-1]
+        rows, cols = tile_grid(s.shape[0], s.shape[1], s.tile)[-1].slices
         img, _ = read_image(coll / cid / s.attrs["image_files"][k - 1])
         np.testing.assert_array_equal(s.read_tile(rows, cols)[:, :, k - 1], img[rows, cols])
     oil = open_capture(capture_store_path(home, "oil"))
@@ -432,3 +433,33 @@ def test_real_item7_ingests_with_horizon_lights_dropped(tmp_path):
     dropped = s.attrs["dropped_lights"]
     assert len(dropped) >= 1 and s.shape[2] == k_file - len(dropped)
     assert (s.light_dirs_nominal()[:, 2] > 0).all()
+
+
+@pytest.mark.parametrize("threads, band_bytes", [("1", None), ("3", 1)])
+def test_store_is_the_same_whatever_the_threads_and_band_size(tmp_path, monkeypatch, threads, band_bytes):
+    """Decoding in threads and cutting bands by column groups change nothing in the stored pixels."""
+    import workflow.ingest as ing
+
+    coll = tmp_path / "coll"
+    cap = make_capture(coll / "c", n=6, size=(37, 53), seed=12)
+    monkeypatch.setenv("PAINTLIGHT_INGEST_THREADS", threads)
+    if band_bytes is not None:  # one tile column per read: the per-row read path
+        monkeypatch.setattr(ing, "BAND_BYTES", band_bytes)
+    r = run_ingest(coll, tmp_path / "home", "--tile", "16")
+    assert r.exit_code == 0, r.output
+    s = open_capture(capture_store_path(tmp_path / "home", "c"))
+    full = np.stack([read_image(cap / n)[0] for n in s.attrs["image_files"]], axis=2)
+    np.testing.assert_array_equal(s.images[:, :], full)
+    assert s.images.chunks == (16, 16, 6, 3)
+    # every chunk is on disk and listed (none left out as "all fill value")
+    chunk_files = [p for p in (s.path / "images" / "c").rglob("*") if p.is_file()]
+    assert len(chunk_files) == 3 * 4
+    assert not list((tmp_path / "home" / "captures").glob(".staging/*"))
+
+
+def test_bad_thread_setting_is_one_clear_error(tmp_path, monkeypatch):
+    make_capture(tmp_path / "coll" / "c", n=6, seed=13)
+    monkeypatch.setenv("PAINTLIGHT_INGEST_THREADS", "many")
+    r = run_ingest(tmp_path / "coll", tmp_path / "home")
+    assert r.exit_code == 2 and "PAINTLIGHT_INGEST_THREADS" in r.output
+    assert not (tmp_path / "home" / "captures" / "c.zarr").exists()

@@ -20,7 +20,7 @@ from catalog import bundle
 from paintlight.errors import InputError
 from tests.test_web import Page, show_1to1
 from tests.test_web import browser as browser  # noqa: F401  (the module's chromium fixture)
-from tests.test_web_helpers import grey_rms, read_level
+from tests.test_web_helpers import decoded_asset, grey_rms, read_level
 
 TILE = 16  # a 40 x 32 painting gives three levels: (32, 40), (16, 20), (8, 10)
 
@@ -41,7 +41,9 @@ def homes(tmp_path_factory):
     """One catalog home per case, fitted lazily (``auto`` validates candidates: tens of seconds)."""
     from bench.pipeline import store_from_synth
     from paintlight.synth import make_dome, make_oil
-    from workflow.pipeline import SerialExecutor, Settings, run_home
+    from workflow.executors import SerialExecutor
+    from workflow.pipeline import run_home
+    from workflow.plan import Settings
     from workflow.progress import NullProgress
 
     caps = {"dome": make_dome(40, 32, seed=4), "oil": make_oil(40, 30, seed=3)}
@@ -133,19 +135,25 @@ def test_manifest_carries_the_representation(homes, case):
     assert json.loads(js[js.index("{"):js.rindex("}") + 1]) == man
 
 
-@pytest.mark.parametrize("case", ["dome-rbf", "oil-hsh3", "dome-rbf-16bit"])
-def test_level0_planes_are_the_stored_integers(homes, case):
+def _published(homes, case):
+    """The asset of ``case``, its bundle folder written by ``catalog publish``, and the manifest."""
     home, aid = homes(case)
     asset = load(home, aid)
     out = publish_cli(home, aid)
-    man = bundle.read_manifest(out)
+    return asset, out, bundle.read_manifest(out)
+
+
+def _level_integers(out, man, lvl: int, dtype) -> np.ndarray:
+    """A level's planes as the integers they encode (16-bit planes: high byte, then low byte)."""
+    b = read_level(out, man, lvl).astype(np.int64)
+    return b[..., 0::2] * 256 + b[..., 1::2] if dtype == np.uint16 else b
+
+
+@pytest.mark.parametrize("case", ["dome-rbf", "oil-hsh3", "dome-rbf-16bit"])
+def test_level0_planes_are_the_stored_integers(homes, case):
+    asset, out, man = _published(homes, case)
     stored = np.asarray(asset.params["planes"])
-    b = read_level(out, man, 0).astype(np.int64)
-    if stored.dtype == np.uint16:
-        got = b[..., 0::2] * 256 + b[..., 1::2]
-    else:
-        got = b
-    np.testing.assert_array_equal(got, stored)
+    np.testing.assert_array_equal(_level_integers(out, man, 0, stored.dtype), stored)
 
 
 def _box_mean_of_integers(q: np.ndarray) -> np.ndarray:
@@ -164,15 +172,11 @@ def _box_mean_of_integers(q: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("case", ["dome-rbf", "oil-hsh3", "dome-rbf-16bit"])
 def test_pyramid_level1_is_the_dequantised_mean_requantised(homes, case):
-    home, aid = homes(case)
-    asset = load(home, aid)
-    out = publish_cli(home, aid)
-    man = bundle.read_manifest(out)
+    asset, out, man = _published(homes, case)
     assert [(lv["height"], lv["width"]) for lv in man["levels"]][:2] == [
         asset.shape, ((asset.shape[0] + 1) // 2, (asset.shape[1] + 1) // 2)]
-    b = read_level(out, man, 1).astype(np.int64)
-    got = b[..., 0::2] * 256 + b[..., 1::2] if asset.params["planes"].dtype == np.uint16 else b
     stored = np.asarray(asset.params["planes"])
+    got = _level_integers(out, man, 1, stored.dtype)
     mean = _box_mean_of_integers(stored)
     tie = (mean - np.floor(mean)) == 0.5
     # the nearest integer to the exact mean; a mean halfway between two goes to either (which
@@ -205,12 +209,12 @@ def test_relit_level1_is_the_box_mean_of_the_relit_image(homes):
     assert np.max(np.abs(y1 - box)) < 0.02 * np.ptp(y0)
 
 
-def test_decoded_asset_of_a_light_basis_asset_renders_the_same(homes):
+def test_decoded_asset_of_a_light_basis_asset_renders_the_same(homes, tmp_path):
     from paintlight.render import render_display
 
     home, aid = homes("oil-hsh3")
     asset = load(home, aid)
-    d = bundle.decoded_asset(asset)
+    d = decoded_asset(asset, tmp_path / "b")
     assert d.params["planes"].dtype == asset.params["planes"].dtype
     for light in between_lights(asset):
         np.testing.assert_array_equal(render_display(d, light), render_display(asset, light))
