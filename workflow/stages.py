@@ -321,7 +321,8 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
 
     Notes
     -----
-    Residual: ``r = I - f(theta_stored)`` (``paintlight.fit.residuals``; 0 where censored),
+    Residual: ``r = I - f(theta_stored)`` (``Model.fit_residual``: the fit's own residual pass at
+    the stored parameters, fused for the paper family; 0 where censored),
     stored at ``job.settings.residual_dtype``; the PCA sums ``n, sum(x - a), sum (x - a)(x - a)^T``
     are over the stored values, ``x = r.reshape(P, K * C)``.
     """
@@ -330,8 +331,6 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
         return reused
     import zarr
 
-    from paintlight.fit import residuals
-
     t0 = time.perf_counter()
     cap = job.capture
     h, w = tile.shape
@@ -339,13 +338,17 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     stack, saturated = read_tile(cap, tile)
     L, V = tile_geometry(cap, tile)
     model = get_model(job.settings.model, cap)
+    stored = {}
+
+    def read_back(params):
+        # the parameters the renderer of the stored asset reads: the residual is against them
+        stored.update((name, as_stored(name, v)) for name, v in params.items())
+        return as_loaded(stored)
+
     tk = time.perf_counter()
-    fit = model.fit(stack, L, V=V, saturated=saturated)
+    fit = model.fit_residual(stack, L, V=V, saturated=saturated, stored=read_back)
     kernel_seconds = time.perf_counter() - tk
-    # residuals against the parameters the renderer of the stored asset uses
-    stored = {name: as_stored(name, v) for name, v in fit.params.items()}
-    params = as_loaded(stored)
-    res = residuals(model, params, stack, L, V, saturated)
+    res = fit.residual
     if job.settings.residual_dtype == "float16":
         # a wild prediction (a baseline model far outside its range) must not become inf in float16
         np.clip(res, -65000.0, 65000.0, out=res)
