@@ -1,7 +1,7 @@
 """The numba engine of the paper family and of the linear baselines (private; ``paintlight._kernel``).
 
-Importable only where numba is installed: ``paintlight._kernel.numba_engine()`` is the one place
-that imports it (and honours ``PAINTLIGHT_NUMBA=0``).
+Importable only where numba is installed: ``paintlight._kernel.NUMBA`` is the one place that
+imports it (and honours ``PAINTLIGHT_NUMBA=0``).
 
 ``fit_fused`` runs, per pixel and in parallel over pixels (``numba.prange``; the thread count
 follows numba's own ``NUMBA_NUM_THREADS``), the algorithm of ``_kernel.fit_block``: lobe
@@ -484,67 +484,19 @@ def _step_mom(
     return pred
 
 @njit(cache=True, fastmath=_FM)
-def _lm_mom(
-    th,
-    y,
-    wsh,
-    wy,
-    Syy,
-    Lx,
-    Ly,
-    Lz,
-    Xx,
-    Xy,
-    Xz,
-    m,
-    ux,
-    uy,
-    use_lobe,
-    censor_on,
-    iters,
-    max_slope,
-    lo,
-    hi,
-    alpha,
-    beta,
-    sc,
-    sk,
-    nss,
-    drop,
-    dn,
-    dtr,
-    Fa,
-    Fn,
-    G,
-    R,
-    Gn,
-    Rn,
-    an,
-    bn,
-    thn,
-    step,
-    S,
-    T,
-    GT,
-    rr,
-    Gc,
-    S0,
-    g0,
-    wb,
-    wi,
-    tol,
-    ptol,
-    mss,
-    mls,
-    cnt,
-):
+def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo):
     """``_lm`` on moments: per iteration one feature evaluation and one shadow-weighted Gram
     matrix (vectorised over lights); colours, cost and step are small algebra on it, the
     censored samples enter as downdates. The same iteration, acceptance and stopping rules.
     ``th``, ``alpha``, ``beta``, ``drop`` (the censored set) out; returns (cost, converged).
     ``Fa`` holds the features of the returned point."""
-    C = wy.shape[0]
+    y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = px
+    drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn_all, step_all, S_all, T_all, GT_all = buf[:16]
+    rr, Gc, S0, g0, wb, wi, cnt = buf[16:]
+    m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls = geo
     M = th.shape[0]
+    thn, step, S, T, GT = thn_all[:M], step_all[:M], S_all[:M, :M], T_all[:, :M], GT_all[:, :M]
+    C = wy.shape[0]
     nb = 2 if use_lobe else 1
     nF = nb + m + (m + 1 if use_lobe else 0)
     _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
@@ -626,36 +578,13 @@ def _lm_mom(
     return cost, conv
 
 @njit(cache=True, fastmath=_FM)
-def _rescan_mom(
-    th,
-    m,
-    ux,
-    uy,
-    Lx,
-    Ly,
-    Lz,
-    Xx,
-    Xy,
-    Xz,
-    y,
-    wsh,
-    wy,
-    Syy,
-    n_grid,
-    chain,
-    sc,
-    sk,
-    nss,
-    drop,
-    dn,
-    Fr,
-    G,
-    R,
-    a,
-    b,
-):
+def _rescan_mom(th, Syy, nss, a, b, pix, buf, geo, grid):
     """Best ``log n`` on the grid at the normal of ``th`` under the censored loss (stage 2's
     re-scan); the lobe per node by the grid's chains (``Fr`` rows: d, s, h)."""
+    y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = pix
+    drop, dn, Fr, G, R = buf[0], buf[1], buf[4], buf[5], buf[6]
+    m, ux, uy = geo[:3]
+    n_grid, chain = grid[:2]
     K = Lx.shape[0]
     th1 = th[1] if m == 2 else 0.0
     Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
@@ -678,45 +607,16 @@ def _rescan_mom(
     return bestn
 
 @njit(cache=True, fastmath=_FM)
-def _grid_fast(
-    cands,
-    ncand,
-    y,
-    wy,
-    wsh,
-    Syy,
-    Lx,
-    Ly,
-    Lz,
-    Xx,
-    Xy,
-    Xz,
-    m,
-    ux,
-    uy,
-    use_lobe,
-    n_grid,
-    chain,
-    max_slope,
-    d,
-    s,
-    h,
-    wd,
-    Rdc,
-    Rsc,
-    th,
-    t0,
-    t1,
-    thb,
-    tha,
-    n_split,
-):
+def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid):
     """The coarse search of ``_grid`` without transcendental functions where the n grid allows.
 
     The lobe at the chain starts 1.5 and 2.25 is ``h sqrt(h)`` and ``h^2 sqrt(sqrt(h))``, the
     doubling steps square it (``s(2n) = s(n)^2``): the whole grid costs square roots and
     products only (a generic start falls back to ``exp(n log h)``). The diffuse sums and the
     weighted observations are shared by every ``n`` of a candidate normal."""
+    y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz = pix[:9]
+    m, ux, uy, max_slope = geo[:4]
+    n_grid, chain, n_split, d, s, h, wd, Rdc, Rsc = grid
     C, K = y.shape
     M = th.shape[0]
     bc0 = 1e300
@@ -967,66 +867,18 @@ def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floo
     return n_sh
 
 @njit(cache=True, fastmath=_FM)
-def _fused_range(
-    p0,
-    p1,
-    stack,
-    satm,
-    Lall,
-    Vall,
-    half,
-    m,
-    ux,
-    uy,
-    do_lobe,
-    do_diffuse,
-    censor,
-    n_grid,
-    chain,
-    segment,
-    max_slope,
-    lo,
-    hi,
-    iters_naive,
-    iters_censored,
-    tol,
-    ptol,
-    mss,
-    mls,
-    n_split,
-    second,
-    fraction,
-    floor,
-    max_flag_l,
-    max_flag_d,
-    rank_lo,
-    rank_hi,
-    th_l,
-    al,
-    bl,
-    cl,
-    vl,
-    actl,
-    th_d,
-    ad,
-    cd,
-    vd,
-    actd,
-    nsh_l,
-    nsh_d,
-    nsat,
-    n_iter,
-    P,
-    K,
-    C,
-    Ml,
-    per_L,
-    per_V,
-    nseg,
-    Kp,
-):
+def _fused_range(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims):
     """Pixels ``p0 .. p1`` of ``fit_fused`` (its loop body, in a plain function: numba
-    compiles a ``prange`` body as a parallel gufunc, measured 4x slower for this code)."""
+    compiles a ``prange`` body as a parallel gufunc, which vectorises this code much worse)."""
+    (
+        half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi,
+        iters_naive, iters_censored, tol, ptol, mss, mls, n_split, second, fraction, floor,
+        max_flag_l, max_flag_d, rank_lo, rank_hi,
+    ) = cfg
+    (
+        th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter,
+    ) = outs
+    P, K, C, Ml, per_L, per_V, nseg, Kp = dims
     # lights padded to a multiple of 16 with zero weight: the vectorised loops over
     # lights then have no scalar remainder (43 lights would leave 11 of 43 scalar)
     y = np.zeros((C, Kp))
@@ -1093,6 +945,12 @@ def _fused_range(
     for k in range(K, Kp):
         Lz[k] = 1.0
         Xz[k] = 1.0
+    # what every LM run of this range shares: the pixel's arrays (filled per pixel), the buffers
+    # and the geometry / stopping settings
+    pix = (y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk)
+    buf = (drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T, GT, rr, Gc, S0, g0, wb, wi, cnt)
+    geo = (m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls)
+    grid = (n_grid, chain, n_split, d, s, h, wd, Rdc, Rsc)
     for p in range(p0, p1):
         q = p if per_L else 0
         qv = p if per_V else 0
@@ -1203,151 +1061,20 @@ def _fused_range(
                 cands[0, 2] = N0[2]
                 ncand = 1
             best, alt = _grid_fast(
-                cands,
-                ncand,
-                y,
-                wy,
-                wsh,
-                Syy,
-                Lx,
-                Ly,
-                Lz,
-                Xx,
-                Xy,
-                Xz,
-                m,
-                ux,
-                uy,
-                use_lobe,
-                n_grid,
-                chain,
-                max_slope,
-                d,
-                s,
-                h,
-                wd,
-                Rdc,
-                Rsc,
-                thv,
-                t0[:M],
-                t1[:M],
-                thbv,
-                th2v,
-                n_split,
+                cands, ncand, use_lobe, Syy, thv, t0[:M], t1[:M], thbv, th2v,
+                pix, geo, grid,
             )
             for j in range(M):
                 thv[j] = thbv[j]
             _clip(thv, m, use_lobe, max_slope, lo, hi)
             cst, cv = _lm_mom(
-                thv,
-                y,
-                wsh,
-                wy,
-                Syy,
-                Lx,
-                Ly,
-                Lz,
-                Xx,
-                Xy,
-                Xz,
-                m,
-                ux,
-                uy,
-                use_lobe,
-                False,
-                iters_naive,
-                max_slope,
-                lo,
-                hi,
-                a,
-                b,
-                sc,
-                sk,
-                0,
-                drop,
-                dn,
-                dtr,
-                Fa,
-                Fn,
-                G,
-                R,
-                Gn,
-                Rn,
-                an,
-                bn,
-                thn[:M],
-                step[:M],
-                S[:M, :M],
-                T[:, :M],
-                GT[:, :M],
-                rr,
-                Gc,
-                S0,
-                g0,
-                wb,
-                wi,
-                tol,
-                ptol,
-                mss,
-                mls,
-                cnt,
+                thv, a, b, use_lobe, False, iters_naive, 0, Syy, pix, buf, geo
             )
             if use_lobe and alt < second * cst:
                 # second start: the best node of the other shininess region
                 _clip(th2v, m, use_lobe, max_slope, lo, hi)
                 c2, cv2 = _lm_mom(
-                    th2v,
-                    y,
-                    wsh,
-                    wy,
-                    Syy,
-                    Lx,
-                    Ly,
-                    Lz,
-                    Xx,
-                    Xy,
-                    Xz,
-                    m,
-                    ux,
-                    uy,
-                    use_lobe,
-                    False,
-                    iters_naive,
-                    max_slope,
-                    lo,
-                    hi,
-                    a2,
-                    b2,
-                    sc,
-                    sk,
-                    0,
-                    drop,
-                    dn,
-                    dtr,
-                    Fa,
-                    Fn,
-                    G,
-                    R,
-                    Gn,
-                    Rn,
-                    an,
-                    bn,
-                    thn[:M],
-                    step[:M],
-                    S[:M, :M],
-                    T[:, :M],
-                    GT[:, :M],
-                    rr,
-                    Gc,
-                    S0,
-                    g0,
-                    wb,
-                    wi,
-                    tol,
-                    ptol,
-                    mss,
-                    mls,
-                    cnt,
+                    th2v, a2, b2, use_lobe, False, iters_naive, 0, Syy, pix, buf, geo
                 )
                 if c2 < cst:
                     cst, cv = c2, cv2
@@ -1367,87 +1094,9 @@ def _fused_range(
                 c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
                 if use_lobe:
                     # stage 2: re-scan n under censoring at the naive normal, then LM
-                    thv[m] = _rescan_mom(
-                        thv,
-                        m,
-                        ux,
-                        uy,
-                        Lx,
-                        Ly,
-                        Lz,
-                        Xx,
-                        Xy,
-                        Xz,
-                        y,
-                        wsh,
-                        wy,
-                        Syy,
-                        n_grid,
-                        chain,
-                        sc,
-                        sk,
-                        nss,
-                        drop,
-                        dn,
-                        Fn,
-                        G,
-                        R,
-                        a,
-                        b,
-                    )
+                    thv[m] = _rescan_mom(thv, Syy, nss, a, b, pix, buf, geo, grid)
                 cs, cvs = _lm_mom(
-                    thv,
-                    y,
-                    wsh,
-                    wy,
-                    Syy,
-                    Lx,
-                    Ly,
-                    Lz,
-                    Xx,
-                    Xy,
-                    Xz,
-                    m,
-                    ux,
-                    uy,
-                    use_lobe,
-                    True,
-                    iters_censored,
-                    max_slope,
-                    lo,
-                    hi,
-                    a,
-                    b,
-                    sc,
-                    sk,
-                    nss,
-                    drop,
-                    dn,
-                    dtr,
-                    Fa,
-                    Fn,
-                    G,
-                    R,
-                    Gn,
-                    Rn,
-                    an,
-                    bn,
-                    thn[:M],
-                    step[:M],
-                    S[:M, :M],
-                    T[:, :M],
-                    GT[:, :M],
-                    rr,
-                    Gc,
-                    S0,
-                    g0,
-                    wb,
-                    wi,
-                    tol,
-                    ptol,
-                    mss,
-                    mls,
-                    cnt,
+                    thv, a, b, use_lobe, True, iters_censored, nss, Syy, pix, buf, geo
                 )
                 if cs <= c_naive:
                     cst, cv = cs, cvs
@@ -1567,66 +1216,18 @@ def fit_fused(
     # this spreads every thread over the whole tile and saturated regions do not pile up on one
     n_chunks = order.shape[0]
     Kp = ((K + 15) // 16) * 16
+    cfg = (
+        half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi,
+        iters_naive, iters_censored, tol, ptol, mss, mls, n_split, second, fraction, floor,
+        max_flag_l, max_flag_d, rank_lo, rank_hi,
+    )
+    outs = (
+        th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter,
+    )
+    dims = (P, K, C, Ml, per_L, per_V, nseg, Kp)
     for i in prange(n_chunks):
         ch = order[i]
-        _fused_range(
-            ch * P // n_chunks,
-            (ch + 1) * P // n_chunks,
-            stack,
-            satm,
-            Lall,
-            Vall,
-            half,
-            m,
-            ux,
-            uy,
-            do_lobe,
-            do_diffuse,
-            censor,
-            n_grid,
-            chain,
-            segment,
-            max_slope,
-            lo,
-            hi,
-            iters_naive,
-            iters_censored,
-            tol,
-            ptol,
-            mss,
-            mls,
-            n_split,
-            second,
-            fraction,
-            floor,
-            max_flag_l,
-            max_flag_d,
-            rank_lo,
-            rank_hi,
-            th_l,
-            al,
-            bl,
-            cl,
-            vl,
-            actl,
-            th_d,
-            ad,
-            cd,
-            vd,
-            actd,
-            nsh_l,
-            nsh_d,
-            nsat,
-            n_iter,
-            P,
-            K,
-            C,
-            Ml,
-            per_L,
-            per_V,
-            nseg,
-            Kp,
-        )
+        _fused_range(ch * P // n_chunks, (ch + 1) * P // n_chunks, stack, satm, Lall, Vall, cfg, outs, dims)
     return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter
 
 

@@ -88,11 +88,9 @@ class PaperModel(Model):
     Parameters (``get_model`` options)
     ----------------------------------
     lobe : {"half", "nl"}
-        Lobe shape to fit (see the module docstring). Default ``"half"``: it predicted held-out
-        lights (every 6th, from index 2) better on 5 of 6 captures measured: RMS grey levels half
-        / nl, synthetic oil 0.78 / 2.00, synthetic dome 2.20 / 2.45, RealRTI item5 8.48 / 8.54,
-        item6 4.64 / 4.85, item10 26.46 / 26.49; item7 (clay relief) 12.69 / 11.15
-        (160 x 120 centre crops). ``tests/test_models_paper.py`` asserts the synthetic case.
+        Lobe shape to fit (see the module docstring). Default ``"half"``: it predicts held-out
+        lights better on the synthetic captures and on most real ones (a clay relief was the
+        exception); ``tests/test_models_paper.py`` asserts the synthetic case.
     rig : {"auto", "arc", "dome"}
         ``"arc"``: one orientation angle in the plane of the lights (the paper); ``"dome"``: two.
     censor : bool
@@ -108,7 +106,7 @@ class PaperModel(Model):
         Noise standard deviation floor of the BIC (``auto``), linear units (default 2e-3).
     min_lobe_shininess : float
         ``auto`` keeps a pixel's lobe only when its shininess is at least this (default 10). A
-        broader lobe is not a highlight: XXX H)^n` with :math:`n < 10` is about as wide
+        broader lobe is not a highlight: :math:`(N \\cdot H)^n` with :math:`n < 10` is about as wide
         as the cosine of Lambert's law, and the fit trades diffuse colour for it (a matte
         watercolour fitted without this rule lost more than half its ``kd`` to such lobes).
     peak_margin : float or None
@@ -121,8 +119,8 @@ class PaperModel(Model):
         Pixels per vectorised block of the numpy engine (memory / cache trade-off; default
         4096). The numba engine fits every pixel in one fused parallel pass.
     engine : {"auto", "numpy", "numba"}
-        ``auto`` uses numba when it is installed (same algorithm and answers to rounding, about
-        5x faster per core; threads follow ``NUMBA_NUM_THREADS``), else numpy.
+        ``auto`` uses numba when it is installed (same algorithm and answers to rounding, several
+        times faster per core; threads follow ``NUMBA_NUM_THREADS``), else numpy.
     """
 
     def __init__(
