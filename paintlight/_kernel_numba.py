@@ -345,34 +345,12 @@ def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe,
     return max(cost, 0.0)
 
 @njit(cache=True, fastmath=_FM)
-def _step_mom(
-    G,
-    R,
-    Fb,
-    y,
-    sc,
-    sk,
-    nss,
-    drop,
-    alpha,
-    beta,
-    m,
-    M,
-    use_lobe,
-    lam,
-    mss,
-    mls,
-    out,
-    S,
-    T,
-    GT,
-    rr,
-    Gc,
-    S0,
-    g0,
-):
+def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, T, GT, pix, buf, geo):
     """``_step`` from the moments: channel c's Gram matrix is the shared one downdated by
     the censored samples of c; the same Schur complement, damping and trust region."""
+    y, sc, sk = pix[0], pix[9], pix[10]
+    drop, rr, Gc, S0, g0 = buf[0], buf[16], buf[17], buf[18], buf[19]
+    m, mss, mls = geo[0], geo[8], geo[9]
     C = R.shape[0]
     nb = 2 if use_lobe else 1
     nF = nb + m + (m + 1 if use_lobe else 0)
@@ -508,32 +486,7 @@ def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo)
     conv = False
     for _ in range(iters):
         cnt[0] += 1
-        pred = _step_mom(
-            G,
-            R,
-            Fa,
-            y,
-            sc,
-            sk,
-            nss,
-            drop,
-            alpha,
-            beta,
-            m,
-            M,
-            use_lobe,
-            lam,
-            mss,
-            mls,
-            step,
-            S,
-            T,
-            GT,
-            rr,
-            Gc,
-            S0,
-            g0,
-        )
+        pred = _step_mom(G, R, Fa, alpha, beta, M, use_lobe, lam, nss, step, S, T, GT, px, buf, geo)
         if not censor_on and pred <= ptol * tol * cost + 1e-14:
             # the model predicts a change below the tolerance: converged, trial skipped
             # (naive stage only: under censoring the active set can change, the model not)
