@@ -1,1743 +1,1355 @@
-"""Optional numba engine for the paper family and the linear baselines (``paintlight._kernel``).
+"""The numba engine of the paper family and of the linear baselines (private; ``paintlight._kernel``).
+
+Importable only where numba is installed: ``paintlight._kernel.NUMBA`` is the one place that
+imports it (and honours ``PAINTLIGHT_NUMBA=0``).
 
 ``fit_fused`` runs, per pixel and in parallel over pixels (``numba.prange``; the thread count
 follows numba's own ``NUMBA_NUM_THREADS``), the algorithm of ``_kernel.fit_block``: lobe
 vectors, initial normal by photometric stereo, cast shadows, the same candidate normals and ``n``
 grid with closed-form non-negative colours, the same damped Gauss-Newton step with the colours
 eliminated by a Schur complement, the same trust region, bounds, acceptance and stopping rules,
-the same naive then censored stages. It reads the model's ``(P, K, C)`` stack and ``(P, K, 3)``
-lights in place (no transposed copies, no ``(P, K, grid)`` temporaries) and ``auto`` shares the
-preparation between its two fits. It is faster by arithmetic, not by a different answer:
+the same naive then censored stages. It reads the model's ``(P, K, C)`` stack and ``(1|P, K, 3)``
+lights in place and ``auto`` shares the preparation between its two fits. It is faster by
+arithmetic, not by a different answer:
 
-- every LM evaluation is one feature pass and one shadow-weighted Gram matrix ``F W F^T`` (a few
-  vectorised sums over the lights); the colours, the cost and the step are small algebra on
-  it. Censored samples (only saturated samples can be censored, and they are few) enter as
-  downdates of that matrix, and the active-set passes stop once the set is stable;
+- every LM evaluation is one feature pass and one shadow-weighted Gram matrix ``F W F^T``; the
+  colours, the cost and the step are small algebra on it. Censored samples (only saturated
+  samples can be censored) enter as downdates of that matrix;
 - the lobe ``h^n`` and ``log h`` come from a vectorisable exp/log (``_powlog``), the grid's
-  chains from square roots and squares only;
+  chains from square roots and squares only (``_chain_lobe``);
 - the lights are padded to a multiple of 16 with zero weight (no scalar loop remainders);
-- the ``prange`` body is a plain function (``_fused_range``): numba compiled the same code
-  inside the parallel gufunc about 4x slower.
+- the ``prange`` body is a plain function (``_fused_range``): numba compiles a ``prange`` body as
+  a parallel gufunc, which vectorises this code much worse.
 
-Results differ from the numpy engine only by rounding (tested: costs within 1e-3 relative and
-normals within 0.1 degree on 99% of pixels). ``fit_linear`` solves the per-pixel normal
-equations of PTM / HSH with per-pixel lights (Cholesky).
-
-Import is guarded: ``AVAILABLE`` is False when numba is missing or ``PAINTLIGHT_NUMBA=0``.
 Every function is compiled with ``cache=True`` (once per machine, not once per process).
 """
 
 from __future__ import annotations
 
-import os
+from typing import NamedTuple
 
+import numba
 import numpy as np
+from numba import njit, prange
 
+from paintlight import basis
 from paintlight._kernel_params import KS_MAX
 
 #: ln 2 split for the argument reduction of exp (Cody and Waite)
 LN2_HI = 6.93147180369123816490e-01
 LN2_LO = 1.90821492927058770002e-10
 
-AVAILABLE = False
-if os.environ.get("PAINTLIGHT_NUMBA", "1") != "0":
-    try:  # numba is an optional extra ("fast")
-        import numba
-        from numba import njit, prange
+# fast-math without the no-NaN / no-inf assumptions (the finiteness guards must stay)
+_FM = {"reassoc", "contract", "arcp", "nsz", "afn"}
 
-        AVAILABLE = True
-        # fast-math without the no-NaN / no-inf assumptions (the finiteness guards must stay)
-        _FM = {"reassoc", "contract", "arcp", "nsz", "afn"}
-    except ImportError:  # pragma: no cover - depends on the environment
-        AVAILABLE = False
 
-if AVAILABLE:
+class Data(NamedTuple):
+    """The caller's samples and geometry, in its layout (``_kernel._numba_data``)."""
 
-    @njit(cache=True, inline="always", fastmath=_FM)
-    def _normal(th0, th1, m, ux, uy):
-        if m == 1:
-            a = th0 * ux
-            b = th0 * uy
-        else:
-            a = th0
-            b = th1
-        inv = 1.0 / np.sqrt(1.0 + a * a + b * b)
-        return a * inv, b * inv, inv, inv
+    stack: np.ndarray  # (P, K, C) float32
+    sat: np.ndarray  # (P, K, C) bool
+    L: np.ndarray  # (1|P, K, 3) float32
+    V: np.ndarray  # (1|P, 3) float64
 
-    @njit(cache=True, inline="always", fastmath=_FM)
-    def _nnls2_free(Sdd, Sds, Sss, Rd, Rs):
-        det = Sdd * Sss - Sds * Sds
-        if det > 1e-9 * max(Sdd * Sss, 1e-300):
-            a2 = (Sss * Rd - Sds * Rs) / det
-            b2 = (Sdd * Rs - Sds * Rd) / det
-            if a2 >= 0.0 and b2 >= 0.0:
-                return a2, b2
-        rd = max(Rd, 0.0)
-        rs = max(Rs, 0.0)
-        ad = rd / Sdd if Sdd > 0 else 0.0
-        bs = rs / Sss if Sss > 0 else 0.0
-        if -ad * rd <= -bs * rs:
-            return ad, 0.0
-        return 0.0, bs
 
-    @njit(cache=True, inline="always", fastmath=_FM)
-    def _nnls2(Sdd, Sds, Sss, Rd, Rs):
-        a, b = _nnls2_free(Sdd, Sds, Sss, Rd, Rs)
-        if b > KS_MAX:  # the same guard as the numpy engine
-            b = KS_MAX
-            a = max(Rd - KS_MAX * Sds, 0.0) / Sdd if Sdd > 0 else 0.0
-        return a, b
 
-    @njit(cache=True, fastmath=_FM)
-    def _solve(S, b, M):
-        """Gaussian elimination with partial pivoting on an M x M (M <= 3) system, in place."""
-        for i in range(M):
-            piv = i
-            for r in range(i + 1, M):
-                if abs(S[r, i]) > abs(S[piv, i]):
-                    piv = r
-            if piv != i:
-                for c in range(M):
-                    S[i, c], S[piv, c] = S[piv, c], S[i, c]
-                b[i], b[piv] = b[piv], b[i]
-            if abs(S[i, i]) < 1e-300:
-                S[i, i] = 1e-300
-            for r in range(i + 1, M):
-                f = S[r, i] / S[i, i]
-                for c in range(i, M):
-                    S[r, c] -= f * S[i, c]
-                b[r] -= f * b[i]
-        for i in range(M - 1, -1, -1):
-            acc = b[i]
-            for c in range(i + 1, M):
-                acc -= S[i, c] * b[c]
-            b[i] = acc / S[i, i]
+@njit(cache=True, inline="always", fastmath=_FM)
+def _normal(th0, th1, m, ux, uy):
+    if m == 1:
+        a = th0 * ux
+        b = th0 * uy
+    else:
+        a = th0
+        b = th1
+    inv = 1.0 / np.sqrt(1.0 + a * a + b * b)
+    return a * inv, b * inv, inv, inv
 
-    @njit(cache=True, fastmath=_FM)
-    def _clip(th, m, use_lobe, max_slope, lo, hi):
-        for j in range(m):
-            th[j] = min(max(th[j], -max_slope), max_slope)
-        if use_lobe:
-            th[m] = min(max(th[m], lo), hi)
+@njit(cache=True, inline="always", fastmath=_FM)
+def _nnls2_free(Sdd, Sds, Sss, Rd, Rs):
+    det = Sdd * Sss - Sds * Sds
+    if det > 1e-9 * max(Sdd * Sss, 1e-300):
+        a2 = (Sss * Rd - Sds * Rs) / det
+        b2 = (Sdd * Rs - Sds * Rd) / det
+        if a2 >= 0.0 and b2 >= 0.0:
+            return a2, b2
+    rd = max(Rd, 0.0)
+    rs = max(Rs, 0.0)
+    ad = rd / Sdd if Sdd > 0 else 0.0
+    bs = rs / Sss if Sss > 0 else 0.0
+    if -ad * rd <= -bs * rs:
+        return ad, 0.0
+    return 0.0, bs
 
-    @njit(cache=True, fastmath=_FM)
-    def _powlog(h, n, s, lh, ib, mb, eb):
-        """``s = h^n`` and ``lh = log h`` (both 0 where ``h <= 0``) in loops the compiler vectorises.
+@njit(cache=True, inline="always", fastmath=_FM)
+def _nnls2(Sdd, Sds, Sss, Rd, Rs):
+    a, b = _nnls2_free(Sdd, Sds, Sss, Rd, Rs)
+    if b > KS_MAX:  # the same guard as the numpy engine
+        b = KS_MAX
+        a = max(Rd - KS_MAX * Sds, 0.0) / Sdd if Sdd > 0 else 0.0
+    return a, b
 
-        libm's scalar exp and log were most of an LM iteration. Here ``log`` splits ``h = m 2^e``
-        with ``m`` in [sqrt(1/2), sqrt(2)) by bit operations and sums ``2 atanh((m-1)/(m+1))`` to
-        ``f^21`` (|f| <= 0.172: error below 1e-16); ``exp`` reduces ``x = k ln 2 + r``, |r| <= ln2/2,
-        and sums the Taylor series of ``e^r`` to ``r^13`` (error below 1e-16), times ``2^k`` built
-        from bits. Measured against libm: relative error of ``s`` below 1e-13 for n up to 500.
-        ``h`` below 1e-300 is treated as 1e-300 (``s`` underflows to 0 long before)."""
-        K = h.shape[0]
+@njit(cache=True, fastmath=_FM)
+def _solve(S, b, M):
+    """Gaussian elimination with partial pivoting on an M x M (M <= 3) system, in place."""
+    for i in range(M):
+        piv = i
+        for r in range(i + 1, M):
+            if abs(S[r, i]) > abs(S[piv, i]):
+                piv = r
+        if piv != i:
+            for c in range(M):
+                S[i, c], S[piv, c] = S[piv, c], S[i, c]
+            b[i], b[piv] = b[piv], b[i]
+        if abs(S[i, i]) < 1e-300:
+            S[i, i] = 1e-300
+        for r in range(i + 1, M):
+            f = S[r, i] / S[i, i]
+            for c in range(i, M):
+                S[r, c] -= f * S[i, c]
+            b[r] -= f * b[i]
+    for i in range(M - 1, -1, -1):
+        acc = b[i]
+        for c in range(i + 1, M):
+            acc -= S[i, c] * b[c]
+        b[i] = acc / S[i, i]
+
+@njit(cache=True, fastmath=_FM)
+def _clip(th, m, use_lobe, max_slope, lo, hi):
+    for j in range(m):
+        th[j] = min(max(th[j], -max_slope), max_slope)
+    if use_lobe:
+        th[m] = min(max(th[m], lo), hi)
+
+@njit(cache=True, fastmath=_FM)
+def _powlog(h, n, s, lh, ib, mb, eb):
+    """``s = h^n`` and ``lh = log h`` (both 0 where ``h <= 0``) in loops the compiler vectorises.
+
+    libm's scalar exp and log were most of an LM iteration. Here ``log`` splits ``h = m 2^e``
+    with ``m`` in [sqrt(1/2), sqrt(2)) by bit operations and sums ``2 atanh((m-1)/(m+1))`` to
+    ``f^21`` (|f| <= 0.172: error below 1e-16); ``exp`` reduces ``x = k ln 2 + r``, |r| <= ln2/2,
+    and sums the Taylor series of ``e^r`` to ``r^13`` (error below 1e-16), times ``2^k`` built
+    from bits. Measured against libm: relative error of ``s`` below 1e-13 for n up to 500.
+    ``h`` below 1e-300 is treated as 1e-300 (``s`` underflows to 0 long before)."""
+    K = h.shape[0]
+    for k in range(K):
+        hk = h[k]
+        eb[k] = hk if hk > 1e-300 else 1e-300
+    bits = eb.view(np.int64)
+    for k in range(K):
+        b = bits[k]
+        e = (b >> 52) - 1023
+        ib[k] = (b & 0x000FFFFFFFFFFFFF) | 0x3FF0000000000000
+        mb[k] = e
+    mf = ib.view(np.float64)
+    for k in range(K):
+        mm = mf[k]
+        e = mb[k]
+        big = mm > 1.4142135623730951
+        mm = mm * 0.5 if big else mm
+        e = e + 1.0 if big else e
+        f = (mm - 1.0) / (mm + 1.0)
+        f2 = f * f
+        p = 1.0 / 21.0
+        p = p * f2 + 1.0 / 19.0
+        p = p * f2 + 1.0 / 17.0
+        p = p * f2 + 1.0 / 15.0
+        p = p * f2 + 1.0 / 13.0
+        p = p * f2 + 1.0 / 11.0
+        p = p * f2 + 1.0 / 9.0
+        p = p * f2 + 1.0 / 7.0
+        p = p * f2 + 1.0 / 5.0
+        p = p * f2 + 1.0 / 3.0
+        p = p * f2 + 1.0
+        lh[k] = e * LN2_HI + (2.0 * f * p + e * LN2_LO)
+    for k in range(K):
+        lh[k] = lh[k] if h[k] > 0.0 else 0.0
+    for k in range(K):
+        x = n * lh[k]
+        x = x if x > -700.0 else -700.0
+        kk = np.floor(x * 1.4426950408889634 + 0.5)
+        r = (x - kk * LN2_HI) - kk * LN2_LO
+        q = 1.0 / 6227020800.0
+        q = q * r + 1.0 / 479001600.0
+        q = q * r + 1.0 / 39916800.0
+        q = q * r + 1.0 / 3628800.0
+        q = q * r + 1.0 / 362880.0
+        q = q * r + 1.0 / 40320.0
+        q = q * r + 1.0 / 5040.0
+        q = q * r + 1.0 / 720.0
+        q = q * r + 1.0 / 120.0
+        q = q * r + 1.0 / 24.0
+        q = q * r + 1.0 / 6.0
+        q = q * r + 0.5
+        q = q * r + 1.0
+        q = q * r + 1.0
+        s[k] = q
+        mb[k] = kk
+    for k in range(K):
+        ib[k] = (np.int64(mb[k]) + 1023) << 52
+    for k in range(K):
+        s[k] = s[k] * mf[k] if h[k] > 0.0 else 0.0
+
+@njit(cache=True, fastmath=_FM)
+def lobe(h, n, s, ds_dh, ds_dlogn, ib, mb, eb):
+    """The lobe ``s = max(h, 0)^n`` of ``h = N.X`` and its derivatives, for every light at once.
+
+    ``ds_dh = n s / h`` and ``ds_dlogn = n log(h) s`` (all 0 where ``h <= 0``); ``ib`` (int64),
+    ``mb`` and ``eb`` are scratch of the same length (``_powlog``)."""
+    _powlog(h, n, s, ds_dlogn, ib, mb, eb)
+    for k in range(h.shape[0]):
+        hk = h[k]
+        sv = s[k]
+        ds_dh[k] = n * sv / hk if hk > 0.0 else 0.0
+        ds_dlogn[k] = n * ds_dlogn[k] * sv
+
+
+@njit(cache=True, fastmath=_FM)
+def _chain_lobe(code, nn, h, s):
+    """The grid's lobe ``s = h^nn`` from the previous node's (``_kernel.grid_chain`` codes):
+    0 squares it (the chain doubles n), 1 ``h sqrt(h)``, 2 ``h^2 sqrt(sqrt(h))``, 3 exp/log."""
+    K = h.shape[0]
+    if code == 0:
         for k in range(K):
-            hk = h[k]
-            eb[k] = hk if hk > 1e-300 else 1e-300
-        bits = eb.view(np.int64)
+            s[k] = s[k] * s[k]
+    elif code == 1:
         for k in range(K):
-            b = bits[k]
-            e = (b >> 52) - 1023
-            ib[k] = (b & 0x000FFFFFFFFFFFFF) | 0x3FF0000000000000
-            mb[k] = e
-        mf = ib.view(np.float64)
+            s[k] = h[k] * np.sqrt(h[k])
+    elif code == 2:
         for k in range(K):
-            mm = mf[k]
-            e = mb[k]
-            big = mm > 1.4142135623730951
-            mm = mm * 0.5 if big else mm
-            e = e + 1.0 if big else e
-            f = (mm - 1.0) / (mm + 1.0)
-            f2 = f * f
-            p = 1.0 / 21.0
-            p = p * f2 + 1.0 / 19.0
-            p = p * f2 + 1.0 / 17.0
-            p = p * f2 + 1.0 / 15.0
-            p = p * f2 + 1.0 / 13.0
-            p = p * f2 + 1.0 / 11.0
-            p = p * f2 + 1.0 / 9.0
-            p = p * f2 + 1.0 / 7.0
-            p = p * f2 + 1.0 / 5.0
-            p = p * f2 + 1.0 / 3.0
-            p = p * f2 + 1.0
-            lh[k] = e * LN2_HI + (2.0 * f * p + e * LN2_LO)
+            s[k] = h[k] * h[k] * np.sqrt(np.sqrt(h[k]))
+    else:
         for k in range(K):
-            lh[k] = lh[k] if h[k] > 0.0 else 0.0
-        for k in range(K):
-            x = n * lh[k]
-            x = x if x > -700.0 else -700.0
-            kk = np.floor(x * 1.4426950408889634 + 0.5)
-            r = (x - kk * LN2_HI) - kk * LN2_LO
-            q = 1.0 / 6227020800.0
-            q = q * r + 1.0 / 479001600.0
-            q = q * r + 1.0 / 39916800.0
-            q = q * r + 1.0 / 3628800.0
-            q = q * r + 1.0 / 362880.0
-            q = q * r + 1.0 / 40320.0
-            q = q * r + 1.0 / 5040.0
-            q = q * r + 1.0 / 720.0
-            q = q * r + 1.0 / 120.0
-            q = q * r + 1.0 / 24.0
-            q = q * r + 1.0 / 6.0
-            q = q * r + 0.5
-            q = q * r + 1.0
-            q = q * r + 1.0
-            s[k] = q
-            mb[k] = kk
-        for k in range(K):
-            ib[k] = (np.int64(mb[k]) + 1023) << 52
-        for k in range(K):
-            s[k] = s[k] * mf[k] if h[k] > 0.0 else 0.0
+            s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
 
-    @njit(cache=True, fastmath=_FM)
-    def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
-        """Basis rows and derivatives into ``Fb`` (nF, K), the layout of ``_kernel.features``:
-        d, [s], dd_j (m), [ds_j (m), ds/dlog n]."""
-        K = Lx.shape[0]
-        th1 = th[1] if m == 2 else 0.0
-        Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
-        nb = 2 if use_lobe else 1
-        if m == 1:
-            e0x, e0y = ux, uy
-        else:
-            e0x, e0y = 1.0, 0.0
-        Ne0 = Nx * e0x + Ny * e0y
-        Ne1 = Ny
+
+@njit(cache=True, fastmath=_FM)
+def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
+    """Basis rows and derivatives into ``Fb`` (nF, K), the layout of ``_kernel.features``:
+    d, [s], dd_j (m), [ds_j (m), ds/dlog n]."""
+    K = Lx.shape[0]
+    th1 = th[1] if m == 2 else 0.0
+    Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
+    nb = 2 if use_lobe else 1
+    if m == 1:
+        e0x, e0y = ux, uy
+    else:
+        e0x, e0y = 1.0, 0.0
+    Ne0 = Nx * e0x + Ny * e0y
+    Ne1 = Ny
+    for k in range(K):
+        c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
+        lit = c > 0.0
+        Fb[0, k] = c if lit else 0.0
+        Fb[nb, k] = (Lx[k] * e0x + Ly[k] * e0y - c * Ne0) * inv if lit else 0.0
+        if m == 2:
+            Fb[nb + 1, k] = (Ly[k] - c * Ne1) * inv if lit else 0.0
+    if use_lobe:
+        n = np.exp(th[m])
+        hb, sb, nsh, dln = wb[0], wb[2], wb[5], wb[1]
         for k in range(K):
-            c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
-            lit = c > 0.0
-            Fb[0, k] = c if lit else 0.0
-            Fb[nb, k] = (Lx[k] * e0x + Ly[k] * e0y - c * Ne0) * inv if lit else 0.0
+            hb[k] = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+        lobe(hb, n, sb, nsh, dln, wi, wb[3], wb[4])
+        for k in range(K):
+            hk = hb[k]
+            Fb[1, k] = sb[k]
+            Fb[nb + m, k] = nsh[k] * (Xx[k] * e0x + Xy[k] * e0y - hk * Ne0) * inv
             if m == 2:
-                Fb[nb + 1, k] = (Ly[k] - c * Ne1) * inv if lit else 0.0
-        if use_lobe:
-            n = np.exp(th[m])
-            hb = wb[0]
-            lhb = wb[1]
-            sb = wb[2]
+                Fb[nb + m + 1, k] = nsh[k] * (Xy[k] - hk * Ne1) * inv
+            Fb[nb + 2 * m, k] = dln[k]
+
+@njit(cache=True, fastmath=_FM)
+def _gram(Fb, nF, wsh, wy, G, R):
+    """``G = F diag(w) F^T`` (nF x nF) and ``R_c = F diag(w) y_c`` (C x nF)."""
+    C, K = wy.shape
+    for i in range(nF):
+        for j in range(i, nF):
+            acc = 0.0
             for k in range(K):
-                hb[k] = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
-            _powlog(hb, n, sb, lhb, wi, wb[3], wb[4])
-            for k in range(K):
-                hk = hb[k]
-                sv = sb[k]
-                nsh = n * sv / hk if hk > 0.0 else 0.0
-                Fb[1, k] = sv
-                Fb[nb + m, k] = nsh * (Xx[k] * e0x + Xy[k] * e0y - hk * Ne0) * inv
-                if m == 2:
-                    Fb[nb + m + 1, k] = nsh * (Xy[k] - hk * Ne1) * inv
-                Fb[nb + 2 * m, k] = n * lhb[k] * sv
-
-    @njit(cache=True, fastmath=_FM)
-    def _gram(Fb, nF, wsh, wy, G, R):
-        """``G = F diag(w) F^T`` (nF x nF) and ``R_c = F diag(w) y_c`` (C x nF)."""
-        C, K = wy.shape
-        for i in range(nF):
-            for j in range(i, nF):
-                acc = 0.0
-                for k in range(K):
-                    acc += wsh[k] * Fb[i, k] * Fb[j, k]
-                G[i, j] = acc
-                G[j, i] = acc
-            for c in range(C):
-                acc = 0.0
-                for k in range(K):
-                    acc += wy[c, k] * Fb[i, k]
-                R[c, i] = acc
-
-    @njit(cache=True, fastmath=_FM)
-    def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe, alpha, beta):
-        """Colours and cost of ``_colours`` from the shared moments ``G``, ``R`` (shadow weights)
-        with the censored samples taken out by downdating.
-
-        Only saturated samples can leave the active set, and there are few of them: channel c's
-        moments are the shared ones minus the dropped samples' terms, the cost is the shared
-        quadratic minus their squared residuals. ``drop`` (the active set in) and the same
-        three passes as ``_colours``: solve on the current set, then re-test every saturated
-        sample (censored when predicted at or above its value). Returns the cost; ``drop``
-        holds the final set."""
-        C = R.shape[0]
-        passes = 3 if censor_on else 1
-        cost = Syy
-        for _ in range(passes):
-            cost = Syy
-            for c in range(C):
-                Sdd = G[0, 0]
-                Rd = R[c, 0]
-                Sds = 0.0
-                Sss = 0.0
-                Rs = 0.0
-                if use_lobe:
-                    Sds = G[0, 1]
-                    Sss = G[1, 1]
-                    Rs = R[c, 1]
-                for i in range(nss):
-                    if drop[i] and sc[i] == c:
-                        k = sk[i]
-                        dk = Fb[0, k]
-                        yv = y[c, k]
-                        Sdd -= dk * dk
-                        Rd -= yv * dk
-                        if use_lobe:
-                            sv = Fb[1, k]
-                            Sds -= dk * sv
-                            Sss -= sv * sv
-                            Rs -= yv * sv
-                if use_lobe:
-                    a, b = _nnls2(Sdd, Sds, Sss, Rd, Rs)
-                else:
-                    a = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
-                    b = 0.0
-                alpha[c] = a
-                beta[c] = b
-                # the full (shadow-weighted) quadratic at these colours
-                Sdd0 = G[0, 0]
-                Rd0 = R[c, 0]
-                q = a * a * Sdd0 - 2 * a * Rd0
-                if use_lobe:
-                    q += 2 * a * b * G[0, 1] + b * b * G[1, 1] - 2 * b * R[c, 1]
-                cost += q
-            same = True
-            for i in range(nss):
-                c = sc[i]
-                k = sk[i]
-                r = y[c, k] - alpha[c] * Fb[0, k] - (beta[c] * Fb[1, k] if use_lobe else 0.0)
-                dn = censor_on and r <= 0.0
-                dnew[i] = dn
-                if dn:
-                    cost -= r * r
-                if dn != drop[i]:
-                    same = False
-            for i in range(nss):
-                drop[i] = dnew[i]
-            if same:
-                # the set is stable: a further pass would repeat this one exactly
-                break
-        return max(cost, 0.0)
-
-    @njit(cache=True, fastmath=_FM)
-    def _step_mom(
-        G,
-        R,
-        Fb,
-        y,
-        sc,
-        sk,
-        nss,
-        drop,
-        alpha,
-        beta,
-        m,
-        M,
-        use_lobe,
-        lam,
-        mss,
-        mls,
-        out,
-        S,
-        T,
-        GT,
-        rr,
-        Gc,
-        S0,
-        g0,
-    ):
-        """``_step`` from the moments: channel c's Gram matrix is the shared one downdated by
-        the censored samples of c; the same Schur complement, damping and trust region."""
-        C = R.shape[0]
-        nb = 2 if use_lobe else 1
-        nF = nb + m + (m + 1 if use_lobe else 0)
-        for i in range(M):
-            out[i] = 0.0
-            for j in range(M):
-                S[i, j] = 0.0
+                acc += wsh[k] * Fb[i, k] * Fb[j, k]
+            G[i, j] = acc
+            G[j, i] = acc
         for c in range(C):
-            a = alpha[c]
-            bb = beta[c]
-            for i in range(nF):
-                rr[i] = R[c, i]
-                for j in range(nF):
-                    Gc[i, j] = G[i, j]
-            for i2 in range(nss):
-                if drop[i2] and sc[i2] == c:
-                    k = sk[i2]
-                    yv = y[c, k]
-                    for i in range(nF):
-                        fi = Fb[i, k]
-                        rr[i] -= yv * fi
-                        for j in range(nF):
-                            Gc[i, j] -= fi * Fb[j, k]
-            for i in range(nF):
-                for j in range(M):
-                    T[i, j] = 0.0
-            for j in range(m):
-                T[nb + j, j] = a
-                if use_lobe:
-                    T[nb + m + j, j] = bb
-            if use_lobe:
-                T[nb + 2 * m, m] = bb
-            for i in range(nF):
-                rr[i] -= a * Gc[0, i] + (bb * Gc[1, i] if use_lobe else 0.0)
-                for j in range(M):
-                    acc = 0.0
-                    for l2 in range(nF):
-                        acc += Gc[i, l2] * T[l2, j]
-                    GT[i, j] = acc
-            for j in range(M):
-                accf = 0.0
-                for i in range(nF):
-                    accf += T[i, j] * rr[i]
-                out[j] += accf
-                for l2 in range(M):
-                    acc = 0.0
-                    for i in range(nF):
-                        acc += T[i, j] * GT[i, l2]
-                    S[j, l2] += acc
-            fa = 1.0 if a > 0 else 0.0
-            if use_lobe:
-                fb = 1.0 if bb > 0 else 0.0
-                a00 = Gc[0, 0] * fa + (1.0 - fa)
-                a11 = Gc[1, 1] * fb + (1.0 - fb)
-                a01 = Gc[0, 1] * fa * fb
-                ridge = 1e-9 * (a00 + a11)
-                a00 += ridge
-                a11 += ridge
-                det = a00 * a11 - a01 * a01
-                if abs(det) < 1e-300:
-                    det = 1e-300
-                i00 = a11 / det
-                i11 = a00 / det
-                i01 = -a01 / det
-                e0 = rr[0] * fa
-                e1 = rr[1] * fb
-                for j in range(M):
-                    B0j = GT[0, j] * fa
-                    B1j = GT[1, j] * fb
-                    AiB0 = i00 * B0j + i01 * B1j
-                    AiB1 = i01 * B0j + i11 * B1j
-                    out[j] -= AiB0 * e0 + AiB1 * e1
-                    for l2 in range(M):
-                        S[l2, j] -= GT[0, l2] * fa * AiB0 + GT[1, l2] * fb * AiB1
-            else:
-                a00 = Gc[0, 0] * fa + (1.0 - fa)
-                if a00 < 1e-300:
-                    a00 = 1e-300
-                e0 = rr[0] * fa
-                for j in range(M):
-                    AiB0 = GT[0, j] * fa / a00
-                    out[j] -= AiB0 * e0
-                    for l2 in range(M):
-                        S[l2, j] -= GT[0, l2] * fa * AiB0
-        dmax = 0.0
-        for j in range(M):
-            dmax = max(dmax, abs(S[j, j]))
-            g0[j] = out[j]
-            for l2 in range(M):
-                S0[j, l2] = S[j, l2]
-        floor = 1e-6 * dmax + 1e-12
-        for j in range(M):
-            S[j, j] += lam * (max(S[j, j], 0.0) + floor)
-        _solve(S, out, M)
-        scale = 1.0
-        for j in range(M):
-            if not np.isfinite(out[j]):
-                out[j] = 0.0
-            lim = mls if (use_lobe and j == m) else mss
-            scale = max(scale, abs(out[j]) / lim)
-        pred = 0.0
-        for j in range(M):
-            out[j] = out[j] / scale
-        # the Gauss-Newton model's cost reduction: 2 step.rhs - step^T S step
-        for j in range(M):
-            pred += 2.0 * out[j] * g0[j]
-            for l2 in range(M):
-                pred -= out[j] * S0[j, l2] * out[l2]
-        return pred
+            acc = 0.0
+            for k in range(K):
+                acc += wy[c, k] * Fb[i, k]
+            R[c, i] = acc
 
-    @njit(cache=True, fastmath=_FM)
-    def _lm_mom(
-        th,
-        y,
-        wsh,
-        wy,
-        Syy,
-        Lx,
-        Ly,
-        Lz,
-        Xx,
-        Xy,
-        Xz,
-        m,
-        ux,
-        uy,
-        use_lobe,
-        censor_on,
-        iters,
-        max_slope,
-        lo,
-        hi,
-        alpha,
-        beta,
-        sc,
-        sk,
-        nss,
-        drop,
-        dn,
-        dtr,
-        Fa,
-        Fn,
-        G,
-        R,
-        Gn,
-        Rn,
-        an,
-        bn,
-        thn,
-        step,
-        S,
-        T,
-        GT,
-        rr,
-        Gc,
-        S0,
-        g0,
-        wb,
-        wi,
-        tol,
-        ptol,
-        mss,
-        mls,
-        cnt,
-    ):
-        """``_lm`` on moments: per iteration one feature evaluation and one shadow-weighted Gram
-        matrix (vectorised over lights); colours, cost and step are small algebra on it, the
-        censored samples enter as downdates. The same iteration, acceptance and stopping rules.
-        ``th``, ``alpha``, ``beta``, ``drop`` (the censored set) out; returns (cost, converged).
-        ``Fa`` holds the features of the returned point."""
-        C = wy.shape[0]
-        M = th.shape[0]
-        nb = 2 if use_lobe else 1
-        nF = nb + m + (m + 1 if use_lobe else 0)
-        _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
-        _gram(Fa, nF, wsh, wy, G, R)
+@njit(cache=True, fastmath=_FM)
+def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe, alpha, beta):
+    """Colours and cost of ``_colours`` from the shared moments ``G``, ``R`` (shadow weights)
+    with the censored samples taken out by downdating.
+
+    Only saturated samples can leave the active set, and there are few of them: channel c's
+    moments are the shared ones minus the dropped samples' terms, the cost is the shared
+    quadratic minus their squared residuals. ``drop`` (the active set in) and the same
+    three passes as ``_colours``: solve on the current set, then re-test every saturated
+    sample (censored when predicted at or above its value). Returns the cost; ``drop``
+    holds the final set."""
+    C = R.shape[0]
+    passes = 3 if censor_on else 1
+    cost = Syy
+    for _ in range(passes):
+        cost = Syy
+        for c in range(C):
+            Sdd = G[0, 0]
+            Rd = R[c, 0]
+            Sds = 0.0
+            Sss = 0.0
+            Rs = 0.0
+            if use_lobe:
+                Sds = G[0, 1]
+                Sss = G[1, 1]
+                Rs = R[c, 1]
+            for i in range(nss):
+                if drop[i] and sc[i] == c:
+                    k = sk[i]
+                    dk = Fb[0, k]
+                    yv = y[c, k]
+                    Sdd -= dk * dk
+                    Rd -= yv * dk
+                    if use_lobe:
+                        sv = Fb[1, k]
+                        Sds -= dk * sv
+                        Sss -= sv * sv
+                        Rs -= yv * sv
+            if use_lobe:
+                a, b = _nnls2(Sdd, Sds, Sss, Rd, Rs)
+            else:
+                a = max(Rd, 0.0) / Sdd if Sdd > 0 else 0.0
+                b = 0.0
+            alpha[c] = a
+            beta[c] = b
+            # the full (shadow-weighted) quadratic at these colours
+            Sdd0 = G[0, 0]
+            Rd0 = R[c, 0]
+            q = a * a * Sdd0 - 2 * a * Rd0
+            if use_lobe:
+                q += 2 * a * b * G[0, 1] + b * b * G[1, 1] - 2 * b * R[c, 1]
+            cost += q
+        same = True
+        for i in range(nss):
+            c = sc[i]
+            k = sk[i]
+            r = y[c, k] - alpha[c] * Fb[0, k] - (beta[c] * Fb[1, k] if use_lobe else 0.0)
+            dn = censor_on and r <= 0.0
+            dnew[i] = dn
+            if dn:
+                cost -= r * r
+            if dn != drop[i]:
+                same = False
+        for i in range(nss):
+            drop[i] = dnew[i]
+        if same:
+            # the set is stable: a further pass would repeat this one exactly
+            break
+    return max(cost, 0.0)
+
+@njit(cache=True, fastmath=_FM)
+def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, T, GT, pix, buf, geo):
+    """``_step`` from the moments: channel c's Gram matrix is the shared one downdated by
+    the censored samples of c; the same Schur complement, damping and trust region."""
+    y, sc, sk = pix[0], pix[9], pix[10]
+    drop, rr, Gc, S0, g0 = buf[0], buf[16], buf[17], buf[18], buf[19]
+    m, mss, mls = geo[0], geo[8], geo[9]
+    C = R.shape[0]
+    nb = 2 if use_lobe else 1
+    nF = nb + m + (m + 1 if use_lobe else 0)
+    for i in range(M):
+        out[i] = 0.0
+        for j in range(M):
+            S[i, j] = 0.0
+    for c in range(C):
+        a = alpha[c]
+        bb = beta[c]
+        for i in range(nF):
+            rr[i] = R[c, i]
+            for j in range(nF):
+                Gc[i, j] = G[i, j]
+        for i2 in range(nss):
+            if drop[i2] and sc[i2] == c:
+                k = sk[i2]
+                yv = y[c, k]
+                for i in range(nF):
+                    fi = Fb[i, k]
+                    rr[i] -= yv * fi
+                    for j in range(nF):
+                        Gc[i, j] -= fi * Fb[j, k]
+        for i in range(nF):
+            for j in range(M):
+                T[i, j] = 0.0
+        for j in range(m):
+            T[nb + j, j] = a
+            if use_lobe:
+                T[nb + m + j, j] = bb
+        if use_lobe:
+            T[nb + 2 * m, m] = bb
+        for i in range(nF):
+            rr[i] -= a * Gc[0, i] + (bb * Gc[1, i] if use_lobe else 0.0)
+            for j in range(M):
+                acc = 0.0
+                for l2 in range(nF):
+                    acc += Gc[i, l2] * T[l2, j]
+                GT[i, j] = acc
+        for j in range(M):
+            accf = 0.0
+            for i in range(nF):
+                accf += T[i, j] * rr[i]
+            out[j] += accf
+            for l2 in range(M):
+                acc = 0.0
+                for i in range(nF):
+                    acc += T[i, j] * GT[i, l2]
+                S[j, l2] += acc
+        fa = 1.0 if a > 0 else 0.0
+        if use_lobe:
+            fb = 1.0 if bb > 0 else 0.0
+            a00 = Gc[0, 0] * fa + (1.0 - fa)
+            a11 = Gc[1, 1] * fb + (1.0 - fb)
+            a01 = Gc[0, 1] * fa * fb
+            ridge = 1e-9 * (a00 + a11)
+            a00 += ridge
+            a11 += ridge
+            det = a00 * a11 - a01 * a01
+            if abs(det) < 1e-300:
+                det = 1e-300
+            i00 = a11 / det
+            i11 = a00 / det
+            i01 = -a01 / det
+            e0 = rr[0] * fa
+            e1 = rr[1] * fb
+            for j in range(M):
+                B0j = GT[0, j] * fa
+                B1j = GT[1, j] * fb
+                AiB0 = i00 * B0j + i01 * B1j
+                AiB1 = i01 * B0j + i11 * B1j
+                out[j] -= AiB0 * e0 + AiB1 * e1
+                for l2 in range(M):
+                    S[l2, j] -= GT[0, l2] * fa * AiB0 + GT[1, l2] * fb * AiB1
+        else:
+            a00 = Gc[0, 0] * fa + (1.0 - fa)
+            if a00 < 1e-300:
+                a00 = 1e-300
+            e0 = rr[0] * fa
+            for j in range(M):
+                AiB0 = GT[0, j] * fa / a00
+                out[j] -= AiB0 * e0
+                for l2 in range(M):
+                    S[l2, j] -= GT[0, l2] * fa * AiB0
+    dmax = 0.0
+    for j in range(M):
+        dmax = max(dmax, abs(S[j, j]))
+        g0[j] = out[j]
+        for l2 in range(M):
+            S0[j, l2] = S[j, l2]
+    floor = 1e-6 * dmax + 1e-12
+    for j in range(M):
+        S[j, j] += lam * (max(S[j, j], 0.0) + floor)
+    _solve(S, out, M)
+    scale = 1.0
+    for j in range(M):
+        if not np.isfinite(out[j]):
+            out[j] = 0.0
+        lim = mls if (use_lobe and j == m) else mss
+        scale = max(scale, abs(out[j]) / lim)
+    pred = 0.0
+    for j in range(M):
+        out[j] = out[j] / scale
+    # the Gauss-Newton model's cost reduction: 2 step.rhs - step^T S step
+    for j in range(M):
+        pred += 2.0 * out[j] * g0[j]
+        for l2 in range(M):
+            pred -= out[j] * S0[j, l2] * out[l2]
+    return pred
+
+@njit(cache=True, fastmath=_FM)
+def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo):
+    """``_lm`` on moments: per iteration one feature evaluation and one shadow-weighted Gram
+    matrix (vectorised over lights); colours, cost and step are small algebra on it, the
+    censored samples enter as downdates. The same iteration, acceptance and stopping rules.
+    ``th``, ``alpha``, ``beta``, ``drop`` (the censored set) out; returns (cost, converged).
+    ``Fa`` holds the features of the returned point."""
+    y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = px
+    drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn_all, step_all, S_all, T_all, GT_all = buf[:16]
+    rr, Gc, S0, g0, wb, wi, cnt = buf[16:]
+    m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls = geo
+    M = th.shape[0]
+    thn, step, S, T, GT = thn_all[:M], step_all[:M], S_all[:M, :M], T_all[:, :M], GT_all[:, :M]
+    C = wy.shape[0]
+    nb = 2 if use_lobe else 1
+    nF = nb + m + (m + 1 if use_lobe else 0)
+    _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
+    _gram(Fa, nF, wsh, wy, G, R)
+    for i in range(nss):
+        drop[i] = False
+    cost = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, drop, dn, censor_on, use_lobe, alpha, beta)
+    lam = 1e-3
+    conv = False
+    for _ in range(iters):
+        cnt[0] += 1
+        pred = _step_mom(G, R, Fa, alpha, beta, M, use_lobe, lam, nss, step, S, T, GT, px, buf, geo)
+        if not censor_on and pred <= ptol * tol * cost + 1e-14:
+            # the model predicts a change below the tolerance: converged, trial skipped
+            # (naive stage only: under censoring the active set can change, the model not)
+            conv = True
+            break
+        moved = 0.0
+        for j in range(M):
+            thn[j] = th[j] + step[j]
+        _clip(thn, m, use_lobe, max_slope, lo, hi)
+        for j in range(M):
+            moved = max(moved, abs(thn[j] - th[j]))
+        _rows(thn, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fn, wb, wi)
+        _gram(Fn, nF, wsh, wy, Gn, Rn)
+        for i in range(nss):
+            dtr[i] = drop[i]
+        cn = _colours_mom(Gn, Rn, Syy, Fn, y, sc, sk, nss, dtr, dn, censor_on, use_lobe, an, bn)
+        acc = cn < cost
+        small = abs(cost - cn) <= tol * cost + 1e-14 or moved < 1e-7
+        if acc:
+            lam = max(lam / 3.0, 1e-7)
+            for j in range(M):
+                th[j] = thn[j]
+            for c in range(C):
+                alpha[c] = an[c]
+                beta[c] = bn[c]
+            for i in range(nF):
+                for j in range(nF):
+                    G[i, j] = Gn[i, j]
+                for c in range(C):
+                    R[c, i] = Rn[c, i]
+            for i in range(nF):
+                for k in range(Fa.shape[1]):
+                    Fa[i, k] = Fn[i, k]
+            for i in range(nss):
+                drop[i] = dtr[i]
+            cost = cn
+        else:
+            lam = min(lam * 8.0, 1e8)
+        if small or lam >= 1e8:
+            conv = True
+            break
+    return cost, conv
+
+@njit(cache=True, fastmath=_FM)
+def _rescan_mom(th, Syy, nss, a, b, pix, buf, geo, grid):
+    """Best ``log n`` on the grid at the normal of ``th`` under the censored loss (stage 2's
+    re-scan); the lobe per node by the grid's chains (``Fr`` rows: d, s, h)."""
+    y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = pix
+    drop, dn, Fr, G, R = buf[0], buf[1], buf[4], buf[5], buf[6]
+    m, ux, uy = geo[:3]
+    n_grid, chain = grid[:2]
+    K = Lx.shape[0]
+    th1 = th[1] if m == 2 else 0.0
+    Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
+    for k in range(K):
+        c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
+        Fr[0, k] = c if c > 0.0 else 0.0
+        hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+        Fr[2, k] = hk if hk > 0.0 else 0.0
+    bestc = np.inf
+    bestn = th[m]
+    for gi in range(n_grid.shape[0]):
+        _chain_lobe(chain[gi], n_grid[gi], Fr[2], Fr[1])
+        _gram(Fr, 2, wsh, wy, G, R)
         for i in range(nss):
             drop[i] = False
-        cost = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, drop, dn, censor_on, use_lobe, alpha, beta)
-        lam = 1e-3
-        conv = False
-        for _ in range(iters):
-            cnt[0] += 1
-            pred = _step_mom(
-                G,
-                R,
-                Fa,
-                y,
-                sc,
-                sk,
-                nss,
-                drop,
-                alpha,
-                beta,
-                m,
-                M,
-                use_lobe,
-                lam,
-                mss,
-                mls,
-                step,
-                S,
-                T,
-                GT,
-                rr,
-                Gc,
-                S0,
-                g0,
-            )
-            if not censor_on and pred <= ptol * tol * cost + 1e-14:
-                # the model predicts a change below the tolerance: converged, trial skipped
-                # (naive stage only: under censoring the active set can change, the model not)
-                conv = True
-                break
-            moved = 0.0
-            for j in range(M):
-                thn[j] = th[j] + step[j]
-            _clip(thn, m, use_lobe, max_slope, lo, hi)
-            for j in range(M):
-                moved = max(moved, abs(thn[j] - th[j]))
-            _rows(thn, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fn, wb, wi)
-            _gram(Fn, nF, wsh, wy, Gn, Rn)
-            for i in range(nss):
-                dtr[i] = drop[i]
-            cn = _colours_mom(Gn, Rn, Syy, Fn, y, sc, sk, nss, dtr, dn, censor_on, use_lobe, an, bn)
-            acc = cn < cost
-            small = abs(cost - cn) <= tol * cost + 1e-14 or moved < 1e-7
-            if acc:
-                lam = max(lam / 3.0, 1e-7)
-                for j in range(M):
-                    th[j] = thn[j]
-                for c in range(C):
-                    alpha[c] = an[c]
-                    beta[c] = bn[c]
-                for i in range(nF):
-                    for j in range(nF):
-                        G[i, j] = Gn[i, j]
-                    for c in range(C):
-                        R[c, i] = Rn[c, i]
-                for i in range(nF):
-                    for k in range(Fa.shape[1]):
-                        Fa[i, k] = Fn[i, k]
-                for i in range(nss):
-                    drop[i] = dtr[i]
-                cost = cn
-            else:
-                lam = min(lam * 8.0, 1e8)
-            if small or lam >= 1e8:
-                conv = True
-                break
-        return cost, conv
+        cc = _colours_mom(G, R, Syy, Fr, y, sc, sk, nss, drop, dn, True, True, a, b)
+        if cc < bestc:
+            bestc = cc
+            bestn = np.log(n_grid[gi])
+    return bestn
 
-    @njit(cache=True, fastmath=_FM)
-    def _rescan_mom(
-        th,
-        m,
-        ux,
-        uy,
-        Lx,
-        Ly,
-        Lz,
-        Xx,
-        Xy,
-        Xz,
-        y,
-        wsh,
-        wy,
-        Syy,
-        n_grid,
-        chain,
-        sc,
-        sk,
-        nss,
-        drop,
-        dn,
-        Fr,
-        G,
-        R,
-        a,
-        b,
-    ):
-        """Best ``log n`` on the grid at the normal of ``th`` under the censored loss (stage 2's
-        re-scan); the lobe per node by the grid's chains (``Fr`` rows: d, s, h)."""
-        K = Lx.shape[0]
+@njit(cache=True, fastmath=_FM)
+def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid):
+    """The coarse search of ``_grid`` without transcendental functions where the n grid allows.
+
+    The lobe at the chain starts 1.5 and 2.25 is ``h sqrt(h)`` and ``h^2 sqrt(sqrt(h))``, the
+    doubling steps square it (``s(2n) = s(n)^2``): the whole grid costs square roots and
+    products only (a generic start falls back to ``exp(n log h)``). The diffuse sums and the
+    weighted observations are shared by every ``n`` of a candidate normal."""
+    y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz = pix[:9]
+    m, ux, uy, max_slope = geo[:4]
+    n_grid, chain, n_split, d, s, h, wd, Rdc, Rsc = grid
+    C, K = y.shape
+    M = th.shape[0]
+    bc0 = 1e300
+    bc1 = 1e300
+    n_ng = n_grid.shape[0] if use_lobe else 1
+    lgrid = np.log(n_grid)
+    for ci in range(ncand):
+        Nx0 = cands[ci, 0]
+        Ny0 = cands[ci, 1]
+        Nz0 = cands[ci, 2]
+        if Nz0 > 1e-6:
+            sa = min(max(Nx0 / Nz0, -max_slope), max_slope)
+            sb = min(max(Ny0 / Nz0, -max_slope), max_slope)
+        else:
+            sa = 0.0
+            sb = 0.0
+        if m == 1:
+            th[0] = min(max(sa * ux + sb * uy, -max_slope), max_slope)
+        else:
+            th[0] = sa
+            th[1] = sb
         th1 = th[1] if m == 2 else 0.0
         Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
+        Sdd = 0.0
         for k in range(K):
             c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
-            Fr[0, k] = c if c > 0.0 else 0.0
-            hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
-            Fr[2, k] = hk if hk > 0.0 else 0.0
-        bestc = np.inf
-        bestn = th[m]
-        for gi in range(n_grid.shape[0]):
-            code = chain[gi]
-            if code == 0:
-                for k in range(K):
-                    Fr[1, k] = Fr[1, k] * Fr[1, k]
-            elif code == 1:
-                for k in range(K):
-                    Fr[1, k] = Fr[2, k] * np.sqrt(Fr[2, k])
-            elif code == 2:
-                for k in range(K):
-                    Fr[1, k] = Fr[2, k] * Fr[2, k] * np.sqrt(np.sqrt(Fr[2, k]))
-            else:
-                nn = n_grid[gi]
-                for k in range(K):
-                    Fr[1, k] = np.exp(nn * np.log(Fr[2, k])) if Fr[2, k] > 0.0 else 0.0
-            _gram(Fr, 2, wsh, wy, G, R)
-            for i in range(nss):
-                drop[i] = False
-            cc = _colours_mom(G, R, Syy, Fr, y, sc, sk, nss, drop, dn, True, True, a, b)
-            if cc < bestc:
-                bestc = cc
-                bestn = np.log(n_grid[gi])
-        return bestn
-
-    @njit(cache=True, fastmath=_FM)
-    def _grid_fast(
-        cands,
-        ncand,
-        y,
-        wy,
-        wsh,
-        Syy,
-        Lx,
-        Ly,
-        Lz,
-        Xx,
-        Xy,
-        Xz,
-        m,
-        ux,
-        uy,
-        use_lobe,
-        n_grid,
-        chain,
-        max_slope,
-        d,
-        s,
-        h,
-        wd,
-        Rdc,
-        Rsc,
-        th,
-        t0,
-        t1,
-        thb,
-        tha,
-        n_split,
-    ):
-        """The coarse search of ``_grid`` without transcendental functions where the n grid allows.
-
-        The lobe at the chain starts 1.5 and 2.25 is ``h sqrt(h)`` and ``h^2 sqrt(sqrt(h))``, the
-        doubling steps square it (``s(2n) = s(n)^2``): the whole grid costs square roots and
-        products only (a generic start falls back to ``exp(n log h)``). The diffuse sums and the
-        weighted observations are shared by every ``n`` of a candidate normal."""
-        C, K = y.shape
-        M = th.shape[0]
-        bc0 = 1e300
-        bc1 = 1e300
-        n_ng = n_grid.shape[0] if use_lobe else 1
-        lgrid = np.log(n_grid)
-        for ci in range(ncand):
-            Nx0 = cands[ci, 0]
-            Ny0 = cands[ci, 1]
-            Nz0 = cands[ci, 2]
-            if Nz0 > 1e-6:
-                sa = min(max(Nx0 / Nz0, -max_slope), max_slope)
-                sb = min(max(Ny0 / Nz0, -max_slope), max_slope)
-            else:
-                sa = 0.0
-                sb = 0.0
-            if m == 1:
-                th[0] = min(max(sa * ux + sb * uy, -max_slope), max_slope)
-            else:
-                th[0] = sa
-                th[1] = sb
-            th1 = th[1] if m == 2 else 0.0
-            Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
-            Sdd = 0.0
-            for k in range(K):
-                c = Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k]
-                dk = c if c > 0.0 else 0.0
-                d[k] = dk
-                wd[k] = wsh[k] * dk
-                Sdd += wd[k] * dk
-                if use_lobe:
-                    hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
-                    h[k] = hk if hk > 0.0 else 0.0
-            for c in range(C):
-                acc = 0.0
-                for k in range(K):
-                    acc += wy[c, k] * d[k]
-                Rdc[c] = acc
-            iSdd = 1.0 / Sdd if Sdd > 0 else 0.0
-            for gi in range(n_ng):
-                if use_lobe:
-                    th[m] = lgrid[gi]
-                    code = chain[gi]
-                    if code == 0:
-                        for k in range(K):
-                            s[k] = s[k] * s[k]
-                    elif code == 1:
-                        for k in range(K):
-                            s[k] = h[k] * np.sqrt(h[k])
-                    elif code == 2:
-                        for k in range(K):
-                            s[k] = h[k] * h[k] * np.sqrt(np.sqrt(h[k]))
-                    else:
-                        nn = n_grid[gi]
-                        for k in range(K):
-                            s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
-                    Sds = 0.0
-                    Sss = 0.0
-                    if C == 3:
-                        # one pass for every lobe moment (the common RGB case)
-                        r0 = 0.0
-                        r1 = 0.0
-                        r2 = 0.0
-                        for k in range(K):
-                            sv = s[k]
-                            Sds += wd[k] * sv
-                            Sss += wsh[k] * sv * sv
-                            r0 += wy[0, k] * sv
-                            r1 += wy[1, k] * sv
-                            r2 += wy[2, k] * sv
-                        Rsc[0] = r0
-                        Rsc[1] = r1
-                        Rsc[2] = r2
-                    else:
-                        for k in range(K):
-                            Sds += wd[k] * s[k]
-                            Sss += wsh[k] * s[k] * s[k]
-                        for c in range(C):
-                            acc = 0.0
-                            for k in range(K):
-                                acc += wy[c, k] * s[k]
-                            Rsc[c] = acc
-                tot = Syy
-                if use_lobe:
-                    # the 2 x 2 matrix is shared by the channels: its inverses once per node
-                    det = Sdd * Sss - Sds * Sds
-                    okdet = det > 1e-9 * max(Sdd * Sss, 1e-300)
-                    idet = 1.0 / det if okdet else 0.0
-                    iSss = 1.0 / Sss if Sss > 0 else 0.0
-                for c in range(C):
-                    Rd = Rdc[c]
-                    if use_lobe:
-                        Rs = Rsc[c]
-                        # _nnls2 with the shared reciprocals (same active-set enumeration)
-                        a2 = (Sss * Rd - Sds * Rs) * idet
-                        b2 = (Sdd * Rs - Sds * Rd) * idet
-                        if okdet and a2 >= 0.0 and b2 >= 0.0:
-                            aa = a2
-                            bv = b2
-                        else:
-                            rd = max(Rd, 0.0)
-                            rs = max(Rs, 0.0)
-                            ad = rd * iSdd
-                            bs = rs * iSss
-                            if -ad * rd <= -bs * rs:
-                                aa = ad
-                                bv = 0.0
-                            else:
-                                aa = 0.0
-                                bv = bs
-                        if bv > KS_MAX:
-                            bv = KS_MAX
-                            aa = max(Rd - KS_MAX * Sds, 0.0) * iSdd
-                        tot += aa * aa * Sdd + 2 * aa * bv * Sds + bv * bv * Sss - 2 * (aa * Rd + bv * Rs)
-                    else:
-                        aa = max(Rd, 0.0) * iSdd
-                        tot += aa * aa * Sdd - 2 * aa * Rd
-                if use_lobe and n_grid[gi] > n_split:
-                    if tot < bc1:
-                        bc1 = tot
-                        for j in range(M):
-                            t1[j] = th[j]
-                elif tot < bc0:
-                    bc0 = tot
-                    for j in range(M):
-                        t0[j] = th[j]
-        if bc1 < bc0:
-            for j in range(M):
-                thb[j] = t1[j]
-                tha[j] = t0[j]
-            return bc1, bc0
-        for j in range(M):
-            thb[j] = t0[j]
-            tha[j] = t1[j]
-        return bc0, bc1
-
-    @njit(cache=True, fastmath=_FM)
-    def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0):
-        """Initial normal and cast shadows of one pixel (``initial_normals`` + ``detect_shadows``)
-        on its first ``K`` lights (the buffers may be padded).
-
-        Returns the number of flagged samples; ``sh`` holds the flags, ``N0`` the normal."""
-        C = y.shape[0]
-        for k in range(K):
+            dk = c if c > 0.0 else 0.0
+            d[k] = dk
+            wd[k] = wsh[k] * dk
+            Sdd += wd[k] * dk
+            if use_lobe:
+                hk = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+                h[k] = hk if hk > 0.0 else 0.0
+        for c in range(C):
             acc = 0.0
+            for k in range(K):
+                acc += wy[c, k] * d[k]
+            Rdc[c] = acc
+        iSdd = 1.0 / Sdd if Sdd > 0 else 0.0
+        for gi in range(n_ng):
+            if use_lobe:
+                th[m] = lgrid[gi]
+                _chain_lobe(chain[gi], n_grid[gi], h, s)
+                Sds = 0.0
+                Sss = 0.0
+                if C == 3:
+                    # one pass for every lobe moment (the common RGB case)
+                    r0 = 0.0
+                    r1 = 0.0
+                    r2 = 0.0
+                    for k in range(K):
+                        sv = s[k]
+                        Sds += wd[k] * sv
+                        Sss += wsh[k] * sv * sv
+                        r0 += wy[0, k] * sv
+                        r1 += wy[1, k] * sv
+                        r2 += wy[2, k] * sv
+                    Rsc[0] = r0
+                    Rsc[1] = r1
+                    Rsc[2] = r2
+                else:
+                    for k in range(K):
+                        Sds += wd[k] * s[k]
+                        Sss += wsh[k] * s[k] * s[k]
+                    for c in range(C):
+                        acc = 0.0
+                        for k in range(K):
+                            acc += wy[c, k] * s[k]
+                        Rsc[c] = acc
+            tot = Syy
+            if use_lobe:
+                # the 2 x 2 matrix is shared by the channels: its inverses once per node
+                det = Sdd * Sss - Sds * Sds
+                okdet = det > 1e-9 * max(Sdd * Sss, 1e-300)
+                idet = 1.0 / det if okdet else 0.0
+                iSss = 1.0 / Sss if Sss > 0 else 0.0
             for c in range(C):
-                acc += y[c, k]
-            g[k] = acc / C
-            gs[k] = g[k]
-        # the rank_lo-th and rank_hi-th order statistics (insertion sort: K is a few dozen)
-        for i in range(1, K):
-            v = gs[i]
-            j = i - 1
-            while j >= 0 and gs[j] > v:
-                gs[j + 1] = gs[j]
-                j -= 1
-            gs[j + 1] = v
-        glo = gs[rank_lo]
-        ghi = gs[rank_hi]
-        # unclamped Lambert by least squares on the middle ranks, unsaturated
-        M00 = 0.0
-        M01 = 0.0
-        M02 = 0.0
-        M11 = 0.0
-        M12 = 0.0
-        M22 = 0.0
-        r0 = 0.0
-        r1 = 0.0
-        r2 = 0.0
-        for k in range(K):
-            u = g[k] >= glo and g[k] <= ghi and not satk[k]
-            use[k] = u
-            if not u:
-                continue
-            if m == 1:
-                c0 = Lx[k] * ux + Ly[k] * uy
-                c1 = Lz[k]
-                M00 += c0 * c0
-                M01 += c0 * c1
-                M11 += c1 * c1
-                r0 += g[k] * c0
-                r1 += g[k] * c1
-            else:
-                M00 += Lx[k] * Lx[k]
-                M01 += Lx[k] * Ly[k]
-                M02 += Lx[k] * Lz[k]
-                M11 += Ly[k] * Ly[k]
-                M12 += Ly[k] * Lz[k]
-                M22 += Lz[k] * Lz[k]
-                r0 += g[k] * Lx[k]
-                r1 += g[k] * Ly[k]
-                r2 += g[k] * Lz[k]
+                Rd = Rdc[c]
+                if use_lobe:
+                    Rs = Rsc[c]
+                    # _nnls2 with the shared reciprocals (same active-set enumeration)
+                    a2 = (Sss * Rd - Sds * Rs) * idet
+                    b2 = (Sdd * Rs - Sds * Rd) * idet
+                    if okdet and a2 >= 0.0 and b2 >= 0.0:
+                        aa = a2
+                        bv = b2
+                    else:
+                        rd = max(Rd, 0.0)
+                        rs = max(Rs, 0.0)
+                        ad = rd * iSdd
+                        bs = rs * iSss
+                        if -ad * rd <= -bs * rs:
+                            aa = ad
+                            bv = 0.0
+                        else:
+                            aa = 0.0
+                            bv = bs
+                    if bv > KS_MAX:
+                        bv = KS_MAX
+                        aa = max(Rd - KS_MAX * Sds, 0.0) * iSdd
+                    tot += aa * aa * Sdd + 2 * aa * bv * Sds + bv * bv * Sss - 2 * (aa * Rd + bv * Rs)
+                else:
+                    aa = max(Rd, 0.0) * iSdd
+                    tot += aa * aa * Sdd - 2 * aa * Rd
+            if use_lobe and n_grid[gi] > n_split:
+                if tot < bc1:
+                    bc1 = tot
+                    for j in range(M):
+                        t1[j] = th[j]
+            elif tot < bc0:
+                bc0 = tot
+                for j in range(M):
+                    t0[j] = th[j]
+    if bc1 < bc0:
+        for j in range(M):
+            thb[j] = t1[j]
+            tha[j] = t0[j]
+        return bc1, bc0
+    for j in range(M):
+        thb[j] = t0[j]
+        tha[j] = t1[j]
+    return bc0, bc1
+
+@njit(cache=True, fastmath=_FM)
+def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0):
+    """Initial normal and cast shadows of one pixel (``initial_normals`` + ``detect_shadows``)
+    on its first ``K`` lights (the buffers may be padded).
+
+    Returns the number of flagged samples; ``sh`` holds the flags, ``N0`` the normal."""
+    C = y.shape[0]
+    for k in range(K):
+        acc = 0.0
+        for c in range(C):
+            acc += y[c, k]
+        g[k] = acc / C
+        gs[k] = g[k]
+    # the rank_lo-th and rank_hi-th order statistics (insertion sort: K is a few dozen)
+    for i in range(1, K):
+        v = gs[i]
+        j = i - 1
+        while j >= 0 and gs[j] > v:
+            gs[j + 1] = gs[j]
+            j -= 1
+        gs[j + 1] = v
+    glo = gs[rank_lo]
+    ghi = gs[rank_hi]
+    # unclamped Lambert by least squares on the middle ranks, unsaturated
+    M00 = 0.0
+    M01 = 0.0
+    M02 = 0.0
+    M11 = 0.0
+    M12 = 0.0
+    M22 = 0.0
+    r0 = 0.0
+    r1 = 0.0
+    r2 = 0.0
+    for k in range(K):
+        u = g[k] >= glo and g[k] <= ghi and not satk[k]
+        use[k] = u
+        if not u:
+            continue
         if m == 1:
-            rg = 1e-9 * (M00 + M11) + 1e-30
-            a00 = M00 + rg
-            a11 = M11 + rg
-            det = a00 * a11 - M01 * M01
-            if det != 0.0:
-                b0 = (a11 * r0 - M01 * r1) / det
-                b1 = (a00 * r1 - M01 * r0) / det
-            else:
-                b0 = 0.0
-                b1 = 0.0
-            if not (np.isfinite(b0) and np.isfinite(b1)):
-                b0 = 0.0
-                b1 = 0.0
-            nx = b0 * ux
-            ny = b0 * uy
-            nz = b1
+            c0 = Lx[k] * ux + Ly[k] * uy
+            c1 = Lz[k]
+            M00 += c0 * c0
+            M01 += c0 * c1
+            M11 += c1 * c1
+            r0 += g[k] * c0
+            r1 += g[k] * c1
         else:
-            rg = 1e-9 * (M00 + M11 + M22) + 1e-30
-            a00 = M00 + rg
-            a11 = M11 + rg
-            a22 = M22 + rg
-            # Cramer's rule on the symmetric 3 x 3 system
-            c00 = a11 * a22 - M12 * M12
-            c01 = M02 * M12 - M01 * a22
-            c02 = M01 * M12 - M02 * a11
-            det = a00 * c00 + M01 * c01 + M02 * c02
-            if det != 0.0:
-                c11 = a00 * a22 - M02 * M02
-                c12 = M01 * M02 - a00 * M12
-                c22 = a00 * a11 - M01 * M01
-                nx = (c00 * r0 + c01 * r1 + c02 * r2) / det
-                ny = (c01 * r0 + c11 * r1 + c12 * r2) / det
-                nz = (c02 * r0 + c12 * r1 + c22 * r2) / det
-            else:
-                nx = 0.0
-                ny = 0.0
-                nz = 0.0
-            if not (np.isfinite(nx) and np.isfinite(ny) and np.isfinite(nz)):
-                nx = 0.0
-                ny = 0.0
-                nz = 0.0
-        if not nz > 1e-9:
+            M00 += Lx[k] * Lx[k]
+            M01 += Lx[k] * Ly[k]
+            M02 += Lx[k] * Lz[k]
+            M11 += Ly[k] * Ly[k]
+            M12 += Ly[k] * Lz[k]
+            M22 += Lz[k] * Lz[k]
+            r0 += g[k] * Lx[k]
+            r1 += g[k] * Ly[k]
+            r2 += g[k] * Lz[k]
+    if m == 1:
+        rg = 1e-9 * (M00 + M11) + 1e-30
+        a00 = M00 + rg
+        a11 = M11 + rg
+        det = a00 * a11 - M01 * M01
+        if det != 0.0:
+            b0 = (a11 * r0 - M01 * r1) / det
+            b1 = (a00 * r1 - M01 * r0) / det
+        else:
+            b0 = 0.0
+            b1 = 0.0
+        if not (np.isfinite(b0) and np.isfinite(b1)):
+            b0 = 0.0
+            b1 = 0.0
+        nx = b0 * ux
+        ny = b0 * uy
+        nz = b1
+    else:
+        rg = 1e-9 * (M00 + M11 + M22) + 1e-30
+        a00 = M00 + rg
+        a11 = M11 + rg
+        a22 = M22 + rg
+        # Cramer's rule on the symmetric 3 x 3 system
+        c00 = a11 * a22 - M12 * M12
+        c01 = M02 * M12 - M01 * a22
+        c02 = M01 * M12 - M02 * a11
+        det = a00 * c00 + M01 * c01 + M02 * c02
+        if det != 0.0:
+            c11 = a00 * a22 - M02 * M02
+            c12 = M01 * M02 - a00 * M12
+            c22 = a00 * a11 - M01 * M01
+            nx = (c00 * r0 + c01 * r1 + c02 * r2) / det
+            ny = (c01 * r0 + c11 * r1 + c12 * r2) / det
+            nz = (c02 * r0 + c12 * r1 + c22 * r2) / det
+        else:
             nx = 0.0
             ny = 0.0
-            nz = 1.0
-        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
-        N0[0] = nx / nn
-        N0[1] = ny / nn
-        N0[2] = nz / nn
-        # cast shadows: much darker than the diffuse prediction of N0
-        Sdd = 0.0
-        Sdg = 0.0
+            nz = 0.0
+        if not (np.isfinite(nx) and np.isfinite(ny) and np.isfinite(nz)):
+            nx = 0.0
+            ny = 0.0
+            nz = 0.0
+    if not nz > 1e-9:
+        nx = 0.0
+        ny = 0.0
+        nz = 1.0
+    nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+    N0[0] = nx / nn
+    N0[1] = ny / nn
+    N0[2] = nz / nn
+    # cast shadows: much darker than the diffuse prediction of N0
+    Sdd = 0.0
+    Sdg = 0.0
+    for k in range(K):
+        dk = N0[0] * Lx[k] + N0[1] * Ly[k] + N0[2] * Lz[k]
+        dk = dk if dk > 0.0 else 0.0
+        gs[k] = dk
+        if use[k]:
+            Sdd += dk * dk
+            Sdg += dk * g[k]
+    alb = Sdg / Sdd if Sdd > 0.0 else 0.0
+    n_sh = 0
+    for k in range(K):
+        pred = alb * gs[k]
+        f = g[k] < fraction * pred and pred - g[k] > floor and not satk[k]
+        sh[k] = f
+        if f:
+            n_sh += 1
+    return n_sh
+
+@njit(cache=True, fastmath=_FM)
+def _fused_range(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims):
+    """Pixels ``p0 .. p1`` of ``fit_fused`` (its loop body, in a plain function: numba
+    compiles a ``prange`` body as a parallel gufunc, which vectorises this code much worse)."""
+    (
+        half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi,
+        iters_naive, iters_censored, tol, ptol, mss, mls, n_split, second, fraction, floor,
+        max_flag_l, max_flag_d, rank_lo, rank_hi,
+    ) = cfg
+    (
+        th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter,
+    ) = outs
+    P, K, C, Ml, per_L, per_V, nseg, Kp = dims
+    # lights padded to a multiple of 16 with zero weight: the vectorised loops over
+    # lights then have no scalar remainder (43 lights would leave 11 of 43 scalar)
+    y = np.zeros((C, Kp))
+    wy = np.zeros((C, Kp))
+    sb = np.zeros((C, K), dtype=np.bool_)
+    satk = np.zeros(K, dtype=np.bool_)
+    Lx = np.zeros(Kp)
+    Ly = np.zeros(Kp)
+    Lz = np.zeros(Kp)
+    Xx = np.zeros(Kp)
+    Xy = np.zeros(Kp)
+    Xz = np.zeros(Kp)
+    g = np.zeros(K)
+    gs = np.zeros(K)
+    use = np.zeros(K, dtype=np.bool_)
+    sh = np.zeros(K, dtype=np.bool_)
+    wsh = np.zeros(Kp)
+    N0 = np.zeros(3)
+    cands = np.zeros((max(nseg, 1), 3))
+    d = np.zeros(Kp)
+    s = np.zeros(Kp)
+    h = np.zeros(Kp)
+    wd = np.zeros(Kp)
+    Rdc = np.zeros(C)
+    Rsc = np.zeros(C)
+    a = np.zeros(C)
+    b = np.zeros(C)
+    ab = np.zeros(C)
+    bbv = np.zeros(C)
+    a2 = np.zeros(C)
+    b2 = np.zeros(C)
+    th = np.zeros(Ml)
+    thb = np.zeros(Ml)
+    th2 = np.zeros(Ml)
+    t0 = np.zeros(Ml)
+    t1 = np.zeros(Ml)
+    cnt = np.zeros(1, dtype=np.int64)
+    nFx = 2 * m + 3
+    Fa = np.zeros((nFx, Kp))
+    Fn = np.zeros((nFx, Kp))
+    G = np.zeros((nFx, nFx))
+    Gn = np.zeros((nFx, nFx))
+    R = np.zeros((C, nFx))
+    Rn = np.zeros((C, nFx))
+    an = np.zeros(C)
+    bn = np.zeros(C)
+    thn = np.zeros(Ml)
+    step = np.zeros(Ml)
+    S = np.zeros((Ml, Ml))
+    T = np.zeros((nFx, Ml))
+    GT = np.zeros((nFx, Ml))
+    rr = np.zeros(nFx)
+    Gc = np.zeros((nFx, nFx))
+    S0 = np.zeros((Ml, Ml))
+    wb = np.zeros((6, Kp))
+    wi = np.zeros(Kp, dtype=np.int64)
+    g0 = np.zeros(Ml)
+    sc = np.zeros(C * K, dtype=np.int64)
+    sk = np.zeros(C * K, dtype=np.int64)
+    drop = np.zeros(C * K, dtype=np.bool_)
+    dropb = np.zeros(C * K, dtype=np.bool_)
+    dn = np.zeros(C * K, dtype=np.bool_)
+    dtr = np.zeros(C * K, dtype=np.bool_)
+    for k in range(K, Kp):
+        Lz[k] = 1.0
+        Xz[k] = 1.0
+    # what every LM run of this range shares: the pixel's arrays (filled per pixel), the buffers
+    # and the geometry / stopping settings
+    pix = (y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk)
+    buf = (drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T, GT, rr, Gc, S0, g0, wb, wi, cnt)
+    geo = (m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls)
+    grid = (n_grid, chain, n_split, d, s, h, wd, Rdc, Rsc)
+    for p in range(p0, p1):
+        q = p if per_L else 0
+        qv = p if per_V else 0
+        ns = 0
         for k in range(K):
-            dk = N0[0] * Lx[k] + N0[1] * Ly[k] + N0[2] * Lz[k]
-            dk = dk if dk > 0.0 else 0.0
-            gs[k] = dk
-            if use[k]:
-                Sdd += dk * dk
-                Sdg += dk * g[k]
-        alb = Sdg / Sdd if Sdd > 0.0 else 0.0
-        n_sh = 0
-        for k in range(K):
-            pred = alb * gs[k]
-            f = g[k] < fraction * pred and pred - g[k] > floor and not satk[k]
-            sh[k] = f
-            if f:
-                n_sh += 1
-        return n_sh
-
-    @njit(cache=True, fastmath=_FM)
-    def _fused_range(
-        p0,
-        p1,
-        stack,
-        satm,
-        Lall,
-        Vall,
-        half,
-        m,
-        ux,
-        uy,
-        do_lobe,
-        do_diffuse,
-        censor,
-        n_grid,
-        chain,
-        segment,
-        max_slope,
-        lo,
-        hi,
-        iters_naive,
-        iters_censored,
-        tol,
-        ptol,
-        mss,
-        mls,
-        n_split,
-        second,
-        fraction,
-        floor,
-        max_flag_l,
-        max_flag_d,
-        rank_lo,
-        rank_hi,
-        th_l,
-        al,
-        bl,
-        cl,
-        vl,
-        actl,
-        th_d,
-        ad,
-        cd,
-        vd,
-        actd,
-        nsh_l,
-        nsh_d,
-        nsat,
-        n_iter,
-        P,
-        K,
-        C,
-        Ml,
-        per_L,
-        per_V,
-        nseg,
-        Kp,
-    ):
-        """Pixels ``p0 .. p1`` of ``fit_fused`` (its loop body, in a plain function: numba
-        compiles a ``prange`` body as a parallel gufunc, measured 4x slower for this code)."""
-        # lights padded to a multiple of 16 with zero weight: the vectorised loops over
-        # lights then have no scalar remainder (43 lights would leave 11 of 43 scalar)
-        y = np.zeros((C, Kp))
-        wy = np.zeros((C, Kp))
-        sb = np.zeros((C, K), dtype=np.bool_)
-        satk = np.zeros(K, dtype=np.bool_)
-        Lx = np.zeros(Kp)
-        Ly = np.zeros(Kp)
-        Lz = np.zeros(Kp)
-        Xx = np.zeros(Kp)
-        Xy = np.zeros(Kp)
-        Xz = np.zeros(Kp)
-        g = np.zeros(K)
-        gs = np.zeros(K)
-        use = np.zeros(K, dtype=np.bool_)
-        sh = np.zeros(K, dtype=np.bool_)
-        wsh = np.zeros(Kp)
-        N0 = np.zeros(3)
-        cands = np.zeros((max(nseg, 1), 3))
-        d = np.zeros(Kp)
-        s = np.zeros(Kp)
-        h = np.zeros(Kp)
-        wd = np.zeros(Kp)
-        Rdc = np.zeros(C)
-        Rsc = np.zeros(C)
-        a = np.zeros(C)
-        b = np.zeros(C)
-        ab = np.zeros(C)
-        bbv = np.zeros(C)
-        a2 = np.zeros(C)
-        b2 = np.zeros(C)
-        th = np.zeros(Ml)
-        thb = np.zeros(Ml)
-        th2 = np.zeros(Ml)
-        t0 = np.zeros(Ml)
-        t1 = np.zeros(Ml)
-        cnt = np.zeros(1, dtype=np.int64)
-        nFx = 2 * m + 3
-        Fa = np.zeros((nFx, Kp))
-        Fn = np.zeros((nFx, Kp))
-        G = np.zeros((nFx, nFx))
-        Gn = np.zeros((nFx, nFx))
-        R = np.zeros((C, nFx))
-        Rn = np.zeros((C, nFx))
-        an = np.zeros(C)
-        bn = np.zeros(C)
-        thn = np.zeros(Ml)
-        step = np.zeros(Ml)
-        S = np.zeros((Ml, Ml))
-        T = np.zeros((nFx, Ml))
-        GT = np.zeros((nFx, Ml))
-        rr = np.zeros(nFx)
-        Gc = np.zeros((nFx, nFx))
-        S0 = np.zeros((Ml, Ml))
-        wb = np.zeros((5, Kp))
-        wi = np.zeros(Kp, dtype=np.int64)
-        g0 = np.zeros(Ml)
-        sc = np.zeros(C * K, dtype=np.int64)
-        sk = np.zeros(C * K, dtype=np.int64)
-        drop = np.zeros(C * K, dtype=np.bool_)
-        dropb = np.zeros(C * K, dtype=np.bool_)
-        dn = np.zeros(C * K, dtype=np.bool_)
-        dtr = np.zeros(C * K, dtype=np.bool_)
-        for k in range(K, Kp):
-            Lz[k] = 1.0
-            Xz[k] = 1.0
-        for p in range(p0, p1):
-            q = p if per_L else 0
-            qv = p if per_V else 0
-            ns = 0
-            for k in range(K):
-                lx = np.float64(Lall[q, k, 0])
-                ly = np.float64(Lall[q, k, 1])
-                lz = np.float64(Lall[q, k, 2])
-                Lx[k] = lx
-                Ly[k] = ly
-                Lz[k] = lz
-                if half:
-                    hx = lx + Vall[qv, 0]
-                    hy = ly + Vall[qv, 1]
-                    hz = lz + Vall[qv, 2]
-                    hn = np.sqrt(hx * hx + hy * hy + hz * hz)
-                    if hn > 1e-6:
-                        Xx[k] = hx / hn
-                        Xy[k] = hy / hn
-                        Xz[k] = hz / hn
-                    else:  # L = -V: no half vector (see paper.lobe_vectors)
-                        Xx[k] = 0.0
-                        Xy[k] = 0.0
-                        Xz[k] = 1.0
-                else:
-                    Xx[k] = lx
-                    Xy[k] = ly
-                    Xz[k] = lz
-                anys = False
-                for c in range(C):
-                    y[c, k] = stack[p, k, c]
-                    sv = satm[p, k, c]
-                    sb[c, k] = sv
-                    anys = anys or sv
-                satk[k] = anys
-                if anys:
-                    ns += 1
-            nsat[p] = ns
-            has_sat = ns > 0
-            # the saturated samples: the only ones the censoring can take out
-            nss = 0
-            if has_sat:
-                for k in range(K):
-                    for c in range(C):
-                        if sb[c, k]:
-                            sc[nss] = c
-                            sk[nss] = k
-                            nss += 1
-            n_flag = _prepare(
-                y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
-            )
-            cnt[0] = 0
-            for fitk in range(2):
-                use_lobe = fitk == 0
-                if use_lobe and not do_lobe:
-                    continue
-                if (not use_lobe) and not do_diffuse:
-                    continue
-                max_flag = max_flag_l if use_lobe else max_flag_d
-                keep_sh = n_flag <= max_flag
-                nfl = 0
-                for k in range(K):
-                    if keep_sh and sh[k]:
-                        wsh[k] = 0.0
-                        nfl += 1
-                    else:
-                        wsh[k] = 1.0
-                Syy = 0.0
-                for c in range(C):
-                    for k in range(K):
-                        wy[c, k] = wsh[k] * y[c, k]
-                        Syy += wy[c, k] * y[c, k]
-                M = m + 1 if use_lobe else m
-                thv = th[:M]
-                thbv = thb[:M]
-                th2v = th2[:M]
-                if use_lobe:
-                    # peak normal: the lobe's peak on the brightest unshadowed sample
-                    kmax = 0
-                    gmax = -1e300
-                    for k in range(K):
-                        acc = 0.0
-                        for c in range(C):
-                            acc += y[c, k] * wsh[k]
-                        if acc > gmax:
-                            gmax = acc
-                            kmax = k
-                    px = Xx[kmax]
-                    py = Xy[kmax]
-                    pz = Xz[kmax]
-                    pn = max(np.sqrt(px * px + py * py + pz * pz), 1e-12)
-                    px /= pn
-                    py /= pn
-                    pz /= pn
-                    for i in range(nseg):
-                        f = segment[i]
-                        cx = (1.0 - f) * N0[0] + f * px
-                        cy = (1.0 - f) * N0[1] + f * py
-                        cz = (1.0 - f) * N0[2] + f * pz
-                        cn = max(np.sqrt(cx * cx + cy * cy + cz * cz), 1e-12)
-                        cands[i, 0] = cx / cn
-                        cands[i, 1] = cy / cn
-                        cands[i, 2] = cz / cn
-                    ncand = nseg
-                else:
-                    cands[0, 0] = N0[0]
-                    cands[0, 1] = N0[1]
-                    cands[0, 2] = N0[2]
-                    ncand = 1
-                best, alt = _grid_fast(
-                    cands,
-                    ncand,
-                    y,
-                    wy,
-                    wsh,
-                    Syy,
-                    Lx,
-                    Ly,
-                    Lz,
-                    Xx,
-                    Xy,
-                    Xz,
-                    m,
-                    ux,
-                    uy,
-                    use_lobe,
-                    n_grid,
-                    chain,
-                    max_slope,
-                    d,
-                    s,
-                    h,
-                    wd,
-                    Rdc,
-                    Rsc,
-                    thv,
-                    t0[:M],
-                    t1[:M],
-                    thbv,
-                    th2v,
-                    n_split,
-                )
-                for j in range(M):
-                    thv[j] = thbv[j]
-                _clip(thv, m, use_lobe, max_slope, lo, hi)
-                cst, cv = _lm_mom(
-                    thv,
-                    y,
-                    wsh,
-                    wy,
-                    Syy,
-                    Lx,
-                    Ly,
-                    Lz,
-                    Xx,
-                    Xy,
-                    Xz,
-                    m,
-                    ux,
-                    uy,
-                    use_lobe,
-                    False,
-                    iters_naive,
-                    max_slope,
-                    lo,
-                    hi,
-                    a,
-                    b,
-                    sc,
-                    sk,
-                    0,
-                    drop,
-                    dn,
-                    dtr,
-                    Fa,
-                    Fn,
-                    G,
-                    R,
-                    Gn,
-                    Rn,
-                    an,
-                    bn,
-                    thn[:M],
-                    step[:M],
-                    S[:M, :M],
-                    T[:, :M],
-                    GT[:, :M],
-                    rr,
-                    Gc,
-                    S0,
-                    g0,
-                    wb,
-                    wi,
-                    tol,
-                    ptol,
-                    mss,
-                    mls,
-                    cnt,
-                )
-                if use_lobe and alt < second * cst:
-                    # second start: the best node of the other shininess region
-                    _clip(th2v, m, use_lobe, max_slope, lo, hi)
-                    c2, cv2 = _lm_mom(
-                        th2v,
-                        y,
-                        wsh,
-                        wy,
-                        Syy,
-                        Lx,
-                        Ly,
-                        Lz,
-                        Xx,
-                        Xy,
-                        Xz,
-                        m,
-                        ux,
-                        uy,
-                        use_lobe,
-                        False,
-                        iters_naive,
-                        max_slope,
-                        lo,
-                        hi,
-                        a2,
-                        b2,
-                        sc,
-                        sk,
-                        0,
-                        drop,
-                        dn,
-                        dtr,
-                        Fa,
-                        Fn,
-                        G,
-                        R,
-                        Gn,
-                        Rn,
-                        an,
-                        bn,
-                        thn[:M],
-                        step[:M],
-                        S[:M, :M],
-                        T[:, :M],
-                        GT[:, :M],
-                        rr,
-                        Gc,
-                        S0,
-                        g0,
-                        wb,
-                        wi,
-                        tol,
-                        ptol,
-                        mss,
-                        mls,
-                        cnt,
-                    )
-                    if c2 < cst:
-                        cst, cv = c2, cv2
-                        for j in range(M):
-                            thv[j] = th2v[j]
-                        for c in range(C):
-                            a[c] = a2[c]
-                            b[c] = b2[c]
-                if censor and has_sat:
-                    # censored cost of the naive answer (the same colour solve as numpy's)
-                    for j in range(M):
-                        thbv[j] = thv[j]
-                    _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
-                    _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
-                    for i in range(nss):
-                        dropb[i] = False
-                    c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
-                    if use_lobe:
-                        # stage 2: re-scan n under censoring at the naive normal, then LM
-                        thv[m] = _rescan_mom(
-                            thv,
-                            m,
-                            ux,
-                            uy,
-                            Lx,
-                            Ly,
-                            Lz,
-                            Xx,
-                            Xy,
-                            Xz,
-                            y,
-                            wsh,
-                            wy,
-                            Syy,
-                            n_grid,
-                            chain,
-                            sc,
-                            sk,
-                            nss,
-                            drop,
-                            dn,
-                            Fn,
-                            G,
-                            R,
-                            a,
-                            b,
-                        )
-                    cs, cvs = _lm_mom(
-                        thv,
-                        y,
-                        wsh,
-                        wy,
-                        Syy,
-                        Lx,
-                        Ly,
-                        Lz,
-                        Xx,
-                        Xy,
-                        Xz,
-                        m,
-                        ux,
-                        uy,
-                        use_lobe,
-                        True,
-                        iters_censored,
-                        max_slope,
-                        lo,
-                        hi,
-                        a,
-                        b,
-                        sc,
-                        sk,
-                        nss,
-                        drop,
-                        dn,
-                        dtr,
-                        Fa,
-                        Fn,
-                        G,
-                        R,
-                        Gn,
-                        Rn,
-                        an,
-                        bn,
-                        thn[:M],
-                        step[:M],
-                        S[:M, :M],
-                        T[:, :M],
-                        GT[:, :M],
-                        rr,
-                        Gc,
-                        S0,
-                        g0,
-                        wb,
-                        wi,
-                        tol,
-                        ptol,
-                        mss,
-                        mls,
-                        cnt,
-                    )
-                    if cs <= c_naive:
-                        cst, cv = cs, cvs
-                    else:
-                        for j in range(M):
-                            thv[j] = thbv[j]
-                        for c in range(C):
-                            a[c] = ab[c]
-                            b[c] = bbv[c]
-                        for i in range(nss):
-                            drop[i] = dropb[i]
-                        cst, cv = c_naive, False
-                    act = 0.0
-                    for k in range(K):
-                        act += wsh[k]
-                    act *= C
-                    for i in range(nss):
-                        if drop[i]:
-                            act -= 1.0
-                else:
-                    act = 0.0
-                    for k in range(K):
-                        act += wsh[k]
-                    act *= C
-                if use_lobe:
-                    for j in range(M):
-                        th_l[p, j] = thv[j]
-                    for c in range(C):
-                        al[p, c] = a[c]
-                        bl[p, c] = b[c]
-                    cl[p] = cst
-                    vl[p] = cv
-                    actl[p] = act
-                    nsh_l[p] = nfl
-                else:
-                    for j in range(M):
-                        th_d[p, j] = thv[j]
-                    for c in range(C):
-                        ad[p, c] = a[c]
-                    cd[p] = cst
-                    vd[p] = cv
-                    actd[p] = act
-                    nsh_d[p] = nfl
-            n_iter[p] = cnt[0]
-
-    @njit(cache=True, parallel=True)
-    def fit_fused(
-        stack,
-        satm,
-        Lall,
-        Vall,
-        half,
-        m,
-        ux,
-        uy,
-        do_lobe,
-        do_diffuse,
-        censor,
-        n_grid,
-        chain,
-        segment,
-        max_slope,
-        lo,
-        hi,
-        iters_naive,
-        iters_censored,
-        tol,
-        ptol,
-        mss,
-        mls,
-        n_split,
-        second,
-        fraction,
-        floor,
-        max_flag_l,
-        max_flag_d,
-        rank_lo,
-        rank_hi,
-        order,
-    ):
-        """The whole fit of the paper family, one pixel per iteration, parallel over pixels.
-
-        Reads the stack ``(P, K, C)``, the mask ``(P, K, C)``, lights ``(1|P, K, 3)`` and view
-        ``(1|P, 3)`` in the caller's layout (no transposed copies) and does, per pixel and without
-        temporaries, what ``_kernel.fit_block`` does per block: lobe vectors, initial normal,
-        cast shadows, candidate normals, coarse search, LM, second start, censored stage. With
-        ``do_lobe`` and ``do_diffuse`` both set (``auto``) the two fits share the preparation.
-
-        Returns lobe fit ``(theta (P, m+1), alpha, beta (P, C), cost, converged, active)``, the
-        same for the diffuse fit (``theta (P, m)``, ``beta`` 0), shadow counts of each fit, the
-        number of lights with a saturated channel, and the LM iterations spent (diagnostic).
-        """
-        P, K, C = stack.shape
-        Ml = m + 1
-        Pl = P if do_lobe else 0
-        Pd = P if do_diffuse else 0
-        th_l = np.zeros((Pl, Ml))
-        al = np.zeros((Pl, C))
-        bl = np.zeros((Pl, C))
-        cl = np.zeros(Pl)
-        vl = np.zeros(Pl, dtype=np.bool_)
-        actl = np.zeros(Pl)
-        th_d = np.zeros((Pd, m))
-        ad = np.zeros((Pd, C))
-        cd = np.zeros(Pd)
-        vd = np.zeros(Pd, dtype=np.bool_)
-        actd = np.zeros(Pd)
-        nsh_l = np.zeros(P, dtype=np.int32)
-        nsh_d = np.zeros(P, dtype=np.int32)
-        nsat = np.zeros(P, dtype=np.int32)
-        n_iter = np.zeros(P, dtype=np.int32)
-        per_L = Lall.shape[0] > 1
-        per_V = Vall.shape[0] > 1
-        nseg = segment.shape[0]
-        # contiguous chunks (the inputs stream through the caches in order), visited in the
-        # scrambled ``order``: numba's static schedule gives each thread a run of iterations, so
-        # this spreads every thread over the whole tile and saturated regions do not pile up on one
-        n_chunks = order.shape[0]
-        Kp = ((K + 15) // 16) * 16
-        for i in prange(n_chunks):
-            ch = order[i]
-            _fused_range(
-                ch * P // n_chunks,
-                (ch + 1) * P // n_chunks,
-                stack,
-                satm,
-                Lall,
-                Vall,
-                half,
-                m,
-                ux,
-                uy,
-                do_lobe,
-                do_diffuse,
-                censor,
-                n_grid,
-                chain,
-                segment,
-                max_slope,
-                lo,
-                hi,
-                iters_naive,
-                iters_censored,
-                tol,
-                ptol,
-                mss,
-                mls,
-                n_split,
-                second,
-                fraction,
-                floor,
-                max_flag_l,
-                max_flag_d,
-                rank_lo,
-                rank_hi,
-                th_l,
-                al,
-                bl,
-                cl,
-                vl,
-                actl,
-                th_d,
-                ad,
-                cd,
-                vd,
-                actd,
-                nsh_l,
-                nsh_d,
-                nsat,
-                n_iter,
-                P,
-                K,
-                C,
-                Ml,
-                per_L,
-                per_V,
-                nseg,
-                Kp,
-            )
-        return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter
-
-    @njit(cache=True, fastmath=_FM)
-    def _basis_row(kind, lx, ly, lz, out):
-        """One light's basis values (``models.linear.ptm_basis`` / ``hsh_basis``) into ``out``."""
-        if kind == 0:
-            out[0] = lx * lx
-            out[1] = ly * ly
-            out[2] = lx * ly
-            out[3] = lx
-            out[4] = ly
-            out[5] = 1.0
-            return
-        t = min(max(lz, 0.0), 1.0)
-        rxy = np.sqrt(lx * lx + ly * ly)
-        if rxy > 0.0:
-            cp = lx / rxy
-            sp = ly / rxy
-        else:  # atan2(0, 0) = 0
-            cp = 1.0
-            sp = 0.0
-        w = np.sqrt(max(t - t * t, 0.0))
-        out[0] = 1.0 / np.sqrt(2 * np.pi)
-        out[1] = np.sqrt(6 / np.pi) * cp * w
-        out[2] = np.sqrt(3 / (2 * np.pi)) * (2 * t - 1)
-        out[3] = np.sqrt(6 / np.pi) * sp * w
-        if kind == 3:
-            c2 = cp * cp - sp * sp
-            s2 = 2.0 * sp * cp
-            out[4] = np.sqrt(30 / np.pi) * c2 * (t * t - t)
-            out[5] = np.sqrt(30 / np.pi) * cp * (2 * t - 1) * w
-            out[6] = np.sqrt(5 / (2 * np.pi)) * (1 - 6 * t + 6 * t * t)
-            out[7] = np.sqrt(30 / np.pi) * sp * (2 * t - 1) * w
-            out[8] = np.sqrt(30 / np.pi) * s2 * (t * t - t)
-
-    @njit(cache=True, fastmath=_FM)
-    def _linear_range(p0, p1, stack, L, kind, M, ridge, coef, rms):
-        """Pixels ``p0 .. p1`` of ``fit_linear`` (a plain function: see ``_fused_range``)."""
-        P, K, C = stack.shape
-        B = np.zeros((K, M))
-        G = np.zeros((M, M))
-        Lc = np.zeros((M, M))
-        rhs = np.zeros((M, C))
-        row = np.zeros(M)
-        for p in range(p0, p1):
-            for k in range(K):
-                _basis_row(kind, np.float64(L[p, k, 0]), np.float64(L[p, k, 1]), np.float64(L[p, k, 2]), row)
-                for i in range(M):
-                    B[k, i] = row[i]
-            tr = 0.0
-            for i in range(M):
-                for j in range(i + 1):
-                    acc = 0.0
-                    for k in range(K):
-                        acc += B[k, i] * B[k, j]
-                    G[i, j] = acc
-                tr += G[i, i]
-                for c in range(C):
-                    acc = 0.0
-                    for k in range(K):
-                        acc += B[k, i] * stack[p, k, c]
-                    rhs[i, c] = acc
-            rg = ridge * tr + 1e-12
-            # Cholesky G = Lc Lc^T (lower), then two triangular solves per channel
-            for i in range(M):
-                for j in range(i + 1):
-                    acc = G[i, j] + (rg if i == j else 0.0)
-                    for l2 in range(j):
-                        acc -= Lc[i, l2] * Lc[j, l2]
-                    if i == j:
-                        Lc[i, i] = np.sqrt(acc) if acc > 1e-300 else 1e-150
-                    else:
-                        Lc[i, j] = acc / Lc[j, j]
+            lx = np.float64(Lall[q, k, 0])
+            ly = np.float64(Lall[q, k, 1])
+            lz = np.float64(Lall[q, k, 2])
+            Lx[k] = lx
+            Ly[k] = ly
+            Lz[k] = lz
+            if half:
+                hx = lx + Vall[qv, 0]
+                hy = ly + Vall[qv, 1]
+                hz = lz + Vall[qv, 2]
+                hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+                if hn > 1e-6:
+                    Xx[k] = hx / hn
+                    Xy[k] = hy / hn
+                    Xz[k] = hz / hn
+                else:  # L = -V: no half vector (see paper.lobe_vectors)
+                    Xx[k] = 0.0
+                    Xy[k] = 0.0
+                    Xz[k] = 1.0
+            else:
+                Xx[k] = lx
+                Xy[k] = ly
+                Xz[k] = lz
+            anys = False
             for c in range(C):
-                for i in range(M):
-                    acc = rhs[i, c]
-                    for l2 in range(i):
-                        acc -= Lc[i, l2] * rhs[l2, c]
-                    rhs[i, c] = acc / Lc[i, i]
-                for i in range(M - 1, -1, -1):
-                    acc = rhs[i, c]
-                    for l2 in range(i + 1, M):
-                        acc -= Lc[l2, i] * rhs[l2, c]
-                    rhs[i, c] = acc / Lc[i, i]
-            ss = 0.0
+                y[c, k] = stack[p, k, c]
+                sv = satm[p, k, c]
+                sb[c, k] = sv
+                anys = anys or sv
+            satk[k] = anys
+            if anys:
+                ns += 1
+        nsat[p] = ns
+        has_sat = ns > 0
+        # the saturated samples: the only ones the censoring can take out
+        nss = 0
+        if has_sat:
             for k in range(K):
                 for c in range(C):
-                    pr = 0.0
-                    for i in range(M):
-                        pr += B[k, i] * rhs[i, c]
-                    r = stack[p, k, c] - pr
-                    ss += r * r
-            rms[p] = np.sqrt(ss / (K * C))
-            for i in range(M):
+                    if sb[c, k]:
+                        sc[nss] = c
+                        sk[nss] = k
+                        nss += 1
+        n_flag = _prepare(
+            y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
+        )
+        cnt[0] = 0
+        for fitk in range(2):
+            use_lobe = fitk == 0
+            if use_lobe and not do_lobe:
+                continue
+            if (not use_lobe) and not do_diffuse:
+                continue
+            max_flag = max_flag_l if use_lobe else max_flag_d
+            keep_sh = n_flag <= max_flag
+            nfl = 0
+            for k in range(K):
+                if keep_sh and sh[k]:
+                    wsh[k] = 0.0
+                    nfl += 1
+                else:
+                    wsh[k] = 1.0
+            Syy = 0.0
+            for c in range(C):
+                for k in range(K):
+                    wy[c, k] = wsh[k] * y[c, k]
+                    Syy += wy[c, k] * y[c, k]
+            M = m + 1 if use_lobe else m
+            thv = th[:M]
+            thbv = thb[:M]
+            th2v = th2[:M]
+            if use_lobe:
+                # peak normal: the lobe's peak on the brightest unshadowed sample
+                kmax = 0
+                gmax = -1e300
+                for k in range(K):
+                    acc = 0.0
+                    for c in range(C):
+                        acc += y[c, k] * wsh[k]
+                    if acc > gmax:
+                        gmax = acc
+                        kmax = k
+                px = Xx[kmax]
+                py = Xy[kmax]
+                pz = Xz[kmax]
+                pn = max(np.sqrt(px * px + py * py + pz * pz), 1e-12)
+                px /= pn
+                py /= pn
+                pz /= pn
+                for i in range(nseg):
+                    f = segment[i]
+                    cx = (1.0 - f) * N0[0] + f * px
+                    cy = (1.0 - f) * N0[1] + f * py
+                    cz = (1.0 - f) * N0[2] + f * pz
+                    cn = max(np.sqrt(cx * cx + cy * cy + cz * cz), 1e-12)
+                    cands[i, 0] = cx / cn
+                    cands[i, 1] = cy / cn
+                    cands[i, 2] = cz / cn
+                ncand = nseg
+            else:
+                cands[0, 0] = N0[0]
+                cands[0, 1] = N0[1]
+                cands[0, 2] = N0[2]
+                ncand = 1
+            best, alt = _grid_fast(
+                cands, ncand, use_lobe, Syy, thv, t0[:M], t1[:M], thbv, th2v,
+                pix, geo, grid,
+            )
+            for j in range(M):
+                thv[j] = thbv[j]
+            _clip(thv, m, use_lobe, max_slope, lo, hi)
+            cst, cv = _lm_mom(
+                thv, a, b, use_lobe, False, iters_naive, 0, Syy, pix, buf, geo
+            )
+            if use_lobe and alt < second * cst:
+                # second start: the best node of the other shininess region
+                _clip(th2v, m, use_lobe, max_slope, lo, hi)
+                c2, cv2 = _lm_mom(
+                    th2v, a2, b2, use_lobe, False, iters_naive, 0, Syy, pix, buf, geo
+                )
+                if c2 < cst:
+                    cst, cv = c2, cv2
+                    for j in range(M):
+                        thv[j] = th2v[j]
+                    for c in range(C):
+                        a[c] = a2[c]
+                        b[c] = b2[c]
+            if censor and has_sat:
+                # censored cost of the naive answer (the same colour solve as numpy's)
+                for j in range(M):
+                    thbv[j] = thv[j]
+                _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
+                _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
+                for i in range(nss):
+                    dropb[i] = False
+                c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
+                if use_lobe:
+                    # stage 2: re-scan n under censoring at the naive normal, then LM
+                    thv[m] = _rescan_mom(thv, Syy, nss, a, b, pix, buf, geo, grid)
+                cs, cvs = _lm_mom(
+                    thv, a, b, use_lobe, True, iters_censored, nss, Syy, pix, buf, geo
+                )
+                if cs <= c_naive:
+                    cst, cv = cs, cvs
+                else:
+                    for j in range(M):
+                        thv[j] = thbv[j]
+                    for c in range(C):
+                        a[c] = ab[c]
+                        b[c] = bbv[c]
+                    for i in range(nss):
+                        drop[i] = dropb[i]
+                    cst, cv = c_naive, False
+                act = 0.0
+                for k in range(K):
+                    act += wsh[k]
+                act *= C
+                for i in range(nss):
+                    if drop[i]:
+                        act -= 1.0
+            else:
+                act = 0.0
+                for k in range(K):
+                    act += wsh[k]
+                act *= C
+            if use_lobe:
+                for j in range(M):
+                    th_l[p, j] = thv[j]
                 for c in range(C):
-                    v = rhs[i, c]
-                    coef[p, i, c] = v if np.isfinite(v) else 0.0
+                    al[p, c] = a[c]
+                    bl[p, c] = b[c]
+                cl[p] = cst
+                vl[p] = cv
+                actl[p] = act
+                nsh_l[p] = nfl
+            else:
+                for j in range(M):
+                    th_d[p, j] = thv[j]
+                for c in range(C):
+                    ad[p, c] = a[c]
+                cd[p] = cst
+                vd[p] = cv
+                actd[p] = act
+                nsh_d[p] = nfl
+        n_iter[p] = cnt[0]
 
-    @njit(cache=True, parallel=True)
-    def fit_linear(stack, L, kind, M, ridge, order):
-        """Per-pixel least squares of a linear basis model with per-pixel lights ``L`` (P, K, 3).
+@njit(cache=True, parallel=True)
+def fit_fused(
+    stack,
+    satm,
+    Lall,
+    Vall,
+    half,
+    m,
+    ux,
+    uy,
+    do_lobe,
+    do_diffuse,
+    censor,
+    n_grid,
+    chain,
+    segment,
+    max_slope,
+    lo,
+    hi,
+    iters_naive,
+    iters_censored,
+    tol,
+    ptol,
+    mss,
+    mls,
+    n_split,
+    second,
+    fraction,
+    floor,
+    max_flag_l,
+    max_flag_d,
+    rank_lo,
+    rank_hi,
+    order,
+):
+    """The whole fit of the paper family, one pixel per iteration, parallel over pixels.
 
-        Per pixel: the basis ``B`` (K, M), the normal equations ``(B^T B + (ridge tr + 1e-12) I)
-        x_c = B^T y_c`` for every channel at once, solved by Cholesky (the matrix is symmetric
-        positive definite after the ridge), and the RMS residual. Returns ``coef`` (P, M, C)
-        float64 and ``rms`` (P,)."""
-        P, K, C = stack.shape
-        coef = np.zeros((P, M, C))
-        rms = np.zeros(P)
-        n_chunks = order.shape[0]
-        for i in prange(n_chunks):
-            ch = order[i]
-            _linear_range(ch * P // n_chunks, (ch + 1) * P // n_chunks, stack, L, kind, M, ridge, coef, rms)
-        return coef, rms
+    Reads the stack ``(P, K, C)``, the mask ``(P, K, C)``, lights ``(1|P, K, 3)`` and view
+    ``(1|P, 3)`` in the caller's layout (no transposed copies) and does, per pixel and without
+    temporaries, what ``_kernel.fit_block`` does per block: lobe vectors, initial normal,
+    cast shadows, candidate normals, coarse search, LM, second start, censored stage. With
+    ``do_lobe`` and ``do_diffuse`` both set (``auto``) the two fits share the preparation.
+
+    Returns lobe fit ``(theta (P, m+1), alpha, beta (P, C), cost, converged, active)``, the
+    same for the diffuse fit (``theta (P, m)``, ``beta`` 0), shadow counts of each fit, the
+    number of lights with a saturated channel, and the LM iterations spent (diagnostic).
+    """
+    P, K, C = stack.shape
+    Ml = m + 1
+    Pl = P if do_lobe else 0
+    Pd = P if do_diffuse else 0
+    th_l = np.zeros((Pl, Ml))
+    al = np.zeros((Pl, C))
+    bl = np.zeros((Pl, C))
+    cl = np.zeros(Pl)
+    vl = np.zeros(Pl, dtype=np.bool_)
+    actl = np.zeros(Pl)
+    th_d = np.zeros((Pd, m))
+    ad = np.zeros((Pd, C))
+    cd = np.zeros(Pd)
+    vd = np.zeros(Pd, dtype=np.bool_)
+    actd = np.zeros(Pd)
+    nsh_l = np.zeros(P, dtype=np.int32)
+    nsh_d = np.zeros(P, dtype=np.int32)
+    nsat = np.zeros(P, dtype=np.int32)
+    n_iter = np.zeros(P, dtype=np.int32)
+    per_L = Lall.shape[0] > 1
+    per_V = Vall.shape[0] > 1
+    nseg = segment.shape[0]
+    # contiguous chunks (the inputs stream through the caches in order), visited in the
+    # scrambled ``order``: numba's static schedule gives each thread a run of iterations, so
+    # this spreads every thread over the whole tile and saturated regions do not pile up on one
+    n_chunks = order.shape[0]
+    Kp = ((K + 15) // 16) * 16
+    cfg = (
+        half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi,
+        iters_naive, iters_censored, tol, ptol, mss, mls, n_split, second, fraction, floor,
+        max_flag_l, max_flag_d, rank_lo, rank_hi,
+    )
+    outs = (
+        th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter,
+    )
+    dims = (P, K, C, Ml, per_L, per_V, nseg, Kp)
+    for i in prange(n_chunks):
+        ch = order[i]
+        _fused_range(ch * P // n_chunks, (ch + 1) * P // n_chunks, stack, satm, Lall, Vall, cfg, outs, dims)
+    return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter
+
+
+# --------------------------------------------------------------------------------------------
+# residuals of given parameters
+# --------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, fastmath=_FM)
+def _residual_range(p0, p1, data, kd, ks, N, n, lobe_code, out):
+    """Pixels ``p0 .. p1`` of ``residuals``."""
+    data_stack = data.stack
+    data_L = data.L
+    data_V = data.V
+    data_sat = data.sat
+    P, K, C = data_stack.shape
+    for p in range(p0, p1):
+        q = p if data_L.shape[0] > 1 else 0
+        qv = p if data_V.shape[0] > 1 else 0
+        Nx, Ny, Nz = np.float64(N[p, 0]), np.float64(N[p, 1]), np.float64(N[p, 2])
+        code = lobe_code[p]
+        nn = max(np.float64(n[p]), 1e-3)
+        for k in range(K):
+            lx = np.float64(data_L[q, k, 0])
+            ly = np.float64(data_L[q, k, 1])
+            lz = np.float64(data_L[q, k, 2])
+            d = max(Nx * lx + Ny * ly + Nz * lz, 0.0)
+            s = 0.0
+            if code != 0:
+                xx, xy, xz = lx, ly, lz
+                if code == 1:
+                    hx, hy, hz = lx + data_V[qv, 0], ly + data_V[qv, 1], lz + data_V[qv, 2]
+                    hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+                    xx, xy, xz = (hx / hn, hy / hn, hz / hn) if hn > 1e-6 else (0.0, 0.0, 1.0)
+                h = Nx * xx + Ny * xy + Nz * xz
+                s = np.exp(nn * np.log(h)) if h > 0.0 else 0.0
+            for c in range(C):
+                r = data_stack[p, k, c] - (kd[p, c] * d + ks[p, c] * s)
+                out[p, k, c] = 0.0 if (data_sat[p, k, c] and r <= 0.0) else r
+
+
+@njit(cache=True, parallel=True)
+def residuals(data, kd, ks, N, n, lobe_code, out, order):
+    """Censored residuals ``I - f(params)`` of the paper family into ``out`` (P, K, C) float32,
+    in one pass over the samples (``models.paper.render`` builds several (P, K) temporaries):
+    0 where a saturated sample is predicted at or above its value."""
+    data_stack = data.stack
+    P = data_stack.shape[0]
+    n_chunks = order.shape[0]
+    for i in prange(n_chunks):
+        ch = order[i]
+        _residual_range(ch * P // n_chunks, (ch + 1) * P // n_chunks, data, kd, ks, N, n, lobe_code, out)
+
+
+# --------------------------------------------------------------------------------------------
+# linear baselines
+# --------------------------------------------------------------------------------------------
+
+_ptm_terms = njit(cache=True, inline="always", fastmath=_FM)(basis.ptm_terms)
+_hsh_terms = njit(cache=True, inline="always", fastmath=_FM)(basis.hsh_terms)
+
+
+@njit(cache=True, fastmath=_FM)
+def _basis_rows(kind, L, p, K, B):
+    """The basis (``paintlight.basis``) at pixel ``p``'s lights into ``B`` (K, M)."""
+    for k in range(K):
+        lx, ly, lz = np.float64(L[p, k, 0]), np.float64(L[p, k, 1]), np.float64(L[p, k, 2])
+        if kind == 0:
+            row = _ptm_terms(lx, ly, lz)
+            for i in range(6):
+                B[k, i] = row[i]
+        else:
+            row9 = _hsh_terms(lx, ly, lz)
+            for i in range(kind * kind):
+                B[k, i] = row9[i]
+
+
+@njit(cache=True, fastmath=_FM)
+def _normal_equations(B, stack, p, ridge, G, rhs):
+    """``G = B^T B + (ridge tr + 1e-12) I`` (lower triangle) and ``rhs = B^T y_c`` of pixel p."""
+    K, M = B.shape
+    C = stack.shape[2]
+    tr = 0.0
+    for i in range(M):
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(K):
+                acc += B[k, i] * B[k, j]
+            G[i, j] = acc
+        tr += G[i, i]
+        for c in range(C):
+            acc = 0.0
+            for k in range(K):
+                acc += B[k, i] * stack[p, k, c]
+            rhs[i, c] = acc
+    rg = ridge * tr + 1e-12
+    for i in range(M):
+        G[i, i] += rg
+
+
+@njit(cache=True, fastmath=_FM)
+def _cholesky_solve(G, rhs, Lc):
+    """Solve ``G x_c = rhs_c`` in place of ``rhs`` by Cholesky ``G = Lc Lc^T`` (lower)."""
+    M, C = rhs.shape
+    for i in range(M):
+        for j in range(i + 1):
+            acc = G[i, j]
+            for l2 in range(j):
+                acc -= Lc[i, l2] * Lc[j, l2]
+            if i == j:
+                Lc[i, i] = np.sqrt(acc) if acc > 1e-300 else 1e-150
+            else:
+                Lc[i, j] = acc / Lc[j, j]
+    for c in range(C):
+        for i in range(M):
+            acc = rhs[i, c]
+            for l2 in range(i):
+                acc -= Lc[i, l2] * rhs[l2, c]
+            rhs[i, c] = acc / Lc[i, i]
+        for i in range(M - 1, -1, -1):
+            acc = rhs[i, c]
+            for l2 in range(i + 1, M):
+                acc -= Lc[l2, i] * rhs[l2, c]
+            rhs[i, c] = acc / Lc[i, i]
+
+
+@njit(cache=True, fastmath=_FM)
+def _linear_range(p0, p1, stack, L, kind, M, ridge, coef, rms):
+    """Pixels ``p0 .. p1`` of ``fit_linear`` (a plain function: see ``_fused_range``)."""
+    P, K, C = stack.shape
+    B = np.zeros((K, M))
+    G = np.zeros((M, M))
+    Lc = np.zeros((M, M))
+    rhs = np.zeros((M, C))
+    for p in range(p0, p1):
+        _basis_rows(kind, L, p, K, B)
+        _normal_equations(B, stack, p, ridge, G, rhs)
+        _cholesky_solve(G, rhs, Lc)
+        ss = 0.0
+        for k in range(K):
+            for c in range(C):
+                pr = 0.0
+                for i in range(M):
+                    pr += B[k, i] * rhs[i, c]
+                r = stack[p, k, c] - pr
+                ss += r * r
+        rms[p] = np.sqrt(ss / (K * C))
+        for i in range(M):
+            for c in range(C):
+                v = rhs[i, c]
+                coef[p, i, c] = v if np.isfinite(v) else 0.0
+
+
+@njit(cache=True, parallel=True)
+def fit_linear(stack, L, kind, M, ridge, order):
+    """Per-pixel least squares of a linear basis model with per-pixel lights ``L`` (P, K, 3).
+
+    Per pixel: the basis ``B`` (K, M) (``kind`` 0 PTM, 2 or 3 the HSH order), the normal
+    equations ``(B^T B + (ridge tr + 1e-12) I) x_c = B^T y_c`` for every channel at once, solved
+    by Cholesky (the matrix is symmetric positive definite after the ridge), and the RMS
+    residual. Returns ``coef`` (P, M, C) float64 and ``rms`` (P,)."""
+    P, K, C = stack.shape
+    coef = np.zeros((P, M, C))
+    rms = np.zeros(P)
+    n_chunks = order.shape[0]
+    for i in prange(n_chunks):
+        ch = order[i]
+        _linear_range(ch * P // n_chunks, (ch + 1) * P // n_chunks, stack, L, kind, M, ridge, coef, rms)
+    return coef, rms
 
 
 def chunk_order(P: int) -> np.ndarray:
@@ -1748,5 +1360,5 @@ def chunk_order(P: int) -> np.ndarray:
 
 
 def threads() -> int:
-    """Threads numba will use (``NUMBA_NUM_THREADS``), 0 when unavailable."""
-    return int(numba.get_num_threads()) if AVAILABLE else 0
+    """Threads numba will use (``NUMBA_NUM_THREADS``)."""
+    return int(numba.get_num_threads())
