@@ -245,21 +245,35 @@ def render_file(
         img = render.relight(asset, light, rows=slice(*band))  # (h, W, C) linear
         return to_uint8(encode(img, asset.colorspace)) if kind == "png" else image_channels(img)
 
+    def make_writer(rows):
+        if kind == "png":
+            return PngStripWriter(path, W, H, rows.shape[2])
+        return ExrStripWriter(path, list(rows), W, H, attributes)
+
+    write_bands(band_rows, list(bands(H, W, band_pixels)), make_writer, progress, "render")
+
+
+def write_bands(compute: Callable, band_list: list, make_writer: Callable, progress: Callable, stage: str):
+    """Write ``compute(band)`` for every row band through one strip writer; returns the closed writer.
+
+    The writer is made from the first band's output (``make_writer(rows)``), so its channels follow
+    what is computed; it is closed complete on success and aborted on any error. The next band is
+    computed while one is written (:func:`prefetched`).
+    """
+    H = band_list[-1][1]
     writer = None
     try:
-        for (_, r1), rows in prefetched(band_rows, list(bands(H, W, band_pixels))):
+        for (_, r1), rows in prefetched(compute, band_list):
             if writer is None:
-                if kind == "png":
-                    writer = PngStripWriter(path, W, H, rows.shape[2])
-                else:
-                    writer = ExrStripWriter(path, list(rows), W, H, attributes)
+                writer = make_writer(rows)
             writer.write_rows(rows)
-            progress("render", r1, H)
+            progress(stage, r1, H)
         writer.close()
     except BaseException:
         if writer is not None:
             writer.abort()
         raise
+    return writer
 
 
 def prefetched(fn: Callable, items: list) -> Iterator[tuple]:
@@ -331,16 +345,8 @@ def export_exr(
             return param_channels(light_basis_maps(asset, r0, r1))
         return param_channels({name: arr[r0:r1] for name, arr in asset.params.items()})
 
-    writer = None
-    try:
-        for (_, r1), chans in prefetched(band_channels, list(bands(H, W, band_pixels))):
-            if writer is None:
-                writer = ExrStripWriter(path, list(chans), W, H, attributes)
-            writer.write_rows(chans)
-            progress("export exr", r1, H)
-        writer.close()
-    except BaseException:
-        if writer is not None:
-            writer.abort()
-        raise
+    def make_writer(chans):
+        return ExrStripWriter(path, list(chans), W, H, attributes)
+
+    writer = write_bands(band_channels, list(bands(H, W, band_pixels)), make_writer, progress, "export exr")
     return writer.names
