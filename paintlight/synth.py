@@ -496,19 +496,49 @@ def _finish(
     )
 
 
+@dataclass(frozen=True)
+class _Knobs:
+    """The knobs every painting of :func:`make_oil`, :func:`make_watercolour`, :func:`make_dome` takes.
+
+    One definition of their names and of the defaults they share; ``n_lights``, ``spread_deg``
+    and ``metallic`` default per painting (:func:`_knobs`). Meanings: :func:`make_oil`.
+    """
+
+    n_lights: int
+    spread_deg: float
+    metallic: float
+    noise: float = 0.003
+    relief: float = 1.0
+    exposure: float = 1.0
+    specular: str = "blinn"
+    diffuse_roughness: float = 0.0
+
+
+def _knobs(maker: str, given: dict, **defaults) -> _Knobs:
+    """The knobs passed to ``maker`` over the painting's ``defaults``; TypeError names an unknown one."""
+    names = _Knobs.__dataclass_fields__
+    for name in given:
+        if name not in names:
+            raise TypeError(f"{maker}() got an unexpected keyword argument {name!r}")
+    return _Knobs(**{**defaults, **given})
+
+
 def _lit_painting(
-    cid, seed, truth, lights, light_kind, width_mm, height_mm, *, title, medium, specular,
-    diffuse_roughness, **finish,
+    cid, seed, truth, lights, light_kind, width_mm, height_mm, knobs: _Knobs, *, title, medium,
+    saturate_fraction, file_format,
 ) -> SynthCapture:
     """Render ``truth`` at ``lights`` (with cast shadows) and finish it as capture ``cid``.
 
-    ``finish`` holds :func:`_finish`'s keywords (saturate_fraction, exposure, noise, file_format).
+    ``knobs`` gives the lobe and roughness of the rendering and :func:`_finish`'s exposure and
+    noise; ``saturate_fraction`` and ``file_format`` go to :func:`_finish`.
     """
-    truth.update(specular=str(specular), diffuse_roughness=float(diffuse_roughness))
+    truth.update(specular=str(knobs.specular), diffuse_roughness=float(knobs.diffuse_roughness))
     clean, shad = render_truth(truth, lights, light_kind=light_kind, return_shadow=True)
     meta = {"title": title, "artist": "paintlight.synth", "year": 2026, "medium": medium}
     return _finish(
-        cid, seed, clean, shad, truth, lights, light_kind, width_mm, height_mm, metadata=meta, **finish
+        cid, seed, clean, shad, truth, lights, light_kind, width_mm, height_mm, metadata=meta,
+        saturate_fraction=saturate_fraction, exposure=knobs.exposure, noise=knobs.noise,
+        file_format=file_format,
     )
 
 
@@ -533,20 +563,7 @@ def _check_size(width, height):
     return int(width), int(height)
 
 
-def make_oil(
-    width=384,
-    height=288,
-    seed=0,
-    *,
-    noise=0.003,
-    relief=1.0,
-    exposure=1.0,
-    n_lights=43,
-    spread_deg=52.5,
-    metallic=0.0,
-    specular="blinn",
-    diffuse_roughness=0.0,
-) -> SynthCapture:
+def make_oil(width=384, height=288, seed=0, **knobs) -> SynthCapture:
     """An oil painting with impasto, lit from the paper's arc (positions in mm).
 
     The painting is 400 mm wide (height from the aspect ratio); the 43 lights lie on an arc of
@@ -560,6 +577,10 @@ def make_oil(
     width, height : int
         Pixels.
     seed : int
+    **knobs
+        Keyword only; the defaults shared by the three paintings are :class:`_Knobs`' (noise
+        0.003, relief 1, exposure 1, specular ``"blinn"``, diffuse_roughness 0), and this one's
+        are n_lights 43, spread_deg 52.5, metallic 0. An unknown name raises TypeError.
     noise : float
         Standard deviation of the Gaussian noise, linear units.
     relief : float
@@ -576,6 +597,7 @@ def make_oil(
     diffuse_roughness : float
         Oren-Nayar roughness in radians (0: Lambert), also a reflectance no model here assumes.
     """
+    k = _knobs("make_oil", knobs, n_lights=43, spread_deg=52.5, metallic=0.0)
     W, H = _check_size(width, height)
     width_mm = 400.0
     px = width_mm / W
@@ -597,46 +619,33 @@ def make_oil(
         kd=kd,
     )
     # Paint piles up, but a thick layer levels out: soft ceiling at 3 mm, then the relief knob.
-    hgt = (relief * 3.0 * np.tanh(hgt / 3.0)).astype(np.float32)
-    hgt += (relief * 0.02 * 0.0025 * width_mm) * gaussian_filter(
+    hgt = (k.relief * 3.0 * np.tanh(hgt / 3.0)).astype(np.float32)
+    hgt += (k.relief * 0.02 * 0.0025 * width_mm) * gaussian_filter(
         _rng(seed, 4).standard_normal((H, W)), 0.8
     ).astype(np.float32)
     gloss = _lowfreq(_rng(seed, 5), H, W, 6)
     ksg = np.where(gloss < 0.3, 0.0, 0.05 + 0.25 * (gloss - 0.3) / 0.7).astype(np.float32)
     ks = np.repeat(ksg[..., None], 3, axis=-1)
     shin = (20.0 + 180.0 * _lowfreq(_rng(seed, 6), H, W, 4)).astype(np.float32)
-    _gild(_rng(seed, 7), kd, ks, shin, metallic, H, W)
+    _gild(_rng(seed, 7), kd, ks, shin, k.metallic, H, W)
     truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
-    lights = arc_positions(n_lights, spread_deg, 1000.0)
+    lights = arc_positions(k.n_lights, k.spread_deg, 1000.0)
     return _lit_painting(
-        "oil", seed, truth, lights, "positions", width_mm, H * px,
-        title="Synthetic oil study with impasto", medium="oil", specular=specular,
-        diffuse_roughness=diffuse_roughness, saturate_fraction=0.02, exposure=exposure, noise=noise,
-        file_format="png8",
+        "oil", seed, truth, lights, "positions", width_mm, H * px, k,
+        title="Synthetic oil study with impasto", medium="oil", saturate_fraction=0.02, file_format="png8",
     )
 
 
-def make_watercolour(
-    width=384,
-    height=288,
-    seed=0,
-    *,
-    noise=0.003,
-    relief=1.0,
-    exposure=1.0,
-    n_lights=36,
-    spread_deg=65.0,
-    metallic=0.0,
-    specular="blinn",
-    diffuse_roughness=0.0,
-) -> SynthCapture:
+def make_watercolour(width=384, height=288, seed=0, **knobs) -> SynthCapture:
     """A watercolour: transparent washes on cold-pressed paper; no specular (``ks = 0``).
 
     The paper is 300 mm wide; the relief is the paper's tooth (fine texture) and cockling (slow
     waves), a few tenths of a millimetre. Colour is subtractive: ``kd = paper * exp(-sum c_i d_i)``
     over five washes with soft edges. Lights: positions on a 900 mm dome (three rings).
-    Nothing saturates at the default exposure. Knobs as :func:`make_oil`.
+    Nothing saturates at the default exposure. Knobs as :func:`make_oil` (here n_lights 36,
+    spread_deg 65, metallic 0).
     """
+    k = _knobs("make_watercolour", knobs, n_lights=36, spread_deg=65.0, metallic=0.0)
     W, H = _check_size(width, height)
     width_mm = 300.0
     px = width_mm / W
@@ -653,42 +662,30 @@ def make_watercolour(
     tooth = gaussian_filter(_rng(seed, 20).standard_normal((H, W)), 1.0)
     tooth /= max(float(tooth.std()), 1e-12)
     # Tooth: slopes about 0.1 whatever the pixel size; cockling: 0.4 mm waves across the sheet.
-    hgt = relief * (0.1 * px * tooth + 0.4 * _lowfreq(_rng(seed, 21), H, W, 3))
+    hgt = k.relief * (0.1 * px * tooth + 0.4 * _lowfreq(_rng(seed, 21), H, W, 3))
     hgt = hgt.astype(np.float32)
     ks = np.zeros((H, W, 3), np.float32)
     shin = np.ones((H, W), np.float32)
-    _gild(_rng(seed, 22), kd, ks, shin, metallic, H, W)
+    _gild(_rng(seed, 22), kd, ks, shin, k.metallic, H, W)
     truth = _truth(kd, ks, shin, hgt, px)
-    lights = dome_positions(n_lights, spread_deg, 900.0, n_rings=3)
+    lights = dome_positions(k.n_lights, k.spread_deg, 900.0, n_rings=3)
     return _lit_painting(
-        "watercolour", seed, truth, lights, "positions", width_mm, H * px,
-        title="Synthetic watercolour washes", medium="watercolour", specular=specular,
-        diffuse_roughness=diffuse_roughness, saturate_fraction=0.0 if metallic <= 0 else 0.01,
-        exposure=exposure, noise=noise, file_format="jpeg",
+        "watercolour", seed, truth, lights, "positions", width_mm, H * px, k,
+        title="Synthetic watercolour washes", medium="watercolour",
+        saturate_fraction=0.0 if k.metallic <= 0 else 0.01, file_format="jpeg",
     )
 
 
-def make_dome(
-    width=384,
-    height=288,
-    seed=0,
-    *,
-    noise=0.003,
-    relief=1.0,
-    exposure=1.0,
-    n_lights=48,
-    spread_deg=75.0,
-    metallic=0.15,
-    specular="blinn",
-    diffuse_roughness=0.0,
-) -> SynthCapture:
+def make_dome(width=384, height=288, seed=0, **knobs) -> SynthCapture:
     """A tempera panel with gold leaf, lit from a dome: unit directions on four rings.
 
     The panel is 500 mm wide. Egg tempera is laid in short hatching strokes of low relief with a
     satin sheen (``ks`` 0.03-0.1, shininess 10-40); ``metallic`` (default 15 %) of the area is
     gilded (``kd`` ~ 0, gold ``ks`` 0.85, shininess 40-100). Lights: 48 directions on rings at
-    elevations 15, 35, 55 and 75 degrees. About 1.5 % of samples saturate.
+    elevations 15, 35, 55 and 75 degrees. About 1.5 % of samples saturate. Knobs as
+    :func:`make_oil` (here n_lights 48, spread_deg 75, metallic 0.15).
     """
+    k = _knobs("make_dome", knobs, n_lights=48, spread_deg=75.0, metallic=0.15)
     W, H = _check_size(width, height)
     width_mm = 500.0
     px = width_mm / W
@@ -697,7 +694,7 @@ def make_dome(
         * (0.8 + 0.4 * _lowfreq(_rng(seed, 31), H, W, 5))[..., None]
     )
     kd = kd.astype(np.float32)
-    amp = (0.3 * relief * 0.002 * width_mm, 0.6 * relief * 0.002 * width_mm)
+    amp = (0.3 * k.relief * 0.002 * width_mm, 0.6 * k.relief * 0.002 * width_mm)
     hgt = _strokes(
         _rng(seed, 32),
         H,
@@ -714,13 +711,12 @@ def make_dome(
     ksg = (0.03 + 0.07 * _lowfreq(_rng(seed, 33), H, W, 5)).astype(np.float32)
     ks = np.repeat(ksg[..., None], 3, axis=-1)
     shin = (10.0 + 30.0 * _lowfreq(_rng(seed, 34), H, W, 4)).astype(np.float32)
-    _gild(_rng(seed, 35), kd, ks, shin, metallic, H, W)
+    _gild(_rng(seed, 35), kd, ks, shin, k.metallic, H, W)
     truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
-    lights = dome_directions(n_lights, spread_deg, 4)
+    lights = dome_directions(k.n_lights, k.spread_deg, 4)
     return _lit_painting(
-        "dome", seed, truth, lights, "directions", width_mm, H * px,
-        title="Synthetic gilded tempera panel", medium="tempera", specular=specular,
-        diffuse_roughness=diffuse_roughness, saturate_fraction=0.015, exposure=exposure, noise=noise,
+        "dome", seed, truth, lights, "directions", width_mm, H * px, k,
+        title="Synthetic gilded tempera panel", medium="tempera", saturate_fraction=0.015,
         file_format="tiff16",
     )
 

@@ -77,6 +77,12 @@ def test_exposure_and_relief_knobs():
     assert np.degrees(np.arctan2(few.lights[-1, 0], few.lights[-1, 2])) == pytest.approx(30)
 
 
+
+@pytest.mark.parametrize("make", [synth.make_oil, synth.make_watercolour, synth.make_dome])
+def test_an_unknown_knob_is_refused_by_name(make):
+    with pytest.raises(TypeError, match=rf"^{make.__name__}\(\) got an unexpected keyword argument 'relif'$"):
+        make(8, 8, seed=0, relif=2.0)
+
 def test_watercolour_has_no_specular_and_no_saturation():
     wc = synth.make_watercolour(W, H, seed=0)
     assert np.all(wc.truth["ks"] == 0) and not wc.truth["saturated"].any()
