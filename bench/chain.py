@@ -25,7 +25,6 @@ The 100 MP size needs about 25 GB of temporary disk (photographs, ingest staging
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import shutil
@@ -34,7 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.scale import finish_time_memory_chart
+from bench.charts import finish_time_memory_chart, plot_commands, save_record, two_panels
 from bench.throughput import timed
 
 N_LIGHTS = 24
@@ -114,13 +113,12 @@ def run(out_dir, *, sizes_mp=SIZES_MP, keep_synth: Path | None = None) -> dict:
             entry["store_bytes"] = _tree_bytes(home / "captures")
             entry["asset_bytes"] = _tree_bytes(home / "assets")
             report["sizes"].append(entry)
-            _save(report, out_dir)
+            save_record(report, out_dir, "chain", summary, _chart)
             shutil.rmtree(home, ignore_errors=True)
             shutil.rmtree(out, ignore_errors=True)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    report["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    _save(report, out_dir)
+    save_record(report, out_dir, "chain", summary, _chart, finished=True)
     return report
 
 
@@ -151,26 +149,11 @@ def summary(report: dict) -> dict:
     return out
 
 
-def _save(report: dict, out_dir: Path) -> None:
-    report["summary"] = summary(report)
-    (out_dir / "chain.json").write_text(json.dumps(report, indent=2, default=float))
-    _chart(report, out_dir / "chain.png")
-
-
 def _chart(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (ax_t, ax_m) = two_panels((11, 4.2))
     sizes = report["sizes"]
     labels = list(dict.fromkeys(k for e in sizes for k in e["commands"]))
-    for label in labels:
-        pts = [(e["megapixels"], e["commands"][label]) for e in sizes if label in e["commands"]]
-        mp = [p[0] for p in pts]
-        ax_t.plot(mp, [r["seconds_per_mp"] for _, r in pts], "o-", label=label)
-        ax_m.plot(mp, [max([r["main_peak_mb"], *r["worker_peaks_mb"]]) for _, r in pts], "o-", label=label)
+    plot_commands(ax_t, ax_m, sizes, labels, lambda r: max([r["main_peak_mb"], *r["worker_peaks_mb"]]))
     finish_time_memory_chart(fig, ax_t, ax_m, report["rss_target_mb"], path,
                              f"{report['lights']}-light synthetic capture, ingest to publish, default "
                              f"settings, {report['cpus']} cores: each command in its own process",

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.charts import finish_time_memory_chart, plot_commands, save_record, two_panels
+
 N_LIGHTS = 24
 N_COMPONENTS = 8
 #: the memory target of every process (issue 13)
@@ -150,7 +152,7 @@ def run(out_dir, *, sizes_mp, fit_sizes_mp, ptm_max_mp: float = 4.0, tile: int =
             report["fit"].append(r)
             print(f"scale: fit {mp} MP: {r['wall_seconds']:.1f} s, main {r['main_peak_rss_mb']:.0f} MB, "
                   f"workers {[round(x) for x in r['worker_peak_rss_mb']]} MB", flush=True)
-            _save(report, out_dir)
+            save_record(report, out_dir, "scale", _summary, _chart)
             shutil.rmtree(home, ignore_errors=True)
         for mp in sizes_mp:
             H, W = size_for(mp)
@@ -168,11 +170,10 @@ def run(out_dir, *, sizes_mp, fit_sizes_mp, ptm_max_mp: float = 4.0, tile: int =
                 print(f"scale: {mp} MP {label}: {r['seconds']:.1f} s, peak {r['peak_rss_mb']:.0f} MB",
                       flush=True)
             report["consumers"].append(entry)
-            _save(report, out_dir)
+            save_record(report, out_dir, "scale", _summary, _chart)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    report["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    _save(report, out_dir)
+    save_record(report, out_dir, "scale", _summary, _chart, finished=True)
     return report
 
 
@@ -199,26 +200,11 @@ def _summary(report: dict) -> dict:
     return out
 
 
-def _save(report: dict, out_dir: Path) -> None:
-    report["summary"] = _summary(report)
-    (out_dir / "scale.json").write_text(json.dumps(report, indent=2, default=float))
-    _chart(report, out_dir / "scale.png")
-
-
 def _chart(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (ax_t, ax_m) = two_panels((11, 4.2))
     runs = report["consumers"]
     labels = sorted({k for e in runs for k in e["commands"]})
-    for label in labels:
-        pts = [(e["megapixels"], e["commands"][label]) for e in runs if label in e["commands"]]
-        mp = [p[0] for p in pts]
-        ax_t.plot(mp, [r["seconds_per_mp"] for _, r in pts], "o-", label=label)
-        ax_m.plot(mp, [r["peak_rss_mb"] for _, r in pts], "o-", label=label)
+    plot_commands(ax_t, ax_m, runs, labels, lambda r: r["peak_rss_mb"])
     if report["fit"]:
         mp = [f["megapixels"] for f in report["fit"]]
         ax_t.plot(mp, [f["seconds_per_mp"] for f in report["fit"]], "s--k", label="fit (2 workers)")
@@ -227,26 +213,6 @@ def _chart(report: dict, path: Path) -> None:
     finish_time_memory_chart(fig, ax_t, ax_m, report["rss_target_mb"], path,
                              f"{report['lights']}-light paper asset, {report['components']} components, "
                              f"{report['cpus']} cores: each command in its own process")
-
-
-def finish_time_memory_chart(fig, ax_t, ax_m, rss_target_mb: float, path: Path, title: str,
-                             memory_label: str = "peak RSS (MB)") -> None:
-    """Axes, target line, legends and title of a seconds-per-MP / peak-memory chart; saves it."""
-    import matplotlib.pyplot as plt
-
-    ax_m.axhline(rss_target_mb, color="r", lw=0.8, label="1.5 GB target")
-    for ax, ylabel in ((ax_t, "seconds per megapixel"), (ax_m, memory_label)):
-        ax.set_xscale("log")
-        ax.set_xlabel("megapixels")
-        ax.set_ylabel(ylabel)
-        ax.grid(True, which="both", alpha=0.3)
-    ax_m.set_ylim(0, max(rss_target_mb * 1.1, ax_m.get_ylim()[1]))
-    ax_t.legend(fontsize=7)
-    ax_m.legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def main(argv=None) -> int:
