@@ -232,6 +232,16 @@ print(json.dumps({{"pixels": int(stack.shape[0]), "seconds": dt, "pixels_per_s":
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def reset_catalog(home: Path) -> None:
+    """Remove the catalog, its assets and the work area from ``home``; the capture stores stay."""
+    for sub in ("assets", "work", "catalog.sqlite", "catalog.sqlite-wal", "catalog.sqlite-shm"):
+        p = home / sub
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
 def _pipeline_run(home: Path, n_workers: int, settings) -> dict:
     from distributed import Client, LocalCluster
 
@@ -239,12 +249,7 @@ def _pipeline_run(home: Path, n_workers: int, settings) -> dict:
     from workflow.pipeline import run_home
 
     # a fresh catalog and work area each time (the capture store is shared)
-    for sub in ("assets", "work", "catalog.sqlite", "catalog.sqlite-wal", "catalog.sqlite-shm"):
-        p = home / sub
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+    reset_catalog(home)
     cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
     client = Client(cluster)
@@ -339,14 +344,11 @@ def run(out_dir, quick: bool = False, sizes=None, tile: int = 256, keep: bool = 
 
 
 def _chart(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from bench.charts import save_figure, two_panels
 
     runs = report["runs"]
     labels = [f"{r['size']}$^2$" for r in runs]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    fig, (a, b) = two_panels((10, 4))
     x = np.arange(len(runs))
     a.bar(x - 0.25, [r["kernel"]["pixels_per_s"] for r in runs], 0.25, label="kernel, 1 thread")
     a.bar(x, [r["workers_1"]["pixels_per_s"] for r in runs], 0.25, label="pipeline, 1 worker")
@@ -363,9 +365,7 @@ def _chart(report: dict, path: Path) -> None:
     b.set_ylim(bottom=0)
     b.set_title("peak memory per worker vs image size")
     b.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv=None) -> int:

@@ -292,12 +292,9 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
 
 
 def _chart(rows, path: Path) -> None:
-    import matplotlib
+    from bench.charts import save_figure, two_panels
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, (a, b) = two_panels((10, 3.8))
     for model in dict.fromkeys(r["model"] for r in rows):
         for workers in (1, 2):
             rs = sorted((r for r in rows if r["model"] == model and r["workers"] == workers),
@@ -316,9 +313,7 @@ def _chart(rows, path: Path) -> None:
     for ax in (a, b):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv=None) -> int:
