@@ -32,7 +32,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.pipeline import N_LIGHTS, arc_directions, painting_fill, write_capture_store
+from bench.pipeline import N_LIGHTS, arc_directions, painting_fill, reset_catalog, write_capture_store
 
 
 @contextlib.contextmanager
@@ -59,20 +59,11 @@ def chunk_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file() and p.name != "zarr.json")
 
 
-def _reset_catalog(home: Path) -> None:
-    for sub in ("assets", "work", "catalog.sqlite", "catalog.sqlite-wal", "catalog.sqlite-shm"):
-        p = home / sub
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
-
-
 def _one_run(home: Path, settings) -> dict:
     from workflow.executors import SerialExecutor
     from workflow.pipeline import run_home
 
-    _reset_catalog(home)
+    reset_catalog(home)
     t0, c0 = time.perf_counter(), time.process_time()
     results = run_home(home, settings, SerialExecutor(), lambda stage, done, total: None)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
