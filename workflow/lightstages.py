@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from paintlight.errors import InputError
+from workflow.stages import resumable
 
 #: pixels of the sample used for validation (a subset of the run's sample: validation cost grows with it)
 VALIDATION_PIXELS = 6000
@@ -50,14 +51,14 @@ def read_display_tile(capture, tile) -> np.ndarray:
     return decode_raw(raw, capture.saturation, "linear", mask=False)[0]
 
 
+@resumable
 def observe_tile(job, tile):
-    """Stage 1 of the light-basis family: statistics and sample of a tile's display values."""
-    from workflow.stages import TilePartial, _load_partial, _save_partial, tile_statistics
+    """Stage 1 of the light-basis family: statistics and sample of a tile's display values.
 
-    reused = _load_partial(job, tile)
-    if reused is not None:
-        return reused
-    t0 = time.perf_counter()
+    A finished tile's stored partial is returned as it is (:func:`workflow.stages.resumable`).
+    """
+    from workflow.stages import TilePartial, tile_statistics
+
     cap = job.capture
     h, w = tile.shape
     K, C = cap.n_lights, cap.channels
@@ -65,13 +66,10 @@ def observe_tile(job, tile):
     tk = time.perf_counter()
     pca, sample = tile_statistics(job, tile, Y.reshape(h * w, K * C), display=Y)
     kernel_seconds = time.perf_counter() - tk
-    part = TilePartial(
-        pca=pca, sample=sample, n_tiles=1, n_fitted=1, n_reused=0, n_pixels=h * w, n_converged=h * w,
-        n_saturated=int(np.count_nonzero(Y >= 1.0)), n_shadowed=0,
-        kernel_seconds=kernel_seconds, tile_seconds=time.perf_counter() - t0,
+    return TilePartial(
+        pca=pca, sample=sample, n_fitted=1, n_pixels=h * w, n_converged=h * w,
+        n_saturated=int(np.count_nonzero(Y >= 1.0)), kernel_seconds=kernel_seconds,
     )
-    _save_partial(job, tile, part)
-    return part
 
 
 @dataclass(frozen=True)

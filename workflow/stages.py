@@ -19,11 +19,12 @@ the same for the reflectance model alone.
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -286,6 +287,29 @@ def _load_partial(job: TileJob, tile: Tile) -> TilePartial | None:
     return TilePartial(pca=pca, sample=sample, **counts, **seconds)
 
 
+def resumable(stage):
+    """Stage 1's resume rule around ``stage(job, tile) -> TilePartial`` (the decorated function).
+
+    The stored partial of a finished tile is returned as it is (a resumed run, or a task that
+    Dask re-runs after losing a worker); otherwise the stage runs, its ``tile_seconds`` is set
+    to the time it took, and the partial is stored (``.npz``, then the ``.done`` marker) before
+    it is returned. The wrapper keeps the stage's module and name, so executors pickle it by
+    reference as before.
+    """
+
+    @functools.wraps(stage)
+    def run(job: TileJob, tile: Tile) -> TilePartial:
+        reused = _load_partial(job, tile)
+        if reused is not None:
+            return reused
+        t0 = time.perf_counter()
+        part = replace(stage(job, tile), tile_seconds=time.perf_counter() - t0)
+        _save_partial(job, tile, part)
+        return part
+
+    return run
+
+
 # ------------------------------------------------------------------------------------ stage functions
 
 
@@ -313,11 +337,13 @@ def tile_statistics(job: TileJob, tile: Tile, X: np.ndarray, **sample_arrays: np
     return pca, sample
 
 
+@resumable
 def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     """Stage 1 for one tile (pure function of its inputs; idempotent; silent).
 
-    Returns the stored partial if the tile's ``.done`` marker exists (a resumed run, or a task
-    that Dask re-runs after losing a worker), otherwise fits the tile and writes its outputs.
+    Returns the stored partial if the tile's ``.done`` marker exists (:func:`resumable`: a
+    resumed run, or a task that Dask re-runs after losing a worker), otherwise fits the tile and
+    writes its outputs.
 
     Notes
     -----
@@ -326,12 +352,8 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     stored at ``job.settings.residual_dtype``; the PCA sums ``n, sum(x - a), sum (x - a)(x - a)^T``
     are over the stored values, ``x = r.reshape(P, K * C)``.
     """
-    reused = _load_partial(job, tile)
-    if reused is not None:
-        return reused
     import zarr
 
-    t0 = time.perf_counter()
     cap = job.capture
     h, w = tile.shape
     K, C = cap.n_lights, cap.channels
@@ -363,21 +385,16 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     X = res_stored.reshape(h * w, K * C).astype(np.float32)
     pca, sample = tile_statistics(job, tile, X, observed=stack, residual=X.reshape(-1, K, C))
     d = fit.diagnostics
-    part = TilePartial(
+    return TilePartial(
         pca=pca,
         sample=sample,
-        n_tiles=1,
         n_fitted=1,
-        n_reused=0,
         n_pixels=h * w,
         n_converged=int(np.count_nonzero(d["converged"])) if "converged" in d else h * w,
         n_saturated=int(np.count_nonzero(saturated)),
         n_shadowed=int(np.sum(d["n_shadowed"], dtype=np.int64)) if "n_shadowed" in d else 0,
         kernel_seconds=kernel_seconds,
-        tile_seconds=time.perf_counter() - t0,
     )
-    _save_partial(job, tile, part)
-    return part
 
 
 def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
