@@ -8,6 +8,7 @@ logged no console error and asked for nothing outside its bundle.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import shutil
@@ -90,6 +91,27 @@ class Page:
         self.ctx.close()
 
 
+@contextlib.contextmanager
+def opened(browser, url: str, allowed_prefix: str, viewport=(1100, 800)):
+    """The viewer at ``url`` as a :class:`Page`, closed after the block.
+
+    A block that ends normally has also checked what every test here promises: the page logged
+    no console error and asked for nothing outside ``allowed_prefix``.
+    """
+    pg = Page(browser, allowed_prefix, viewport).open(url)
+    try:
+        yield pg
+        assert not pg.errors, pg.errors
+        assert not pg.outside(), pg.outside()
+    finally:
+        pg.close()
+
+
+def opened_bundle(browser, folder: Path, **kw):
+    """:func:`opened` on a bundle folder's ``index.html`` from ``file://``, allowed only that folder."""
+    return opened(browser, (folder / "index.html").as_uri(), folder.as_uri() + "/", **kw)
+
+
 def publish(asset, tmp_path: Path, name="bundle", **kw) -> Path:
     out = tmp_path / name
     bundle.write_bundle(asset, out, asset_id=name, version=1, **kw)
@@ -135,18 +157,13 @@ def test_browser_render_matches_catalog_render(browser, tmp_path, case):
     pytest.importorskip("paintlight.models.paper")
     asset = make_asset(**CASES[case])
     out = publish(asset, tmp_path)
-    pg = Page(browser, out.as_uri() + "/").open((out / "index.html").as_uri())
-    try:
+    with opened_bundle(browser, out) as pg:
         rms = []
         for light in lights_for(asset):
             shot = show_1to1(pg, asset, light)
             rms.append(grey_rms(shot, expected(asset, light)))
         print(f"{case}: RMS vs render_display per light {[round(r, 3) for r in rms]}")
         assert max(rms) < 2.0, rms
-        assert not pg.errors, pg.errors
-        assert not pg.outside(), pg.outside()
-    finally:
-        pg.close()
 
 
 def test_view_toggles_show_the_maps(browser, tmp_path):
@@ -157,8 +174,7 @@ def test_view_toggles_show_the_maps(browser, tmp_path):
     asset = make_asset(M=0, seed=7)
     H, W = asset.shape
     out = publish(asset, tmp_path)
-    pg = Page(browser, out.as_uri() + "/").open((out / "index.html").as_uri())
-    try:
+    with opened_bundle(browser, out) as pg:
         diffuse = show_1to1(pg, asset, (0.3, 0.2, 0.93), "diffuse")
         assert grey_rms(diffuse, to_uint8(encode(asset.params["kd"], "srgb"))) < 1.0
         normals = show_1to1(pg, asset, (0.3, 0.2, 0.93), "normals")
@@ -172,9 +188,6 @@ def test_view_toggles_show_the_maps(browser, tmp_path):
         # the toggles really change the picture
         relit = show_1to1(pg, asset, light, "relit")
         assert grey_rms(relit, shot) > 5 and grey_rms(relit, diffuse) > 5
-        assert not pg.errors, pg.errors
-    finally:
-        pg.close()
 
 
 @pytest.mark.parametrize("rig", ["dome", "arc"])
@@ -182,8 +195,7 @@ def test_js_basis_weights_equal_render_basis_weights(browser, tmp_path, rig):
     render = pytest.importorskip("paintlight.render")
     asset = make_asset(H=8, W=8, rig=rig)
     out = publish(asset, tmp_path)
-    pg = Page(browser, out.as_uri() + "/").open((out / "index.html").as_uri())
-    try:
+    with opened_bundle(browser, out) as pg:
         rng = np.random.default_rng(11)
         lights = rng.standard_normal((60, 3))
         lights[:, 2] = np.abs(lights[:, 2]) + 0.05
@@ -197,8 +209,6 @@ def test_js_basis_weights_equal_render_basis_weights(browser, tmp_path, rig):
             if err > worst:
                 worst, at = err, (light, js, py)
         assert worst < 1e-9, at
-    finally:
-        pg.close()
 
 
 def test_large_painting_loads_only_visible_tiles(browser, tmp_path):
@@ -210,8 +220,7 @@ def test_large_painting_loads_only_visible_tiles(browser, tmp_path):
     man = bundle.read_manifest(out)
     total = sum(lv["rows"] * lv["cols"] for lv in man["levels"])
     assert len(man["levels"]) == 5 and total == 108 + 30 + 9 + 4 + 1
-    pg = Page(browser, out.as_uri() + "/", viewport=(700, 500)).open((out / "index.html").as_uri())
-    try:
+    with opened_bundle(browser, out, viewport=(700, 500)) as pg:
         pg.page.evaluate("paintlightViewer.setCanvasSize(400, 300)")
         pg.page.evaluate("paintlightViewer.fit()")
         pg.page.evaluate("paintlightViewer.ready()")
@@ -229,10 +238,6 @@ def test_large_painting_loads_only_visible_tiles(browser, tmp_path):
         shot = pg.screenshot()
         ref = expected(asset, pg.page.evaluate("paintlightViewer.getLight()"))[:300, :400]
         assert grey_rms(shot, ref) < 2.0
-        assert not pg.errors, pg.errors
-        assert not pg.outside(), pg.outside()
-    finally:
-        pg.close()
 
 
 def test_served_bundle_over_http_stays_inside_its_folder(browser, tmp_path):
@@ -244,16 +249,11 @@ def test_served_bundle_over_http_stays_inside_its_folder(browser, tmp_path):
     publish(asset, root, name="oil")
     server, base = serve_in_thread(root)
     try:
-        pg = Page(browser, base + "/oil/").open(base + "/oil/")
-        try:
+        with opened(browser, base + "/oil/", base + "/oil/") as pg:
             light = (0.35, 0.2, 0.91)
             rms = grey_rms(show_1to1(pg, asset, light), expected(asset, light))
             assert rms < 2.0
-            assert not pg.errors, pg.errors
-            assert not pg.outside(), pg.outside()
             assert any(u.endswith("/oil/tiles/0/0_0.js") for u in pg.requests)
-        finally:
-            pg.close()
     finally:
         server.shutdown()
         server.server_close()
@@ -267,13 +267,9 @@ def test_bundle_opens_when_copied_elsewhere(browser, tmp_path):
     moved = tmp_path / "b" / "copy"
     shutil.copytree(out, moved)
     shutil.rmtree(out)
-    pg = Page(browser, moved.as_uri() + "/").open((moved / "index.html").as_uri())
-    try:
+    with opened_bundle(browser, moved) as pg:
         light = (0.0, 0.0, 1.0)
         assert grey_rms(show_1to1(pg, asset, light), expected(asset, light)) < 2.0
-        assert not pg.errors and not pg.outside()
-    finally:
-        pg.close()
 
 
 def test_published_from_the_catalog_matches_catalog_render_png(browser, tmp_path):
@@ -288,8 +284,7 @@ def test_published_from_the_catalog_matches_catalog_render_png(browser, tmp_path
     asset = make_asset(H=36, W=52, rig="arc", light_kind="positions", M=3, seed=12)
     runner = CliRunner()
     out = publish_via_catalog(home, asset, runner)
-    pg = Page(browser, out.as_uri() + "/").open((out / "index.html").as_uri())
-    try:
+    with opened_bundle(browser, out) as pg:
         for light in [(250.0, 0.0, 545.0), (-80.0, 10.0, 590.0)]:
             png = tmp_path / "r.png"
             r = runner.invoke(main, ["render", "oil", "--light", ",".join(map(str, light)), "-o", str(png),
@@ -299,6 +294,3 @@ def test_published_from_the_catalog_matches_catalog_render_png(browser, tmp_path
             rms = grey_rms(show_1to1(pg, asset, light), ref)
             print(f"catalog render PNG vs browser at {light}: RMS {rms:.3f}")
             assert rms < 2.0
-        assert not pg.errors and not pg.outside()
-    finally:
-        pg.close()

@@ -18,8 +18,8 @@ from click.testing import CliRunner
 
 from catalog import bundle
 from paintlight.errors import InputError
-from tests.test_web import Page, show_1to1
 from tests.test_web import browser as browser  # noqa: F401  (the module's chromium fixture)
+from tests.test_web import opened_bundle, show_1to1
 from tests.test_web_helpers import decoded_asset, grey_rms, read_level
 
 TILE = 16  # a 40 x 32 painting gives three levels: (32, 40), (16, 20), (8, 10)
@@ -238,10 +238,6 @@ def test_bad_light_model_is_refused_and_nothing_is_written(homes, tmp_path):
 # ----------------------------------------------------------------------------- in the browser
 
 
-def _open(browser, out: Path) -> Page:  # noqa: F811
-    return Page(browser, out.as_uri() + "/").open((out / "index.html").as_uri())
-
-
 @pytest.mark.browser
 @pytest.mark.parametrize("case", [
     pytest.param("dome-auto", marks=pytest.mark.slow), "dome-rbf", "dome-hsh3", "dome-rbf-16bit",
@@ -251,8 +247,7 @@ def test_browser_light_basis_matches_catalog_render(browser, homes, tmp_path, ca
     home, aid = homes(case)
     asset = load(home, aid)
     out = publish_cli(home, aid, tile=512)
-    pg = _open(browser, out)
-    try:
+    with opened_bundle(browser, out) as pg:
         rms = []
         for i, light in enumerate(between_lights(asset)):
             ref = render_cli(home, aid, light, tmp_path / f"r{i}.png")
@@ -268,10 +263,6 @@ def test_browser_light_basis_matches_catalog_render(browser, homes, tmp_path, ca
         disabled = pg.page.evaluate(
             "[...document.querySelectorAll('#modes input')].filter(i => i.disabled).map(i => i.value)")
         assert sorted(disabled) == ["diffuse", "normals", "specular"]
-        assert not pg.errors, pg.errors
-        assert not pg.outside(), pg.outside()
-    finally:
-        pg.close()
 
 
 @pytest.mark.browser
@@ -288,8 +279,7 @@ def test_browser_coarse_level_matches_render_of_the_box_mean(browser, homes, tmp
     h, w = man["levels"][1]["height"], man["levels"][1]["width"]
     b = read_level(out, man, 1)
     coarse = replace(asset, params={"planes": np.ascontiguousarray(b.astype(np.uint8))})
-    pg = _open(browser, out)
-    try:
+    with opened_bundle(browser, out) as pg:
         light = between_lights(asset)[0]
         H, W = asset.shape
         pg.show(light, size=(w, h), view=(0.5, W / 2, H / 2))
@@ -297,9 +287,6 @@ def test_browser_coarse_level_matches_render_of_the_box_mean(browser, homes, tmp
         shot = pg.screenshot()
         rms = grey_rms(shot, render_display(coarse, light))
         assert rms < 2.0, rms
-        assert not pg.errors, pg.errors
-    finally:
-        pg.close()
 
 
 def _basis_descriptions() -> list[dict]:
@@ -325,8 +312,7 @@ def test_js_light_bases_equal_python(browser, homes, tmp_path):  # noqa: F811
     L = rng.standard_normal((40, 3))
     L[:, 2] = np.abs(L[:, 2]) + 0.02
     L = np.vstack([L / np.linalg.norm(L, axis=1, keepdims=True), [[0, 0, 1], [1, 0, 0], [0.6, -0.8, 0.0]]])
-    pg = _open(browser, out)
-    try:
+    with opened_bundle(browser, out) as pg:
         for d in _basis_descriptions():
             js = np.asarray(pg.page.evaluate("([b, l]) => paintlightViewer.lightBasisValues(b, l)",
                                              [d, L.tolist()]))
@@ -345,6 +331,3 @@ def test_js_light_bases_equal_python(browser, homes, tmp_path):  # noqa: F811
             np.testing.assert_allclose(np.float32(mean), m_py[0], rtol=1e-6, atol=1e-7)
             np.testing.assert_allclose(np.float32(comps).reshape(rep.n_planes, -1), c_py[:, 0],
                                        rtol=1e-6, atol=1e-7)
-        assert not pg.errors, pg.errors
-    finally:
-        pg.close()
