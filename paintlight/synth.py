@@ -524,19 +524,25 @@ def _knobs(maker: str, given: dict, **defaults) -> _Knobs:
 
 
 def _lit_painting(
-    cid, seed, truth, lights, light_kind, width_mm, height_mm, knobs: _Knobs, *, title, medium,
-    saturate_fraction, file_format,
+    cid, seed, knobs: _Knobs, kd, ks, shin, hgt, px, lights, light_kind, width_mm, *, gild_tag, title,
+    medium, saturate_fraction, file_format,
 ) -> SynthCapture:
-    """Render ``truth`` at ``lights`` (with cast shadows) and finish it as capture ``cid``.
+    """Gild, light and finish a painting's maps as capture ``cid``: the end every painting shares.
 
-    ``knobs`` gives the lobe and roughness of the rendering and :func:`_finish`'s exposure and
-    noise; ``saturate_fraction`` and ``file_format`` go to :func:`_finish`.
+    ``kd``, ``ks`` (H, W, 3), ``shin`` (H, W) and the height field ``hgt`` (mm, at ``px`` mm per
+    pixel) are the painting before gilding: :func:`_gild` covers ``knobs.metallic`` of it in gold
+    leaf (its random field drawn from ``_rng(seed, gild_tag)``), in place. The truth (``kd``
+    clipped to [0, 1]) is rendered at ``lights`` with cast shadows, ``knobs``' specular lobe and
+    diffuse roughness, then finished by :func:`_finish` (exposure, noise, clipping).
     """
+    H, W = hgt.shape
+    _gild(_rng(seed, gild_tag), kd, ks, shin, knobs.metallic, H, W)
+    truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
     truth.update(specular=str(knobs.specular), diffuse_roughness=float(knobs.diffuse_roughness))
     clean, shad = render_truth(truth, lights, light_kind=light_kind, return_shadow=True)
     meta = {"title": title, "artist": "paintlight.synth", "year": 2026, "medium": medium}
     return _finish(
-        cid, seed, clean, shad, truth, lights, light_kind, width_mm, height_mm, metadata=meta,
+        cid, seed, clean, shad, truth, lights, light_kind, width_mm, H * px, metadata=meta,
         saturate_fraction=saturate_fraction, exposure=knobs.exposure, noise=knobs.noise,
         file_format=file_format,
     )
@@ -627,11 +633,9 @@ def make_oil(width=384, height=288, seed=0, **knobs) -> SynthCapture:
     ksg = np.where(gloss < 0.3, 0.0, 0.05 + 0.25 * (gloss - 0.3) / 0.7).astype(np.float32)
     ks = np.repeat(ksg[..., None], 3, axis=-1)
     shin = (20.0 + 180.0 * _lowfreq(_rng(seed, 6), H, W, 4)).astype(np.float32)
-    _gild(_rng(seed, 7), kd, ks, shin, k.metallic, H, W)
-    truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
     lights = arc_positions(k.n_lights, k.spread_deg, 1000.0)
     return _lit_painting(
-        "oil", seed, truth, lights, "positions", width_mm, H * px, k,
+        "oil", seed, k, kd, ks, shin, hgt, px, lights, "positions", width_mm, gild_tag=7,
         title="Synthetic oil study with impasto", medium="oil", saturate_fraction=0.02, file_format="png8",
     )
 
@@ -666,11 +670,9 @@ def make_watercolour(width=384, height=288, seed=0, **knobs) -> SynthCapture:
     hgt = hgt.astype(np.float32)
     ks = np.zeros((H, W, 3), np.float32)
     shin = np.ones((H, W), np.float32)
-    _gild(_rng(seed, 22), kd, ks, shin, k.metallic, H, W)
-    truth = _truth(kd, ks, shin, hgt, px)
     lights = dome_positions(k.n_lights, k.spread_deg, 900.0, n_rings=3)
     return _lit_painting(
-        "watercolour", seed, truth, lights, "positions", width_mm, H * px, k,
+        "watercolour", seed, k, kd, ks, shin, hgt, px, lights, "positions", width_mm, gild_tag=22,
         title="Synthetic watercolour washes", medium="watercolour",
         saturate_fraction=0.0 if k.metallic <= 0 else 0.01, file_format="jpeg",
     )
@@ -711,11 +713,9 @@ def make_dome(width=384, height=288, seed=0, **knobs) -> SynthCapture:
     ksg = (0.03 + 0.07 * _lowfreq(_rng(seed, 33), H, W, 5)).astype(np.float32)
     ks = np.repeat(ksg[..., None], 3, axis=-1)
     shin = (10.0 + 30.0 * _lowfreq(_rng(seed, 34), H, W, 4)).astype(np.float32)
-    _gild(_rng(seed, 35), kd, ks, shin, k.metallic, H, W)
-    truth = _truth(np.clip(kd, 0, 1), ks, shin, hgt, px)
     lights = dome_directions(k.n_lights, k.spread_deg, 4)
     return _lit_painting(
-        "dome", seed, truth, lights, "directions", width_mm, H * px, k,
+        "dome", seed, k, kd, ks, shin, hgt, px, lights, "directions", width_mm, gild_tag=35,
         title="Synthetic gilded tempera panel", medium="tempera", saturate_fraction=0.015,
         file_format="tiff16",
     )
