@@ -126,43 +126,32 @@ def test_toml_all_keys_parse():
     assert parse_capture_toml("") == {}
 
 
-#: per file name: its parser, and (text, line, fragment of the message) of bad inputs
-SYNTAX_ERRORS = {
-    "x.lp": (
-        parse_lp_text,
-        [
-            ("", 1, "empty light file"),
-            ("forty\na.jpg 0 0 1\n", 1, "number of lights"),
-            ("1 2\na.jpg 0 0 1\n", 1, "number of lights"),
-            ("1\na.jpg 0 1\n", 2, "expected '<image file> x y z'"),
-        ],
-    ),
-    "capture.toml": (
-        parse_capture_toml,
-        [
-            ('title = "x"\ntitel = "y"\n', 2, "unknown key 'titel'"),
-            ('title = "x"\n\nwidth_mm = "400"\n', 3, "width_mm must be a positive number"),
-            ("width_mm = -4\n", 1, "width_mm must be a positive number"),
-            ("saturation = true\n", 1, "saturation must be a positive number"),
-            ('lights = "dome"\n', 1, 'lights must be "directions" or "positions"'),
-            ("camera_mm = [0, 1]\n", 1, "camera_mm must be a list of three numbers"),
-            ('colorspace = "adobe"\n', 1, "colorspace must be"),
-            ("year = 1850.5\n", 1, "year must be an integer or a string"),
-            ("[extra]\nx = 1\n", 1, "unknown key 'extra'"),
-            ("title = \n", 1, "not valid TOML"),
-        ],
-    ),
-}
+#: the parser of each file the syntax-error cases name
+PARSERS = {"x.lp": parse_lp_text, "capture.toml": parse_capture_toml}
 
 
 @pytest.mark.parametrize(
     "path, text, line, fragment",
-    [(path, *case) for path, (_, cases) in SYNTAX_ERRORS.items() for case in cases],
+    [
+        ("x.lp", "", 1, "empty light file"),
+        ("x.lp", "forty\na.jpg 0 0 1\n", 1, "number of lights"),
+        ("x.lp", "1 2\na.jpg 0 0 1\n", 1, "number of lights"),
+        ("x.lp", "1\na.jpg 0 1\n", 2, "expected '<image file> x y z'"),
+        ("capture.toml", 'title = "x"\ntitel = "y"\n', 2, "unknown key 'titel'"),
+        ("capture.toml", 'title = "x"\n\nwidth_mm = "400"\n', 3, "width_mm must be a positive number"),
+        ("capture.toml", "width_mm = -4\n", 1, "width_mm must be a positive number"),
+        ("capture.toml", "saturation = true\n", 1, "saturation must be a positive number"),
+        ("capture.toml", 'lights = "dome"\n', 1, 'lights must be "directions" or "positions"'),
+        ("capture.toml", "camera_mm = [0, 1]\n", 1, "camera_mm must be a list of three numbers"),
+        ("capture.toml", 'colorspace = "adobe"\n', 1, "colorspace must be"),
+        ("capture.toml", "year = 1850.5\n", 1, "year must be an integer or a string"),
+        ("capture.toml", "[extra]\nx = 1\n", 1, "unknown key 'extra'"),
+        ("capture.toml", "title = \n", 1, "not valid TOML"),
+    ],
 )
 def test_syntax_errors_name_file_line_and_what(path, text, line, fragment):
-    parse = SYNTAX_ERRORS[path][0]
     with pytest.raises(InputError) as e:
-        parse(text, path)
+        PARSERS[path](text, path)
     assert fragment in e.value.message and e.value.line == line and e.value.path == path
 
 
