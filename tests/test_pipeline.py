@@ -346,6 +346,32 @@ def test_kill_9_of_workflow_then_rerun_reuses_tiles_and_publishes_once(tmp_path)
     assert_same_asset(load(home)[0], load(ref)[0])
 
 
+@pytest.mark.parametrize("model", ["paper", "rbf"])
+def test_a_finished_tile_is_read_back_not_fitted_again(tmp_path, dome, model):
+    """Stage 1 of either family (``workflow.stages.resumable``): a tile with a marker is reused as stored."""
+    from workflow.lightstages import observe_tile
+    from workflow.pipeline import find_captures
+    from workflow.plan import make_plan, prepare_work
+    from workflow.stages import fit_tile
+
+    home = make_home(tmp_path / "home", dome)
+    settings = Settings(model=model, components=2)
+    plan = make_plan(find_captures(home)[0], settings, home)
+    job = plan.job
+    prepare_work({"capture": job.capture, "settings": settings, "tile_size": job.tile_size,
+                  "param_shapes": job.param_shapes, "param_dtypes": job.param_dtypes}, Path(job.work_url))
+    stage = observe_tile if settings.light_family else fit_tile
+    tile = plan.tiles[-1]  # the ragged corner: 6 x 13 pixels
+    first = stage(job, tile)
+    assert (first.n_fitted, first.n_reused, first.n_pixels) == (1, 0, 6 * 13) and first.tile_seconds > 0
+    assert len(list(Path(job.tiles_dir).glob("*.done"))) == 1
+    again = stage(job, tile)
+    assert (again.n_fitted, again.n_reused, again.n_pixels) == (0, 1, 6 * 13)
+    assert again.tile_seconds == first.tile_seconds and again.kernel_seconds == first.kernel_seconds
+    for name, v in first.pca.to_arrays().items():
+        np.testing.assert_array_equal(again.pca.to_arrays()[name], v)
+
+
 # ------------------------------------------------------------------------------ progress and errors
 
 
