@@ -39,6 +39,14 @@ from paintlight._kernel_params import KS_MAX
 LN2_HI = 6.93147180369123816490e-01
 LN2_LO = 1.90821492927058770002e-10
 
+#: the fields of ``fit_fused``'s configuration record ``cfg``, in order (``_fused_range`` and its
+#: helpers index it by position: numba compiles a tuple's constant indices away)
+CONFIG_FIELDS = (
+    "half", "m", "ux", "uy", "do_lobe", "do_diffuse", "censor", "n_grid", "chain", "segment",
+    "max_slope", "lo", "hi", "iters_naive", "iters_censored", "tol", "ptol", "mss", "mls", "n_split",
+    "second", "fraction", "floor", "max_flag_l", "max_flag_d", "rank_lo", "rank_hi",
+)
+
 # fast-math without the no-NaN / no-inf assumptions (the finiteness guards must stay)
 _FM = {"reassoc", "contract", "arcp", "nsz", "afn"}
 
@@ -699,6 +707,14 @@ def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floo
     on its first ``K`` lights (the buffers may be padded).
 
     Returns the number of flagged samples; ``sh`` holds the flags, ``N0`` the normal."""
+    _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, gs, use, N0)
+    return _cast_shadows(K, satk, Lx, Ly, Lz, fraction, floor, g, gs, use, sh, N0)
+
+
+@njit(cache=True, fastmath=_FM)
+def _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, gs, use, N0):
+    """``N0`` by unclamped Lambert least squares on the grey values ``g`` of the middle ranks
+    (``rank_lo`` to ``rank_hi``), unsaturated; ``use`` flags the samples it used."""
     C = y.shape[0]
     for k in range(K):
         acc = 0.0
@@ -799,7 +815,12 @@ def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floo
     N0[0] = nx / nn
     N0[1] = ny / nn
     N0[2] = nz / nn
-    # cast shadows: much darker than the diffuse prediction of N0
+
+
+@njit(cache=True, fastmath=_FM)
+def _cast_shadows(K, satk, Lx, Ly, Lz, fraction, floor, g, gs, use, sh, N0):
+    """Cast-shadow flags ``sh``: unsaturated samples much darker than the diffuse prediction
+    of ``N0`` (albedo fitted on the ``use`` samples). Returns their number."""
     Sdd = 0.0
     Sdg = 0.0
     for k in range(K):
@@ -820,320 +841,297 @@ def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floo
     return n_sh
 
 @njit(cache=True, fastmath=_FM)
-def _fused_range(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims):
-    """Pixels ``p0 .. p1`` of ``fit_fused`` (its loop body, in a plain function: numba
-    compiles a ``prange`` body as a parallel gufunc, which vectorises this code much worse)."""
-    (
-        half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi,
-        iters_naive, iters_censored, tol, ptol, mss, mls, n_split, second, fraction, floor,
-        max_flag_l, max_flag_d, rank_lo, rank_hi,
-    ) = cfg
-    (
-        th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter,
-    ) = outs
-    P, K, C, Ml, per_L, per_V, nseg, Kp = dims
+def _scratch(K, Kp, C, m, nseg):
+    """The buffers one ``_fused_range`` call shares between its pixels, grouped as its helpers
+    take them: ``pix`` (the pixel's samples, weights and geometry), ``buf`` (LM scratch),
+    ``grid`` arrays (the coarse search), ``fit`` (prepare, start and colour vectors)."""
+    Ml = m + 1
+    nFx = 2 * m + 3
     # lights padded to a multiple of 16 with zero weight: the vectorised loops over
     # lights then have no scalar remainder (43 lights would leave 11 of 43 scalar)
-    y = np.zeros((C, Kp))
-    wy = np.zeros((C, Kp))
-    sb = np.zeros((C, K), dtype=np.bool_)
-    satk = np.zeros(K, dtype=np.bool_)
     Lx = np.zeros(Kp)
     Ly = np.zeros(Kp)
     Lz = np.zeros(Kp)
     Xx = np.zeros(Kp)
     Xy = np.zeros(Kp)
     Xz = np.zeros(Kp)
-    g = np.zeros(K)
-    gs = np.zeros(K)
-    use = np.zeros(K, dtype=np.bool_)
-    sh = np.zeros(K, dtype=np.bool_)
-    wsh = np.zeros(Kp)
-    N0 = np.zeros(3)
-    cands = np.zeros((max(nseg, 1), 3))
-    d = np.zeros(Kp)
-    s = np.zeros(Kp)
-    h = np.zeros(Kp)
-    wd = np.zeros(Kp)
-    Rdc = np.zeros(C)
-    Rsc = np.zeros(C)
-    a = np.zeros(C)
-    b = np.zeros(C)
-    ab = np.zeros(C)
-    bbv = np.zeros(C)
-    a2 = np.zeros(C)
-    b2 = np.zeros(C)
-    th = np.zeros(Ml)
-    thb = np.zeros(Ml)
-    th2 = np.zeros(Ml)
-    t0 = np.zeros(Ml)
-    t1 = np.zeros(Ml)
-    cnt = np.zeros(1, dtype=np.int64)
-    nFx = 2 * m + 3
-    Fa = np.zeros((nFx, Kp))
-    Fn = np.zeros((nFx, Kp))
-    G = np.zeros((nFx, nFx))
-    Gn = np.zeros((nFx, nFx))
-    R = np.zeros((C, nFx))
-    Rn = np.zeros((C, nFx))
-    an = np.zeros(C)
-    bn = np.zeros(C)
-    thn = np.zeros(Ml)
-    step = np.zeros(Ml)
-    S = np.zeros((Ml, Ml))
-    T = np.zeros((nFx, Ml))
-    GT = np.zeros((nFx, Ml))
-    rr = np.zeros(nFx)
-    Gc = np.zeros((nFx, nFx))
-    S0 = np.zeros((Ml, Ml))
-    wb = np.zeros((6, Kp))
-    wi = np.zeros(Kp, dtype=np.int64)
-    g0 = np.zeros(Ml)
-    sc = np.zeros(C * K, dtype=np.int64)
-    sk = np.zeros(C * K, dtype=np.int64)
-    drop = np.zeros(C * K, dtype=np.bool_)
-    dropb = np.zeros(C * K, dtype=np.bool_)
-    dn = np.zeros(C * K, dtype=np.bool_)
-    dtr = np.zeros(C * K, dtype=np.bool_)
     for k in range(K, Kp):
         Lz[k] = 1.0
         Xz[k] = 1.0
-    # what every LM run of this range shares: the pixel's arrays (filled per pixel), the buffers
-    # and the geometry / stopping settings
-    pix = (y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk)
-    buf = (drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T, GT, rr, Gc, S0, g0, wb, wi, cnt)
-    geo = (m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls)
-    grid = (n_grid, chain, n_split, d, s, h, wd, Rdc, Rsc)
-    for p in range(p0, p1):
-        q = p if per_L else 0
-        qv = p if per_V else 0
-        ns = 0
+    sc = np.zeros(C * K, dtype=np.int64)
+    sk = np.zeros(C * K, dtype=np.int64)
+    pix = (np.zeros((C, Kp)), np.zeros(Kp), np.zeros((C, Kp)), Lx, Ly, Lz, Xx, Xy, Xz, sc, sk)
+    buf = (
+        np.zeros(C * K, dtype=np.bool_), np.zeros(C * K, dtype=np.bool_), np.zeros(C * K, dtype=np.bool_),
+        np.zeros((nFx, Kp)), np.zeros((nFx, Kp)), np.zeros((nFx, nFx)), np.zeros((C, nFx)),
+        np.zeros((nFx, nFx)), np.zeros((C, nFx)), np.zeros(C), np.zeros(C), np.zeros(Ml), np.zeros(Ml),
+        np.zeros((Ml, Ml)), np.zeros((nFx, Ml)), np.zeros((nFx, Ml)), np.zeros(nFx), np.zeros((nFx, nFx)),
+        np.zeros((Ml, Ml)), np.zeros(Ml), np.zeros((6, Kp)), np.zeros(Kp, dtype=np.int64),
+        np.zeros(1, dtype=np.int64),
+    )
+    grid = (np.zeros(Kp), np.zeros(Kp), np.zeros(Kp), np.zeros(Kp), np.zeros(C), np.zeros(C))
+    fit = (
+        np.zeros((C, K), dtype=np.bool_), np.zeros(K, dtype=np.bool_), np.zeros(K), np.zeros(K),
+        np.zeros(K, dtype=np.bool_), np.zeros(K, dtype=np.bool_), np.zeros(3), np.zeros((max(nseg, 1), 3)),
+        np.zeros(Ml), np.zeros(Ml), np.zeros(Ml), np.zeros(Ml), np.zeros(Ml),
+        np.zeros(C), np.zeros(C), np.zeros(C), np.zeros(C), np.zeros(C), np.zeros(C),
+        np.zeros(C * K, dtype=np.bool_),
+    )
+    return pix, buf, grid, fit
+
+
+@njit(cache=True, fastmath=_FM)
+def _load_pixel(p, stack, satm, Lall, Vall, half, per_L, per_V, pix, sb, satk):
+    """Pixel ``p``'s samples, light and lobe vectors into ``pix`` (float64, lights padded) and
+    its saturation flags into ``sb`` (C, K) and ``satk`` (K, any channel). Returns the number of
+    lights with a saturated channel and the number ``nss`` of saturated samples, listed in
+    ``pix``'s ``sc``, ``sk`` (channel, light): the only samples the censoring can take out."""
+    y = pix[0]
+    Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = pix[3:]
+    K, C = stack.shape[1], stack.shape[2]
+    q = p if per_L else 0
+    qv = p if per_V else 0
+    ns = 0
+    for k in range(K):
+        lx = np.float64(Lall[q, k, 0])
+        ly = np.float64(Lall[q, k, 1])
+        lz = np.float64(Lall[q, k, 2])
+        Lx[k] = lx
+        Ly[k] = ly
+        Lz[k] = lz
+        if half:
+            hx = lx + Vall[qv, 0]
+            hy = ly + Vall[qv, 1]
+            hz = lz + Vall[qv, 2]
+            hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+            if hn > 1e-6:
+                Xx[k] = hx / hn
+                Xy[k] = hy / hn
+                Xz[k] = hz / hn
+            else:  # L = -V: no half vector (see paper.lobe_vectors)
+                Xx[k] = 0.0
+                Xy[k] = 0.0
+                Xz[k] = 1.0
+        else:
+            Xx[k] = lx
+            Xy[k] = ly
+            Xz[k] = lz
+        anys = False
+        for c in range(C):
+            y[c, k] = stack[p, k, c]
+            sv = satm[p, k, c]
+            sb[c, k] = sv
+            anys = anys or sv
+        satk[k] = anys
+        if anys:
+            ns += 1
+    nss = 0
+    if ns > 0:
         for k in range(K):
-            lx = np.float64(Lall[q, k, 0])
-            ly = np.float64(Lall[q, k, 1])
-            lz = np.float64(Lall[q, k, 2])
-            Lx[k] = lx
-            Ly[k] = ly
-            Lz[k] = lz
-            if half:
-                hx = lx + Vall[qv, 0]
-                hy = ly + Vall[qv, 1]
-                hz = lz + Vall[qv, 2]
-                hn = np.sqrt(hx * hx + hy * hy + hz * hz)
-                if hn > 1e-6:
-                    Xx[k] = hx / hn
-                    Xy[k] = hy / hn
-                    Xz[k] = hz / hn
-                else:  # L = -V: no half vector (see paper.lobe_vectors)
-                    Xx[k] = 0.0
-                    Xy[k] = 0.0
-                    Xz[k] = 1.0
-            else:
-                Xx[k] = lx
-                Xy[k] = ly
-                Xz[k] = lz
-            anys = False
             for c in range(C):
-                y[c, k] = stack[p, k, c]
-                sv = satm[p, k, c]
-                sb[c, k] = sv
-                anys = anys or sv
-            satk[k] = anys
-            if anys:
-                ns += 1
+                if sb[c, k]:
+                    sc[nss] = c
+                    sk[nss] = k
+                    nss += 1
+    return ns, nss
+
+
+@njit(cache=True, fastmath=_FM)
+def _shadow_weights(K, sh, keep, pix):
+    """Shadow weights ``wsh`` (0 on the kept cast-shadow flags), ``wy = wsh y``; returns the
+    number of weighted-out samples and ``Syy = sum wsh y^2``."""
+    y, wsh, wy = pix[0], pix[1], pix[2]
+    nfl = 0
+    for k in range(K):
+        if keep and sh[k]:
+            wsh[k] = 0.0
+            nfl += 1
+        else:
+            wsh[k] = 1.0
+    Syy = 0.0
+    for c in range(y.shape[0]):
+        for k in range(K):
+            wy[c, k] = wsh[k] * y[c, k]
+            Syy += wy[c, k] * y[c, k]
+    return nfl, Syy
+
+
+@njit(cache=True, fastmath=_FM)
+def _lobe_candidates(K, N0, segment, pix, cands):
+    """The coarse search's candidate normals: ``segment`` points from ``N0`` towards the peak
+    normal (the lobe's peak on the brightest unshadowed sample). Returns their number."""
+    y, wsh, Xx, Xy, Xz = pix[0], pix[1], pix[6], pix[7], pix[8]
+    kmax = 0
+    gmax = -1e300
+    for k in range(K):
+        acc = 0.0
+        for c in range(y.shape[0]):
+            acc += y[c, k] * wsh[k]
+        if acc > gmax:
+            gmax = acc
+            kmax = k
+    px = Xx[kmax]
+    py = Xy[kmax]
+    pz = Xz[kmax]
+    pn = max(np.sqrt(px * px + py * py + pz * pz), 1e-12)
+    px /= pn
+    py /= pn
+    pz /= pn
+    for i in range(segment.shape[0]):
+        f = segment[i]
+        cx = (1.0 - f) * N0[0] + f * px
+        cy = (1.0 - f) * N0[1] + f * py
+        cz = (1.0 - f) * N0[2] + f * pz
+        cn = max(np.sqrt(cx * cx + cy * cy + cz * cz), 1e-12)
+        cands[i, 0] = cx / cn
+        cands[i, 1] = cy / cn
+        cands[i, 2] = cz / cn
+    return segment.shape[0]
+
+
+@njit(cache=True, fastmath=_FM)
+def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
+    """Stage 1 of one fit: coarse search, LM, and the second start from the best node of the
+    other shininess region where that node is competitive. ``th``, ``a``, ``b`` out (the start
+    vectors of ``fit``); returns (cost, converged)."""
+    m, max_slope, lo, hi = cfg[1], cfg[10], cfg[11], cfg[12]
+    iters, second = cfg[13], cfg[20]
+    th, thb, th2, t0, t1, a, b = fit[8:15]
+    a2, b2 = fit[17], fit[18]
+    M = m + 1 if use_lobe else m
+    thv = th[:M]
+    th2v = th2[:M]
+    best, alt = _grid_fast(cands, ncand, use_lobe, Syy, thv, t0[:M], t1[:M], thb[:M], th2v, pix, geo, grid)
+    for j in range(M):
+        thv[j] = thb[j]
+    _clip(thv, m, use_lobe, max_slope, lo, hi)
+    cst, cv = _lm_mom(thv, a, b, use_lobe, False, iters, 0, Syy, pix, buf, geo)
+    if use_lobe and alt < second * cst:
+        _clip(th2v, m, use_lobe, max_slope, lo, hi)
+        c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, iters, 0, Syy, pix, buf, geo)
+        if c2 < cst:
+            cst, cv = c2, cv2
+            for j in range(M):
+                thv[j] = th2v[j]
+            for c in range(a.shape[0]):
+                a[c] = a2[c]
+                b[c] = b2[c]
+    return cst, cv
+
+
+@njit(cache=True, fastmath=_FM)
+def _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid):
+    """Stage 2 of one fit on a pixel with saturated samples: the censored cost of the naive
+    answer, a re-scan of ``n`` under censoring (lobe fits), LM under censoring, and the better
+    of the two answers. Updates ``th``, ``a``, ``b`` and the censored set; returns
+    (cost, converged)."""
+    m, ux, uy, iters = cfg[1], cfg[2], cfg[3], cfg[14]
+    y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = pix
+    drop, dn, Fa, G, R, wb, wi = buf[0], buf[1], buf[3], buf[5], buf[6], buf[20], buf[21]
+    th, thb, a, b, ab, bbv, dropb = fit[8], fit[9], fit[13], fit[14], fit[15], fit[16], fit[19]
+    M = m + 1 if use_lobe else m
+    thv = th[:M]
+    thbv = thb[:M]
+    for j in range(M):
+        thbv[j] = thv[j]
+    _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
+    _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
+    for i in range(nss):
+        dropb[i] = False
+    c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
+    if use_lobe:
+        thv[m] = _rescan_mom(thv, Syy, nss, a, b, pix, buf, geo, grid)
+    cs, cvs = _lm_mom(thv, a, b, use_lobe, True, iters, nss, Syy, pix, buf, geo)
+    if cs <= c_naive:
+        return cs, cvs
+    for j in range(M):
+        thv[j] = thbv[j]
+    for c in range(a.shape[0]):
+        a[c] = ab[c]
+        b[c] = bbv[c]
+    for i in range(nss):
+        drop[i] = dropb[i]
+    return c_naive, False
+
+
+@njit(cache=True, fastmath=_FM)
+def _store_fit(p, use_lobe, M, cst, cv, act, nfl, fit, outs):
+    """One fit's answer of pixel ``p`` into the lobe (``use_lobe``) or diffuse outputs."""
+    th, a, b = fit[8], fit[13], fit[14]
+    (th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d) = outs[:13]
+    for j in range(M):
+        if use_lobe:
+            th_l[p, j] = th[j]
+        else:
+            th_d[p, j] = th[j]
+    for c in range(a.shape[0]):
+        if use_lobe:
+            al[p, c] = a[c]
+            bl[p, c] = b[c]
+        else:
+            ad[p, c] = a[c]
+    if use_lobe:
+        cl[p] = cst
+        vl[p] = cv
+        actl[p] = act
+        nsh_l[p] = nfl
+    else:
+        cd[p] = cst
+        vd[p] = cv
+        actd[p] = act
+        nsh_d[p] = nfl
+
+
+@njit(cache=True, fastmath=_FM)
+def _fused_range(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims):
+    """Pixels ``p0 .. p1`` of ``fit_fused`` (its loop body, in a plain function: numba
+    compiles a ``prange`` body as a parallel gufunc, which vectorises this code much worse)."""
+    half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi = cfg[:13]
+    tol, ptol, mss, mls, n_split = cfg[15:20]
+    fraction, floor, max_flag_l, max_flag_d, rank_lo, rank_hi = cfg[21:]
+    nsat, n_iter = outs[13], outs[14]
+    P, K, C, Ml, per_L, per_V, nseg, Kp = dims
+    pix, buf, grid_arrays, fit = _scratch(K, Kp, C, m, nseg)
+    y, Lx, Ly, Lz, drop, cnt = pix[0], pix[3], pix[4], pix[5], buf[0], buf[22]
+    sb, satk, g, gs, use, sh, N0, cands = fit[:8]
+    geo = (m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls)
+    grid = (n_grid, chain, n_split) + grid_arrays
+    for p in range(p0, p1):
+        ns, nss = _load_pixel(p, stack, satm, Lall, Vall, half, per_L, per_V, pix, sb, satk)
         nsat[p] = ns
-        has_sat = ns > 0
-        # the saturated samples: the only ones the censoring can take out
-        nss = 0
-        if has_sat:
-            for k in range(K):
-                for c in range(C):
-                    if sb[c, k]:
-                        sc[nss] = c
-                        sk[nss] = k
-                        nss += 1
         n_flag = _prepare(
             y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
         )
         cnt[0] = 0
-        for fitk in range(2):
-            use_lobe = fitk == 0
-            if use_lobe and not do_lobe:
+        for use_lobe in (True, False):
+            if not (do_lobe if use_lobe else do_diffuse):
                 continue
-            if (not use_lobe) and not do_diffuse:
-                continue
-            max_flag = max_flag_l if use_lobe else max_flag_d
-            keep_sh = n_flag <= max_flag
-            nfl = 0
-            for k in range(K):
-                if keep_sh and sh[k]:
-                    wsh[k] = 0.0
-                    nfl += 1
-                else:
-                    wsh[k] = 1.0
-            Syy = 0.0
-            for c in range(C):
-                for k in range(K):
-                    wy[c, k] = wsh[k] * y[c, k]
-                    Syy += wy[c, k] * y[c, k]
-            M = m + 1 if use_lobe else m
-            thv = th[:M]
-            thbv = thb[:M]
-            th2v = th2[:M]
+            nfl, Syy = _shadow_weights(K, sh, n_flag <= (max_flag_l if use_lobe else max_flag_d), pix)
             if use_lobe:
-                # peak normal: the lobe's peak on the brightest unshadowed sample
-                kmax = 0
-                gmax = -1e300
-                for k in range(K):
-                    acc = 0.0
-                    for c in range(C):
-                        acc += y[c, k] * wsh[k]
-                    if acc > gmax:
-                        gmax = acc
-                        kmax = k
-                px = Xx[kmax]
-                py = Xy[kmax]
-                pz = Xz[kmax]
-                pn = max(np.sqrt(px * px + py * py + pz * pz), 1e-12)
-                px /= pn
-                py /= pn
-                pz /= pn
-                for i in range(nseg):
-                    f = segment[i]
-                    cx = (1.0 - f) * N0[0] + f * px
-                    cy = (1.0 - f) * N0[1] + f * py
-                    cz = (1.0 - f) * N0[2] + f * pz
-                    cn = max(np.sqrt(cx * cx + cy * cy + cz * cz), 1e-12)
-                    cands[i, 0] = cx / cn
-                    cands[i, 1] = cy / cn
-                    cands[i, 2] = cz / cn
-                ncand = nseg
+                ncand = _lobe_candidates(K, N0, segment, pix, cands)
             else:
                 cands[0, 0] = N0[0]
                 cands[0, 1] = N0[1]
                 cands[0, 2] = N0[2]
                 ncand = 1
-            best, alt = _grid_fast(
-                cands, ncand, use_lobe, Syy, thv, t0[:M], t1[:M], thbv, th2v,
-                pix, geo, grid,
-            )
-            for j in range(M):
-                thv[j] = thbv[j]
-            _clip(thv, m, use_lobe, max_slope, lo, hi)
-            cst, cv = _lm_mom(
-                thv, a, b, use_lobe, False, iters_naive, 0, Syy, pix, buf, geo
-            )
-            if use_lobe and alt < second * cst:
-                # second start: the best node of the other shininess region
-                _clip(th2v, m, use_lobe, max_slope, lo, hi)
-                c2, cv2 = _lm_mom(
-                    th2v, a2, b2, use_lobe, False, iters_naive, 0, Syy, pix, buf, geo
-                )
-                if c2 < cst:
-                    cst, cv = c2, cv2
-                    for j in range(M):
-                        thv[j] = th2v[j]
-                    for c in range(C):
-                        a[c] = a2[c]
-                        b[c] = b2[c]
-            if censor and has_sat:
-                # censored cost of the naive answer (the same colour solve as numpy's)
-                for j in range(M):
-                    thbv[j] = thv[j]
-                _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
-                _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
-                for i in range(nss):
-                    dropb[i] = False
-                c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
-                if use_lobe:
-                    # stage 2: re-scan n under censoring at the naive normal, then LM
-                    thv[m] = _rescan_mom(thv, Syy, nss, a, b, pix, buf, geo, grid)
-                cs, cvs = _lm_mom(
-                    thv, a, b, use_lobe, True, iters_censored, nss, Syy, pix, buf, geo
-                )
-                if cs <= c_naive:
-                    cst, cv = cs, cvs
-                else:
-                    for j in range(M):
-                        thv[j] = thbv[j]
-                    for c in range(C):
-                        a[c] = ab[c]
-                        b[c] = bbv[c]
-                    for i in range(nss):
-                        drop[i] = dropb[i]
-                    cst, cv = c_naive, False
-                act = 0.0
-                for k in range(K):
-                    act += wsh[k]
-                act *= C
+            cst, cv = _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid)
+            act = C * (K - nfl)
+            if censor and ns > 0:
+                cst, cv = _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid)
                 for i in range(nss):
                     if drop[i]:
-                        act -= 1.0
-            else:
-                act = 0.0
-                for k in range(K):
-                    act += wsh[k]
-                act *= C
-            if use_lobe:
-                for j in range(M):
-                    th_l[p, j] = thv[j]
-                for c in range(C):
-                    al[p, c] = a[c]
-                    bl[p, c] = b[c]
-                cl[p] = cst
-                vl[p] = cv
-                actl[p] = act
-                nsh_l[p] = nfl
-            else:
-                for j in range(M):
-                    th_d[p, j] = thv[j]
-                for c in range(C):
-                    ad[p, c] = a[c]
-                cd[p] = cst
-                vd[p] = cv
-                actd[p] = act
-                nsh_d[p] = nfl
+                        act -= 1
+            _store_fit(p, use_lobe, m + 1 if use_lobe else m, cst, cv, float(act), nfl, fit, outs)
         n_iter[p] = cnt[0]
 
+
 @njit(cache=True, parallel=True)
-def fit_fused(
-    stack,
-    satm,
-    Lall,
-    Vall,
-    half,
-    m,
-    ux,
-    uy,
-    do_lobe,
-    do_diffuse,
-    censor,
-    n_grid,
-    chain,
-    segment,
-    max_slope,
-    lo,
-    hi,
-    iters_naive,
-    iters_censored,
-    tol,
-    ptol,
-    mss,
-    mls,
-    n_split,
-    second,
-    fraction,
-    floor,
-    max_flag_l,
-    max_flag_d,
-    rank_lo,
-    rank_hi,
-    order,
-):
+def fit_fused(stack, satm, Lall, Vall, cfg, order):
     """The whole fit of the paper family, one pixel per iteration, parallel over pixels.
 
     Reads the stack ``(P, K, C)``, the mask ``(P, K, C)``, lights ``(1|P, K, 3)`` and view
-    ``(1|P, 3)`` in the caller's layout (no transposed copies) and does, per pixel and without
+    ``(1|P, 3)`` in the caller's layout (no transposed copies), with the settings ``cfg``
+    (``CONFIG_FIELDS``) and the chunk ``order`` (``chunk_order``), and does, per pixel and without
     temporaries, what ``_kernel.fit_block`` does per block: lobe vectors, initial normal,
     cast shadows, candidate normals, coarse search, LM, second start, censored stage. With
     ``do_lobe`` and ``do_diffuse`` both set (``auto``) the two fits share the preparation.
@@ -1143,6 +1141,7 @@ def fit_fused(
     number of lights with a saturated channel, and the LM iterations spent (diagnostic).
     """
     P, K, C = stack.shape
+    m, do_lobe, do_diffuse, segment = cfg[1], cfg[4], cfg[5], cfg[9]
     Ml = m + 1
     Pl = P if do_lobe else 0
     Pd = P if do_diffuse else 0
@@ -1169,11 +1168,6 @@ def fit_fused(
     # this spreads every thread over the whole tile and saturated regions do not pile up on one
     n_chunks = order.shape[0]
     Kp = ((K + 15) // 16) * 16
-    cfg = (
-        half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi,
-        iters_naive, iters_censored, tol, ptol, mss, mls, n_split, second, fraction, floor,
-        max_flag_l, max_flag_d, rank_lo, rank_hi,
-    )
     outs = (
         th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter,
     )

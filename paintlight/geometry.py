@@ -99,17 +99,34 @@ def light_directions(lights, light_kind: str, pixel_xy_mm=None) -> np.ndarray:
         raise InputError(f"light_kind must be 'directions' or 'positions', got {light_kind!r}")
     if pixel_xy_mm is None:
         return _normalize(lw, "light position (same as the painting's centre)").astype(np.float32)
-    p3 = _on_plane(pixel_xy_mm)
-    d = lw[None, :, :] - p3[:, None, :]
-    return _normalize(d, "light position (on the painting plane)").astype(np.float32)
+    return _directions_from_plane(lw, pixel_xy_mm, "light position (on the painting plane)")
 
 
-def _on_plane(pixel_xy_mm) -> np.ndarray:
-    """Pixel positions ``(P, 2)`` in mm as points ``(x, y, 0)`` of the painting plane, ``(P, 3)``."""
+def _directions_from_plane(points_mm: np.ndarray, pixel_xy_mm, what: str) -> np.ndarray:
+    """Unit vectors ``(P, K, 3)`` float32 from the painting-plane points ``(x, y, 0)`` of the
+    pixels ``pixel_xy_mm`` ``(P, 2)`` to ``points_mm`` ``(K, 3)``.
+
+    Computed in float32 from the start: a tile's ``(P, K, 3)`` float64 temporaries and their
+    norms cost more than fitting a linear model to it, and millimetre coordinates keep a
+    relative precision of about 1e-7 in float32 (1e-7 rad in the direction).
+    """
     p = np.asarray(pixel_xy_mm, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 2:
         raise InputError(f"pixel_xy_mm must be (P, 2), got shape {p.shape}")
-    return np.concatenate([p, np.zeros((p.shape[0], 1))], axis=1)
+    pts = points_mm.astype(np.float32)
+    p32 = p.astype(np.float32)
+    dx = pts[None, :, 0] - p32[:, 0:1]
+    dy = pts[None, :, 1] - p32[:, 1:2]
+    n2 = dx * dx + dy * dy + np.square(pts[:, 2])
+    ok = np.isfinite(n2) & (n2 > np.float32(1e-24))
+    if not ok.all():
+        raise InputError(f"{what}: zero or non-finite vector at index {np.argwhere(~ok)[0].tolist()}")
+    inv = np.float32(1.0) / np.sqrt(n2)
+    d = np.empty(n2.shape + (3,), np.float32)
+    np.multiply(dx, inv, out=d[..., 0])
+    np.multiply(dy, inv, out=d[..., 1])
+    np.multiply(pts[:, 2], inv, out=d[..., 2])
+    return d
 
 
 def view_directions(camera_mm, pixel_xy_mm=None) -> np.ndarray:
@@ -135,8 +152,7 @@ def view_directions(camera_mm, pixel_xy_mm=None) -> np.ndarray:
         )
     if pixel_xy_mm is None:
         return _normalize(c, "camera position").astype(np.float32)
-    p3 = _on_plane(pixel_xy_mm)
-    return _normalize(c[None, :] - p3, "camera position").astype(np.float32)
+    return _directions_from_plane(c[None, :], pixel_xy_mm, "camera position")[:, 0, :]
 
 
 def arc_axis(light_dirs) -> np.ndarray:
