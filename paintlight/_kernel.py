@@ -39,7 +39,7 @@ Fitting, all vectorised over pixels (no Python loop over pixels):
 
 Guards: ``Cs <= KS_MAX`` (16 x the clip level; an unconstrained lobe whose peak no light reaches
 would otherwise grow without bound), non-finite steps are dropped, every division is guarded.
-``converged`` means the last accepted LM step changed the cost by less than 1e-5 relative (or the
+``converged`` means the last accepted LM step changed the cost by less than 1e-4 relative (or the
 step vanished, or the damping saturated at a minimum) within the iteration budget.
 
 The LM step is the Gauss-Newton step of the joint problem with the colours eliminated by a Schur

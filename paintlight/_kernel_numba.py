@@ -585,15 +585,9 @@ def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid
     n_ng = n_grid.shape[0] if use_lobe else 1
     lgrid = np.log(n_grid)
     for ci in range(ncand):
-        Nx0 = cands[ci, 0]
-        Ny0 = cands[ci, 1]
-        Nz0 = cands[ci, 2]
-        if Nz0 > 1e-6:
-            sa = min(max(Nx0 / Nz0, -max_slope), max_slope)
-            sb = min(max(Ny0 / Nz0, -max_slope), max_slope)
-        else:
-            sa = 0.0
-            sb = 0.0
+        Nx0, Ny0, Nz0 = cands[ci, 0], cands[ci, 1], cands[ci, 2]
+        sa = min(max(Nx0 / Nz0, -max_slope), max_slope) if Nz0 > 1e-6 else 0.0
+        sb = min(max(Ny0 / Nz0, -max_slope), max_slope) if Nz0 > 1e-6 else 0.0
         if m == 1:
             th[0] = min(max(sa * ux + sb * uy, -max_slope), max_slope)
         else:
@@ -625,9 +619,7 @@ def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid
                 Sss = 0.0
                 if C == 3:
                     # one pass for every lobe moment (the common RGB case)
-                    r0 = 0.0
-                    r1 = 0.0
-                    r2 = 0.0
+                    r0, r1, r2 = 0.0, 0.0, 0.0
                     for k in range(K):
                         sv = s[k]
                         Sds += wd[k] * sv
@@ -635,9 +627,7 @@ def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid
                         r0 += wy[0, k] * sv
                         r1 += wy[1, k] * sv
                         r2 += wy[2, k] * sv
-                    Rsc[0] = r0
-                    Rsc[1] = r1
-                    Rsc[2] = r2
+                    Rsc[0], Rsc[1], Rsc[2] = r0, r1, r2
                 else:
                     for k in range(K):
                         Sds += wd[k] * s[k]
@@ -662,19 +652,13 @@ def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid
                     a2 = (Sss * Rd - Sds * Rs) * idet
                     b2 = (Sdd * Rs - Sds * Rd) * idet
                     if okdet and a2 >= 0.0 and b2 >= 0.0:
-                        aa = a2
-                        bv = b2
+                        aa, bv = a2, b2
                     else:
                         rd = max(Rd, 0.0)
                         rs = max(Rs, 0.0)
                         ad = rd * iSdd
                         bs = rs * iSss
-                        if -ad * rd <= -bs * rs:
-                            aa = ad
-                            bv = 0.0
-                        else:
-                            aa = 0.0
-                            bv = bs
+                        aa, bv = (ad, 0.0) if -ad * rd <= -bs * rs else (0.0, bs)
                     if bv > KS_MAX:
                         bv = KS_MAX
                         aa = max(Rd - KS_MAX * Sds, 0.0) * iSdd

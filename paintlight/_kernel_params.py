@@ -5,8 +5,10 @@ KS_MAX = 16.0
 #: trust region of one LM step: at most this much in a slope, and in log n
 MAX_SLOPE_STEP = 0.15
 MAX_LOGN_STEP = 0.7
-#: LM stops when an accepted step changes the cost by less than this fraction
-LM_TOL = 1e-5
+#: LM stops when an accepted step changes the cost by less than this fraction. A tighter
+#: tolerance buys iterations in flat valleys (a weak broad lobe traded against the diffuse
+#: term) that move the predicted values by a small fraction of the fit's own RMS
+LM_TOL = 1e-4
 #: ... or (naive stage), before trying it, when the step's predicted change is below
 #: PRED_TOL * LM_TOL relative
 PRED_TOL = 0.5
