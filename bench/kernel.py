@@ -8,8 +8,10 @@ objective (``paintlight._kernel_reference``), from several starts (the accuracy 
 from one start; the report gives both rates, the ratios, and how our cost compares with the
 reference's on the sample.
 
-Machines are shared: besides wall-clock rates, rates per CPU-second of this process are given
-(``pixels_per_cpu_s``), and the load average at the start. Also recorded: the residual of the
+Machines are shared: each of our fits is timed ``REPEATS`` times and the fastest kept; besides
+wall-clock rates, rates per CPU-second of this process are given (``pixels_per_cpu_s``), and the
+load average at the start. The paper model is also timed on all of numba's threads
+(``paper_all_threads``: what one process of a run can use). Also recorded: the residual of the
 paper fit at its parameters, fused (``Model.residuals``, numba) against the generic numpy
 evaluation, and the numba compile time of ``python -m paintlight.warm`` (what ``make install``
 pays) from an empty cache and from a full one, each in a fresh process.
@@ -27,11 +29,21 @@ from pathlib import Path
 
 import numpy as np
 
+#: each of our fits is timed this many times and the fastest kept: on a shared machine the other
+#: tenants only ever slow a run down, so the minimum is the best estimate of the code's own cost
+REPEATS = 3
 
-def _timed(fn):
-    w0, c0 = time.perf_counter(), time.process_time()
-    out = fn()
-    return out, time.perf_counter() - w0, time.process_time() - c0
+
+def _timed(fn, repeats: int = 1):
+    """``(result, wall seconds, CPU seconds)`` of ``fn()``, the fastest of ``repeats`` runs."""
+    best = None
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        if best is None or wall < best[1]:
+            best = (out, wall, cpu)
+    return best
 
 
 def _tile(quick: bool):
@@ -73,6 +85,7 @@ def run(out_dir, quick: bool = False) -> dict:
     from paintlight.models.paper import lobe_vectors
 
     nb = _kernel.NUMBA
+    n_threads = 1 if nb is None else nb.threads()
     if nb is not None:
         nb.numba.set_num_threads(1)
 
@@ -91,6 +104,7 @@ def run(out_dir, quick: bool = False) -> dict:
             "per_pixel_lights": L.ndim == 3,
         },
         "load_average_1min": load,
+        "repeats": REPEATS,
         "numba": {"available": nb is not None, "threads": 0 if nb is None else nb.threads()},
         "models": {},
     }
@@ -112,7 +126,7 @@ def run(out_dir, quick: bool = False) -> dict:
     for label, opts in runs:
         name = label.split("_")[0]
         model = get_model(name, **opts)
-        fit, wall, cpu = _timed(lambda model=model: model.fit(stack, L, V=V, saturated=sat))
+        fit, wall, cpu = _timed(lambda model=model: model.fit(stack, L, V=V, saturated=sat), REPEATS)
         fits[label] = (model, fit)
         rec["models"][label] = {
             "pixels_per_s": P / wall,
@@ -120,6 +134,17 @@ def run(out_dir, quick: bool = False) -> dict:
             "seconds": wall,
             "median_fit_rms": float(np.median(fit.diagnostics["fit_rms"])),
             "converged": float(fit.diagnostics["converged"].mean()),
+        }
+    if nb is not None and n_threads > 1:
+        nb.numba.set_num_threads(n_threads)
+        model = get_model("paper")
+        _, wall, cpu = _timed(lambda: model.fit(stack, L, V=V, saturated=sat), REPEATS)
+        nb.numba.set_num_threads(1)
+        rec["models"]["paper_all_threads"] = {
+            "threads": n_threads,
+            "pixels_per_s": P / wall,
+            "pixels_per_cpu_s": P / max(cpu, 1e-9),
+            "seconds": wall,
         }
     # the pure-numpy engine on part of the tile (same algorithm, same answers)
     n_np = min(P, 5000 if quick else 20000)
@@ -167,8 +192,8 @@ def run(out_dir, quick: bool = False) -> dict:
             }
         rec["linear_engines_agree"] = lin
     # the residual at the fitted parameters: fused (what the pipeline uses) against numpy
-    r_fused, w_fused, _ = _timed(lambda: model.residuals(fit.params, stack, L, V, sat))
-    r_numpy, w_numpy, _ = _timed(lambda: Model.residuals(model, fit.params, stack, L, V, sat))
+    r_fused, w_fused, _ = _timed(lambda: model.residuals(fit.params, stack, L, V, sat), REPEATS)
+    r_numpy, w_numpy, _ = _timed(lambda: Model.residuals(model, fit.params, stack, L, V, sat), REPEATS)
     rec["paper_residual"] = {
         "fused_pixels_per_s": P / w_fused,
         "numpy_pixels_per_s": P / w_numpy,
@@ -238,7 +263,9 @@ def run(out_dir, quick: bool = False) -> dict:
         f"kernel: paper {m['paper']['pixels_per_s']:,.0f} px/s "
         f"({m['paper']['pixels_per_cpu_s']:,.0f} per CPU-s; censored, {P:,} px, {K} lights, "
         f"{rec['numba']['threads']} threads, load {load if load is None else round(load, 1)}), "
-        f"diffuse {m['diffuse']['pixels_per_s']:,.0f}, auto {m['auto']['pixels_per_s']:,.0f}, "
+        + (f"paper on {n_threads} threads {m['paper_all_threads']['pixels_per_s']:,.0f}, "
+           if "paper_all_threads" in m else "")
+        + f"diffuse {m['diffuse']['pixels_per_s']:,.0f}, auto {m['auto']['pixels_per_s']:,.0f}, "
         f"ptm {m['ptm']['pixels_per_s']:,.0f}; "
         f"{rec['scipy']['speedup_vs_multistart']:,.0f}x scipy multistart "
         f"({rec['scipy']['speedup_vs_single_start']:,.0f}x single start); cost within 1% of scipy on "
