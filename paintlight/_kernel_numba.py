@@ -865,18 +865,11 @@ def _scratch(K, Kp, C, m, nseg):
 
 
 @njit(cache=True, fastmath=_FM)
-def _load_pixel(p, stack, satm, Lall, Vall, half, per_L, per_V, pix, sb, satk):
-    """Pixel ``p``'s samples, light and lobe vectors into ``pix`` (float64, lights padded) and
-    its saturation flags into ``sb`` (C, K) and ``satk`` (K, any channel). Returns the number of
-    lights with a saturated channel and the number ``nss`` of saturated samples, listed in
-    ``pix``'s ``sc``, ``sk`` (channel, light): the only samples the censoring can take out."""
-    y = pix[0]
-    Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = pix[3:]
-    K, C = stack.shape[1], stack.shape[2]
-    q = p if per_L else 0
-    qv = p if per_V else 0
-    ns = 0
-    for k in range(K):
+def _load_lights(q, qv, Lall, Vall, half, pix):
+    """Light vectors ``Lall[q]`` and lobe vectors (half vectors with the view ``Vall[qv]``, or the
+    lights) into ``pix``, in float64."""
+    Lx, Ly, Lz, Xx, Xy, Xz = pix[3:9]
+    for k in range(Lall.shape[1]):
         lx = np.float64(Lall[q, k, 0])
         ly = np.float64(Lall[q, k, 1])
         lz = np.float64(Lall[q, k, 2])
@@ -900,6 +893,18 @@ def _load_pixel(p, stack, satm, Lall, Vall, half, per_L, per_V, pix, sb, satk):
             Xx[k] = lx
             Xy[k] = ly
             Xz[k] = lz
+
+
+@njit(cache=True, fastmath=_FM)
+def _load_samples(p, stack, satm, pix, sb, satk):
+    """Pixel ``p``'s samples into ``pix`` (float64, lights padded) and its saturation flags into
+    ``sb`` (C, K) and ``satk`` (K, any channel). Returns the number of lights with a saturated
+    channel and the number ``nss`` of saturated samples, listed in ``pix``'s ``sc``, ``sk``
+    (channel, light): the only samples the censoring can take out."""
+    y, sc, sk = pix[0], pix[9], pix[10]
+    K, C = stack.shape[1], stack.shape[2]
+    ns = 0
+    for k in range(K):
         anys = False
         for c in range(C):
             y[c, k] = stack[p, k, c]
@@ -1080,8 +1085,13 @@ def _fused_range(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims):
     sb, satk, g, gs, use, sh, N0, cands = fit[:8]
     geo = (m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls)
     grid = (n_grid, chain, n_split) + grid_arrays
+    if not (per_L or per_V):
+        # one set of lights and one view for every pixel: their vectors once per range
+        _load_lights(0, 0, Lall, Vall, half, pix)
     for p in range(p0, p1):
-        ns, nss = _load_pixel(p, stack, satm, Lall, Vall, half, per_L, per_V, pix, sb, satk)
+        if per_L or per_V:
+            _load_lights(p if per_L else 0, p if per_V else 0, Lall, Vall, half, pix)
+        ns, nss = _load_samples(p, stack, satm, pix, sb, satk)
         nsat[p] = ns
         n_flag = _prepare(
             y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
