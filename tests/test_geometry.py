@@ -67,3 +67,20 @@ def test_rig_kind_and_arc_axis():
     pos = arc * 1000.0
     xy = geometry.pixel_positions_mm(slice(0, 4), slice(0, 4), 4, 4, 300.0, 300.0)
     assert geometry.rig_kind(geometry.light_directions(pos, "positions", xy)) == "arc"
+
+
+def test_per_pixel_directions_in_float32_match_float64_and_refuse_a_light_on_the_plane():
+    rng = np.random.default_rng(3)
+    lights = rng.uniform(-800, 800, size=(40, 3)) + [0, 0, 900.0]
+    xy = geometry.pixel_positions_mm(slice(0, 64), slice(0, 48), 64, 48, 600.0, 800.0)
+    L = geometry.light_directions(lights, "positions", xy)
+    d = lights[None] - np.concatenate([xy, np.zeros((len(xy), 1))], axis=1)[:, None]
+    np.testing.assert_allclose(L, d / np.linalg.norm(d, axis=-1, keepdims=True), atol=5e-7)
+    V = geometry.view_directions([30.0, -20.0, 1500.0], xy)
+    v = np.array([30.0, -20.0, 1500.0]) - np.concatenate([xy, np.zeros((len(xy), 1))], axis=1)
+    np.testing.assert_allclose(V, v / np.linalg.norm(v, axis=1, keepdims=True), atol=5e-7)
+    assert L.flags.c_contiguous and V.flags.c_contiguous and L.dtype == V.dtype == np.float32
+    # a light at a pixel's own position on the painting has no direction
+    with pytest.raises(InputError, match=r"zero or non-finite vector at index \[1, 2\]"):
+        geometry.light_directions([[0, 0, 500.0], [0, 0, 400.0], [5.0, 5.0, 0.0]], "positions",
+                                  np.array([[0.0, 0.0], [5.0, 5.0]]))
