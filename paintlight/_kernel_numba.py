@@ -695,7 +695,7 @@ def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floo
     return _cast_shadows(K, satk, Lx, Ly, Lz, fraction, floor, g, gs, use, sh, N0)
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, inline="always", fastmath=_FM)
 def _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, gs, use, N0):
     """``N0`` by unclamped Lambert least squares on the grey values ``g`` of the middle ranks
     (``rank_lo`` to ``rank_hi``), unsaturated; ``use`` flags the samples it used."""
@@ -801,7 +801,7 @@ def _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, gs, 
     N0[2] = nz / nn
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, inline="always", fastmath=_FM)
 def _cast_shadows(K, satk, Lx, Ly, Lz, fraction, floor, g, gs, use, sh, N0):
     """Cast-shadow flags ``sh``: unsaturated samples much darker than the diffuse prediction
     of ``N0`` (albedo fitted on the ``use`` samples). Returns their number."""
@@ -864,7 +864,11 @@ def _scratch(K, Kp, C, m, nseg):
     return pix, buf, grid, fit
 
 
-@njit(cache=True, fastmath=_FM)
+# The per-pixel stages below are inlined into ``_fused_range`` (numba IR inlining): as separate
+# calls, passing them their buffers per pixel cost the paper fit measurably (bench.kernel).
+
+
+@njit(cache=True, inline="always", fastmath=_FM)
 def _load_lights(q, qv, Lall, Vall, half, pix):
     """Light vectors ``Lall[q]`` and lobe vectors (half vectors with the view ``Vall[qv]``, or the
     lights) into ``pix``, in float64."""
@@ -895,7 +899,7 @@ def _load_lights(q, qv, Lall, Vall, half, pix):
             Xz[k] = lz
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, inline="always", fastmath=_FM)
 def _load_samples(p, stack, satm, pix, sb, satk):
     """Pixel ``p``'s samples into ``pix`` (float64, lights padded) and its saturation flags into
     ``sb`` (C, K) and ``satk`` (K, any channel). Returns the number of lights with a saturated
@@ -925,7 +929,7 @@ def _load_samples(p, stack, satm, pix, sb, satk):
     return ns, nss
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, inline="always", fastmath=_FM)
 def _shadow_weights(K, sh, keep, pix):
     """Shadow weights ``wsh`` (0 on the kept cast-shadow flags), ``wy = wsh y``; returns the
     number of weighted-out samples and ``Syy = sum wsh y^2``."""
@@ -945,7 +949,7 @@ def _shadow_weights(K, sh, keep, pix):
     return nfl, Syy
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, inline="always", fastmath=_FM)
 def _lobe_candidates(K, N0, segment, pix, cands):
     """The coarse search's candidate normals: ``segment`` points from ``N0`` towards the peak
     normal (the lobe's peak on the brightest unshadowed sample). Returns their number."""
@@ -978,7 +982,7 @@ def _lobe_candidates(K, N0, segment, pix, cands):
     return segment.shape[0]
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, inline="always", fastmath=_FM)
 def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
     """Stage 1 of one fit: coarse search, LM, and the second start from the best node of the
     other shininess region where that node is competitive. ``th``, ``a``, ``b`` out (the start
@@ -1008,7 +1012,7 @@ def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
     return cst, cv
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, inline="always", fastmath=_FM)
 def _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid):
     """Stage 2 of one fit on a pixel with saturated samples: the censored cost of the naive
     answer, a re-scan of ``n`` under censoring (lobe fits), LM under censoring, and the better
@@ -1043,7 +1047,7 @@ def _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid):
     return c_naive, False
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, inline="always", fastmath=_FM)
 def _store_fit(p, use_lobe, M, cst, cv, act, nfl, fit, outs):
     """One fit's answer of pixel ``p`` into the lobe (``use_lobe``) or diffuse outputs."""
     th, a, b = fit[8], fit[13], fit[14]
