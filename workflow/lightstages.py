@@ -11,7 +11,11 @@ The light-basis representations are linear in the photographs, so a run needs no
    ``lightpca`` validate every candidate basis, ridge and plane count on training lights held out
    of the fit (``paintlight.lightbasis.validation_table``), pick the fewest bytes that reach
    ``--target-rms`` (or the best within ``--max-bytes-per-pixel``) and refit on all lights. The
-   validation error of the choice is the asset's ``heldout_rms``.
+   validation error of the choice is the asset's ``heldout_rms``. What depends on the lights
+   alone (the candidates and the validation folds, :func:`prepare_light`) is worked out while the
+   tiles are observed, and the candidates are validated in groups on the executor
+   (:func:`validate_candidates`): each candidate's row depends on nothing but its own inputs, so
+   any grouping gives the same table.
 3. **encode** (per tile, :func:`encode_tile`): ``q = T (y - mu)``, 8-bit planes, into the staging
    version, one tile per chunk.
 
@@ -96,22 +100,106 @@ def _budget_planes(settings) -> int:
     return max(1, int(np.floor(settings.max_bytes_per_pixel / (settings.coeff_bits // 8) + 1e-9)))
 
 
-def finalize_light(total, capture, settings) -> LightFinal:
-    """Stage 2: choose and build the representation; plane range and metrics from the pixel sample."""
+@dataclass(frozen=True)
+class LightPrep:
+    """What the choose stage needs that depends on the lights alone (:func:`prepare_light`)."""
+
+    candidates: tuple  # paintlight.lightbasis.Candidate, in the order the table lists them
+    folds: tuple  # paintlight.lightbasis.inner_folds: (held-in, held-out) light indices
+
+
+def prepare_light(capture, settings) -> LightPrep:
+    """The candidates to validate and the validation folds: no pixel is needed for either.
+
+    The pipeline computes this in a thread while the tiles are observed (the folds need
+    ``scipy.spatial``, whose import alone costs about as much as the whole validation).
+    """
+    from paintlight import lightbasis as lb
+
+    L = capture.nominal_dirs()
+    family = settings.model
+    if family in ("auto", "lightpca"):
+        cands = lb.candidates(L)
+        if family == "auto":
+            cands += [lb.Candidate(f) for f in lb.CLASSIC + ("rbf",)]
+    else:
+        cands = [lb.Candidate(family)]
+    return LightPrep(candidates=tuple(cands), folds=tuple(lb.inner_folds(L)))
+
+
+@dataclass(frozen=True)
+class ValidationJob:
+    """The constant argument of :func:`validate_candidates`: statistics, sample and folds (picklable)."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+    sample: np.ndarray  # (S, K, C) display values
+    L: np.ndarray
+    channels: int
+    max_planes: int
+    folds: tuple
+
+
+def validate_candidates(vjob: ValidationJob, group: tuple) -> list:
+    """``paintlight.lightbasis.validation_table`` of a group of ``(index, candidate)``: ``[(index, row)]``.
+
+    A candidate that cannot be built is left out, as the table leaves it out.
+    """
+    from threadpoolctl import threadpool_limits
+
+    from paintlight import lightbasis as lb
+
+    cands = [c for _, c in group]
+    # hundreds of small (<= 200 x 200) eigenproblems: threaded BLAS only adds synchronisation there
+    with threadpool_limits(limits=1, user_api="blas"):
+        rows = lb.validation_table(cands, vjob.mean, vjob.cov, vjob.sample, vjob.L, vjob.channels,
+                                   vjob.max_planes, folds=list(vjob.folds))
+    # the table's rows hold the very candidate objects it was given
+    by_candidate = {id(r["candidate"]): r for r in rows}
+    return [(i, by_candidate[id(c)]) for i, c in group if id(c) in by_candidate]
+
+
+def merge_validation(a: list, b: list) -> list:
+    """Concatenate two groups' rows (the reduction of :func:`validate_candidates`)."""
+    return a + b
+
+
+def local_validation(vjob: ValidationJob, candidates) -> list:
+    """Every candidate's row in this process, in candidate order (the default of :func:`finalize_light`)."""
+    return [row for _, row in validate_candidates(vjob, tuple(enumerate(candidates)))]
+
+
+def finalize_light(total, capture, settings, *, prep: LightPrep | None = None, validate=None) -> LightFinal:
+    """Stage 2: choose and build the representation; plane range and metrics from the pixel sample.
+
+    Parameters
+    ----------
+    total : TilePartial
+        The merged statistics and pixel sample of every tile.
+    capture : CaptureInfo
+    settings : Settings
+    prep : LightPrep, optional
+        :func:`prepare_light` of this capture and these settings, if already computed.
+    validate : callable ``(ValidationJob, candidates) -> rows``, optional
+        Computes the validation table's rows, in candidate order (default
+        :func:`local_validation`; the pipeline spreads the candidates over its executor).
+    """
     from paintlight import lightbasis as lb
 
     K, C = capture.n_lights, capture.channels
     L = capture.nominal_dirs()
     mean, cov = lb.moments(total.pca)
+    prep = prepare_light(capture, settings) if prep is None else prep
     from threadpoolctl import threadpool_limits
 
     # validation is hundreds of small (<= 200 x 200) eigenproblems: threaded BLAS only adds
     # synchronisation there, and on a loaded machine it is several times slower than one thread
     with threadpool_limits(limits=1, user_api="blas"):
-        return _finalize_light(total, capture, settings, mean, cov, L, K, C)
+        return _finalize_light(total, capture, settings, mean, cov, L, K, C, prep,
+                               validate or local_validation)
 
 
-def _finalize_light(total, capture, settings, mean, cov, L, K, C) -> LightFinal:
+def _finalize_light(total, capture, settings, mean, cov, L, K, C, prep, validate) -> LightFinal:
     from paintlight import lightbasis as lb
     from paintlight.quantize import quantize, scale_bias_from_sample
 
@@ -120,12 +208,14 @@ def _finalize_light(total, capture, settings, mean, cov, L, K, C) -> LightFinal:
     family = settings.model
     budget = _budget_planes(settings)
     target = settings.target_rms
+
+    def table_of(cands, max_planes):
+        return validate(ValidationJob(mean=mean, cov=cov, sample=np.ascontiguousarray(val), L=L, channels=C,
+                                      max_planes=int(max_planes), folds=prep.folds), list(cands))
+
     if family in ("auto", "lightpca"):
-        cands = lb.candidates(L)
-        if family == "auto":
-            cands += [lb.Candidate(f) for f in lb.CLASSIC + ("rbf",)]
         max_planes = budget if settings.components is None else int(settings.components)
-        table = lb.validation_table(cands, mean, cov, val, L, C, max_planes)
+        table = table_of(prep.candidates, max_planes)
         if settings.components is not None:
             table = [r for r in table if int(settings.components) in r["planes"]]
             for r in table:
@@ -148,7 +238,7 @@ def _finalize_light(total, capture, settings, mean, cov, L, K, C) -> LightFinal:
     else:
         n = settings.components if family == "rbf" else None
         rep, enc = lb.build(family, mean, cov, L, C, n_planes=n)
-        table = lb.validation_table([lb.Candidate(family)], mean, cov, val, L, C, rep.n_planes)
+        table = table_of(prep.candidates, rep.n_planes)
         if not table:
             raise InputError(f"{family} cannot be validated with {K} lights", path=capture.url)
         row = table[0]
