@@ -207,21 +207,30 @@ class _StagedImages:
             n = os.pwrite(self.fd, view, offset)
             view, offset = view[n:], offset + n
 
-    def read_block(self, r0: int, r1: int, c0: int, c1: int, out: np.ndarray) -> np.ndarray:
+    def read_block(self, r0: int, r1: int, c0: int, c1: int, out: np.ndarray, pool=None) -> np.ndarray:
         """Rows ``r0:r1``, columns ``c0:c1`` of every image into ``out``; returns the ``(K, h, w, C)`` view.
 
         ``out`` is a buffer of at least ``K * h * w * C`` samples. Whole rows are one read per image;
-        a column range is one read per row.
+        a column range is one read per row. With a thread ``pool``, the images are read side by
+        side (the reads release the GIL: the copies out of the page cache then share the cores).
         """
         h, w = r1 - r0, c1 - c0
         block = out.reshape(-1)[: self.K * h * w * self.C].reshape(self.K, h, w, self.C)
         item = self.dtype.itemsize
-        for k in range(self.K):
+
+        def read(k: int) -> None:
             if w == self.W:
                 self._read_into(block[k], self._offset(k, r0))
             else:
                 for i in range(h):
                     self._read_into(block[k, i], self._offset(k, r0 + i) + c0 * self.C * item)
+
+        if pool is None:
+            for k in range(self.K):
+                read(k)
+        else:
+            for fut in [pool.submit(read, k) for k in range(self.K)]:
+                fut.result()
         return block
 
     def _read_into(self, dest: np.ndarray, offset: int) -> None:
@@ -395,7 +404,7 @@ def _write_tiles(staged: _StagedImages, images, T: int, threads: int) -> None:
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="ingest-tiles") as pool:
         for r0 in range(0, H, T):
             for g0 in range(0, W, span):
-                block = staged.read_block(r0, min(r0 + T, H), g0, min(g0 + span, W), buf)
+                block = staged.read_block(r0, min(r0 + T, H), g0, min(g0 + span, W), buf, pool)
                 # the buffer is reused: every tile of this block is written before the next is read
                 columns = range(g0, g0 + block.shape[2], T)
                 for fut in [pool.submit(write, r0, g0, block, c0) for c0 in columns]:
