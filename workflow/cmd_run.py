@@ -24,6 +24,14 @@ from workflow.plan import MODELS as MODEL_CHOICES
 #: below this many pixels to fit, and without --workers / --scheduler, the run stays in this process
 SERIAL_BELOW_PIXELS = 2_000_000
 
+#: glibc's allocator settings for the local workers. distributed starts workers with
+#: MALLOC_TRIM_THRESHOLD_=65536, which also fixes the mmap threshold at 128 kB: every tile-sized
+#: temporary is then a fresh mapping whose pages fault in again, tile after tile (time in the
+#: kernel, zeroing pages, for every array of every tile). Temporaries up to 32 MB (glibc's largest mmap
+#: threshold) come from the heap instead, which keeps up to 128 MB of freed memory for the next
+#: tile; the peak is that of one tile's work either way.
+WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(32 << 20), "MALLOC_TRIM_THRESHOLD_": str(128 << 20)}
+
 
 @contextlib.contextmanager
 def make_executor(serial: bool, workers: int, scheduler: str | None):
@@ -52,16 +60,21 @@ def make_executor(serial: bool, workers: int, scheduler: str | None):
         finally:
             client.close()
         return
-    cluster = LocalCluster(
-        n_workers=workers,
-        threads_per_worker=1,
-        processes=True,
-        # any free port: None does not turn distributed's HTTP server off, it takes 8787, and on a
-        # shared machine where another cluster holds 8787 that is a warning on every run
-        dashboard_address=":0",
-        # one thread per worker for numba too (distributed pins the BLAS pools, not numba's)
-        env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
-    )
+    import dask
+
+    # read by glibc when a worker process starts, so set before it is spawned (the nanny's
+    # pre-spawn environment), not in `env` (set inside the worker once it runs)
+    with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_MALLOC.items()}):
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            # any free port: None does not turn distributed's HTTP server off, it takes 8787, and on a
+            # shared machine where another cluster holds 8787 that is a warning on every run
+            dashboard_address=":0",
+            # one thread per worker for numba too (distributed pins the BLAS pools, not numba's)
+            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
+        )
     client = Client(cluster)
     try:
         yield DaskExecutor(client)
