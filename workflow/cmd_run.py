@@ -29,7 +29,8 @@ SERIAL_BELOW_PIXELS = 2_000_000
 #: temporary is then a fresh mapping whose pages fault in again, tile after tile (time in the
 #: kernel, zeroing pages, for every array of every tile). Temporaries up to 32 MB (glibc's largest mmap
 #: threshold) come from the heap instead, which keeps up to 128 MB of freed memory for the next
-#: tile; the peak is that of one tile's work either way.
+#: tile; the peak is that of one tile's work either way. A variable already set in this process's
+#: environment (by the user) takes precedence, as distributed's own ones do.
 WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(32 << 20), "MALLOC_TRIM_THRESHOLD_": str(128 << 20)}
 
 
