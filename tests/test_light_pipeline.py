@@ -1,14 +1,13 @@
-"""The light-basis family's choose stage as the pipeline runs it: prepared early, validated in groups.
+"""The light-basis family's choose stage as the pipeline runs it, and the default model on Dask.
 
-``workflow run`` works out the candidates and folds (``prepare_light``) while the tiles are
-observed, and validates the candidates in groups on its executor (``validate_candidates``); the
-table, and so the asset, must be exactly what one ``validation_table`` call over all candidates
-gives, whatever the grouping and whichever executor ran it.
+``workflow run`` works out the candidates and validation folds (``prepare_light``) in a thread
+while the tiles are observed; the choice must be the one ``finalize_light`` makes on its own, and
+a Dask run of the default model must publish the serial run's asset.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,70 +15,22 @@ import pytest
 from bench.pipeline import store_from_synth
 from catalog.api import Catalog
 from paintlight import lightbasis as lb
-from paintlight.synth import dome_directions, make_dome
+from paintlight.synth import make_dome
 from workflow.executors import DaskExecutor, SerialExecutor
-from workflow.lightstages import (
-    ValidationJob,
-    local_validation,
-    merge_validation,
-    prepare_light,
-    validate_candidates,
-)
-from workflow.pipeline import _validation_on, run_home
-from workflow.plan import CaptureInfo, Settings
+from workflow.lightstages import finalize_light, observe_tile, prepare_light
+from workflow.pipeline import run_home
+from workflow.plan import CaptureInfo, Settings, make_plan, prepare_work
 from workflow.progress import NullProgress
-from workflow.tiles import TreeAccumulator
+from workflow.stages import merge_partials
 
 
-def _statistics(n_pixels=600, K=30, seed=2):
-    rng = np.random.default_rng(seed)
-    L = dome_directions(K)
-    N = rng.normal(size=(n_pixels, 3)) * [0.3, 0.3, 0] + [0, 0, 1]
-    N /= np.linalg.norm(N, axis=1, keepdims=True)
-    alb = rng.uniform(0.2, 0.8, size=(n_pixels, 1, 3))
-    Y = (alb * np.clip(N @ L.T, 0, None)[..., None]) ** (1 / 2.2)
-    Y = np.clip(Y + rng.normal(0, 0.004, Y.shape), 0, 1).astype(np.float32)
-    X = Y.reshape(n_pixels, -1).astype(np.float64)
-    return L, Y, X.mean(axis=0), np.cov(X, rowvar=False, bias=True)
-
-
-def _same_rows(a, b):
-    assert [r["candidate"] for r in a] == [r["candidate"] for r in b]
-    for ra, rb in zip(a, b, strict=True):
-        assert ra["planes"] == rb["planes"]
-        np.testing.assert_array_equal(ra["mse"], rb["mse"])
-
-
-def test_candidates_validated_in_groups_give_the_one_table():
-    L, Y, mean, cov = _statistics()
-    cands = lb.candidates(L) + [lb.Candidate(f) for f in lb.CLASSIC + ("rbf",)]
-    whole = lb.validation_table(cands, mean, cov, Y, L, 3, 12)
-    # hsh8 needs 64 functions for 30 lights: left out by the candidates, so every row is a real one
-    assert 10 < len(whole) <= len(cands)
-    vjob = ValidationJob(mean=mean, cov=cov, sample=Y, L=L, channels=3, max_planes=12,
-                         folds=tuple(lb.inner_folds(L)))
-    indexed = list(enumerate(cands))
-    for n in (1, 3, 5):
-        acc = TreeAccumulator(merge_validation)
-        for g in range(n):
-            acc.push(validate_candidates(vjob, tuple(indexed[g::n])))
-        rows = [row for _, row in sorted(acc.result(), key=lambda ir: ir[0])]
-        _same_rows(rows, whole)
-    _same_rows(local_validation(vjob, cands), whole)
-    # through an executor, as the pipeline calls it
-    _same_rows(_validation_on(SerialExecutor(), "x: validate")(vjob, cands), whole)
-
-
-def test_a_candidate_that_cannot_be_built_is_left_out_of_its_group():
-    L, Y, mean, cov = _statistics(K=12)
-    cands = [lb.Candidate("hsh3"), lb.Candidate("ptm"), lb.Candidate("hsh2")]
-    vjob = ValidationJob(mean=mean, cov=cov, sample=Y, L=L, channels=3, max_planes=16,
-                         folds=tuple(lb.inner_folds(L)))
-    # hsh3 has 9 functions: fitted on 8 held-in lights it cannot be built, ptm (6) and hsh2 (4) can
-    few = ((np.arange(8), np.arange(8, 12)),)
-    out = validate_candidates(replace(vjob, folds=few), tuple(enumerate(cands)))
-    assert [i for i, _ in out] == [1, 2]
-    assert len(validate_candidates(vjob, tuple(enumerate(cands)))) == 3
+def _observed(info, settings, tmp_path):
+    """The merged observe-stage partial of every tile of a capture (the choose stage's input)."""
+    plan = make_plan(info, settings, tmp_path / "home")
+    prepare_work({"capture": info, "settings": settings, "tile_size": plan.job.tile_size, "param_shapes": {},
+                  "param_dtypes": {}}, Path(plan.job.work_url))
+    return SerialExecutor().map_reduce("x: fit", observe_tile, (plan.job,), list(plan.tiles), merge_partials,
+                                       lambda *_: None)
 
 
 def test_prepare_light_lists_the_candidates_and_folds_of_the_family(tmp_path):
@@ -95,6 +46,22 @@ def test_prepare_light_lists_the_candidates_and_folds_of_the_family(tmp_path):
         np.testing.assert_array_equal(a_out, b_out)
     assert list(prepare_light(info, Settings(model="lightpca")).candidates) == lb.candidates(L)
     assert prepare_light(info, Settings(model="hsh2")).candidates == (lb.Candidate("hsh2"),)
+
+
+@pytest.mark.parametrize("model", ["auto", "rbf"])
+def test_choose_stage_with_the_prepared_folds_equals_the_one_that_makes_them(model, tmp_path):
+    info = CaptureInfo.open(store_from_synth(tmp_path / "home", make_dome(40, 30, seed=2), 16))
+    settings = Settings(model=model)
+    total = _observed(info, settings, tmp_path)
+    made = finalize_light(total, info, settings)
+    given = finalize_light(total, info, settings, prep=prepare_light(info, settings))
+    assert given.choice == made.choice and given.heldout_rms == made.heldout_rms
+    np.testing.assert_array_equal(given.encoder.projection, made.encoder.projection)
+    np.testing.assert_array_equal(given.scale, made.scale)
+    # the folds decide the validation: other folds, another estimate
+    other = prepare_light(info, settings)
+    other = type(other)(candidates=other.candidates, folds=other.folds[:2])
+    assert finalize_light(total, info, settings, prep=other).heldout_rms != made.heldout_rms
 
 
 @pytest.mark.slow

@@ -13,9 +13,7 @@ The light-basis representations are linear in the photographs, so a run needs no
    ``--target-rms`` (or the best within ``--max-bytes-per-pixel``) and refit on all lights. The
    validation error of the choice is the asset's ``heldout_rms``. What depends on the lights
    alone (the candidates and the validation folds, :func:`prepare_light`) is worked out while the
-   tiles are observed, and the candidates are validated in groups on the executor
-   (:func:`validate_candidates`): each candidate's row depends on nothing but its own inputs, so
-   any grouping gives the same table.
+   tiles are observed.
 3. **encode** (per tile, :func:`encode_tile`): ``q = T (y - mu)``, 8-bit planes, into the staging
    version, one tile per chunk.
 
@@ -127,49 +125,7 @@ def prepare_light(capture, settings) -> LightPrep:
     return LightPrep(candidates=tuple(cands), folds=tuple(lb.inner_folds(L)))
 
 
-@dataclass(frozen=True)
-class ValidationJob:
-    """The constant argument of :func:`validate_candidates`: statistics, sample and folds (picklable)."""
-
-    mean: np.ndarray
-    cov: np.ndarray
-    sample: np.ndarray  # (S, K, C) display values
-    L: np.ndarray
-    channels: int
-    max_planes: int
-    folds: tuple
-
-
-def validate_candidates(vjob: ValidationJob, group: tuple) -> list:
-    """``paintlight.lightbasis.validation_table`` of a group of ``(index, candidate)``: ``[(index, row)]``.
-
-    A candidate that cannot be built is left out, as the table leaves it out.
-    """
-    from threadpoolctl import threadpool_limits
-
-    from paintlight import lightbasis as lb
-
-    cands = [c for _, c in group]
-    # hundreds of small (<= 200 x 200) eigenproblems: threaded BLAS only adds synchronisation there
-    with threadpool_limits(limits=1, user_api="blas"):
-        rows = lb.validation_table(cands, vjob.mean, vjob.cov, vjob.sample, vjob.L, vjob.channels,
-                                   vjob.max_planes, folds=list(vjob.folds))
-    # the table's rows hold the very candidate objects it was given
-    by_candidate = {id(r["candidate"]): r for r in rows}
-    return [(i, by_candidate[id(c)]) for i, c in group if id(c) in by_candidate]
-
-
-def merge_validation(a: list, b: list) -> list:
-    """Concatenate two groups' rows (the reduction of :func:`validate_candidates`)."""
-    return a + b
-
-
-def local_validation(vjob: ValidationJob, candidates) -> list:
-    """Every candidate's row in this process, in candidate order (the default of :func:`finalize_light`)."""
-    return [row for _, row in validate_candidates(vjob, tuple(enumerate(candidates)))]
-
-
-def finalize_light(total, capture, settings, *, prep: LightPrep | None = None, validate=None) -> LightFinal:
+def finalize_light(total, capture, settings, *, prep: LightPrep | None = None) -> LightFinal:
     """Stage 2: choose and build the representation; plane range and metrics from the pixel sample.
 
     Parameters
@@ -180,9 +136,6 @@ def finalize_light(total, capture, settings, *, prep: LightPrep | None = None, v
     settings : Settings
     prep : LightPrep, optional
         :func:`prepare_light` of this capture and these settings, if already computed.
-    validate : callable ``(ValidationJob, candidates) -> rows``, optional
-        Computes the validation table's rows, in candidate order (default
-        :func:`local_validation`; the pipeline spreads the candidates over its executor).
     """
     from paintlight import lightbasis as lb
 
@@ -195,11 +148,10 @@ def finalize_light(total, capture, settings, *, prep: LightPrep | None = None, v
     # validation is hundreds of small (<= 200 x 200) eigenproblems: threaded BLAS only adds
     # synchronisation there, and on a loaded machine it is several times slower than one thread
     with threadpool_limits(limits=1, user_api="blas"):
-        return _finalize_light(total, capture, settings, mean, cov, L, K, C, prep,
-                               validate or local_validation)
+        return _finalize_light(total, capture, settings, mean, cov, L, K, C, prep)
 
 
-def _finalize_light(total, capture, settings, mean, cov, L, K, C, prep, validate) -> LightFinal:
+def _finalize_light(total, capture, settings, mean, cov, L, K, C, prep) -> LightFinal:
     from paintlight import lightbasis as lb
     from paintlight.quantize import quantize, scale_bias_from_sample
 
@@ -210,8 +162,7 @@ def _finalize_light(total, capture, settings, mean, cov, L, K, C, prep, validate
     target = settings.target_rms
 
     def table_of(cands, max_planes):
-        return validate(ValidationJob(mean=mean, cov=cov, sample=np.ascontiguousarray(val), L=L, channels=C,
-                                      max_planes=int(max_planes), folds=prep.folds), list(cands))
+        return lb.validation_table(list(cands), mean, cov, val, L, C, max_planes, folds=list(prep.folds))
 
     if family in ("auto", "lightpca"):
         max_planes = budget if settings.components is None else int(settings.components)

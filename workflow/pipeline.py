@@ -57,10 +57,8 @@ from workflow.lightstages import (
     encode_tile,
     finalize_light,
     light_meta,
-    merge_validation,
     observe_tile,
     prepare_light,
-    validate_candidates,
 )
 from workflow.plan import CaptureInfo, CapturePlan, Settings, make_plan, prepare_work
 from workflow.stages import (
@@ -187,7 +185,7 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
                                                  (job,), list(plan.tiles), merge_partials, progress)
         # 3: the representation (light family) or residual basis (paper family), plane mapping
         on_stage("finalize")
-        fin, staging = _finalize_and_stage(catalog, job, total, executor, prep and prep.result())
+        fin, staging = _finalize_and_stage(catalog, job, total, prep and prep.result())
     meta["stagings"].append(str(Path(staging).resolve()))
     write_run_json(work, meta)
     # 4: project (encode)
@@ -226,28 +224,7 @@ def _start_work(catalog, job, work: Path) -> dict:
     return meta
 
 
-def _validation_on(executor, stage: str):
-    """The ``validate`` of :func:`workflow.lightstages.finalize_light`, on ``executor``.
-
-    Candidates are dealt round-robin into two groups per worker (neighbours in the list cost
-    alike: dealing them spreads the dearer ones); one group on the serial executor.
-    """
-
-    def validate(vjob, candidates):
-        workers = executor.n_workers
-        n = min(len(candidates), 2 * workers if workers > 1 else 1)
-        indexed = list(enumerate(candidates))
-        groups = [tuple(indexed[g::n]) for g in range(n)]
-        if not groups:
-            return []
-        rows = executor.map_reduce(stage, validate_candidates, (vjob,), groups, merge_validation,
-                                   lambda *_: None)
-        return [row for _, row in sorted(rows, key=lambda ir: ir[0])]
-
-    return validate
-
-
-def _finalize_and_stage(catalog, job, total: TilePartial, executor, prep=None):
+def _finalize_and_stage(catalog, job, total: TilePartial, prep=None):
     """Stage 3 and the staging version it sizes: ``(finalized, staging path)``.
 
     ``prep``: :func:`workflow.lightstages.prepare_light` of the capture (light family), if computed.
@@ -255,8 +232,7 @@ def _finalize_and_stage(catalog, job, total: TilePartial, executor, prep=None):
     cap = job.capture
     K, C = cap.n_lights, cap.channels
     if job.settings.light_family:
-        fin = finalize_light(total, cap, job.settings, prep=prep,
-                             validate=_validation_on(executor, f"{cap.id}: validate"))
+        fin = finalize_light(total, cap, job.settings, prep=prep)
         planes_dtype = np.dtype(np.uint8 if job.settings.coeff_bits == 8 else np.uint16)
         staging = catalog.create_staging(
             cap.id, shape=(cap.height, cap.width), model=job.settings.model,
