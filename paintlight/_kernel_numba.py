@@ -828,7 +828,8 @@ def _cast_shadows(K, satk, Lx, Ly, Lz, fraction, floor, g, gs, use, sh, N0):
 def _scratch(K, Kp, C, m, nseg):
     """The buffers one ``_fused_range`` call shares between its pixels, grouped as its helpers
     take them: ``pix`` (the pixel's samples, weights and geometry), ``buf`` (LM scratch),
-    ``grid`` arrays (the coarse search), ``fit`` (prepare, start and colour vectors)."""
+    ``grid`` arrays (the coarse search), ``fit`` (prepare, start and colour vectors). The helpers
+    unpack them by position (the names here are the ones they use)."""
     Ml = m + 1
     nFx = 2 * m + 3
     # lights padded to a multiple of 16 with zero weight: the vectorised loops over
@@ -844,23 +845,68 @@ def _scratch(K, Kp, C, m, nseg):
         Xz[k] = 1.0
     sc = np.zeros(C * K, dtype=np.int64)
     sk = np.zeros(C * K, dtype=np.int64)
-    pix = (np.zeros((C, Kp)), np.zeros(Kp), np.zeros((C, Kp)), Lx, Ly, Lz, Xx, Xy, Xz, sc, sk)
-    buf = (
-        np.zeros(C * K, dtype=np.bool_), np.zeros(C * K, dtype=np.bool_), np.zeros(C * K, dtype=np.bool_),
-        np.zeros((nFx, Kp)), np.zeros((nFx, Kp)), np.zeros((nFx, nFx)), np.zeros((C, nFx)),
-        np.zeros((nFx, nFx)), np.zeros((C, nFx)), np.zeros(C), np.zeros(C), np.zeros(Ml), np.zeros(Ml),
-        np.zeros((Ml, Ml)), np.zeros((nFx, Ml)), np.zeros((nFx, Ml)), np.zeros(nFx), np.zeros((nFx, nFx)),
-        np.zeros((Ml, Ml)), np.zeros(Ml), np.zeros((6, Kp)), np.zeros(Kp, dtype=np.int64),
-        np.zeros(1, dtype=np.int64),
-    )
-    grid = (np.zeros(Kp), np.zeros(Kp), np.zeros(Kp), np.zeros(Kp), np.zeros(C), np.zeros(C))
-    fit = (
-        np.zeros((C, K), dtype=np.bool_), np.zeros(K, dtype=np.bool_), np.zeros(K), np.zeros(K),
-        np.zeros(K, dtype=np.bool_), np.zeros(K, dtype=np.bool_), np.zeros(3), np.zeros((max(nseg, 1), 3)),
-        np.zeros(Ml), np.zeros(Ml), np.zeros(Ml), np.zeros(Ml), np.zeros(Ml),
-        np.zeros(C), np.zeros(C), np.zeros(C), np.zeros(C), np.zeros(C), np.zeros(C),
-        np.zeros(C * K, dtype=np.bool_),
-    )
+    y = np.zeros((C, Kp))
+    wsh = np.zeros(Kp)
+    wy = np.zeros((C, Kp))
+    pix = (y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk)
+    # LM: censored-set flags, features and moments at the current and the trial point, colours
+    # and parameters of the trial, the step's small matrices, lobe scratch, iteration counter
+    drop = np.zeros(C * K, dtype=np.bool_)
+    dn = np.zeros(C * K, dtype=np.bool_)
+    dtr = np.zeros(C * K, dtype=np.bool_)
+    Fa = np.zeros((nFx, Kp))
+    Fn = np.zeros((nFx, Kp))
+    G = np.zeros((nFx, nFx))
+    R = np.zeros((C, nFx))
+    Gn = np.zeros((nFx, nFx))
+    Rn = np.zeros((C, nFx))
+    an = np.zeros(C)
+    bn = np.zeros(C)
+    thn = np.zeros(Ml)
+    step = np.zeros(Ml)
+    S = np.zeros((Ml, Ml))
+    T = np.zeros((nFx, Ml))
+    GT = np.zeros((nFx, Ml))
+    rr = np.zeros(nFx)
+    Gc = np.zeros((nFx, nFx))
+    S0 = np.zeros((Ml, Ml))
+    g0 = np.zeros(Ml)
+    wb = np.zeros((6, Kp))
+    wi = np.zeros(Kp, dtype=np.int64)
+    cnt = np.zeros(1, dtype=np.int64)
+    buf = (drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T, GT, rr, Gc, S0, g0, wb, wi, cnt)
+    # coarse search: diffuse row, lobe row, clamped N.X, shadow-weighted diffuse row, sums
+    d = np.zeros(Kp)
+    s = np.zeros(Kp)
+    h = np.zeros(Kp)
+    wd = np.zeros(Kp)
+    Rdc = np.zeros(C)
+    Rsc = np.zeros(C)
+    grid = (d, s, h, wd, Rdc, Rsc)
+    # one fit: saturation flags, grey values and their sort, PS and shadow flags, N0, candidate
+    # normals; theta (result, best node, other region's node, region bests); colours (result,
+    # naive answer, second start); the naive answer's censored set
+    sb = np.zeros((C, K), dtype=np.bool_)
+    satk = np.zeros(K, dtype=np.bool_)
+    g = np.zeros(K)
+    gs = np.zeros(K)
+    use = np.zeros(K, dtype=np.bool_)
+    sh = np.zeros(K, dtype=np.bool_)
+    N0 = np.zeros(3)
+    cands = np.zeros((max(nseg, 1), 3))
+    th = np.zeros(Ml)
+    thb = np.zeros(Ml)
+    th2 = np.zeros(Ml)
+    t0 = np.zeros(Ml)
+    t1 = np.zeros(Ml)
+    a = np.zeros(C)
+    b = np.zeros(C)
+    ab = np.zeros(C)
+    bbv = np.zeros(C)
+    a2 = np.zeros(C)
+    b2 = np.zeros(C)
+    dropb = np.zeros(C * K, dtype=np.bool_)
+    fit = (sb, satk, g, gs, use, sh, N0, cands, th, thb, th2, t0, t1, a, b, ab, bbv, a2, b2, dropb)
     return pix, buf, grid, fit
 
 
