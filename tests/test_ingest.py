@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from paintlight.errors import InputError
 from tests.test_capture import make_capture
 from workflow.capture import capture_store_path, list_captures, open_capture
 from workflow.cli import main
@@ -435,14 +436,28 @@ def test_real_item7_ingests_with_horizon_lights_dropped(tmp_path):
     assert (s.light_dirs_nominal()[:, 2] > 0).all()
 
 
-@pytest.mark.parametrize("threads, band_bytes", [("1", None), ("3", 1)])
-def test_store_is_the_same_whatever_the_threads_and_band_size(tmp_path, monkeypatch, threads, band_bytes):
-    """Decoding in threads and cutting bands by column groups change nothing in the stored pixels."""
+@pytest.mark.parametrize("threads, band_bytes, staging", [
+    ("1", None, "memory"), ("3", 1, "memory"), ("1", None, "file"), ("3", 1, "file"),
+])
+def test_store_is_the_same_whatever_the_threads_band_size_and_staging(
+        tmp_path, monkeypatch, threads, band_bytes, staging):
+    """Decoding in threads, cutting bands by column groups and staging in memory or in a file
+    change nothing in the stored pixels."""
     import workflow.ingest as ing
 
     coll = tmp_path / "coll"
     cap = make_capture(coll / "c", n=6, size=(37, 53), seed=12)
     monkeypatch.setenv("PAINTLIGHT_INGEST_THREADS", threads)
+    monkeypatch.setenv("PAINTLIGHT_INGEST_MEMORY", "0" if staging == "file" else str(1 << 30))
+    made = []  # which staging area the ingest used
+    for name in ("_MemoryImages", "_StagedImages"):
+        original = getattr(ing, name).__init__
+
+        def recording_init(self, *args, _original=original, _name=name):
+            made.append(_name)
+            _original(self, *args)
+
+        monkeypatch.setattr(getattr(ing, name), "__init__", recording_init)
     if band_bytes is not None:  # one tile column per read: the per-row read path
         monkeypatch.setattr(ing, "BAND_BYTES", band_bytes)
     r = run_ingest(coll, tmp_path / "home", "--tile", "16")
@@ -455,6 +470,27 @@ def test_store_is_the_same_whatever_the_threads_and_band_size(tmp_path, monkeypa
     chunk_files = [p for p in (s.path / "images" / "c").rglob("*") if p.is_file()]
     assert len(chunk_files) == 3 * 4
     assert not list((tmp_path / "home" / "captures").glob(".staging/*"))
+    assert made == ["_MemoryImages" if staging == "memory" else "_StagedImages"]
+
+
+def test_memory_staging_budget(monkeypatch):
+    """Memory staging takes at most MEMORY_STAGING_BYTES and a quarter of the available memory;
+    the environment variable overrides both, and a bad value is one clear error."""
+    import workflow.ingest as ing
+
+    monkeypatch.delenv("PAINTLIGHT_INGEST_MEMORY", raising=False)
+    monkeypatch.setattr(ing, "_available_memory", lambda: 4 << 30)
+    assert ing.staging_memory_bytes() == 1 << 30
+    monkeypatch.setattr(ing, "_available_memory", lambda: 64 << 30)
+    assert ing.staging_memory_bytes() == ing.MEMORY_STAGING_BYTES
+    monkeypatch.setattr(ing, "_available_memory", lambda: None)
+    assert ing.staging_memory_bytes() == ing.MEMORY_STAGING_BYTES
+    monkeypatch.setenv("PAINTLIGHT_INGEST_MEMORY", "12345")
+    assert ing.staging_memory_bytes() == 12345
+    for bad in ("lots", "-1"):
+        monkeypatch.setenv("PAINTLIGHT_INGEST_MEMORY", bad)
+        with pytest.raises(InputError, match="PAINTLIGHT_INGEST_MEMORY"):
+            ing.staging_memory_bytes()
 
 
 def test_bad_thread_setting_is_one_clear_error(tmp_path, monkeypatch):

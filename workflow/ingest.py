@@ -5,13 +5,17 @@ the files' own dtype, chunked ``(T, T, K, C)`` so that one chunk is one spatial 
 light (what a fitting worker reads), plus the geometry, metadata and input hashes as attributes
 (docs/architecture.md, "Capture store").
 
-Memory. A capture is never read whole. Images are decoded a few at a time, side by side in
-threads (TIFF band by band, other formats whole: their codecs cannot stream), into a raw staging
-file ``(K, H, W, C)``; then each band of T rows is read back from it, cut into tile stacks and
-written. Peak memory is a few decoded images (bounded by ``DECODE_BYTES``) in the first pass and
-one band of every image (bounded by ``BAND_BYTES``) plus a few tile stacks in the second,
-independent of the image size beyond one image. The staging file costs the capture's raw size in
-temporary disk space.
+Memory. Images are decoded a few at a time, side by side in threads (TIFF band by band, other
+formats whole: their codecs cannot stream), into a raw staging area ``(K, H, W, C)``; then each
+band of T rows is read back from it, cut into tile stacks and written. The staging area is memory
+when the capture's raw size is within :func:`staging_memory_bytes` (at most 2 GiB and a quarter of
+the available memory; ``PAINTLIGHT_INGEST_MEMORY`` overrides it), else a temporary file. A larger
+capture is never held whole: peak memory is then a few decoded images (bounded by
+``DECODE_BYTES``) in the first pass and one band of every image (bounded by ``BAND_BYTES``) plus
+a few tile stacks in the second, independent of the image size beyond one image, and the staging
+file costs the capture's raw size in temporary disk space. (Measured at 4 MP, 43 JPEGs: 1.6 s in
+memory against 2.8-6.6 s through the file, whose time follows how fast the shared disk takes back
+the page cache.)
 
 Atomicity. Everything is written under ``captures/.staging/<id>.<pid>.<token>/``; the
 ``complete`` attribute is set last; the finished store is then renamed into place. An interrupted
@@ -56,6 +60,8 @@ MIN_TILE, MAX_TILE = 16, 8192
 BAND_BYTES = 256 << 20
 #: bytes of decoded images held at once in the first pass (fewer decoding threads for huge images)
 DECODE_BYTES = 640 << 20
+#: the largest raw capture staged in memory rather than in a temporary file (see staging_memory_bytes)
+MEMORY_STAGING_BYTES = 2 << 30
 
 
 @dataclass
@@ -181,6 +187,60 @@ def ingest_threads() -> int:
     return max(1, min(8, n))
 
 
+def _available_memory() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` in bytes (None where there is no such file)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def staging_memory_bytes() -> int:
+    """The largest raw capture (bytes) that ingest stages in memory instead of a temporary file.
+
+    ``PAINTLIGHT_INGEST_MEMORY`` (bytes; 0 stages every capture on disk) overrides the default:
+    :data:`MEMORY_STAGING_BYTES` and at most a quarter of the memory available now.
+    """
+    env = os.environ.get("PAINTLIGHT_INGEST_MEMORY")
+    if env:
+        try:
+            value = int(env)
+        except ValueError:
+            value = -1
+        if value < 0:
+            raise InputError(f"PAINTLIGHT_INGEST_MEMORY must be a number of bytes (>= 0), got {env!r}")
+        return value
+    available = _available_memory()
+    return MEMORY_STAGING_BYTES if available is None else min(MEMORY_STAGING_BYTES, available // 4)
+
+
+class _MemoryImages:
+    """The decoded images as one raw ``(K, H, W, C)`` array: :class:`_StagedImages` without the file.
+
+    Blocks are views of the array (no copy); :func:`_tile_stack` reads them as they are.
+    """
+
+    def __init__(self, shape: tuple[int, int, int, int], dtype: np.dtype):
+        self.K, self.H, self.W, self.C = shape
+        self.dtype = np.dtype(dtype)
+        # pages are taken as the images are written, not here
+        self.array = np.empty(shape, dtype=self.dtype)
+
+    def write(self, k: int, r0: int, band: np.ndarray) -> None:
+        self.array[k, r0 : r0 + band.shape[0]] = band
+
+    def read_block(self, r0: int, r1: int, c0: int, c1: int, out=None, pool=None) -> np.ndarray:
+        """Rows ``r0:r1``, columns ``c0:c1`` of every image: a ``(K, h, w, C)`` view (``out`` unused)."""
+        return self.array[:, r0:r1, c0:c1]
+
+    def close(self) -> None:
+        self.array = None
+
+
 class _StagedImages:
     """The decoded images as one raw ``(K, H, W, C)`` file: written image by image, read band by band.
 
@@ -243,19 +303,21 @@ class _StagedImages:
 
     def close(self) -> None:
         os.close(self.fd)
+        self.path.unlink(missing_ok=True)
 
 
 def _tile_stack(band: np.ndarray, c0: int, c1: int) -> np.ndarray:
     """``(K, h, w, C)`` block -> the ``(h, c1 - c0, K, C)`` stack of its columns ``c0:c1``, contiguous.
 
     The C samples of a pixel move as one opaque element: the copy then moves a few bytes per
-    element instead of one, which is what makes this transposition cheap.
+    element instead of one, which is what makes this transposition cheap. It needs only the C
+    samples of a pixel to be adjacent (a block read from either staging area).
     """
     K, h, _, C = band.shape
     cols = band[:, :, c0:c1]
     pix = np.dtype((np.void, C * band.dtype.itemsize))
-    packed = cols.view(pix)[..., 0] if band.flags.c_contiguous else None
-    if packed is None:  # (never for a block read by _StagedImages)
+    packed = cols.view(pix)[..., 0] if band.strides[-1] == band.dtype.itemsize else None
+    if packed is None:  # (never for a block read from a staging area)
         return np.ascontiguousarray(np.moveaxis(cols, 0, 2))
     out = np.empty((h, c1 - c0, K), dtype=pix)
     np.copyto(out, packed.transpose(1, 2, 0))
@@ -306,14 +368,15 @@ def write_store(
 ) -> None:
     """Write a complete capture store at ``dest`` (which must not exist), in two passes.
 
-    1. The images are decoded (``threads`` at a time) into a raw staging file next to ``dest``
-       (:class:`_StagedImages`), each as it comes.
+    1. The images are decoded (``threads`` at a time) into a raw staging area, each as it comes:
+       memory (:class:`_MemoryImages`) if the capture's raw size is within
+       :func:`staging_memory_bytes`, else a file next to ``dest`` (:class:`_StagedImages`).
     2. For each band of T rows, the band of every image is read back and cut into the ``(T, T, K, C)``
        tile stacks, which are compressed and written ``threads`` at a time.
 
-    Memory: ``threads`` decoded images (TIFF: bands) in pass 1; one band of every image (``K * T * W
-    * C`` samples) plus ``threads`` tile stacks in pass 2. ``attrs["complete"] = True`` is written
-    last.
+    Memory, staged in a file: ``threads`` decoded images (TIFF: bands) in pass 1; one band of
+    every image (``K * T * W * C`` samples) plus ``threads`` tile stacks in pass 2; staged in
+    memory, the raw capture as well. ``attrs["complete"] = True`` is written last.
     """
     import zarr
     from zarr.storage import LocalStore
@@ -322,7 +385,11 @@ def write_store(
     T = tile
     dtype = np.dtype(spec.dtype)
     threads = threads or ingest_threads()
-    staged = _StagedImages(dest.parent / "images.raw", (K, H, W, C), dtype)
+    raw_bytes = K * H * W * C * dtype.itemsize
+    if raw_bytes <= staging_memory_bytes():
+        staged = _MemoryImages((K, H, W, C), dtype)
+    else:
+        staged = _StagedImages(dest.parent / "images.raw", (K, H, W, C), dtype)
     try:
         _stage_images(spec, staged, T, max_pixels, on_image, threads)
         group = zarr.create_group(store=LocalStore(str(dest)), attributes=attrs)
@@ -341,13 +408,12 @@ def write_store(
         _write_tiles(staged, images, T, threads)
     finally:
         staged.close()
-        staged.path.unlink(missing_ok=True)
     # the chunk list (sizes and crc32c of every chunk), so that a lost chunk is found, not zero-filled
     group.attrs[integrity.INTEGRITY_ATTR] = integrity.build_manifest(dest)
     group.attrs["complete"] = True  # last: a store without it is never read
 
 
-def _stage_images(spec: CaptureSpec, staged: _StagedImages, T: int, max_pixels, on_image, threads) -> None:
+def _stage_images(spec: CaptureSpec, staged, T: int, max_pixels, on_image, threads) -> None:
     """Pass 1 of :func:`write_store`: decode every image into the staging file (first error raised)."""
     from concurrent.futures import ThreadPoolExecutor
 
@@ -384,7 +450,7 @@ def _stage_images(spec: CaptureSpec, staged: _StagedImages, T: int, max_pixels, 
             raise
 
 
-def _write_tiles(staged: _StagedImages, images, T: int, threads: int) -> None:
+def _write_tiles(staged, images, T: int, threads: int) -> None:
     """Pass 2 of :func:`write_store`: every band of T rows cut into tile stacks and written.
 
     A band is read whole when it is at most :data:`BAND_BYTES`, else in groups of tile columns.
@@ -395,7 +461,8 @@ def _write_tiles(staged: _StagedImages, images, T: int, threads: int) -> None:
     h_max = min(T, H)
     stack_bytes = K * h_max * min(T, W) * C * staged.dtype.itemsize
     span = min(W, T * max(1, BAND_BYTES // max(1, stack_bytes)))
-    buf = np.empty(K * h_max * span * C, dtype=staged.dtype)
+    # a file is read into this buffer; memory gives views
+    buf = np.empty(K * h_max * span * C, dtype=staged.dtype) if isinstance(staged, _StagedImages) else None
 
     def write(r0: int, g0: int, block: np.ndarray, c0: int) -> None:
         c1 = min(c0 + T, g0 + block.shape[2])
