@@ -342,13 +342,16 @@ class Encoder:
     offset: np.ndarray
     projection: np.ndarray
 
-    def encode(self, Y: np.ndarray) -> np.ndarray:
-        r"""Coefficients ``(P, M)`` float32 of display values ``Y`` ``(P, K, C)`` or ``(P, K * C)``.
+    def encode(self, Y: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        r"""Coefficients ``(P, M)`` float32 of display values ``scale * Y`` (``Y`` ``(P, K, C)`` or flat).
 
-        Computed as :math:`T y_p - T \mu`: one product over the pixels, no centred copy of them.
+        Computed as :math:`s (T Y_p) - T \mu`: one product over the pixels, no centred (or, for
+        integer samples with their scale, display-valued) copy of them.
         """
         Y = np.asarray(Y, dtype=np.float32).reshape(np.shape(Y)[0], -1)
         q = Y @ self.projection.T
+        if scale != 1.0:
+            q *= np.float32(scale)
         q -= self.projection @ self.offset
         return q
 

@@ -82,13 +82,13 @@ def to_features(residual: np.ndarray) -> np.ndarray:
     return r.reshape(r.shape[0], r.shape[1] * r.shape[2])
 
 
-def _as_matrix(X: np.ndarray, n_features: int, what: str = "X") -> np.ndarray:
+def _as_matrix(X: np.ndarray, n_features: int, what: str = "X", keep_integers: bool = False) -> np.ndarray:
     X = np.asarray(X)
     if X.ndim == 3:
         X = X.reshape(X.shape[0], -1)
     if X.ndim != 2 or X.shape[1] != n_features:
         raise InputError(f"{what} must be (N, {n_features}), got shape {X.shape}")
-    if X.dtype not in (np.float32, np.float64):
+    if X.dtype not in (np.float32, np.float64) and not (keep_integers and X.dtype.kind in "ui"):
         X = X.astype(np.float32)
     return X
 
@@ -243,32 +243,45 @@ class PCAState:
     def n_features(self) -> int:
         return int(self.s1.shape[0])
 
-    def update(self, X: np.ndarray) -> PCAState:
-        r"""A new state with the rows of ``X`` ``(N, F)`` (or a stack ``(N, K, C)``) added.
+    def update(self, X: np.ndarray, scale: float = 1.0) -> PCAState:
+        r"""A new state with the rows of ``scale * X`` added (``X`` ``(N, F)``, or a stack ``(N, K, C)``).
 
-        Products are formed in ``X``'s precision (float32 unless it is float64), in blocks of
-        32768 rows, and summed in float64.
+        Products are formed in float32 (in float64 if ``X`` is float64), in blocks of 32768 rows,
+        and summed in float64. Integer ``X`` (the stored samples of a photograph) is read as it is:
+        with ``scale`` (one over the clip level) the state holds the display values, and no float
+        copy of the samples is made.
 
         Notes
         -----
-        Each block :math:`Y = X_b - a` is extended by a column of ones, so that one product
+        Each block :math:`Y = X_b - \tilde a` (:math:`\tilde a`: :math:`a / s` rounded to the
+        block's precision) is extended by a column of ones, so that one product
         :math:`[Y, 1]^T [Y, 1]` gives :math:`\sum y y^T`, :math:`\sum y` and the row count in a
-        single pass over the block. A NaN or infinity anywhere in ``X`` makes a diagonal entry of
-        :math:`\sum y y^T` non-finite, which is checked instead of every sample. A new state's
-        shift is the mean of a strided subsample: any value near the data keeps the sums well
-        conditioned.
+        single pass over the block. With :math:`z = s y` and :math:`d = s \tilde a - a`, the sums
+        of :math:`s X - a = z + d` are :math:`\sum z + n d` and
+        :math:`\sum z z^T + (\sum z) d^T + d (\sum z)^T + n d d^T`. A NaN or infinity anywhere in
+        ``X`` makes a diagonal entry of :math:`\sum y y^T` non-finite, which is checked instead of
+        every sample. A new state's
+        shift :math:`a` is the mean of a strided subsample: any value near the data keeps the sums
+        well conditioned.
         """
-        X = _as_matrix(X, self.n_features)
+        X = _as_matrix(X, self.n_features, keep_integers=True)
         N, F = X.shape
         if N == 0:
             return self
+        s = float(scale)
+        if not (np.isfinite(s) and s > 0):
+            raise InputError(f"scale must be a positive number, got {scale!r}")
         shift = self.shift
         if shift is None:
-            shift = _frozen(X[:: max(1, N // 1024)].mean(axis=0, dtype=np.float64))
-        a = shift.astype(X.dtype)
+            shift = _frozen(X[:: max(1, N // 1024)].mean(axis=0, dtype=np.float64) * s)
+        dtype = X.dtype if X.dtype == np.float64 else np.dtype(np.float32)
+        a = (shift / s).astype(dtype)
+        # the blocks are centred on s * a, the shift rounded to the blocks' precision; the sums
+        # about the state's own shift follow exactly from d = s * a - shift (zero for float64 data)
+        d = a.astype(np.float64) * s - shift
         s1 = self.s1.copy()
         s2 = self.s2.copy()
-        block = np.empty((min(N, _BLOCK_ROWS), F + 1), dtype=X.dtype)
+        block = np.empty((min(N, _BLOCK_ROWS), F + 1), dtype=dtype)
         block[:, F] = 1.0
         for start in range(0, N, _BLOCK_ROWS):  # blocks of rows (not pixels one by one)
             rows = min(_BLOCK_ROWS, N - start)
@@ -277,10 +290,11 @@ class PCAState:
             G = _gram(Y)
             if not np.all(np.isfinite(np.diagonal(G))):
                 raise InputError("residuals contain NaN or infinity")
-            s1 += G[:F, F]
-            s2 += G[:F, :F]
-        xmin = np.minimum(self.xmin, X.min(axis=0))
-        xmax = np.maximum(self.xmax, X.max(axis=0))
+            z1 = G[:F, F] * s  # sum of z = s X - s a over the block
+            s1 += z1 + rows * d
+            s2 += G[:F, :F] * (s * s) + np.outer(z1, d) + np.outer(d, z1) + rows * np.outer(d, d)
+        xmin = np.minimum(self.xmin, X.min(axis=0) * s)
+        xmax = np.maximum(self.xmax, X.max(axis=0) * s)
         return PCAState(self.n + N, shift, _frozen(s1), _frozen(s2), _frozen(xmin), _frozen(xmax))
 
     def merge(self, other: PCAState) -> PCAState:
@@ -510,10 +524,20 @@ class PixelSample:
         all_keys = np.concatenate([self.keys, keys])
         all_index = np.concatenate([self.index, index])
         order = np.argsort(all_keys, kind="stable")[: self.capacity]
+        # each kept row is gathered from its own part: no concatenated copy of the data
+        ours = order < len(self)
         merged = {}
         for name in names:
-            parts = [a for a in (self.arrays.get(name), arrays[name]) if a is not None]
-            merged[name] = np.concatenate(parts)[order]
+            mine, theirs = self.arrays.get(name), np.asarray(arrays[name])
+            if mine is None:
+                merged[name] = theirs[order - len(self)]
+                continue
+            if mine.shape[1:] != theirs.shape[1:]:
+                raise InputError(f"sample array {name!r} has rows {mine.shape[1:]} and {theirs.shape[1:]}")
+            out = np.empty((order.shape[0],) + mine.shape[1:], dtype=np.result_type(mine, theirs))
+            out[ours] = mine[order[ours]]
+            out[~ours] = theirs[order[~ours] - len(self)]
+            merged[name] = out
         return PixelSample(self.capacity, self.seed, all_index[order], all_keys[order], merged)
 
 

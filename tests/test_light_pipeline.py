@@ -64,6 +64,65 @@ def test_choose_stage_with_the_prepared_folds_equals_the_one_that_makes_them(mod
     assert finalize_light(total, info, settings, prep=other).heldout_rms != made.heldout_rms
 
 
+@pytest.mark.parametrize("dtype, saturation", [("uint8", 250.0), ("uint8", 255.0), ("uint16", 60000.0),
+                                               ("float32", 0.9)])
+def test_observe_and_encode_see_the_display_values_of_any_store(tmp_path, dtype, saturation):
+    """8/16-bit tiles stay integers (clipped, with a scale) through observe and encode; the
+    statistics, sample and planes are those of the display values ``clip(raw / saturation, 0, 1)``."""
+    from bench.pipeline import write_capture_store
+    from catalog.store import open_staging
+    from paintlight.quantize import quantize
+    from paintlight.residual import PCAState
+    from workflow.lightstages import LightProjection, display_values, encode_tile, read_display_tile
+    from workflow.stages import decode_raw
+
+    rng = np.random.default_rng(8)
+    top = {"uint8": 255, "uint16": 65535, "float32": 1.0}[dtype]
+    K, H, W = 12, 20, 24
+    raw = (rng.random((H, W, K, 3)) * 1.05 * top).clip(0, top).astype(dtype)  # some above the clip level
+    dirs = np.array([[np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), np.cos(a)]
+                     for a, b in zip(np.linspace(0.2, 1.1, K), np.linspace(0, 6, K), strict=True)])
+
+    path = write_capture_store(tmp_path / "home", "c", height=H, width=W, lights=dirs, tile=16,
+                               fill=lambda r0, r1, c0, c1: raw[r0:r1, c0:c1], dtype=dtype,
+                               colorspace="linear", saturation=saturation)
+    info = CaptureInfo.open(path)
+    settings = Settings(model="hsh2")
+    plan = make_plan(info, settings, tmp_path / "home")
+    tile = plan.tiles[0]
+    rows, cols = tile.slices
+    want = decode_raw(raw[rows, cols].reshape(-1, K, 3), saturation, "linear", mask=False)[0]
+    got = read_display_tile(info, tile)
+    assert (got.samples.dtype.kind == "u") == (dtype != "float32")
+    np.testing.assert_allclose(got.scale * got.samples.astype(np.float64), want, rtol=2e-7, atol=1e-7)
+    np.testing.assert_array_equal(display_values(got.samples, info.saturation), want)
+    assert got.n_clipped() == np.count_nonzero(raw[rows, cols] >= saturation)
+    # the observe stage: statistics and sample of the display values
+    total = _observed(info, settings, tmp_path)
+    every = decode_raw(raw.reshape(-1, K, 3), saturation, "linear", mask=False)[0].reshape(H * W, -1)
+    ref = PCAState.empty(K * 3).update(every.astype(np.float64))
+    np.testing.assert_allclose(total.pca.shift + total.pca.s1 / total.pca.n, ref.shift + ref.s1 / ref.n,
+                               rtol=1e-6)
+    picked = total.sample.index
+    np.testing.assert_array_equal(display_values(total.sample.arrays["samples"], info.saturation),
+                                  every.reshape(-1, K, 3)[picked])
+    # the encode stage: the planes of the display values
+    fin = finalize_light(total, info, settings)
+    with Catalog(tmp_path / "home") as cat:
+        staging = cat.create_staging("c", shape=(H, W), model="hsh2",
+                                     param_shapes={"planes": (fin.n_planes,)}, channels=3, n_lights=K,
+                                     n_components=0, coeff_bits=8, tile=16,
+                                     param_dtypes={"planes": np.dtype(np.uint8)})
+    proj = LightProjection(encoder=fin.encoder, bits=8, scale=fin.scale, bias=fin.bias,
+                           staging_url=str(staging))
+    encode_tile(plan.job, proj, tile)
+
+    planes = np.asarray(open_staging(str(staging))["params/planes"][rows, cols]).reshape(-1, fin.n_planes)
+    expect = quantize(fin.encoder.encode(want), 8, fin.scale, fin.bias).q
+    assert np.abs(planes.astype(int) - expect.astype(int)).max() <= 1  # float rounding at a level boundary
+    assert np.mean(planes == expect) > 0.99
+
+
 @pytest.mark.slow
 def test_default_model_on_dask_equals_serial(tmp_path):
     from distributed import Client, LocalCluster

@@ -129,6 +129,51 @@ def test_streaming_accumulator_builds_the_same_tree(n):
     assert acc.result() == slots[0]
 
 
+def _bracket(a: str, b: str) -> str:
+    return f"({a}+{b})"
+
+
+def _tagged(tag: str, item: int) -> str:
+    return f"{tag}{item}"
+
+
+@given(st.integers(1, 300), st.sampled_from([1, 2, 4, 8, 16]))
+def test_batches_merged_in_their_tree_give_the_items_tree(n, size):
+    """A task of an aligned batch merges in the items' own tree (the Dask run's batching)."""
+    from workflow.executors import run_batch
+
+    items = list(range(n))
+    whole = SerialExecutor().map_reduce("x", _tagged, ("t",), items, _bracket, lambda *_: None)
+    batches = [run_batch(_tagged, ("t",), items[i : i + size], _bracket) for i in range(0, n, size)]
+    acc = TreeAccumulator(_bracket)
+    for b in batches:
+        acc.push(b)
+    assert acc.result() == whole
+
+
+def test_batch_size_leaves_eight_tasks_a_worker():
+    from workflow.executors import batch_size
+
+    assert [batch_size(n, 2) for n in (1, 31, 32, 63, 64, 127, 128, 10_000)] == [1, 1, 2, 2, 4, 4, 8, 8]
+    assert batch_size(70, 2) == 4 and batch_size(70, 1) == 8 and batch_size(70, 64) == 1
+
+
+@pytest.mark.slow
+def test_dask_batches_merge_in_the_serial_order():
+    """On a real cluster, tasks of several items reduce to the serial executor's exact result."""
+    from distributed import Client, LocalCluster
+
+    items = list(range(77))
+    seen = []
+    whole = SerialExecutor().map_reduce("x", _tagged, ("t",), items, _bracket, lambda *_: None)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        got = DaskExecutor(client).map_reduce("x", _tagged, ("t",), items, _bracket,
+                                              lambda stage, done, total: seen.append(done))
+    assert got == whole
+    assert seen[0] == 0 and seen[-1] == 77 and len(seen) == 1 + 10  # batches of 8: progress per batch
+
+
 # ------------------------------------------------------------------------------------------ the serial oracle
 
 

@@ -119,6 +119,45 @@ def test_float32_products_stay_accurate_with_an_offset():
     assert np.min(np.abs(np.sum(basis.components[:6] * Vt[:6], axis=1))) > 1 - 1e-4
 
 
+@pytest.mark.parametrize("dtype, top", [(np.uint8, 255), (np.uint16, 65535)])
+def test_integer_samples_with_a_scale_give_the_state_of_their_scaled_values(dtype, top):
+    """``update(X, scale)`` on stored integers is the state of ``scale * X`` (no float copy made)."""
+    rng = np.random.default_rng(4)
+    X = rng.integers(0, top + 1, size=(70_000, 9)).astype(dtype)  # more rows than one block
+    scale = 1.0 / (0.97 * top)
+    got = PCAState.empty(9).update(X[:40_000], scale=scale)
+    got = got.merge(PCAState.empty(9).update(X[40_000:], scale=scale))
+    want = PCAState.empty(9).update(X.astype(np.float64) * scale)
+    assert got.n == want.n == 70_000
+    mean_got, mean_want = got.shift + got.s1 / got.n, want.shift + want.s1 / want.n
+    # float32 products (as for float32 data): agreement near float32's epsilon
+    np.testing.assert_allclose(mean_got, mean_want, rtol=1e-6)
+    cov = lambda st: (st.s2 - np.outer(st.s1, st.s1) / st.n) / st.n  # noqa: E731
+    np.testing.assert_allclose(cov(got), cov(want), rtol=1e-5, atol=1e-7 * cov(want).max())
+    np.testing.assert_allclose(got.xmin, X.min(axis=0) * scale, rtol=1e-12)
+    np.testing.assert_allclose(got.xmax, X.max(axis=0) * scale, rtol=1e-12)
+    for bad in (0.0, -1.0, np.nan):
+        with pytest.raises(InputError, match="scale"):
+            PCAState.empty(9).update(X[:10], scale=bad)
+
+
+def test_pixel_sample_merges_keep_each_rows_data_and_dtype():
+    """A merge gathers every kept row from its own side (8-bit data stays 8-bit)."""
+    idx = np.arange(0, 5000, 7)
+    data = (idx[:, None] * np.array([1, 3, 5])[None]) % 251
+    a = PixelSample.empty(300, seed=3).update(idx[::2], stored=data[::2].astype(np.uint8))
+    b = PixelSample.empty(300, seed=3).update(idx[1::2], stored=data[1::2].astype(np.uint8))
+    merged = a.merge(b)
+    whole = PixelSample.empty(300, seed=3).update(idx, stored=data.astype(np.uint8))
+    assert merged.arrays["stored"].dtype == np.uint8
+    np.testing.assert_array_equal(merged.index, whole.index)
+    np.testing.assert_array_equal(merged.arrays["stored"], whole.arrays["stored"])
+    rows_of_index = (merged.index[:, None] * np.array([1, 3, 5])) % 251
+    np.testing.assert_array_equal(merged.arrays["stored"], rows_of_index)
+    with pytest.raises(InputError, match="rows"):
+        a.merge(PixelSample.empty(300, seed=3).update(idx[1::2], stored=data[1::2, :2].astype(np.uint8)))
+
+
 def test_replace_shift_is_exact_and_finalize_ignores_the_shift():
     rng = np.random.default_rng(2)
     X = rng.normal(size=(40, 5)) + 7.0

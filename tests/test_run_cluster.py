@@ -15,15 +15,17 @@ from workflow.cmd_run import WORKER_MALLOC
 # variables into the environment of the process that starts them, and a variable already there
 # takes precedence over the configuration, so a cluster started earlier in this process would decide)
 PROBE = """
-import json, os
-from workflow.cmd_run import make_executor
+import json, os, sys
+from workflow.cmd_run import WORKER_PRELOAD, early_local_cluster, make_executor
 
 def env():
-    return {k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_",
-                                           "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    got = {k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_",
+                                          "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    return {**got, "preloaded": all(m in sys.modules for m in WORKER_PRELOAD)}
 
 if __name__ == "__main__":
-    with make_executor(False, 2, None) as executor:
+    # started in its thread, as `workflow run --workers N` does, then used
+    with early_local_cluster(2) as early, make_executor(False, 2, None, early) as executor:
         print(json.dumps({"workers": executor.n_workers, "envs": list(executor.client.run(env).values())}))
 """
 
@@ -42,3 +44,24 @@ def test_local_workers_start_with_the_allocator_settings_and_one_thread(tmp_path
         assert env["MALLOC_MMAP_THRESHOLD_"] == WORKER_MALLOC["MALLOC_MMAP_THRESHOLD_"] == str(32 << 20)
         assert env["MALLOC_TRIM_THRESHOLD_"] == WORKER_MALLOC["MALLOC_TRIM_THRESHOLD_"] == str(128 << 20)
         assert env["NUMBA_NUM_THREADS"] == "1" and env["OPENBLAS_NUM_THREADS"] == "1"
+        # the pipeline's modules were imported as the worker started, not by its first tile
+        assert env["preloaded"] is True
+
+
+@pytest.mark.slow
+def test_workers_given_and_nothing_ingested_is_one_clear_error(tmp_path):
+    """The cluster `--workers` starts early is closed again when the run stops at bad input."""
+    home = tmp_path / "home"
+    home.mkdir()
+    r = subprocess.run([sys.executable, "-m", "workflow.cli", "run", "--workers", "1", "--home", str(home)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "no ingested captures" in lines[0], r.stderr
+
+
+def test_this_process_gets_the_workers_allocator_thresholds():
+    """`workflow run` sets the workers' glibc thresholds in its own process too (mallopt)."""
+    from workflow.cmd_run import tune_allocator
+
+    assert tune_allocator() is True

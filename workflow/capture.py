@@ -11,6 +11,7 @@ Every problem is a :class:`paintlight.errors.InputError` naming the file (and th
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import posixpath
@@ -793,6 +794,27 @@ def open_capture(path: str | Path) -> CaptureStore:
             path=str(path),
         )
     return CaptureStore(path, group)
+
+
+@functools.lru_cache(maxsize=16)
+def _open_capture_as(path: str, identity: tuple[int, int, int]) -> CaptureStore:
+    return open_capture(path)
+
+
+def open_capture_cached(path: str | Path) -> CaptureStore:
+    """:func:`open_capture`, kept in this process for as long as the store on disk is the same one.
+
+    A pipeline stage opens the store for every tile it reads, and opening (the group's metadata
+    and chunk list) took about 6 ms, a sixth of the default's work on a 256 x 256 tile. The cache
+    key is the path with the inode, modification time and size of the store's ``zarr.json``: a
+    re-ingested store is a new folder renamed into place, so it is opened afresh, and a missing or
+    incomplete one still raises :func:`open_capture`'s error.
+    """
+    try:
+        st = (Path(path) / "zarr.json").stat()
+    except OSError:
+        return open_capture(path)
+    return _open_capture_as(str(path), (st.st_ino, st.st_mtime_ns, st.st_size))
 
 
 def list_captures(home: str | Path) -> list[str]:

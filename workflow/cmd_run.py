@@ -34,18 +34,105 @@ SERIAL_BELOW_PIXELS = 2_000_000
 WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(32 << 20), "MALLOC_TRIM_THRESHOLD_": str(128 << 20)}
 
 
+def tune_allocator(settings: dict[str, str] = WORKER_MALLOC) -> bool:
+    """Give this process the workers' allocator thresholds (``mallopt``; glibc only, else a no-op).
+
+    The command's own process merges, validates and (``--serial``) runs the stages: its tile- and
+    sample-sized temporaries (tens of MB) page-faulted in afresh on every allocation, for example
+    0.15 s of a 0.16 s error sum over the pixel sample. A threshold the user set in the
+    environment is left alone. Returns whether the thresholds were set.
+    """
+    import ctypes
+    import os
+
+    # glibc's M_MMAP_THRESHOLD and M_TRIM_THRESHOLD
+    options = {"MALLOC_MMAP_THRESHOLD_": -3, "MALLOC_TRIM_THRESHOLD_": -1}
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    done = True
+    for name, value in settings.items():
+        if name in options and name not in os.environ:
+            done &= bool(mallopt(options[name], int(value)))
+    return done
+
+
+#: modules every local worker imports as it starts (distributed's worker preload), so that the
+#: first tile waits for none of them; the paper model's kernels load from numba's cache on first use
+WORKER_PRELOAD = ("workflow.lightstages", "workflow.stages", "catalog.store", "paintlight.lightbasis",
+                  "paintlight.quantize", "paintlight.residual")
+
+
+def _local_cluster(workers: int):
+    """A LocalCluster of ``workers`` one-thread processes and its client: ``(cluster, client)``."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    # read by glibc when a worker process starts, so set before it is spawned (the nanny's
+    # pre-spawn environment), not in `env` (set inside the worker once it runs)
+    with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_MALLOC.items()}):
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            # any free port: None does not turn distributed's HTTP server off, it takes 8787, and on a
+            # shared machine where another cluster holds 8787 that is a warning on every run
+            dashboard_address=":0",
+            # one thread per worker for numba too (distributed pins the BLAS pools, not numba's)
+            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
+            preload=list(WORKER_PRELOAD),
+        )
+    try:
+        return cluster, Client(cluster)
+    except BaseException:
+        cluster.close()
+        raise
+
+
 @contextlib.contextmanager
-def make_executor(serial: bool, workers: int, scheduler: str | None):
-    """The executor for the run: serial, an existing cluster, or a LocalCluster made here."""
+def early_local_cluster(workers: int | None):
+    """Start the local cluster of ``workers`` now, in a thread; yields its future (None: no cluster).
+
+    Starting the worker processes (about 1.5 s: the interpreter, distributed and the pipeline's
+    modules in each) then overlaps with what the command does before it fits anything: finding
+    the captures and what of them is to fit. The cluster is closed on leaving, used or not.
+    """
+    if workers is None:
+        yield None
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="start-cluster")
+    future = pool.submit(_local_cluster, workers)
+    pool.shutdown(wait=False)
+    try:
+        yield future
+    finally:
+        try:
+            cluster, client = future.result()
+        except Exception:  # noqa: BLE001 - the start's error was raised where the cluster was used, or is moot
+            cluster = None
+        if cluster is not None:
+            client.close()
+            cluster.close()
+
+
+@contextlib.contextmanager
+def make_executor(serial: bool, workers: int, scheduler: str | None, early=None):
+    """The executor for the run: serial, an existing cluster, or a local cluster.
+
+    ``early`` is :func:`early_local_cluster`'s future, if the local cluster was started already
+    (it is closed there); otherwise one is made here and closed on leaving.
+    """
     from workflow.executors import DaskExecutor, SerialExecutor
 
     if serial:
         yield SerialExecutor()
         return
-    from distributed import Client, LocalCluster
-
     if scheduler:
         import dask
+        from distributed import Client
 
         timeout = dask.config.get("distributed.comm.timeouts.connect")
         try:
@@ -61,22 +148,10 @@ def make_executor(serial: bool, workers: int, scheduler: str | None):
         finally:
             client.close()
         return
-    import dask
-
-    # read by glibc when a worker process starts, so set before it is spawned (the nanny's
-    # pre-spawn environment), not in `env` (set inside the worker once it runs)
-    with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_MALLOC.items()}):
-        cluster = LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            # any free port: None does not turn distributed's HTTP server off, it takes 8787, and on a
-            # shared machine where another cluster holds 8787 that is a warning on every run
-            dashboard_address=":0",
-            # one thread per worker for numba too (distributed pins the BLAS pools, not numba's)
-            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
-        )
-    client = Client(cluster)
+    if early is not None:
+        yield DaskExecutor(early.result()[1])
+        return
+    cluster, client = _local_cluster(workers)
     try:
         yield DaskExecutor(client)
     finally:
@@ -212,12 +287,17 @@ def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rm
     older version): the run names that version, and --refit publishes the copy as the latest.
     A run killed part way reuses the tiles it finished when run again, and publishes once.
     """
+    check_flag_conflicts(ctx, serial, scheduler, components, target_rms)
+    t0 = time.perf_counter()
+    tune_allocator()
+    workers_given = ctx.get_parameter_source("workers") not in (click.core.ParameterSource.DEFAULT, None)
+    # --workers N asks for the cluster whatever there is to fit: it starts while the captures are
+    # found, and closes when the command ends (click closes the resource with the context)
+    early = ctx.with_resource(early_local_cluster(workers if workers_given and not scheduler else None))
     from workflow.pipeline import find_captures, pending, run_home
     from workflow.plan import Settings
     from workflow.progress import make_progress
 
-    check_flag_conflicts(ctx, serial, scheduler, components, target_rms)
-    t0 = time.perf_counter()
     home = resolve_home(home).resolve()
     settings = Settings(model=model, components=components, target_rms=target_rms, tile=tile,
                         coeff_bits=int(coeff_bits), max_bytes_per_pixel=float(max_bytes_per_pixel))
@@ -242,7 +322,6 @@ def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rm
     else:
         from threadpoolctl import threadpool_limits
 
-        workers_given = ctx.get_parameter_source("workers") not in (click.core.ParameterSource.DEFAULT, None)
         pixels = sum(c.n_pixels for c in todo)
         if not (serial or scheduler or workers_given) and pixels < SERIAL_BELOW_PIXELS:
             # starting a cluster costs seconds that a small collection never wins back
@@ -252,7 +331,7 @@ def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rm
         # one BLAS thread in this process, as in every Dask worker: its matrices are small
         # (statistics of one tile, a few hundred features) and a second thread that waits for a
         # busy core made the serial run several times slower on a loaded machine
-        with make_executor(serial, workers, scheduler) as executor, reporter, \
+        with make_executor(serial, workers, scheduler, early) as executor, reporter, \
                 threadpool_limits(limits=1, user_api="blas"):
             results = run_home(home, settings, executor, reporter, captures=captures, note=reporter.note)
     results = sorted(results + set_aside, key=lambda r: r.id)

@@ -36,14 +36,42 @@ class SerialExecutor:
         return {"executor": "serial", "workers": 1}
 
 
+def batch_size(n_items: int, n_workers: int, largest: int = 8) -> int:
+    """Items per task: the largest power of two (at most ``largest``) that leaves about 8 tasks a worker.
+
+    A task has a fixed cost on the cluster (scheduling, a result sent, a merge task, a transfer
+    to that merge): with one 256 x 256 tile per task the default's Dask run spent about as long on
+    those as on its tiles at 4 MP. Eight or more tasks a worker keep the workers' loads even.
+    """
+    size = 1
+    while size * 2 <= largest and n_items >= size * 2 * 8 * max(1, n_workers):
+        size *= 2
+    return size
+
+
+def run_batch(fn, const: tuple, items: list, merge):
+    """``merge``-reduce ``fn(*const, item)`` over ``items`` in the fixed tree (one task of a batch).
+
+    A batch is an aligned block of the items (``[b * 2**k, (b + 1) * 2**k)``, the last one cut at
+    the end), and :func:`workflow.tiles.reduction_tree` restricted to such a block is the tree of
+    the block on its own: merging the batches' results in the tree of the batches adds the same
+    numbers in the same order as merging every item's (the serial oracle's order).
+    """
+    acc = TreeAccumulator(merge)
+    for item in items:
+        acc.push(fn(*const, item))
+    return acc.result()
+
+
 class DaskExecutor:
     """Runs the stages as ``distributed`` futures on a cluster (local or remote).
 
-    Each tile is one task (the unit of retry): a task lost with its worker is re-run by the
-    scheduler, and the tile functions are idempotent (``.done`` markers), so a re-run costs a file
-    read. ``retries`` re-runs a task that raised (e.g. a transient I/O error on shared storage).
-    Merges run on the cluster in the same fixed tree as :class:`SerialExecutor`
-    (:func:`workflow.tiles.reduction_tree`); the client only ever receives the final result.
+    A task is a batch of tiles (:func:`batch_size`; the unit of retry): a task lost with its worker
+    is re-run by the scheduler, and the tile functions are idempotent (``.done`` markers), so a
+    re-run costs a file read for each tile it had finished. ``retries`` re-runs a task that raised
+    (e.g. a transient I/O error on shared storage). Merges run on the cluster in the same fixed
+    tree as :class:`SerialExecutor` (:func:`workflow.tiles.reduction_tree`, batches merged within
+    their task, :func:`run_batch`); the client only ever receives the final result.
     """
 
     name = "dask"
@@ -67,10 +95,14 @@ class DaskExecutor:
         prefix = f"{fn.__name__.replace('_', '-')}-{self._token}-{self._calls}"
         total = len(items)
         progress(stage, 0, total)
+        size = batch_size(total, self.n_workers)
+        batches = [list(items[i : i + size]) for i in range(0, total, size)]
         futures = [
-            self.client.submit(fn, *const, item, key=f"{prefix}-{i}", retries=self.retries, pure=False)
-            for i, item in enumerate(items)
+            self.client.submit(run_batch, fn, const, batch, merge, key=f"{prefix}-{i}", retries=self.retries,
+                               pure=False)
+            for i, batch in enumerate(batches)
         ]
+        sizes = {f.key: len(b) for f, b in zip(futures, batches, strict=True)}
         slots = list(futures)
         for li, level in enumerate(reduction_tree(len(slots))):
             for a, b in level:
@@ -82,7 +114,7 @@ class DaskExecutor:
         for fut in as_completed(futures):
             if fut.status == "error":
                 fut.result()  # raises the task's exception here
-            done += 1
+            done += sizes[fut.key]
             progress(stage, done, total)
         # the client lets go of the tile results; the scheduler keeps (or recomputes) what the
         # pending merges still need

@@ -35,22 +35,67 @@ from workflow.stages import resumable
 VALIDATION_PIXELS = 6000
 
 
-def read_display_tile(capture, tile) -> np.ndarray:
-    """Display values ``(P, K, C)`` float32 in [0, 1] of a tile: ``clip(raw / saturation, 0, 1)``.
+@dataclass(frozen=True)
+class DisplayTile:
+    """A tile's display values (the stored photograph values scaled to [0, 1]) as ``scale * samples``.
+
+    Every use of them in this family is linear (the statistics, the encoder), so integer samples
+    (8/16-bit photographs) stay integers, clipped at the clip level, and the scale is applied to
+    the small results: no float copy of the tile is made. Float samples (EXR) are their display
+    values, with scale 1.
+
+    Attributes
+    ----------
+    samples : ndarray, (P, K, C)
+        uint8/uint16 stored values clipped at the clip level, or float32 display values.
+    scale : float
+        One over the clip level (integer samples), or 1.
+    clip : float
+        The samples' value at display value 1.
+    """
+
+    samples: np.ndarray
+    scale: float
+    clip: float
+
+    def n_clipped(self) -> int:
+        """Samples at the clip level (display value 1)."""
+        return int(np.count_nonzero(self.samples >= self.clip))
+
+
+def display_values(samples: np.ndarray, clip: float) -> np.ndarray:
+    """Display values (float32) of :attr:`DisplayTile.samples`, by the pipeline's one rule (``decode_raw``).
+
+    Integer samples: ``min(samples / clip, 1)``; float samples are display values already.
+    """
+    from workflow.stages import decode_raw
+
+    if samples.dtype.kind == "f":
+        return np.asarray(samples, dtype=np.float32)
+    return decode_raw(samples, clip, "linear", mask=False)[0]
+
+
+def read_display_tile(capture, tile) -> DisplayTile:
+    """A tile's display values: ``clip(raw / saturation, 0, 1)``, as a :class:`DisplayTile`.
 
     For 8/16-bit sRGB captures these are the stored values the RTI tools fit; for linear (EXR)
     captures, linear values clipped at the clip level, as the grey-level metric encodes them. The
     pipeline's one raw-to-linear rule (``workflow.stages.decode_raw``) with no decoding applied.
     """
-    from workflow.capture import open_capture
+    from workflow.capture import open_capture_cached
     from workflow.stages import decode_raw
 
     rows, cols = tile.slices
     # the checked reader: a damaged or missing chunk is refused, never fitted (catalog.integrity)
-    raw = open_capture(capture.url).read_tile(rows, cols)
+    raw = open_capture_cached(capture.url).read_tile(rows, cols)
     h, w = tile.shape
     raw = raw.reshape(h * w, capture.n_lights, capture.channels)
-    return decode_raw(raw, capture.saturation, "linear", mask=False)[0]
+    saturation = float(capture.saturation)
+    if raw.dtype.kind == "u" and saturation.is_integer() and saturation >= 1:
+        if saturation < np.iinfo(raw.dtype).max:
+            raw = np.minimum(raw, raw.dtype.type(saturation))
+        return DisplayTile(raw, 1.0 / saturation, saturation)
+    return DisplayTile(decode_raw(raw, saturation, "linear", mask=False)[0], 1.0, 1.0)
 
 
 @resumable
@@ -61,16 +106,16 @@ def observe_tile(job, tile):
     """
     from workflow.stages import TilePartial, tile_statistics
 
-    cap = job.capture
     h, w = tile.shape
-    K, C = cap.n_lights, cap.channels
-    Y = read_display_tile(cap, tile)
+    Y = read_display_tile(job.capture, tile)
     tk = time.perf_counter()
-    pca, sample = tile_statistics(job, tile, Y.reshape(h * w, K * C), display=Y)
+    # the sample keeps the samples as they are (8-bit: a quarter of float32's bytes to merge and
+    # send); the choose stage makes them display values
+    pca, sample = tile_statistics(job, tile, Y.samples.reshape(h * w, -1), scale=Y.scale, samples=Y.samples)
     kernel_seconds = time.perf_counter() - tk
     return TilePartial(
         pca=pca, sample=sample, n_fitted=1, n_pixels=h * w, n_converged=h * w,
-        n_saturated=int(np.count_nonzero(Y >= 1.0)), kernel_seconds=kernel_seconds,
+        n_saturated=Y.n_clipped(), kernel_seconds=kernel_seconds,
     )
 
 
@@ -153,7 +198,7 @@ def _finalize_light(total, capture, settings, mean, cov, L, K, C, prep) -> Light
     from paintlight import lightbasis as lb
     from paintlight.quantize import quantize, scale_bias_from_sample
 
-    sample = np.asarray(total.sample.arrays["display"], dtype=np.float32)
+    sample = display_values(total.sample.arrays["samples"], capture.saturation)
     val = sample[: VALIDATION_PIXELS]  # the sample is in random order: a prefix is uniform too
     family = settings.model
     budget = _budget_planes(settings)
@@ -228,7 +273,7 @@ def encode_tile(job, proj: LightProjection, tile):
     h, w = tile.shape
     rows, cols = tile.slices
     Y = read_display_tile(job.capture, tile)
-    q = quantize(proj.encoder.encode(Y), proj.bits, proj.scale, proj.bias).q
+    q = quantize(proj.encoder.encode(Y.samples, scale=Y.scale), proj.bits, proj.scale, proj.bias).q
     write_param_tile(open_staging(proj.staging_url), "planes", rows, cols, q.reshape(h, w, -1))
     return ProjectPartial(1, h * w, time.perf_counter() - t0)
 

@@ -25,7 +25,7 @@ from workflow.tiles import Tile, tile_grid
 from workflow.workarea import WORK_DIR
 
 #: bump when the work-area layout or the stage semantics change (part of the run key)
-PIPELINE_SCHEMA = 1
+PIPELINE_SCHEMA = 2
 #: ``--model`` names of the light-basis representations (``workflow.lightstages``)
 LIGHT_MODELS = ("auto", "lightpca", "rbf", "ptm", "hsh2", "hsh3")
 #: ``--model`` names of the paper's reflectance model plus residual PCA (``workflow.stages``)

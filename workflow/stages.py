@@ -170,11 +170,11 @@ def read_tile(capture: CaptureInfo, tile: Tile) -> tuple[np.ndarray, np.ndarray]
 
     The raw values are converted by :func:`decode_raw`.
     """
-    from workflow.capture import open_capture
+    from workflow.capture import open_capture_cached
 
     # the checked reader: a damaged or missing chunk is an error naming it, never fitted pixels
     rows, cols = tile.slices
-    raw = open_capture(capture.url).read_tile(rows, cols)
+    raw = open_capture_cached(capture.url).read_tile(rows, cols)
     h, w = tile.shape
     raw = raw.reshape(h * w, capture.n_lights, capture.channels)
     return decode_raw(raw, capture.saturation, capture.colorspace)
@@ -313,21 +313,21 @@ def resumable(stage):
 # ------------------------------------------------------------------------------------ stage functions
 
 
-def tile_statistics(job: TileJob, tile: Tile, X: np.ndarray, **sample_arrays: np.ndarray):
+def tile_statistics(job: TileJob, tile: Tile, X: np.ndarray, scale: float = 1.0, **sample_arrays):
     """The tile's contribution to the painting's PCA state and its pixel sample.
 
-    ``X`` ``(P, F)`` is accumulated into a :class:`paintlight.residual.PCAState`; the pixels on the
-    sampling grid (global index divisible by ``job.sample_stride``) are offered to the
-    :class:`paintlight.residual.PixelSample` with ``sample_arrays`` (leading axis P). Pixels of a
-    calibration sphere stay out of both (they are fitted and encoded like any others): a mirror's
-    highlight is not the painting.
+    ``scale * X`` (``X`` ``(P, F)``) is accumulated into a :class:`paintlight.residual.PCAState`;
+    the pixels on the sampling grid (global index divisible by ``job.sample_stride``) are offered
+    to the :class:`paintlight.residual.PixelSample` with ``sample_arrays`` (leading axis P).
+    Pixels of a calibration sphere stay out of both (they are fitted and encoded like any
+    others): a mirror's highlight is not the painting.
     """
     from paintlight.residual import PCAState, PixelSample
 
     cap = job.capture
     h, w = tile.shape
     unmasked = tile_unmasked(cap, tile)
-    pca = PCAState.empty(X.shape[1]).update(X if unmasked is None else X[unmasked])
+    pca = PCAState.empty(X.shape[1]).update(X if unmasked is None else X[unmasked], scale=scale)
     # global pixel indices of the tile, row-major over the whole image
     gi = ((tile.r0 + np.arange(h))[:, None] * cap.width + (tile.c0 + np.arange(w))[None, :]).ravel()
     on_grid = gi % job.sample_stride == 0
