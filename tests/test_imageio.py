@@ -16,6 +16,7 @@ from workflow.imageio import (
     max_pixels_limit,
     read_header,
     read_image,
+    read_image_into,
     write_image,
 )
 
@@ -64,6 +65,28 @@ def test_jpeg_round_trip_is_close_on_smooth_image(tmp_path):
     out, info = read_image(write_image(tmp_path / "a.jpg", img, quality=95))
     assert info.format == "jpeg" and out.dtype == np.uint8 and out.shape == img.shape
     assert np.abs(out.astype(int) - img).mean() < 1.5
+
+
+@pytest.mark.parametrize("channels", [3, 1])
+def test_jpeg_decoded_in_place_equals_read_image(tmp_path, channels):
+    """``read_image_into`` fills the given array with ``read_image``'s pixels; other formats are left."""
+    yy, xx = np.mgrid[0:48, 0:64]
+    img = np.stack([xx * 3, yy * 4, (xx + yy) * 2], axis=-1).astype(np.uint8)[:, :, :channels]
+    p = write_image(tmp_path / "a.jpg", img if channels == 3 else img[:, :, 0], quality=95)
+    want, _ = read_image(p)
+    out = np.zeros((2, 48, 64, channels), np.uint8)
+    assert read_image_into(p, out[1]) is True
+    np.testing.assert_array_equal(out[1], want)
+    assert not out[0].any()
+    with pytest.raises(InputError, match="expected 63 x 48"):
+        read_image_into(p, np.zeros((48, 63, channels), np.uint8))
+    png = write_image(tmp_path / "a.png", img if channels == 3 else img[:, :, 0])
+    assert read_image_into(png, out[0]) is False and not out[0].any()
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) * 2 // 3])
+    with pytest.raises(InputError) as e:
+        read_image_into(p, out[1])
+    assert e.value.path == str(p) and ("truncated" in str(e.value) or "corrupt" in str(e.value))
 
 
 @pytest.mark.parametrize("channels", [3, 1])

@@ -436,17 +436,18 @@ def test_real_item7_ingests_with_horizon_lights_dropped(tmp_path):
     assert (s.light_dirs_nominal()[:, 2] > 0).all()
 
 
-@pytest.mark.parametrize("threads, band_bytes, staging", [
-    ("1", None, "memory"), ("3", 1, "memory"), ("1", None, "file"), ("3", 1, "file"),
+@pytest.mark.parametrize("threads, band_bytes, staging, suffix", [
+    ("1", None, "memory", ".png"), ("3", 1, "memory", ".png"), ("1", None, "file", ".png"),
+    ("3", 1, "file", ".png"), ("2", None, "memory", ".jpg"), ("2", None, "file", ".jpg"),
 ])
 def test_store_is_the_same_whatever_the_threads_band_size_and_staging(
-        tmp_path, monkeypatch, threads, band_bytes, staging):
-    """Decoding in threads, cutting bands by column groups and staging in memory or in a file
-    change nothing in the stored pixels."""
+        tmp_path, monkeypatch, threads, band_bytes, staging, suffix):
+    """Decoding in threads, cutting bands by column groups and staging in memory (a JPEG decoded
+    in place there) or in a file change nothing in the stored pixels."""
     import workflow.ingest as ing
 
     coll = tmp_path / "coll"
-    cap = make_capture(coll / "c", n=6, size=(37, 53), seed=12)
+    cap = make_capture(coll / "c", n=6, size=(37, 53), seed=12, suffix=suffix)
     monkeypatch.setenv("PAINTLIGHT_INGEST_THREADS", threads)
     monkeypatch.setenv("PAINTLIGHT_INGEST_MEMORY", "0" if staging == "file" else str(1 << 30))
     made = []  # which staging area the ingest used

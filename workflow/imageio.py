@@ -349,6 +349,38 @@ def read_image(path: str | os.PathLike, max_pixels: int | None = None) -> tuple[
     return np.ascontiguousarray(arr), info
 
 
+def read_image_into(path: str | os.PathLike, out: np.ndarray, max_pixels: int | None = None) -> bool:
+    """Decode a JPEG straight into ``out`` ``(H, W, C)``; False (nothing decoded) for other formats.
+
+    The same checks as :func:`read_image`; no decoded copy of the image is made (ingest decodes
+    into its staging area: at 4 MP and 43 lights, 1.2 GB of buffers and copies fewer).
+
+    Raises
+    ------
+    InputError
+        As :func:`read_image`, or ``out`` is not the image's shape and dtype.
+    """
+    path = Path(path)
+    info = read_header(path)
+    if info.format != "jpeg":
+        return False
+    check_size(info, max_pixels)
+    check_complete(info)
+    if out.shape != (info.height, info.width, info.channels) or out.dtype.name != info.dtype:
+        raise InputError(
+            f"image is {info.width} x {info.height} x {info.channels} {info.dtype}, expected "
+            f"{out.shape[1]} x {out.shape[0]} x {out.shape[2]} {out.dtype}",
+            path=str(path),
+        )
+    import imagecodecs
+
+    try:
+        imagecodecs.jpeg8_decode(path.read_bytes(), out=out[:, :, 0] if info.channels == 1 else out)
+    except Exception as exc:  # decoder errors come in many types; all mean a corrupt file
+        raise InputError(f"corrupt JPEG image data ({type(exc).__name__}: {exc})", path=str(path)) from None
+    return True
+
+
 def _fix_band(arr: np.ndarray, path: Path, info: ImageInfo) -> np.ndarray:
     arr = _to_hwc(np.asarray(arr), path)
     if arr.dtype.kind == "f" and arr.dtype != np.float32:

@@ -52,7 +52,7 @@ from workflow.capture import (
     open_capture,
     validate_capture,
 )
-from workflow.imageio import iter_bands
+from workflow.imageio import iter_bands, read_image_into
 
 DEFAULT_TILE = 256
 MIN_TILE, MAX_TILE = 16, 8192
@@ -232,6 +232,10 @@ class _MemoryImages:
 
     def write(self, k: int, r0: int, band: np.ndarray) -> None:
         self.array[k, r0 : r0 + band.shape[0]] = band
+
+    def image(self, k: int) -> np.ndarray:
+        """Image ``k`` ``(H, W, C)``, writable: a decoder can fill it in place."""
+        return self.array[k]
 
     def read_block(self, r0: int, r1: int, c0: int, c1: int, out=None, pool=None) -> np.ndarray:
         """Rows ``r0:r1``, columns ``c0:c1`` of every image: a ``(K, h, w, C)`` view (``out`` unused)."""
@@ -426,6 +430,9 @@ def _stage_images(spec: CaptureSpec, staged, T: int, max_pixels, on_image, threa
     threads = max(1, min(threads, DECODE_BYTES // max(1, held)))
 
     def decode(k: int, path: Path) -> None:
+        # a JPEG is decoded straight into a memory staging area (no decoded copy to make and free)
+        if isinstance(staged, _MemoryImages) and read_image_into(path, staged.image(k), max_pixels):
+            return
         for r0, band in iter_bands(path, step, max_pixels):
             if band.shape[1:] != (W, C) or band.dtype != dtype or r0 + band.shape[0] > H:
                 raise InputError(
