@@ -156,6 +156,7 @@ def test_batch_size_leaves_eight_tasks_a_worker():
 
     assert [batch_size(n, 2) for n in (1, 31, 32, 63, 64, 127, 128, 10_000)] == [1, 1, 2, 2, 4, 4, 8, 8]
     assert batch_size(70, 2) == 4 and batch_size(70, 1) == 8 and batch_size(70, 64) == 1
+    assert batch_size(10_000, 2, largest=1) == 1 and batch_size(10_000, 2, largest=2) == 2
 
 
 @pytest.mark.slow
@@ -169,9 +170,13 @@ def test_dask_batches_merge_in_the_serial_order():
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
         got = DaskExecutor(client).map_reduce("x", _tagged, ("t",), items, _bracket,
-                                              lambda stage, done, total: seen.append(done))
-    assert got == whole
+                                              lambda stage, done, total: seen.append(done), max_batch=8)
+        single = []
+        one_each = DaskExecutor(client).map_reduce("x", _tagged, ("t",), items, _bracket,
+                                                   lambda stage, done, total: single.append(done))
+    assert got == whole == one_each
     assert seen[0] == 0 and seen[-1] == 77 and len(seen) == 1 + 10  # batches of 8: progress per batch
+    assert single == list(range(78))  # max_batch 1 (the default): a task per item
 
 
 # ------------------------------------------------------------------------------------------ the serial oracle

@@ -22,8 +22,11 @@ class SerialExecutor:
     name = "serial"
     n_workers = 1
 
-    def map_reduce(self, stage: str, fn, const: tuple, items: list, merge, progress):
-        """``merge``-reduce ``fn(*const, item)`` over ``items`` (fixed tree), reporting each item."""
+    def map_reduce(self, stage: str, fn, const: tuple, items: list, merge, progress, max_batch: int = 1):
+        """``merge``-reduce ``fn(*const, item)`` over ``items`` (fixed tree), reporting each item.
+
+        ``max_batch`` (items per task on a cluster) changes nothing here.
+        """
         acc = TreeAccumulator(merge)
         total = len(items)
         progress(stage, 0, total)
@@ -86,8 +89,13 @@ class DaskExecutor:
     def n_workers(self) -> int:
         return len(self.client.scheduler_info(n_workers=-1)["workers"])
 
-    def map_reduce(self, stage: str, fn, const: tuple, items: list, merge, progress):
-        """As :meth:`SerialExecutor.map_reduce`, on the cluster."""
+    def map_reduce(self, stage: str, fn, const: tuple, items: list, merge, progress, max_batch: int = 1):
+        """As :meth:`SerialExecutor.map_reduce`, on the cluster, in tasks of up to ``max_batch`` items.
+
+        Batches pay where an item takes a few tens of milliseconds (the default's tiles); where
+        it takes seconds (the paper model's fit) a task's overhead is nothing and a batch only
+        leaves a worker idle at the end, so the caller keeps those to one item a task.
+        """
         from distributed import as_completed
 
         self._calls += 1
@@ -95,7 +103,7 @@ class DaskExecutor:
         prefix = f"{fn.__name__.replace('_', '-')}-{self._token}-{self._calls}"
         total = len(items)
         progress(stage, 0, total)
-        size = batch_size(total, self.n_workers)
+        size = batch_size(total, self.n_workers, largest=max(1, int(max_batch)))
         batches = [list(items[i : i + size]) for i in range(0, total, size)]
         futures = [
             self.client.submit(run_batch, fn, const, batch, merge, key=f"{prefix}-{i}", retries=self.retries,

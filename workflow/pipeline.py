@@ -72,6 +72,10 @@ from workflow.stages import (
 )
 from workflow.workarea import RunLock, clean_dead_runs, discard_stagings, read_run_json, write_run_json
 
+#: tiles per Dask task at most, for the stages whose tiles take tens of milliseconds
+#: (``DaskExecutor.map_reduce``; the task count stays at about 8 a worker)
+TILE_BATCH = 8
+
 # ------------------------------------------------------------------------------------ one capture
 
 
@@ -181,8 +185,10 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
         prep = pool.submit(prepare_light, cap, job.settings) if light else None
         # 1-2: fit (or observe) every tile, reduce the partial states on the cluster
         on_stage("fit")
+        # the default's tiles take tens of milliseconds (batched on a cluster), the paper fit's seconds
         total: TilePartial = executor.map_reduce(f"{cap.id}: fit", observe_tile if light else fit_tile,
-                                                 (job,), list(plan.tiles), merge_partials, progress)
+                                                 (job,), list(plan.tiles), merge_partials, progress,
+                                                 max_batch=TILE_BATCH if light else 1)
         # 3: the representation (light family) or residual basis (paper family), plane mapping
         on_stage("finalize")
         fin, staging = _finalize_and_stage(catalog, job, total, prep and prep.result())
@@ -191,7 +197,8 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
     # 4: project (encode)
     on_stage("project")
     fn, proj = _projection(job, fin, str(Path(staging).resolve()))
-    executor.map_reduce(f"{cap.id}: project", fn, (job, proj), list(plan.tiles), merge_project, progress)
+    executor.map_reduce(f"{cap.id}: project", fn, (job, proj), list(plan.tiles), merge_project, progress,
+                        max_batch=TILE_BATCH)
     # 5: publish
     on_stage("publish")
     seconds = time.perf_counter() - t0
