@@ -474,6 +474,37 @@ def test_store_is_the_same_whatever_the_threads_band_size_and_staging(
     assert made == ["_MemoryImages" if staging == "memory" else "_StagedImages"]
 
 
+def test_8bit_store_is_compressed_only_where_it_pays(tmp_path):
+    """Noise-like photographs are stored as they are (with their crc32c), smooth ones with zstd;
+    either reads back the same pixels."""
+    from catalog import integrity
+
+    coll = tmp_path / "coll"
+    make_capture(coll / "noisy", n=6, size=(40, 56), seed=3)  # random pixels: incompressible
+    smooth = coll / "smooth"
+    smooth.mkdir(parents=True)
+    yy, xx = np.mgrid[0:40, 0:56]
+    lines = ["6"]
+    for k in range(6):
+        # flat patches: 8-bit values that repeat, as a smooth synthetic painting's do
+        img = np.stack([xx // 8 * 20 + k, yy // 8 * 30 + k, (xx + yy) // 16 * 10 + 2 * k], axis=-1)
+        img = img.astype(np.uint8)
+        write_image(smooth / f"img{k:02d}.png", img)
+        a = 2 * np.pi * k / 6
+        lines.append(f"img{k:02d}.png {0.5 * np.cos(a):.6f} {0.5 * np.sin(a):.6f} 0.8")
+    (smooth / "lights.lp").write_text("\n".join(lines) + "\n")
+    r = run_ingest(coll, tmp_path / "home", "--tile", "16")
+    assert r.exit_code == 0, r.output
+    for cid, codecs in (("noisy", ["bytes", "crc32c"]), ("smooth", ["bytes", "zstd", "crc32c"])):
+        path = capture_store_path(tmp_path / "home", cid)
+        meta = json.loads((path / "images" / "zarr.json").read_text())
+        assert [c["name"] for c in meta["codecs"]] == codecs
+        s = open_capture(path)
+        full = np.stack([read_image(coll / cid / n)[0] for n in s.attrs["image_files"]], axis=2)
+        np.testing.assert_array_equal(s.images[:, :], full)
+    assert integrity.verify_store(capture_store_path(tmp_path / "home", "noisy")).ok
+
+
 def test_memory_staging_budget(monkeypatch):
     """Memory staging takes at most MEMORY_STAGING_BYTES and a quarter of the available memory;
     the environment variable overrides both, and a bad value is one clear error."""

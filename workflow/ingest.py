@@ -150,23 +150,50 @@ def store_attrs(spec: CaptureSpec, inputs: dict[str, str], revision: str, tile: 
     }
 
 
-def _compressors(dtype: str):
-    """The capture store's codecs: zstd at level 1, then the crc32c (catalog.integrity).
+#: an 8-bit capture is stored zstd-compressed only if a sample tile compresses at least this much
+MIN_ZSTD_RATIO = 1.5
 
-    8-bit samples go to zstd whole (its window spans a whole tile stack); 16-bit and float samples
-    first through a byte shuffle (Blosc), which puts the high bytes of neighbouring samples
-    together, in large blocks so that zstd still sees long runs. Level 1: the store is written
-    once and read twice per run, and higher levels cost several times the encode time for a few
-    per cent of size on photographs.
+
+def _compressors(dtype: str, sample: np.ndarray | None = None):
+    """The capture store's codecs: for 8-bit samples zstd at level 1 or none, then the crc32c.
+
+    8-bit samples go to zstd whole (its window spans a whole tile stack) if ``sample`` (a tile
+    stack of the capture) compresses by at least :data:`MIN_ZSTD_RATIO`; otherwise they are
+    stored as they are. Photographs hardly compress: measured on a 256 x 256 tile of 49 real
+    JPEG lights, zstd-1 kept 1/1.26 of the bytes at 31 ms to write and 13.5 ms to read the 9.6 MB
+    (the run reads every tile twice), while smooth synthetic captures compress 12x at 10 ms.
+    16-bit and float samples first go through a byte shuffle (Blosc), which puts the high
+    bytes of neighbouring samples together, in large blocks so that zstd still sees long runs.
+    Level 1: the store is written once and read twice per run, and higher levels cost several
+    times the encode time for a few per cent of size on photographs.
     """
     from zarr.codecs import BloscCodec, ZstdCodec
 
     if np.dtype(dtype).itemsize == 1:
-        codec = ZstdCodec(level=1, checksum=False)
+        codecs = [ZstdCodec(level=1, checksum=False)]
+        if sample is not None and _zstd_ratio(sample) < MIN_ZSTD_RATIO:
+            codecs = []
     else:
-        codec = BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", blocksize=1 << 20)
+        codecs = [BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", blocksize=1 << 20)]
     # the store's chunks end with a crc32c (catalog.integrity): damage is found, never fitted
-    return list(integrity.with_checksum([codec]))
+    return list(integrity.with_checksum(codecs))
+
+
+def _zstd_ratio(sample: np.ndarray) -> float:
+    """How much zstd level 1 compresses ``sample``'s bytes (raw size over compressed size)."""
+    import numcodecs
+
+    data = np.ascontiguousarray(sample).tobytes()
+    return len(data) / max(1, len(numcodecs.Zstd(level=1).encode(data)))
+
+
+def _sample_stack(staged, T: int) -> np.ndarray:
+    """The tile stack of the capture's centre tile (what :func:`_compressors` tries zstd on)."""
+    K, H, W, C = staged.K, staged.H, staged.W, staged.C
+    r0, c0 = (H // 2 // T) * T, (W // 2 // T) * T
+    r1, c1 = min(r0 + T, H), min(c0 + T, W)
+    block = staged.read_block(r0, r1, c0, c1, np.empty(K * (r1 - r0) * (c1 - c0) * C, staged.dtype))
+    return _tile_stack(block, 0, c1 - c0)
 
 
 def ingest_threads() -> int:
@@ -402,7 +429,7 @@ def write_store(
             shape=(H, W, K, C),
             dtype=dtype,
             chunks=(min(T, H), min(T, W), K, C),
-            compressors=_compressors(spec.dtype),
+            compressors=_compressors(spec.dtype, _sample_stack(staged, T)),
             fill_value=0,
             dimension_names=("y", "x", "light", "channel"),
             # every chunk is written and listed (a tile of zeros included), and zarr skips its
