@@ -1,8 +1,9 @@
 """Throughput benchmark: ``workflow ingest`` + ``workflow run`` as a user runs them, by size and workers.
 
 For each size (1, 4 and 16 megapixels; ``--quick``: 0.25 and 1), a dome capture of 43 JPEG
-photographs is written (a smooth painted surface lit by Lambert + Blinn-Phong, rendered one light
-at a time so the bench itself stays small), then timed as two commands in subprocesses, exactly
+photographs is written (a painted surface with a canvas-like relief texture and colour grain,
+lit by Lambert + Blinn-Phong, with a little sensor noise, rendered one light at a time so the
+bench itself stays small), then timed as two commands in subprocesses, exactly
 as on the command line: ``workflow ingest`` and ``workflow run --workers N`` (N = 1 and 2, default
 settings; ``--model paper`` at the two smallest sizes). A sampler polls ``/proc`` every 0.1 s for
 the run's process tree and keeps each process's peak resident set (``VmHWM``), so the record
@@ -51,15 +52,19 @@ def write_collection(root: Path, megapixels: float, seed: int = 0) -> Path:
     folder.mkdir(parents=True)
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    # a smooth relief and colour field (a few sinusoids): enough structure for the PCA, no texture cost
+    # a relief of a few sinusoids plus a per-pixel canvas texture, and a colour field with grain:
+    # the photographs then weigh (about 2 MB a JPEG at 4 MP) and compress (about 1.05x by zstd)
+    # like real ones; a smooth field made JPEGs a tenth of the size that compressed 12x
     h = sum(rng.uniform(0.5, 1.5)
             * np.sin(2 * np.pi * (xx * rng.uniform(2, 9) / W + yy * rng.uniform(2, 9) / H + rng.uniform()))
             for _ in range(4)).astype(np.float32)
+    h += rng.normal(0.0, 0.6, size=h.shape).astype(np.float32)
     gy, gx = np.gradient(h * 0.02 * W / 100.0)
     n = np.stack([-gx, -gy, np.ones_like(h)], axis=-1)
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
     kd = np.stack([0.35 + 0.25 * np.sin(2 * np.pi * (xx / W * f + p))
                    for f, p in ((3, 0.1), (5, 0.4), (2, 0.7))], axis=-1).astype(np.float32)
+    kd *= (1.0 + 0.15 * rng.normal(size=(H, W, 1))).astype(np.float32)
     ks = (0.15 * (np.sin(2 * np.pi * yy / H * 3) > 0)).astype(np.float32)[..., None]
     lights = dome_directions(N_LIGHTS, 75.0, 4)
     lines = [str(N_LIGHTS)]
@@ -69,6 +74,7 @@ def write_collection(root: Path, megapixels: float, seed: int = 0) -> Path:
         hv = (L + V) / np.linalg.norm(L + V)
         lobe = np.clip(n @ hv, 0.0, None) ** 30.0
         img = kd * ndl[..., None] + ks * lobe[..., None]
+        img += rng.normal(0.0, 0.004, size=img.shape).astype(np.float32)  # sensor noise
         srgb = np.where(img <= 0.0031308, img * 12.92,
                         1.055 * np.power(np.clip(img, 0.0031308, 1), 1 / 2.4) - 0.055)
         name = f"img{k:02d}.jpg"
