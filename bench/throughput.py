@@ -229,8 +229,33 @@ def parallel_ceiling() -> float:
     return 2 * one / two
 
 
-def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "paper")) -> dict:
+def _measure(tmp: Path, coll: Path, mp: float, model: str, workers: int, env: dict) -> dict:
+    """One ``workflow ingest`` + ``workflow run --workers N`` of a fresh home: the record's row."""
+    home = tmp / f"home-{mp:g}-{model}-{workers}"
+    ing = timed([_bin("workflow"), "ingest", str(coll), "--home", str(home)], env)
+    res = timed([_bin("workflow"), "run", "--home", str(home), "--workers", str(workers), "--json",
+                 "--model", model], env)
+    rec = json.loads(res["stdout"])["captures"][0]
+    pixels = rec["pixels"]
+    shutil.rmtree(home, ignore_errors=True)
+    return {
+        "megapixels": pixels / 1e6, "model": model, "workers": workers, "lights": N_LIGHTS,
+        "ingest_seconds": ing["seconds"], "run_seconds": res["seconds"],
+        "ingest_and_run_px_per_s": pixels / (ing["seconds"] + res["seconds"]),
+        "run_px_per_s": pixels / res["seconds"],
+        "main_peak_mb": res["main_peak_mb"], "worker_peaks_mb": res["worker_peaks_mb"],
+        "ingest_peak_mb": ing["main_peak_mb"],
+        "heldout_rms": rec.get("heldout_rms"), "bytes_per_pixel": rec.get("bytes_per_pixel"),
+    }
+
+
+def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "paper"),
+        repeats: int = 2) -> dict:
     """Time ingest + run at every size; ``models``: the default (``auto``) and/or ``paper``.
+
+    The default is timed ``repeats`` times per worker count (the fastest kept: the shared machine
+    only ever slows a command down, by up to 4x in ingest's kernel time at identical page
+    faults); the paper model once.
 
     A run of one model replaces that model's rows of an existing ``throughput.json`` in ``out``
     and keeps the other's (so either can be measured again alone).
@@ -249,28 +274,20 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
             (cid,) = [p.name for p in coll.iterdir()]
             todo = [m for m in models if m == "auto" or (m == "paper" and mp in sizes[:2])]
             for model in todo:
+                tries = {1: [], 2: []}
+                # the default's repetitions alternate 1 and 2 workers, so both meet the same spells
+                # of the shared machine; the fastest repetition of each is kept, every one recorded
+                for _ in range(repeats if model == "auto" else 1):
+                    for workers in (1, 2):
+                        tries[workers].append(_measure(tmp, coll, mp, model, workers, env))
                 for workers in (1, 2):
-                    home = tmp / f"home-{mp:g}-{model}-{workers}"
-                    ing = timed([_bin("workflow"), "ingest", str(coll), "--home", str(home)], env)
-                    args = [_bin("workflow"), "run", "--home", str(home), "--workers", str(workers), "--json",
-                            "--model", model]
-                    res = timed(args, env)
-                    rec = json.loads(res["stdout"])["captures"][0]
-                    pixels = rec["pixels"]
-                    row = {
-                        "megapixels": pixels / 1e6, "model": model, "workers": workers, "lights": N_LIGHTS,
-                        "ingest_seconds": ing["seconds"], "run_seconds": res["seconds"],
-                        "ingest_and_run_px_per_s": pixels / (ing["seconds"] + res["seconds"]),
-                        "run_px_per_s": pixels / res["seconds"],
-                        "main_peak_mb": res["main_peak_mb"], "worker_peaks_mb": res["worker_peaks_mb"],
-                        "ingest_peak_mb": ing["main_peak_mb"],
-                        "heldout_rms": rec.get("heldout_rms"), "bytes_per_pixel": rec.get("bytes_per_pixel"),
-                    }
+                    row = min(tries[workers], key=lambda r: r["ingest_seconds"] + r["run_seconds"])
+                    row["repetitions"] = [[r["ingest_seconds"], r["run_seconds"]] for r in tries[workers]]
                     rows.append(row)
-                    print(f"throughput: {mp:g} MP {model} x{workers}: ingest {ing['seconds']:.1f} s, run "
-                          f"{res['seconds']:.1f} s, {row['ingest_and_run_px_per_s']:,.0f} px/s end to end",
-                          file=sys.stderr, flush=True)
-                    shutil.rmtree(home, ignore_errors=True)
+                    rate = row["ingest_and_run_px_per_s"]
+                    print(f"throughput: {mp:g} MP {model} x{workers}: ingest {row['ingest_seconds']:.1f} s, "
+                          f"run {row['run_seconds']:.1f} s, {rate:,.0f} px/s end to end "
+                          f"(fastest of {len(tries[workers])})", file=sys.stderr, flush=True)
     kept = []
     if set(models) != {"auto", "paper"} and (out / "throughput.json").exists():
         previous = json.loads((out / "throughput.json").read_text())["rows"]
@@ -328,8 +345,9 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--models", nargs="+", choices=["auto", "paper"], default=["auto", "paper"],
                         help="one model alone replaces its rows of an existing record")
+    parser.add_argument("--repeats", type=int, default=2, help="repetitions of the default (fastest kept)")
     args = parser.parse_args(argv)
-    run(Path(args.out), quick=args.quick, models=tuple(args.models))
+    run(Path(args.out), quick=args.quick, models=tuple(args.models), repeats=max(1, args.repeats))
     return 0
 
 

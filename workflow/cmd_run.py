@@ -111,7 +111,7 @@ def early_local_cluster(workers: int | None):
     finally:
         try:
             cluster, client = future.result()
-        except Exception:  # noqa: BLE001 - the start's error was raised where the cluster was used, or is moot
+        except Exception:  # the start's error surfaced where the cluster was used (or nothing used it)
             cluster = None
         if cluster is not None:
             client.close()
