@@ -42,9 +42,11 @@ def ingest(collection, home, tile, max_pixels, drop_below_horizon, calibrate):
     store, the good ones are still ingested, and the exit status is 2 if any capture was bad.
     Re-ingesting unchanged input does nothing.
     """
+    from workflow.allocator import tune_allocator
     from workflow.imageio import max_pixels_limit
     from workflow.ingest import check_tile, ingest_collection
 
+    tune_allocator()  # tile stacks and their encoded chunks reuse heap memory, tile after tile
     check_tile(tile)
     max_pixels_limit(max_pixels)  # a bad limit is a usage error before any work
     home_dir = resolve_home(home)

@@ -34,6 +34,7 @@ import json
 import os
 import secrets
 import shutil
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -337,12 +338,13 @@ class _StagedImages:
         self.path.unlink(missing_ok=True)
 
 
-def _tile_stack(band: np.ndarray, c0: int, c1: int) -> np.ndarray:
+def _tile_stack(band: np.ndarray, c0: int, c1: int, out: np.ndarray | None = None) -> np.ndarray:
     """``(K, h, w, C)`` block -> the ``(h, c1 - c0, K, C)`` stack of its columns ``c0:c1``, contiguous.
 
     The C samples of a pixel move as one opaque element: the copy then moves a few bytes per
     element instead of one, which is what makes this transposition cheap. It needs only the C
-    samples of a pixel to be adjacent (a block read from either staging area).
+    samples of a pixel to be adjacent (a block read from either staging area). ``out``: a flat
+    buffer of at least the stack's samples to write it into (reused from tile to tile).
     """
     K, h, _, C = band.shape
     cols = band[:, :, c0:c1]
@@ -350,9 +352,11 @@ def _tile_stack(band: np.ndarray, c0: int, c1: int) -> np.ndarray:
     packed = cols.view(pix)[..., 0] if band.strides[-1] == band.dtype.itemsize else None
     if packed is None:  # (never for a block read from a staging area)
         return np.ascontiguousarray(np.moveaxis(cols, 0, 2))
-    out = np.empty((h, c1 - c0, K), dtype=pix)
-    np.copyto(out, packed.transpose(1, 2, 0))
-    return out.view(band.dtype).reshape(h, c1 - c0, K, C)
+    n = h * (c1 - c0) * K * C
+    flat = np.empty(n, band.dtype) if out is None else out.reshape(-1)[:n]
+    stack = flat.view(pix).reshape(h, c1 - c0, K)
+    np.copyto(stack, packed.transpose(1, 2, 0))
+    return flat.reshape(h, c1 - c0, K, C)
 
 
 def _release_memory() -> None:
@@ -498,9 +502,15 @@ def _write_tiles(staged, images, T: int, threads: int) -> None:
     # a file is read into this buffer; memory gives views
     buf = np.empty(K * h_max * span * C, dtype=staged.dtype) if isinstance(staged, _StagedImages) else None
 
+    # one tile stack buffer per thread, reused: zarr has encoded and written a stack when its
+    # assignment returns
+    local = threading.local()
+
     def write(r0: int, g0: int, block: np.ndarray, c0: int) -> None:
         c1 = min(c0 + T, g0 + block.shape[2])
-        images[r0 : r0 + block.shape[1], c0:c1] = _tile_stack(block, c0 - g0, c1 - g0)
+        if getattr(local, "stack", None) is None:
+            local.stack = np.empty(K * h_max * min(T, W) * C, dtype=staged.dtype)
+        images[r0 : r0 + block.shape[1], c0:c1] = _tile_stack(block, c0 - g0, c1 - g0, out=local.stack)
 
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="ingest-tiles") as pool:
         for r0 in range(0, H, T):
