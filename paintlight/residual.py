@@ -260,9 +260,8 @@ class PCAState:
         of :math:`s X - a = z + d` are :math:`\sum z + n d` and
         :math:`\sum z z^T + (\sum z) d^T + d (\sum z)^T + n d d^T`. A NaN or infinity anywhere in
         ``X`` makes a diagonal entry of :math:`\sum y y^T` non-finite, which is checked instead of
-        every sample. A new state's
-        shift :math:`a` is the mean of a strided subsample: any value near the data keeps the sums
-        well conditioned.
+        every sample. A new state's shift :math:`a` is the mean of a strided subsample: any value
+        near the data keeps the sums well conditioned.
         """
         X = _as_matrix(X, self.n_features, keep_integers=True)
         N, F = X.shape
