@@ -242,14 +242,33 @@ def _finalize_light(total, capture, settings, mean, cov, L, K, C, prep) -> Light
     codes = enc.encode(sample)
     scale, bias = scale_bias_from_sample(codes, settings.coeff_bits)
     deq = quantize(codes, settings.coeff_bits, scale, bias).dequantize()
-    pred = lb.predict(rep, deq, L)
-    d = 255.0 * (np.clip(pred, 0.0, 1.0) - sample)
-    fit_rms = float(np.sqrt(np.mean(np.square(d, dtype=np.float64)))) if d.size else float("nan")
+    fit_rms = _sample_rms(rep, deq, sample, L)
     cand = choice["candidate"]
     return LightFinal(rep=rep, encoder=enc, scale=scale, bias=bias, heldout_rms=float(choice["heldout_rms"]),
                       fit_rms=fit_rms,
                       choice={"representation": cand.label, "planes": int(rep.n_planes),
                               "target_reached": choice["reached"], "validation_pixels": int(len(val))})
+
+
+#: pixels of the sample predicted at a time for its RMS
+_RMS_BLOCK = 2048
+
+
+def _sample_rms(rep, q: np.ndarray, sample: np.ndarray, L: np.ndarray) -> float:
+    """RMS in grey levels of the stored asset's prediction (clipped to [0, 1]) over the sample.
+
+    In blocks of :data:`_RMS_BLOCK` pixels: a whole 20,000-pixel sample made some 50 MB of
+    temporaries, whose fresh pages took 0.4 s of the command's time on a busy shared machine.
+    """
+    from paintlight import lightbasis as lb
+
+    if not sample.size:
+        return float("nan")
+    total = 0.0
+    for i in range(0, len(sample), _RMS_BLOCK):
+        d = np.clip(lb.predict(rep, q[i : i + _RMS_BLOCK], L), 0.0, 1.0) - sample[i : i + _RMS_BLOCK]
+        total += float(np.square(d, dtype=np.float64).sum())
+    return 255.0 * float(np.sqrt(total / sample.size))
 
 
 @dataclass(frozen=True)
