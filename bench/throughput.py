@@ -254,8 +254,8 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
     """Time ingest + run at every size; ``models``: the default (``auto``) and/or ``paper``.
 
     The default is timed ``repeats`` times per worker count (the fastest kept: the shared machine
-    only ever slows a command down, by up to 4x in ingest's kernel time at identical page
-    faults); the paper model once.
+    only ever slows a command down: ingest's system time varied 30x at identical page faults); the
+    paper model once.
 
     A run of one model replaces that model's rows of an existing ``throughput.json`` in ``out``
     and keeps the other's (so either can be measured again alone).

@@ -1,6 +1,6 @@
 """The glibc allocator thresholds of paintlight's processes (a no-op with another C library).
 
-Fresh pages are what costs on a shared virtual machine: the kernel time of one and the same
+Fresh pages are what costs on a shared virtual machine: the system time of one and the same
 ingest, with the same page faults, varied from 0.2 s to 6.7 s. Keeping tile-sized temporaries on
 the heap, reused from one tile to the next, makes fewer of them.
 """
