@@ -21,6 +21,11 @@ arithmetic, not by a different answer:
 - the ``prange`` body is a plain function (``_fused_range``): numba compiles a ``prange`` body as
   a parallel gufunc, which vectorises this code much worse.
 
+- the per-pixel code runs without numba's reference counting (``_PIXEL``): it allocates
+  nothing, and the atomic increments and decrements on every array it was passed had been
+  30 % of the fit's time;
+- the step's products with the sparse parameter map ``T_c`` are sums of two scaled columns.
+
 Every function is compiled with ``cache=True`` (once per machine, not once per process).
 """
 
@@ -49,6 +54,12 @@ CONFIG_FIELDS = (
 
 # fast-math without the no-NaN / no-inf assumptions (the finiteness guards must stay)
 _FM = {"reassoc", "contract", "arcp", "nsz", "afn"}
+#: how the per-pixel code is compiled: cached, fast-math, and without numba's reference counting
+#: (``_nrt=False``). None of it allocates, and with the runtime every array it was passed, or
+#: unpacked from a tuple of buffers, cost an atomic increment and decrement per call: in a perf
+#: profile of the paper fit, 30 % of its time sat on those two instructions. Division by zero
+#: follows numpy (``inf``/``nan``, no exception check): every division here is guarded anyway.
+_PIXEL = dict(cache=True, fastmath=_FM, _nrt=False, error_model="numpy")
 
 
 class Data(NamedTuple):
@@ -61,7 +72,7 @@ class Data(NamedTuple):
 
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _normal(th0, th1, m, ux, uy):
     if m == 1:
         a = th0 * ux
@@ -72,7 +83,7 @@ def _normal(th0, th1, m, ux, uy):
     inv = 1.0 / np.sqrt(1.0 + a * a + b * b)
     return a * inv, b * inv, inv, inv
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _nnls2_free(Sdd, Sds, Sss, Rd, Rs):
     det = Sdd * Sss - Sds * Sds
     if det > 1e-9 * max(Sdd * Sss, 1e-300):
@@ -88,7 +99,7 @@ def _nnls2_free(Sdd, Sds, Sss, Rd, Rs):
         return ad, 0.0
     return 0.0, bs
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _nnls2(Sdd, Sds, Sss, Rd, Rs):
     a, b = _nnls2_free(Sdd, Sds, Sss, Rd, Rs)
     if b > KS_MAX:  # the same guard as the numpy engine
@@ -96,7 +107,7 @@ def _nnls2(Sdd, Sds, Sss, Rd, Rs):
         a = max(Rd - KS_MAX * Sds, 0.0) / Sdd if Sdd > 0 else 0.0
     return a, b
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _solve(S, b, M):
     """Gaussian elimination with partial pivoting on an M x M (M <= 3) system, in place."""
     for i in range(M):
@@ -121,14 +132,14 @@ def _solve(S, b, M):
             acc -= S[i, c] * b[c]
         b[i] = acc / S[i, i]
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _clip(th, m, use_lobe, max_slope, lo, hi):
     for j in range(m):
         th[j] = min(max(th[j], -max_slope), max_slope)
     if use_lobe:
         th[m] = min(max(th[m], lo), hi)
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _powlog(h, n, s, lh, ib, mb, eb):
     """``s = h^n`` and ``lh = log h`` (both 0 where ``h <= 0``) in loops the compiler vectorises.
 
@@ -197,7 +208,7 @@ def _powlog(h, n, s, lh, ib, mb, eb):
     for k in range(K):
         s[k] = s[k] * mf[k] if h[k] > 0.0 else 0.0
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def lobe(h, n, s, ds_dh, ds_dlogn, ib, mb, eb):
     """The lobe ``s = max(h, 0)^n`` of ``h = N.X`` and its derivatives, for every light at once.
 
@@ -211,7 +222,7 @@ def lobe(h, n, s, ds_dh, ds_dlogn, ib, mb, eb):
         ds_dlogn[k] = n * ds_dlogn[k] * sv
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _chain_lobe(code, nn, h, s):
     """The grid's lobe ``s = h^nn`` from the previous node's (``_kernel.grid_chain`` codes):
     0 squares it (the chain doubles n), 1 ``h sqrt(h)``, 2 ``h^2 sqrt(sqrt(h))``, 3 exp/log."""
@@ -230,7 +241,7 @@ def _chain_lobe(code, nn, h, s):
             s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
     """Basis rows and derivatives into ``Fb`` (nF, K), the layout of ``_kernel.features``:
     d, [s], dd_j (m), [ds_j (m), ds/dlog n]."""
@@ -265,7 +276,7 @@ def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
                 Fb[nb + m + 1, k] = nsh[k] * (Xy[k] - hk * Ne1) * inv
             Fb[nb + 2 * m, k] = dln[k]
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _gram(Fb, nF, wsh, wy, G, R):
     """``G = F diag(w) F^T`` (nF x nF) and ``R_c = F diag(w) y_c`` (C x nF)."""
     C, K = wy.shape
@@ -282,7 +293,7 @@ def _gram(Fb, nF, wsh, wy, G, R):
                 acc += wy[c, k] * Fb[i, k]
             R[c, i] = acc
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe, alpha, beta):
     """Colours and cost of ``_colours`` from the shared moments ``G``, ``R`` (shadow weights)
     with the censored samples taken out by downdating.
@@ -352,12 +363,18 @@ def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe,
             break
     return max(cost, 0.0)
 
-@njit(cache=True, fastmath=_FM)
-def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, T, GT, pix, buf, geo):
+@njit(**_PIXEL)
+def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, GT, pix, buf, geo):
     """``_step`` from the moments: channel c's Gram matrix is the shared one downdated by
-    the censored samples of c; the same Schur complement, damping and trust region."""
+    the censored samples of c; the same Schur complement, damping and trust region.
+
+    The Jacobian of channel c's prediction in ``theta`` is ``F^T T_c`` with a sparse ``T_c``:
+    column ``j`` of it is ``alpha_c`` on the diffuse derivative row ``nb + j`` plus ``beta_c`` on
+    the lobe derivative row ``nb + m + j`` (``log n``: ``beta_c`` on row ``nb + 2m`` only). So
+    ``G T_c`` and ``T_c^T G T_c`` are sums of two scaled columns and entries of ``G``, not
+    products with a mostly zero matrix; a channel with no censored sample uses ``G`` itself."""
     y, sc, sk = pix[0], pix[9], pix[10]
-    drop, rr, Gc, S0, g0 = buf[0], buf[16], buf[17], buf[18], buf[19]
+    drop, rr, Gc, S0, g0 = buf[0], buf[15], buf[16], buf[17], buf[18]
     m, mss, mls = geo[0], geo[8], geo[9]
     C = R.shape[0]
     nb = 2 if use_lobe else 1
@@ -371,49 +388,56 @@ def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, T, GT, pix, 
         bb = beta[c]
         for i in range(nF):
             rr[i] = R[c, i]
-            for j in range(nF):
-                Gc[i, j] = G[i, j]
+        n_drop = 0
         for i2 in range(nss):
             if drop[i2] and sc[i2] == c:
-                k = sk[i2]
-                yv = y[c, k]
-                for i in range(nF):
-                    fi = Fb[i, k]
-                    rr[i] -= yv * fi
-                    for j in range(nF):
-                        Gc[i, j] -= fi * Fb[j, k]
-        for i in range(nF):
-            for j in range(M):
-                T[i, j] = 0.0
-        for j in range(m):
-            T[nb + j, j] = a
-            if use_lobe:
-                T[nb + m + j, j] = bb
-        if use_lobe:
-            T[nb + 2 * m, m] = bb
-        for i in range(nF):
-            rr[i] -= a * Gc[0, i] + (bb * Gc[1, i] if use_lobe else 0.0)
-            for j in range(M):
-                acc = 0.0
-                for l2 in range(nF):
-                    acc += Gc[i, l2] * T[l2, j]
-                GT[i, j] = acc
-        for j in range(M):
-            accf = 0.0
+                n_drop += 1
+        # channel c's moments: the shared ones, downdated by its censored samples
+        Gm = G
+        if n_drop > 0:
+            Gm = Gc
             for i in range(nF):
-                accf += T[i, j] * rr[i]
-            out[j] += accf
+                for j in range(nF):
+                    Gc[i, j] = G[i, j]
+            for i2 in range(nss):
+                if drop[i2] and sc[i2] == c:
+                    k = sk[i2]
+                    yv = y[c, k]
+                    for i in range(nF):
+                        fi = Fb[i, k]
+                        rr[i] -= yv * fi
+                        for j in range(nF):
+                            Gc[i, j] -= fi * Fb[j, k]
+        # the residual moments, and GT = Gm T_c (nF x M): two scaled columns of Gm a parameter
+        for i in range(nF):
+            rr[i] -= a * Gm[0, i] + (bb * Gm[1, i] if use_lobe else 0.0)
+            for j in range(m):
+                v = a * Gm[i, nb + j]
+                if use_lobe:
+                    v += bb * Gm[i, nb + m + j]
+                GT[i, j] = v
+            if use_lobe:
+                GT[i, m] = bb * Gm[i, nb + 2 * m]
+        # out += T_c^T rr and S += T_c^T GT: parameter j's two rows of rr and GT
+        tb = bb if use_lobe else 0.0
+        for j in range(M):
+            if j < m:
+                ta, ia, ib = a, nb + j, nb + m + j
+            else:
+                ta, ia, ib = 0.0, 0, nb + 2 * m
+            if not use_lobe:
+                ib = ia
+            out[j] += ta * rr[ia] + tb * rr[ib]
             for l2 in range(M):
-                acc = 0.0
-                for i in range(nF):
-                    acc += T[i, j] * GT[i, l2]
-                S[j, l2] += acc
+                S[j, l2] += ta * GT[ia, l2] + tb * GT[ib, l2]
+        rr0, rr1 = rr[0], rr[1]
+        G00, G11, G01 = Gm[0, 0], Gm[1, 1], Gm[0, 1]
         fa = 1.0 if a > 0 else 0.0
         if use_lobe:
             fb = 1.0 if bb > 0 else 0.0
-            a00 = Gc[0, 0] * fa + (1.0 - fa)
-            a11 = Gc[1, 1] * fb + (1.0 - fb)
-            a01 = Gc[0, 1] * fa * fb
+            a00 = G00 * fa + (1.0 - fa)
+            a11 = G11 * fb + (1.0 - fb)
+            a01 = G01 * fa * fb
             ridge = 1e-9 * (a00 + a11)
             a00 += ridge
             a11 += ridge
@@ -423,8 +447,8 @@ def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, T, GT, pix, 
             i00 = a11 / det
             i11 = a00 / det
             i01 = -a01 / det
-            e0 = rr[0] * fa
-            e1 = rr[1] * fb
+            e0 = rr0 * fa
+            e1 = rr1 * fb
             for j in range(M):
                 B0j = GT[0, j] * fa
                 B1j = GT[1, j] * fb
@@ -434,10 +458,10 @@ def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, T, GT, pix, 
                 for l2 in range(M):
                     S[l2, j] -= GT[0, l2] * fa * AiB0 + GT[1, l2] * fb * AiB1
         else:
-            a00 = Gc[0, 0] * fa + (1.0 - fa)
+            a00 = G00 * fa + (1.0 - fa)
             if a00 < 1e-300:
                 a00 = 1e-300
-            e0 = rr[0] * fa
+            e0 = rr0 * fa
             for j in range(M):
                 AiB0 = GT[0, j] * fa / a00
                 out[j] -= AiB0 * e0
@@ -469,7 +493,7 @@ def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, T, GT, pix, 
             pred -= out[j] * S0[j, l2] * out[l2]
     return pred
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo):
     """``_lm`` on moments: per iteration one feature evaluation and one shadow-weighted Gram
     matrix (vectorised over lights); colours, cost and step are small algebra on it, the
@@ -477,11 +501,11 @@ def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo)
     ``th``, ``alpha``, ``beta``, ``drop`` (the censored set) out; returns (cost, converged).
     ``Fa`` holds the features of the returned point."""
     y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = px
-    drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn_all, step_all, S_all, T_all, GT_all = buf[:16]
-    rr, Gc, S0, g0, wb, wi, cnt = buf[16:]
+    drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn_all, step_all, S_all, GT_all = buf[:15]
+    rr, Gc, S0, g0, wb, wi, cnt = buf[15:]
     m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls = geo
     M = th.shape[0]
-    thn, step, S, T, GT = thn_all[:M], step_all[:M], S_all[:M, :M], T_all[:, :M], GT_all[:, :M]
+    thn, step, S, GT = thn_all[:M], step_all[:M], S_all[:M, :M], GT_all[:, :M]
     C = wy.shape[0]
     nb = 2 if use_lobe else 1
     nF = nb + m + (m + 1 if use_lobe else 0)
@@ -494,7 +518,7 @@ def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo)
     conv = False
     for _ in range(iters):
         cnt[0] += 1
-        pred = _step_mom(G, R, Fa, alpha, beta, M, use_lobe, lam, nss, step, S, T, GT, px, buf, geo)
+        pred = _step_mom(G, R, Fa, alpha, beta, M, use_lobe, lam, nss, step, S, GT, px, buf, geo)
         if not censor_on and pred <= ptol * tol * cost + 1e-14:
             # the model predicts a change below the tolerance: converged, trial skipped
             # (naive stage only: under censoring the active set can change, the model not)
@@ -538,7 +562,7 @@ def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo)
             break
     return cost, conv
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _rescan_mom(th, Syy, nss, a, b, pix, buf, geo, grid):
     """Best ``log n`` on the grid at the normal of ``th`` under the censored loss (stage 2's
     re-scan); the lobe per node by the grid's chains (``Fr`` rows: d, s, h)."""
@@ -564,10 +588,10 @@ def _rescan_mom(th, Syy, nss, a, b, pix, buf, geo, grid):
         cc = _colours_mom(G, R, Syy, Fr, y, sc, sk, nss, drop, dn, True, True, a, b)
         if cc < bestc:
             bestc = cc
-            bestn = np.log(n_grid[gi])
+            bestn = grid[3][gi]
     return bestn
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid):
     """The coarse search of ``_grid`` without transcendental functions where the n grid allows.
 
@@ -577,13 +601,12 @@ def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid
     weighted observations are shared by every ``n`` of a candidate normal."""
     y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz = pix[:9]
     m, ux, uy, max_slope = geo[:4]
-    n_grid, chain, n_split, d, s, h, wd, Rdc, Rsc = grid
+    n_grid, chain, n_split, lgrid, d, s, h, wd, Rdc, Rsc = grid
     C, K = y.shape
     M = th.shape[0]
     bc0 = 1e300
     bc1 = 1e300
     n_ng = n_grid.shape[0] if use_lobe else 1
-    lgrid = np.log(n_grid)
     for ci in range(ncand):
         Nx0, Ny0, Nz0 = cands[ci, 0], cands[ci, 1], cands[ci, 2]
         sa = min(max(Nx0 / Nz0, -max_slope), max_slope) if Nz0 > 1e-6 else 0.0
@@ -685,7 +708,7 @@ def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid
         tha[j] = t1[j]
     return bc0, bc1
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0):
     """Initial normal and cast shadows of one pixel (``initial_normals`` + ``detect_shadows``)
     on its first ``K`` lights (the buffers may be padded).
@@ -695,7 +718,7 @@ def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floo
     return _cast_shadows(K, satk, Lx, Ly, Lz, fraction, floor, g, gs, use, sh, N0)
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, gs, use, N0):
     """``N0`` by unclamped Lambert least squares on the grey values ``g`` of the middle ranks
     (``rank_lo`` to ``rank_hi``), unsaturated; ``use`` flags the samples it used."""
@@ -801,7 +824,7 @@ def _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, gs, 
     N0[2] = nz / nn
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _cast_shadows(K, satk, Lx, Ly, Lz, fraction, floor, g, gs, use, sh, N0):
     """Cast-shadow flags ``sh``: unsaturated samples much darker than the diffuse prediction
     of ``N0`` (albedo fitted on the ``use`` samples). Returns their number."""
@@ -865,7 +888,6 @@ def _scratch(K, Kp, C, m, nseg):
     thn = np.zeros(Ml)
     step = np.zeros(Ml)
     S = np.zeros((Ml, Ml))
-    T = np.zeros((nFx, Ml))
     GT = np.zeros((nFx, Ml))
     rr = np.zeros(nFx)
     Gc = np.zeros((nFx, nFx))
@@ -874,7 +896,7 @@ def _scratch(K, Kp, C, m, nseg):
     wb = np.zeros((6, Kp))
     wi = np.zeros(Kp, dtype=np.int64)
     cnt = np.zeros(1, dtype=np.int64)
-    buf = (drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, T, GT, rr, Gc, S0, g0, wb, wi, cnt)
+    buf = (drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn, step, S, GT, rr, Gc, S0, g0, wb, wi, cnt)
     # coarse search: diffuse row, lobe row, clamped N.X, shadow-weighted diffuse row, sums
     d = np.zeros(Kp)
     s = np.zeros(Kp)
@@ -914,7 +936,7 @@ def _scratch(K, Kp, C, m, nseg):
 # calls, passing them their buffers per pixel cost the paper fit measurably (bench.kernel).
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _load_lights(q, qv, Lall, Vall, half, pix):
     """Light vectors ``Lall[q]`` and lobe vectors (half vectors with the view ``Vall[qv]``, or the
     lights) into ``pix``, in float64."""
@@ -945,7 +967,7 @@ def _load_lights(q, qv, Lall, Vall, half, pix):
             Xz[k] = lz
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _load_samples(p, stack, satm, pix, sb, satk):
     """Pixel ``p``'s samples into ``pix`` (float64, lights padded) and its saturation flags into
     ``sb`` (C, K) and ``satk`` (K, any channel). Returns the number of lights with a saturated
@@ -975,7 +997,7 @@ def _load_samples(p, stack, satm, pix, sb, satk):
     return ns, nss
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _shadow_weights(K, sh, keep, pix):
     """Shadow weights ``wsh`` (0 on the kept cast-shadow flags), ``wy = wsh y``; returns the
     number of weighted-out samples and ``Syy = sum wsh y^2``."""
@@ -995,7 +1017,7 @@ def _shadow_weights(K, sh, keep, pix):
     return nfl, Syy
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _lobe_candidates(K, N0, segment, pix, cands):
     """The coarse search's candidate normals: ``segment`` points from ``N0`` towards the peak
     normal (the lobe's peak on the brightest unshadowed sample). Returns their number."""
@@ -1028,7 +1050,7 @@ def _lobe_candidates(K, N0, segment, pix, cands):
     return segment.shape[0]
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
     """Stage 1 of one fit: coarse search, LM, and the second start from the best node of the
     other shininess region where that node is competitive. ``th``, ``a``, ``b`` out (the start
@@ -1058,7 +1080,7 @@ def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
     return cst, cv
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid):
     """Stage 2 of one fit on a pixel with saturated samples: the censored cost of the naive
     answer, a re-scan of ``n`` under censoring (lobe fits), LM under censoring, and the better
@@ -1066,7 +1088,7 @@ def _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid):
     (cost, converged)."""
     m, ux, uy, iters = cfg[1], cfg[2], cfg[3], cfg[14]
     y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = pix
-    drop, dn, Fa, G, R, wb, wi = buf[0], buf[1], buf[3], buf[5], buf[6], buf[20], buf[21]
+    drop, dn, Fa, G, R, wb, wi = buf[0], buf[1], buf[3], buf[5], buf[6], buf[19], buf[20]
     th, thb, a, b, ab, bbv, dropb = fit[8], fit[9], fit[13], fit[14], fit[15], fit[16], fit[19]
     M = m + 1 if use_lobe else m
     thv = th[:M]
@@ -1093,7 +1115,7 @@ def _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid):
     return c_naive, False
 
 
-@njit(cache=True, inline="always", fastmath=_FM)
+@njit(inline="always", **_PIXEL)
 def _store_fit(p, use_lobe, M, cst, cv, act, nfl, fit, outs):
     """One fit's answer of pixel ``p`` into the lobe (``use_lobe``) or diffuse outputs."""
     th, a, b = fit[8], fit[13], fit[14]
@@ -1124,17 +1146,27 @@ def _store_fit(p, use_lobe, M, cst, cv, act, nfl, fit, outs):
 @njit(cache=True, fastmath=_FM)
 def _fused_range(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims):
     """Pixels ``p0 .. p1`` of ``fit_fused`` (its loop body, in a plain function: numba
-    compiles a ``prange`` body as a parallel gufunc, which vectorises this code much worse)."""
+    compiles a ``prange`` body as a parallel gufunc, which vectorises this code much worse).
+    Allocates the range's buffers (the one place with numba's runtime) and fits its pixels."""
+    P, K, C, Ml, per_L, per_V, nseg, Kp = dims
+    pix, buf, grid_arrays, fit = _scratch(K, Kp, C, cfg[1], nseg)
+    lgrid = np.log(cfg[7])
+    _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lgrid, grid_arrays, fit)
+
+
+@njit(**_PIXEL)
+def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lgrid, grid_arrays, fit):
+    """The fits of pixels ``p0 .. p1`` in the buffers of ``_scratch`` (``lgrid``: log of the n
+    grid)."""
     half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi = cfg[:13]
     tol, ptol, mss, mls, n_split = cfg[15:20]
     fraction, floor, max_flag_l, max_flag_d, rank_lo, rank_hi = cfg[21:]
     nsat, n_iter = outs[13], outs[14]
     P, K, C, Ml, per_L, per_V, nseg, Kp = dims
-    pix, buf, grid_arrays, fit = _scratch(K, Kp, C, m, nseg)
-    y, Lx, Ly, Lz, drop, cnt = pix[0], pix[3], pix[4], pix[5], buf[0], buf[22]
+    y, Lx, Ly, Lz, drop, cnt = pix[0], pix[3], pix[4], pix[5], buf[0], buf[21]
     sb, satk, g, gs, use, sh, N0, cands = fit[:8]
     geo = (m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls)
-    grid = (n_grid, chain, n_split) + grid_arrays
+    grid = (n_grid, chain, n_split, lgrid) + grid_arrays
     if not (per_L or per_V):
         # one set of lights and one view for every pixel: their vectors once per range
         _load_lights(0, 0, Lall, Vall, half, pix)
@@ -1227,7 +1259,7 @@ def fit_fused(stack, satm, Lall, Vall, cfg, order):
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _residual_range(p0, p1, data, kd, ks, N, n, lobe_code, out):
     """Pixels ``p0 .. p1`` of ``residuals``."""
     data_stack = data.stack
@@ -1281,7 +1313,7 @@ _ptm_terms = njit(cache=True, inline="always", fastmath=_FM)(basis.ptm_terms)
 _hsh_terms = njit(cache=True, inline="always", fastmath=_FM)(basis.hsh_terms)
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _basis_rows(kind, L, p, K, B):
     """The basis (``paintlight.basis``) at pixel ``p``'s lights into ``B`` (K, M)."""
     for k in range(K):
@@ -1296,7 +1328,7 @@ def _basis_rows(kind, L, p, K, B):
                 B[k, i] = row9[i]
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _normal_equations(B, stack, p, ridge, G, rhs):
     """``G = B^T B + (ridge tr + 1e-12) I`` (lower triangle) and ``rhs = B^T y_c`` of pixel p."""
     K, M = B.shape
@@ -1319,7 +1351,7 @@ def _normal_equations(B, stack, p, ridge, G, rhs):
         G[i, i] += rg
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(**_PIXEL)
 def _cholesky_solve(G, rhs, Lc):
     """Solve ``G x_c = rhs_c`` in place of ``rhs`` by Cholesky ``G = Lc Lc^T`` (lower)."""
     M, C = rhs.shape
