@@ -374,7 +374,7 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     if job.settings.residual_dtype == "float16":
         # a wild prediction (a baseline model far outside its range) must not become inf in float16
         np.clip(res, -65000.0, 65000.0, out=res)
-    res_stored = res.astype(job.settings.residual_dtype)
+    res_stored = res.astype(job.settings.residual_dtype, copy=False)
 
     work = zarr.open_group(store=job.work_zarr, mode="r+")
     rows, cols = tile.slices
@@ -382,7 +382,15 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
         work[f"params/{name}"][rows, cols] = v.reshape(h, w, *v.shape[1:])
     work["residual"][rows, cols] = res_stored.reshape(h, w, K, C)
 
-    X = res_stored.reshape(h * w, K * C).astype(np.float32)
+    # the statistics are of the stored values: rounded back into the float32 residual's own
+    # memory (a new 34 MB array per 256 x 256 tile is above glibc's largest mmap threshold, so
+    # its pages faulted in afresh on every tile: 0.2 s a tile in a profile of the paper run)
+    if res.dtype == np.float32:
+        if res_stored is not res:
+            np.copyto(res, res_stored)
+        X = res.reshape(h * w, K * C)
+    else:
+        X = res_stored.reshape(h * w, K * C).astype(np.float32)
     pca, sample = tile_statistics(job, tile, X, observed=stack, residual=X.reshape(-1, K, C))
     d = fit.diagnostics
     return TilePartial(
