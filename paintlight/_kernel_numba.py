@@ -277,21 +277,28 @@ def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
             Fb[nb + 2 * m, k] = dln[k]
 
 @njit(**_PIXEL)
-def _gram(Fb, nF, wsh, wy, G, R):
-    """``G = F diag(w) F^T`` (nF x nF) and ``R_c = F diag(w) y_c`` (C x nF)."""
+def _gram(Fb, nF, wsh, wy, G, R, wrow):
+    """``G = F diag(w) F^T`` (nF x nF) and ``R_c = F diag(w) y_c`` (C x nF); ``wrow`` is scratch
+    of one row (each weighted row once: its products then cost one load and one multiply-add)."""
     C, K = wy.shape
     for i in range(nF):
+        Fi = Fb[i]
+        for k in range(K):
+            wrow[k] = wsh[k] * Fi[k]
         for j in range(i, nF):
+            Fj = Fb[j]
             acc = 0.0
             for k in range(K):
-                acc += wsh[k] * Fb[i, k] * Fb[j, k]
+                acc += wrow[k] * Fj[k]
             G[i, j] = acc
             G[j, i] = acc
         for c in range(C):
+            yc = wy[c]
             acc = 0.0
             for k in range(K):
-                acc += wy[c, k] * Fb[i, k]
+                acc += yc[k] * Fi[k]
             R[c, i] = acc
+
 
 @njit(**_PIXEL)
 def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe, alpha, beta):
@@ -510,7 +517,7 @@ def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo)
     nb = 2 if use_lobe else 1
     nF = nb + m + (m + 1 if use_lobe else 0)
     _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
-    _gram(Fa, nF, wsh, wy, G, R)
+    _gram(Fa, nF, wsh, wy, G, R, wb[3])
     for i in range(nss):
         drop[i] = False
     cost = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, drop, dn, censor_on, use_lobe, alpha, beta)
@@ -531,7 +538,7 @@ def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo)
         for j in range(M):
             moved = max(moved, abs(thn[j] - th[j]))
         _rows(thn, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fn, wb, wi)
-        _gram(Fn, nF, wsh, wy, Gn, Rn)
+        _gram(Fn, nF, wsh, wy, Gn, Rn, wb[3])
         for i in range(nss):
             dtr[i] = drop[i]
         cn = _colours_mom(Gn, Rn, Syy, Fn, y, sc, sk, nss, dtr, dn, censor_on, use_lobe, an, bn)
@@ -582,7 +589,7 @@ def _rescan_mom(th, Syy, nss, a, b, pix, buf, geo, grid):
     bestn = th[m]
     for gi in range(n_grid.shape[0]):
         _chain_lobe(chain[gi], n_grid[gi], Fr[2], Fr[1])
-        _gram(Fr, 2, wsh, wy, G, R)
+        _gram(Fr, 2, wsh, wy, G, R, buf[19][3])
         for i in range(nss):
             drop[i] = False
         cc = _colours_mom(G, R, Syy, Fr, y, sc, sk, nss, drop, dn, True, True, a, b)
@@ -590,6 +597,51 @@ def _rescan_mom(th, Syy, nss, a, b, pix, buf, geo, grid):
             bestc = cc
             bestn = grid[3][gi]
     return bestn
+
+@njit(**_PIXEL)
+def _lobe_moments(n_ng, n_grid, chain, h, s, wd, wsh, wy, mom):
+    """The lobe moments of every n of the grid at one normal (RGB): ``mom[g]`` = (sum wd s,
+    sum w s^2, sum wy_c s for c = 0, 1, 2) with ``s = h^n_g`` by the grid's chains. A node whose
+    successor squares it shares its pass with that successor (the loads of the weights and
+    observations, and the loop, once for both)."""
+    K = h.shape[0]
+    wy0, wy1, wy2 = wy[0], wy[1], wy[2]
+    gi = 0
+    while gi < n_ng:
+        _chain_lobe(chain[gi], n_grid[gi], h, s)
+        if gi + 1 < n_ng and chain[gi + 1] == 0:
+            a0, a1, a2, a3, a4 = 0.0, 0.0, 0.0, 0.0, 0.0
+            b0, b1, b2, b3, b4 = 0.0, 0.0, 0.0, 0.0, 0.0
+            for k in range(K):
+                sv = s[k]
+                s2 = sv * sv
+                a0 += wd[k] * sv
+                a1 += wsh[k] * s2
+                a2 += wy0[k] * sv
+                a3 += wy1[k] * sv
+                a4 += wy2[k] * sv
+                b0 += wd[k] * s2
+                b1 += wsh[k] * s2 * s2
+                b2 += wy0[k] * s2
+                b3 += wy1[k] * s2
+                b4 += wy2[k] * s2
+                s[k] = s2
+            mom[gi, 0], mom[gi, 1], mom[gi, 2], mom[gi, 3], mom[gi, 4] = a0, a1, a2, a3, a4
+            mom[gi + 1, 0], mom[gi + 1, 1], mom[gi + 1, 2] = b0, b1, b2
+            mom[gi + 1, 3], mom[gi + 1, 4] = b3, b4
+            gi += 2
+        else:
+            a0, a1, a2, a3, a4 = 0.0, 0.0, 0.0, 0.0, 0.0
+            for k in range(K):
+                sv = s[k]
+                a0 += wd[k] * sv
+                a1 += wsh[k] * sv * sv
+                a2 += wy0[k] * sv
+                a3 += wy1[k] * sv
+                a4 += wy2[k] * sv
+            mom[gi, 0], mom[gi, 1], mom[gi, 2], mom[gi, 3], mom[gi, 4] = a0, a1, a2, a3, a4
+            gi += 1
+
 
 @njit(**_PIXEL)
 def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid):
@@ -601,7 +653,7 @@ def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid
     weighted observations are shared by every ``n`` of a candidate normal."""
     y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz = pix[:9]
     m, ux, uy, max_slope = geo[:4]
-    n_grid, chain, n_split, lgrid, d, s, h, wd, Rdc, Rsc = grid
+    n_grid, chain, n_split, lgrid, mom, d, s, h, wd, Rdc, Rsc = grid
     C, K = y.shape
     M = th.shape[0]
     bc0 = 1e300
@@ -634,24 +686,18 @@ def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid
                 acc += wy[c, k] * d[k]
             Rdc[c] = acc
         iSdd = 1.0 / Sdd if Sdd > 0 else 0.0
+        if use_lobe and C == 3:
+            _lobe_moments(n_ng, n_grid, chain, h, s, wd, wsh, wy, mom)
         for gi in range(n_ng):
             if use_lobe:
                 th[m] = lgrid[gi]
-                _chain_lobe(chain[gi], n_grid[gi], h, s)
-                Sds = 0.0
-                Sss = 0.0
                 if C == 3:
-                    # one pass for every lobe moment (the common RGB case)
-                    r0, r1, r2 = 0.0, 0.0, 0.0
-                    for k in range(K):
-                        sv = s[k]
-                        Sds += wd[k] * sv
-                        Sss += wsh[k] * sv * sv
-                        r0 += wy[0, k] * sv
-                        r1 += wy[1, k] * sv
-                        r2 += wy[2, k] * sv
-                    Rsc[0], Rsc[1], Rsc[2] = r0, r1, r2
+                    Sds, Sss = mom[gi, 0], mom[gi, 1]
+                    Rsc[0], Rsc[1], Rsc[2] = mom[gi, 2], mom[gi, 3], mom[gi, 4]
                 else:
+                    Sds = 0.0
+                    Sss = 0.0
+                    _chain_lobe(chain[gi], n_grid[gi], h, s)
                     for k in range(K):
                         Sds += wd[k] * s[k]
                         Sss += wsh[k] * s[k] * s[k]
@@ -1096,7 +1142,7 @@ def _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid):
     for j in range(M):
         thbv[j] = thv[j]
     _rows(thbv, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fa, wb, wi)
-    _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R)
+    _gram(Fa, 2 if use_lobe else 1, wsh, wy, G, R, wb[3])
     for i in range(nss):
         dropb[i] = False
     c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
@@ -1151,11 +1197,12 @@ def _fused_range(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims):
     P, K, C, Ml, per_L, per_V, nseg, Kp = dims
     pix, buf, grid_arrays, fit = _scratch(K, Kp, C, cfg[1], nseg)
     lgrid = np.log(cfg[7])
-    _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lgrid, grid_arrays, fit)
+    mom = np.zeros((lgrid.shape[0], 5))
+    _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lgrid, mom, grid_arrays, fit)
 
 
 @njit(**_PIXEL)
-def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lgrid, grid_arrays, fit):
+def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lgrid, mom, grid_arrays, fit):
     """The fits of pixels ``p0 .. p1`` in the buffers of ``_scratch`` (``lgrid``: log of the n
     grid)."""
     half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi = cfg[:13]
@@ -1166,7 +1213,7 @@ def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lg
     y, Lx, Ly, Lz, drop, cnt = pix[0], pix[3], pix[4], pix[5], buf[0], buf[21]
     sb, satk, g, gs, use, sh, N0, cands = fit[:8]
     geo = (m, ux, uy, max_slope, lo, hi, tol, ptol, mss, mls)
-    grid = (n_grid, chain, n_split, lgrid) + grid_arrays
+    grid = (n_grid, chain, n_split, lgrid, mom) + grid_arrays
     if not (per_L or per_V):
         # one set of lights and one view for every pixel: their vectors once per range
         _load_lights(0, 0, Lall, Vall, half, pix)
