@@ -184,16 +184,18 @@ def rig_kind(light_dirs) -> str:
     light positions seen from a pixel off the arc's plane is still a plane of directions, tilted
     through that pixel, so tiles anywhere on the painting agree).
     """
-    d = np.asarray(light_dirs, dtype=np.float64)
+    d = np.asarray(light_dirs)
     if d.ndim == 2:
         d = d[None]
     if d.ndim != 3 or d.shape[-1] != 3:
         raise InputError(f"light directions must be (K, 3) or (P, K, 3), got shape {d.shape}")
     if d.shape[1] < 3:
         return "arc"
-    # a few pixels suffice (the corners and the centre of a tile are the extremes)
+    # a few pixels suffice (the corners and the centre of a tile are the extremes); picked before
+    # the conversion to float64, which of a whole tile's directions took longer than the test
     if d.shape[0] > 5:
         d = d[np.unique(np.linspace(0, d.shape[0] - 1, 5).astype(int))]
+    d = d.astype(np.float64)
     s = np.linalg.svd(d, compute_uv=False)  # (P', 3)
     ratio = s[:, 2] / np.maximum(s[:, 0], 1e-300)
     return "arc" if np.all(ratio < ARC_TOLERANCE) else "dome"

@@ -159,6 +159,31 @@ def test_bad_options_and_inputs_are_input_errors():
         get_model("paper").fit(np.zeros((2, 40, 3), np.float32), L)
 
 
+def test_light_directions_are_checked_and_normalised_per_pixel():
+    from paintlight.models.common import check_lights
+
+    L = np.repeat(arc_lights()[None], 4, axis=0).astype(np.float32)  # (P, K, 3), unit
+    assert check_lights(L, 4) is L  # unit lights: no copy
+    scaled = L * np.float32(3.0)
+    np.testing.assert_allclose(check_lights(scaled, 4), L, atol=1e-6)
+    bad = L.copy()
+    bad[2, 5, 1] = np.inf
+    with pytest.raises(InputError, match="NaN or inf"):
+        check_lights(bad, 4)
+    bad[2, 5] = np.nan
+    with pytest.raises(InputError, match="NaN or inf"):
+        check_lights(bad, 4)
+    bad[2, 5] = 0.0
+    with pytest.raises(InputError, match="light direction 5 has zero length"):
+        check_lights(bad, 4)
+    # off unit length by more than 1e-6: normalised
+    off = L.copy()
+    off[1, 3] *= np.float32(1.0 + 1e-4)
+    out = check_lights(off, 4)
+    assert out is not off
+    np.testing.assert_allclose(np.linalg.norm(out, axis=-1), 1.0, atol=1e-6)
+
+
 def _synth_stack(cap):
     from paintlight import geometry
 
