@@ -19,12 +19,12 @@ arithmetic, not by a different answer:
   chains from square roots and squares only (``_chain_lobe``);
 - the lights are padded to a multiple of 16 with zero weight (no scalar loop remainders);
 - the ``prange`` body is a plain function (``_fused_range``): numba compiles a ``prange`` body as
-  a parallel gufunc, which vectorises this code much worse.
-
+  a parallel gufunc, which vectorises this code much worse;
 - the per-pixel code runs without numba's reference counting (``_PIXEL``): it allocates
   nothing, and the atomic increments and decrements on every array it was passed had been
   30 % of the fit's time;
-- the step's products with the sparse parameter map ``T_c`` are sums of two scaled columns.
+- the step's products with the sparse parameter map ``T_c`` are sums of two scaled columns;
+- the coarse search takes a node's lobe moments and its square's (the next node) in one pass.
 
 Every function is compiled with ``cache=True`` (once per machine, not once per process).
 """
@@ -576,7 +576,7 @@ def _rescan_mom(th, Syy, nss, a, b, pix, buf, geo, grid):
     y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = pix
     drop, dn, Fr, G, R = buf[0], buf[1], buf[4], buf[5], buf[6]
     m, ux, uy = geo[:3]
-    n_grid, chain = grid[:2]
+    n_grid, chain, lgrid = grid[0], grid[1], grid[3]
     K = Lx.shape[0]
     th1 = th[1] if m == 2 else 0.0
     Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
@@ -595,7 +595,7 @@ def _rescan_mom(th, Syy, nss, a, b, pix, buf, geo, grid):
         cc = _colours_mom(G, R, Syy, Fr, y, sc, sk, nss, drop, dn, True, True, a, b)
         if cc < bestc:
             bestc = cc
-            bestn = grid[3][gi]
+            bestn = lgrid[gi]
     return bestn
 
 @njit(**_PIXEL)
@@ -1204,7 +1204,7 @@ def _fused_range(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims):
 @njit(**_PIXEL)
 def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lgrid, mom, grid_arrays, fit):
     """The fits of pixels ``p0 .. p1`` in the buffers of ``_scratch`` (``lgrid``: log of the n
-    grid)."""
+    grid; ``mom``: the coarse search's lobe moments, one row a node)."""
     half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi = cfg[:13]
     tol, ptol, mss, mls, n_split = cfg[15:20]
     fraction, floor, max_flag_l, max_flag_d, rank_lo, rank_hi = cfg[21:]
