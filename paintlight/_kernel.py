@@ -752,8 +752,9 @@ def fit_pixels_numba(stack, sat, L, V, geo: Geometry, opts: FitOptions, *, do_lo
     ``stack`` (P, K, C) float32, ``sat`` (P, K, C) bool, ``L`` (K, 3) or (P, K, 3), ``V`` (3,) or
     (P, 3), all in the model's layout: nothing is transposed or copied per block. ``n_params``
     is the (lobe, diffuse) parameter count. Returns ``(lobe_result, diffuse_result,
-    n_saturated, lm_iterations)``; each result is a dict like ``fit_block``'s (``n_shadow``
-    counts instead of the per-sample ``shadow`` flags), or None.
+    n_saturated, lm_iterations, peak)`` (``peak``: ``stack.max(axis=1)``); each result is a
+    dict like ``fit_block``'s (``n_shadow`` counts instead of the per-sample ``shadow`` flags),
+    or None.
     """
     nb = NUMBA
     P, K, C = stack.shape
@@ -792,13 +793,13 @@ def fit_pixels_numba(stack, sat, L, V, geo: Geometry, opts: FitOptions, *, do_lo
     )
     cfg = tuple(settings[name] for name in nb.CONFIG_FIELDS)
     out = nb.fit_fused(data.stack, data.sat, data.L, data.V, cfg, nb.chunk_order(P))
-    th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter = out
+    th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter, peak = out
     keys = ("theta", "alpha", "beta", "cost", "converged", "active", "n_shadow")
     res_l = dict(zip(keys, (th_l, al, bl, cl, vl, actl, nsh_l), strict=True)) if do_lobe else None
     res_d = None
     if do_diffuse:
         res_d = dict(zip(keys, (th_d, ad, np.zeros_like(ad), cd, vd, actd, nsh_d), strict=True))
-    return res_l, res_d, nsat, n_iter
+    return res_l, res_d, nsat, n_iter, peak
 
 
 def residuals_numba(stack, sat, L, V, params) -> np.ndarray:

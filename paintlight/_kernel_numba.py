@@ -1208,7 +1208,7 @@ def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lg
     half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi = cfg[:13]
     tol, ptol, mss, mls, n_split = cfg[15:20]
     fraction, floor, max_flag_l, max_flag_d, rank_lo, rank_hi = cfg[21:]
-    nsat, n_iter = outs[13], outs[14]
+    nsat, n_iter, peak = outs[13], outs[14], outs[15]
     P, K, C, Ml, per_L, per_V, nseg, Kp = dims
     y, Lx, Ly, Lz, drop, cnt = pix[0], pix[3], pix[4], pix[5], buf[0], buf[21]
     sb, satk, g, gs, use, sh, N0, cands = fit[:8]
@@ -1222,6 +1222,11 @@ def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lg
             _load_lights(p if per_L else 0, p if per_V else 0, Lall, Vall, half, pix)
         ns, nss = _load_samples(p, stack, satm, pix, sb, satk)
         nsat[p] = ns
+        for c in range(C):
+            top = y[c, 0]
+            for k in range(1, K):
+                top = max(top, y[c, k])
+            peak[p, c] = top
         n_flag = _prepare(
             y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
         )
@@ -1261,7 +1266,9 @@ def fit_fused(stack, satm, Lall, Vall, cfg, order):
 
     Returns lobe fit ``(theta (P, m+1), alpha, beta (P, C), cost, converged, active)``, the
     same for the diffuse fit (``theta (P, m)``, ``beta`` 0), shadow counts of each fit, the
-    number of lights with a saturated channel, and the LM iterations spent (diagnostic).
+    number of lights with a saturated channel, the LM iterations spent (diagnostic), and each
+    pixel's brightest sample per channel ``(P, C)`` float32 (``stack.max(axis=1)``, taken in the
+    pass that reads the samples anyway; a strided reduction cost 5 % of the fit).
     """
     P, K, C = stack.shape
     m, do_lobe, do_diffuse, segment = cfg[1], cfg[4], cfg[5], cfg[9]
@@ -1283,6 +1290,7 @@ def fit_fused(stack, satm, Lall, Vall, cfg, order):
     nsh_d = np.zeros(P, dtype=np.int32)
     nsat = np.zeros(P, dtype=np.int32)
     n_iter = np.zeros(P, dtype=np.int32)
+    peak = np.zeros((P, C), dtype=np.float32)
     per_L = Lall.shape[0] > 1
     per_V = Vall.shape[0] > 1
     nseg = segment.shape[0]
@@ -1292,13 +1300,13 @@ def fit_fused(stack, satm, Lall, Vall, cfg, order):
     n_chunks = order.shape[0]
     Kp = ((K + 15) // 16) * 16
     outs = (
-        th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter,
+        th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter, peak,
     )
     dims = (P, K, C, Ml, per_L, per_V, nseg, Kp)
     for i in prange(n_chunks):
         ch = order[i]
         _fused_range(ch * P // n_chunks, (ch + 1) * P // n_chunks, stack, satm, Lall, Vall, cfg, outs, dims)
-    return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter
+    return th_l, al, bl, cl, vl, actl, th_d, ad, cd, vd, actd, nsh_l, nsh_d, nsat, n_iter, peak
 
 
 # --------------------------------------------------------------------------------------------

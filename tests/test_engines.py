@@ -61,6 +61,33 @@ def test_numba_and_numpy_engines_agree(mode, lobe, geometry):
 
 
 @needs_numba
+def test_the_fused_pass_takes_the_peaks_that_cap_the_lobe():
+    P = 200
+    L = arc_lights(31)
+    truth = random_truth(P, rig="arc", seed=21, ks_range=(0.0, 0.9))
+    stack, sat, _ = render_capture(truth, L, noise=0.004, seed=22)
+    from paintlight.geometry import arc_axis
+
+    model = get_model("paper")
+    geo = _kernel.Geometry("arc", arc_axis(L), model.max_tilt)
+    opts = _kernel.FitOptions(
+        lobe="half", censor=True, n_min=model.n_min, n_max=model.n_max,
+        shadow_fraction=model.shadow_fraction, shadow_floor=model.shadow_floor,
+        iters_naive=5, iters_censored=5,
+    )
+    *_, peak = _kernel.fit_pixels_numba(
+        stack, sat, L, np.array([0.0, 0.0, 1.0]), geo, opts, do_lobe=True, do_diffuse=False, n_params=(10, 4)
+    )
+    np.testing.assert_array_equal(peak, stack.max(axis=1))
+    assert peak.dtype == np.float32 and peak.shape == (P, 3)
+    # the cap it feeds: C_s <= margin x the brightest sample, and binding where the lobe is strong
+    ks = get_model("paper", engine="numba", peak_margin=0.5).fit(stack, L, saturated=sat).params["ks"]
+    cap = 0.5 * stack.max(axis=1)
+    assert np.all(ks <= cap * (1 + 1e-6))
+    assert np.mean(np.isclose(ks, cap, rtol=1e-6)) > 0.05
+
+
+@needs_numba
 @pytest.mark.parametrize("name", ["ptm", "hsh2", "hsh3"])
 def test_linear_engines_agree_with_per_pixel_lights(name):
     P = 200

@@ -213,17 +213,18 @@ class PaperModel(Model):
         n_lobe, n_diffuse = 2 * C + m + 1, C + m
         do_lobe, do_diffuse = self.mode in ("paper", "auto"), self.mode in ("diffuse", "auto")
 
-        counted = {}  # the numba pass counts the saturated lights itself
+        counted = {}  # the numba pass counts the saturated lights and takes the peaks itself
 
         def blocks():
             """(slice, lobe result, diffuse result) per block of the fit."""
             if self.engine == "numba":
                 # one fused parallel pass over every pixel: no per-block copies
-                rl, rd, nsat, _ = _kernel.fit_pixels_numba(
+                rl, rd, nsat, _, peak = _kernel.fit_pixels_numba(
                     stack, sat, L, V, geo, opts, do_lobe=do_lobe, do_diffuse=do_diffuse,
                     n_params=(n_lobe, n_diffuse),
                 )
                 counted["n_sat"] = nsat
+                counted["peak"] = peak
                 yield slice(0, P), rl, rd
                 return
             X = lobe_vectors(L, V, self.lobe)
@@ -278,7 +279,8 @@ class PaperModel(Model):
         else:
             n_sat = np.minimum(sat.any(axis=2).sum(axis=1), np.iinfo(np.int16).max).astype(np.int16)
         if self.peak_margin is not None:
-            np.minimum(ks, self.peak_margin * stack.max(axis=1), out=ks)
+            peak = counted["peak"] if "peak" in counted else stack.max(axis=1)
+            np.minimum(ks, self.peak_margin * peak, out=ks)
         params = {"kd": kd, "ks": ks, "normal": normal, "shininess": shin, "lobe": lobe}
         for v in params.values():
             np.nan_to_num(v, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
