@@ -10,6 +10,7 @@ import pytest
 
 from paintlight import _kernel, basis
 from paintlight.fit import censored_cost
+from paintlight.geometry import arc_axis
 from paintlight.models import get_model
 from tests.scenes import arc_lights, dome_lights, random_truth, render_capture
 
@@ -66,8 +67,6 @@ def test_the_fused_pass_takes_the_peaks_that_cap_the_lobe():
     L = arc_lights(31)
     truth = random_truth(P, rig="arc", seed=21, ks_range=(0.0, 0.9))
     stack, sat, _ = render_capture(truth, L, noise=0.004, seed=22)
-    from paintlight.geometry import arc_axis
-
     model = get_model("paper")
     geo = _kernel.Geometry("arc", arc_axis(L), model.max_tilt)
     opts = _kernel.FitOptions(
