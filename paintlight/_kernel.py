@@ -29,7 +29,8 @@ Fitting, all vectorised over pixels (no Python loop over pixels):
    with closed-form colours at each node; then vectorised Levenberg-Marquardt on ``theta``. The
    best node of the other shininess region (``n <= 9`` versus ``n > 9``) is a second start where
    its cost is within 2x of the first result: a broad lobe traded against the diffuse term is a
-   separate basin that a local method does not leave.
+   separate basin that a local method does not leave. The second start is a race: one LM step,
+   then on to convergence only where it is already below the first result (``SECOND_TRIAL``).
 4. **Stage 2 (censored)**: where a sample is saturated the residual is ``max(0, I - pred)``: a
    prediction at or above the recorded clip value costs nothing. The pixels with saturated
    samples re-scan the ``n`` grid under this loss, then LM continues, and the better of the naive
@@ -63,6 +64,7 @@ from paintlight._kernel_params import (
     N_SPLIT,
     PRED_TOL,
     SECOND_START,
+    SECOND_TRIAL,
 )
 
 TINY = np.float32(1e-30)
@@ -666,7 +668,16 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool
         if idx.size:
             sub = blk.take(idx)
             th2 = _clip_theta(theta_alt[idx], geo, use_lobe, logn_lo, logn_hi)
-            th2, ev2, cv2 = levenberg_marquardt(th2, sub, geo, use_lobe, False, iters_naive, logn_lo, logn_hi)
+            # a race: SECOND_TRIAL steps, then to convergence only where it is already ahead
+            trial = min(SECOND_TRIAL, iters_naive)
+            th2, ev2, cv2 = levenberg_marquardt(th2, sub, geo, use_lobe, False, trial, logn_lo, logn_hi)
+            go = np.flatnonzero((ev2.cost < ev.cost[idx]) & ~cv2) if trial < iters_naive else []
+            if len(go):
+                th3, ev3, cv3 = levenberg_marquardt(th2[go], sub.take(go), geo, use_lobe, False,
+                                                    iters_naive - trial, logn_lo, logn_hi)
+                th2[go], cv2[go] = th3, cv3
+                ev2.alpha[go], ev2.beta[go], ev2.cost[go] = ev3.alpha, ev3.beta, ev3.cost
+                ev2.W[go] = ev3.W
             ok = ev2.cost < ev.cost[idx]
             j = idx[ok]
             theta[j] = th2[ok]
@@ -784,6 +795,7 @@ def fit_pixels_numba(stack, sat, L, V, geo: Geometry, opts: FitOptions, *, do_lo
         mls=MAX_LOGN_STEP,
         n_split=N_SPLIT,
         second=SECOND_START,
+        second_trial=int(SECOND_TRIAL),
         fraction=float(opts.shadow_fraction),
         floor=float(opts.shadow_floor),
         max_flag_l=max_flags(K, n_params[0]),

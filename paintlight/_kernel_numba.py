@@ -49,7 +49,7 @@ LN2_LO = 1.90821492927058770002e-10
 CONFIG_FIELDS = (
     "half", "m", "ux", "uy", "do_lobe", "do_diffuse", "censor", "n_grid", "chain", "segment",
     "max_slope", "lo", "hi", "iters_naive", "iters_censored", "tol", "ptol", "mss", "mls", "n_split",
-    "second", "fraction", "floor", "max_flag_l", "max_flag_d", "rank_lo", "rank_hi",
+    "second", "fraction", "floor", "max_flag_l", "max_flag_d", "rank_lo", "rank_hi", "second_trial",
 )
 
 # fast-math without the no-NaN / no-inf assumptions (the finiteness guards must stay)
@@ -1099,10 +1099,11 @@ def _lobe_candidates(K, N0, segment, pix, cands):
 @njit(inline="always", **_PIXEL)
 def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
     """Stage 1 of one fit: coarse search, LM, and the second start from the best node of the
-    other shininess region where that node is competitive. ``th``, ``a``, ``b`` out (the start
-    vectors of ``fit``); returns (cost, converged)."""
+    other shininess region where that node is competitive (a race: ``second_trial`` steps, then
+    on only where it is ahead). ``th``, ``a``, ``b`` out (the start vectors of ``fit``); returns
+    (cost, converged)."""
     m, max_slope, lo, hi = cfg[1], cfg[10], cfg[11], cfg[12]
-    iters, second = cfg[13], cfg[20]
+    iters, second, trial = cfg[13], cfg[20], min(cfg[27], cfg[13])
     th, thb, th2, t0, t1, a, b = fit[8:15]
     a2, b2 = fit[17], fit[18]
     M = m + 1 if use_lobe else m
@@ -1115,7 +1116,10 @@ def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
     cst, cv = _lm_mom(thv, a, b, use_lobe, False, iters, 0, Syy, pix, buf, geo)
     if use_lobe and alt < second * cst:
         _clip(th2v, m, use_lobe, max_slope, lo, hi)
-        c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, iters, 0, Syy, pix, buf, geo)
+        # a race: ``trial`` steps, then to convergence only where it is already ahead
+        c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, trial, 0, Syy, pix, buf, geo)
+        if trial < iters and c2 < cst and not cv2:
+            c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, iters - trial, 0, Syy, pix, buf, geo)
         if c2 < cst:
             cst, cv = c2, cv2
             for j in range(M):
@@ -1207,7 +1211,7 @@ def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lg
     grid; ``mom``: the coarse search's lobe moments, one row a node)."""
     half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi = cfg[:13]
     tol, ptol, mss, mls, n_split = cfg[15:20]
-    fraction, floor, max_flag_l, max_flag_d, rank_lo, rank_hi = cfg[21:]
+    fraction, floor, max_flag_l, max_flag_d, rank_lo, rank_hi = cfg[21:27]
     nsat, n_iter, peak = outs[13], outs[14], outs[15]
     P, K, C, Ml, per_L, per_V, nseg, Kp = dims
     y, Lx, Ly, Lz, drop, cnt = pix[0], pix[3], pix[4], pix[5], buf[0], buf[21]

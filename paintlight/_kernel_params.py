@@ -16,3 +16,9 @@ PRED_TOL = 0.5
 #: other region is a second LM start where its cost is below SECOND_START x the first result
 N_SPLIT = 9.0
 SECOND_START = 2.0
+#: the second start is a race: it takes this many LM steps and continues to convergence only
+#: where it is then already below the first start's converged cost. Run to convergence
+#: everywhere, it cost 5 of a dome pixel's 11.5 LM iterations and most of them lost; the race
+#: keeps its answers (held-out PSNR within 0.02 dB on the synthetic dome stress captures, where
+#: dropping the second start loses up to 1.3 dB) at 7.2 iterations (``bench.kernel``)
+SECOND_TRIAL = 1

@@ -82,15 +82,16 @@ def to_features(residual: np.ndarray) -> np.ndarray:
     return r.reshape(r.shape[0], r.shape[1] * r.shape[2])
 
 
-def _as_matrix(X: np.ndarray, n_features: int, what: str = "X", keep_integers: bool = False) -> np.ndarray:
+def _as_matrix(X: np.ndarray, n_features: int, what: str = "X", keep_integers: bool = False,
+               keep_float16: bool = False) -> np.ndarray:
     X = np.asarray(X)
     if X.ndim == 3:
         X = X.reshape(X.shape[0], -1)
     if X.ndim != 2 or X.shape[1] != n_features:
         raise InputError(f"{what} must be (N, {n_features}), got shape {X.shape}")
-    if X.dtype not in (np.float32, np.float64) and not (keep_integers and X.dtype.kind in "ui"):
-        X = X.astype(np.float32)
-    return X
+    kept = (X.dtype in (np.float32, np.float64) or (keep_integers and X.dtype.kind in "ui")
+            or (keep_float16 and X.dtype == np.float16))
+    return X if kept else X.astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -392,15 +393,23 @@ def replace_shift(state: PCAState, shift: np.ndarray) -> PCAState:
 
 
 def project(X: np.ndarray, basis: ResidualBasis, k: int | None = None) -> np.ndarray:
-    r"""Per-pixel coefficients :math:`c = (x - \mu) U_k^T` of rows ``X`` ``(N, F)``: ``(N, k)`` float32."""
+    r"""Per-pixel coefficients :math:`c = (x - \mu) U_k^T` of rows ``X`` ``(N, F)``: ``(N, k)`` float32.
+
+    Float16 rows (the work store's residuals) are read as they are: each block of rows is
+    widened to float32 as it is centred, so no float32 copy of the whole ``X`` is made (one
+    such copy of a 256 x 256 tile is 34 MB of fresh memory).
+    """
     k = basis.n_components if k is None else _check_k(k, basis.n_components)
-    X = _as_matrix(X, basis.n_features)
-    U = basis.components[:k].astype(np.float32)
+    X = _as_matrix(X, basis.n_features, keep_float16=True)
+    UT = basis.components[:k].astype(np.float32).T
     mu = basis.mean.astype(np.float32)
     out = np.empty((X.shape[0], k), dtype=np.float32)
+    block = np.empty((min(X.shape[0], _BLOCK_ROWS), X.shape[1]), dtype=np.float32)
     for start in range(0, X.shape[0], _BLOCK_ROWS):
-        Y = X[start : start + _BLOCK_ROWS].astype(np.float32, copy=False) - mu
-        out[start : start + _BLOCK_ROWS] = Y @ U.T
+        Y = block[: min(_BLOCK_ROWS, X.shape[0] - start)]
+        # in float32 whatever X's dtype (its rows are rounded to float32 first)
+        np.subtract(X[start : start + len(Y)], mu, out=Y, dtype=np.float32)
+        out[start : start + len(Y)] = Y @ UT
     return out
 
 

@@ -87,6 +87,35 @@ def test_the_fused_pass_takes_the_peaks_that_cap_the_lobe():
 
 
 @needs_numba
+def test_the_second_start_is_a_race_that_keeps_the_full_second_starts_answers(monkeypatch):
+    # a dome capture where the second start matters: without it the lobe cost is 0.8 % higher
+    from paintlight import synth
+
+    cap = synth.make_dome(width=64, height=48, seed=1, metallic=0.0)
+    K, H, W, C = cap.images.shape
+    stack = np.ascontiguousarray(cap.images.transpose(1, 2, 0, 3).reshape(H * W, K, C))
+    seen = {}
+    fit_pixels = _kernel.fit_pixels_numba
+
+    def counted(*args, **kwargs):
+        out = fit_pixels(*args, **kwargs)
+        seen["cost"], seen["iterations"] = out[0]["cost"], int(out[3].sum())
+        return out
+
+    monkeypatch.setattr(_kernel, "fit_pixels_numba", counted)
+    runs = {}
+    for name, trial, second in (("race", 1, 2.0), ("full", 25, 2.0), ("none", 1, 0.0)):
+        monkeypatch.setattr(_kernel, "SECOND_TRIAL", trial)
+        monkeypatch.setattr(_kernel, "SECOND_START", second)
+        get_model("paper", rig="dome", engine="numba").fit(stack, cap.lights)
+        runs[name] = (seen["cost"].mean(), seen["iterations"])
+    full_cost, full_iterations = runs["full"]
+    assert runs["none"][0] > 1.003 * full_cost  # the second start finds better fits here
+    assert abs(runs["race"][0] / full_cost - 1) < 1e-3  # the race keeps them (measured 1e-7)
+    assert runs["race"][1] < 0.9 * full_iterations  # in fewer LM iterations (measured 0.79x)
+
+
+@needs_numba
 @pytest.mark.parametrize("name", ["ptm", "hsh2", "hsh3"])
 def test_linear_engines_agree_with_per_pixel_lights(name):
     P = 200

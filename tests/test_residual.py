@@ -192,6 +192,22 @@ def test_finalize_truncates_and_project_reconstruct_round_trip():
     np.testing.assert_allclose(basis[1].reshape(-1), small.components[1], rtol=1e-6)
 
 
+def test_project_reads_float16_rows_as_their_float32_values_across_blocks():
+    # the work store keeps residuals in float16: projecting them as they are (widened block by
+    # block) must give exactly the coefficients of their float32 copy, past a block boundary
+    from paintlight.residual import _BLOCK_ROWS
+
+    rng = np.random.default_rng(4)
+    X = (rng.normal(size=(_BLOCK_ROWS + 777, 12)) * 0.05).astype(np.float16)
+    basis = PCAState.empty(12).update(X.astype(np.float32)).finalize()
+    c16 = project(X, basis, 5)
+    assert c16.dtype == np.float32 and c16.shape == (len(X), 5)
+    np.testing.assert_array_equal(c16, project(X.astype(np.float32), basis, 5))
+    # and the float32 path is the plain product (x - mu) U^T
+    want = (X.astype(np.float64) - basis.mean) @ basis.components[:5].T
+    np.testing.assert_allclose(c16, want, atol=1e-5)
+
+
 def test_bad_input_raises_input_error():
     s = PCAState.empty(3)
     with pytest.raises(InputError, match=r"\(N, 3\)"):

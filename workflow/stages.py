@@ -428,7 +428,8 @@ def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
     for name in job.param_shapes:
         write_param_tile(staging, name, rows, cols, work[f"params/{name}"][rows, cols])
     if proj.k:
-        X = work["residual"][rows, cols].reshape(h * w, -1).astype(np.float32)
+        # the stored dtype as it is: ``project`` widens it block by block
+        X = work["residual"][rows, cols].reshape(h * w, -1)
         coeffs = project(X, proj.basis, proj.k).reshape(h, w, proj.k)
         if proj.bits in (8, 16):
             q = quantize(coeffs, proj.bits, proj.scale, proj.bias).q
