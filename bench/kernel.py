@@ -60,6 +60,39 @@ def _tile(quick: bool):
     return cap, stack, sat, L, V
 
 
+def _pipeline_paper_dome(quick: bool, n_threads: int) -> tuple[dict, dict]:
+    """The tile and the rates of ``workflow run --model paper``'s model on a synthetic dome tile."""
+    from paintlight import _kernel, synth
+    from paintlight.models import get_model
+    from workflow.stages import PEAK_MARGIN
+
+    W, H = (96, 96) if quick else (256, 256)
+    cap = synth.make_dome(width=W, height=H, seed=0)
+    K, H, W, C = cap.images.shape
+    stack = np.ascontiguousarray(cap.images.transpose(1, 2, 0, 3).reshape(H * W, K, C))
+    sat = np.ascontiguousarray(cap.truth["saturated"].transpose(1, 2, 0, 3).reshape(H * W, K, C))
+    model = get_model("auto", rig="dome", peak_margin=PEAK_MARGIN)
+    model.fit(stack[:64], cap.lights, saturated=sat[:64])
+    fit, wall, cpu = _timed(lambda: model.fit(stack, cap.lights, saturated=sat), REPEATS)
+    row = {
+        "model": f"auto, rig dome, peak_margin {PEAK_MARGIN}",
+        "pixels_per_s": len(stack) / wall,
+        "pixels_per_cpu_s": len(stack) / max(cpu, 1e-9),
+        "seconds": wall,
+        "median_fit_rms": float(np.median(fit.diagnostics["fit_rms"])),
+        "lobe_fraction": float(np.mean(fit.params["lobe"] > 0)),
+    }
+    nb = _kernel.NUMBA
+    if nb is not None and n_threads > 1:
+        nb.numba.set_num_threads(n_threads)
+        _, wall, _ = _timed(lambda: model.fit(stack, cap.lights, saturated=sat), REPEATS)
+        nb.numba.set_num_threads(1)
+        row["all_threads_pixels_per_s"] = len(stack) / wall
+    tile = {"pixels": len(stack), "lights": K, "channels": C, "source": "paintlight.synth.make_dome",
+            "saturated_fraction": float(sat.mean()), "per_pixel_lights": False}
+    return tile, row
+
+
 def _compile_seconds() -> dict:
     """Wall seconds of ``python -m paintlight.warm`` with an empty numba cache, then a full one."""
     import subprocess
@@ -146,6 +179,9 @@ def run(out_dir, quick: bool = False) -> dict:
             "pixels_per_cpu_s": P / max(cpu, 1e-9),
             "seconds": wall,
         }
+    # the pipeline's paper model (``workflow run --model paper``: auto, capped lobe) on a dome
+    # tile (one set of light directions, a two-angle normal): the end-to-end benchmark's case
+    rec["dome_tile"], rec["models"]["pipeline_paper_dome"] = _pipeline_paper_dome(quick, n_threads)
     # the pure-numpy engine on part of the tile (same algorithm, same answers)
     n_np = min(P, 5000 if quick else 20000)
     sl = slice(0, n_np)
@@ -265,6 +301,7 @@ def run(out_dir, quick: bool = False) -> dict:
         f"{rec['numba']['threads']} threads, load {load if load is None else round(load, 1)}), "
         + (f"paper on {n_threads} threads {m['paper_all_threads']['pixels_per_s']:,.0f}, "
            if "paper_all_threads" in m else "")
+        + f"pipeline paper on a dome tile {m['pipeline_paper_dome']['pixels_per_s']:,.0f}, "
         + f"diffuse {m['diffuse']['pixels_per_s']:,.0f}, auto {m['auto']['pixels_per_s']:,.0f}, "
         f"ptm {m['ptm']['pixels_per_s']:,.0f}; "
         f"{rec['scipy']['speedup_vs_multistart']:,.0f}x scipy multistart "

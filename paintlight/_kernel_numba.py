@@ -1319,36 +1319,51 @@ def fit_fused(stack, satm, Lall, Vall, cfg, order):
 
 
 @njit(**_PIXEL)
-def _residual_range(p0, p1, data, kd, ks, N, n, lobe_code, out):
-    """Pixels ``p0 .. p1`` of ``residuals``."""
-    data_stack = data.stack
-    data_L = data.L
-    data_V = data.V
-    data_sat = data.sat
-    P, K, C = data_stack.shape
-    for p in range(p0, p1):
-        q = p if data_L.shape[0] > 1 else 0
-        qv = p if data_V.shape[0] > 1 else 0
-        Nx, Ny, Nz = np.float64(N[p, 0]), np.float64(N[p, 1]), np.float64(N[p, 2])
-        code = lobe_code[p]
-        nn = max(np.float64(n[p]), 1e-3)
+def _residual_pixel(p, stack, sat, kd, ks, N, n, code, vec, d, h, s, lh, ib, mb, eb, out):
+    """Pixel ``p`` of ``residuals``: ``vec`` holds its light and half vectors (``_load_lights``),
+    the rest is scratch of one light each. The lobe comes from ``_powlog`` as in the fit."""
+    K, C = stack.shape[1], stack.shape[2]
+    Lx, Ly, Lz, Hx, Hy, Hz = vec[3:9]
+    Nx, Ny, Nz = np.float64(N[p, 0]), np.float64(N[p, 1]), np.float64(N[p, 2])
+    for k in range(K):
+        d[k] = max(Nx * Lx[k] + Ny * Ly[k] + Nz * Lz[k], 0.0)
+    if code == 0:
         for k in range(K):
-            lx = np.float64(data_L[q, k, 0])
-            ly = np.float64(data_L[q, k, 1])
-            lz = np.float64(data_L[q, k, 2])
-            d = max(Nx * lx + Ny * ly + Nz * lz, 0.0)
-            s = 0.0
-            if code != 0:
-                xx, xy, xz = lx, ly, lz
-                if code == 1:
-                    hx, hy, hz = lx + data_V[qv, 0], ly + data_V[qv, 1], lz + data_V[qv, 2]
-                    hn = np.sqrt(hx * hx + hy * hy + hz * hz)
-                    xx, xy, xz = (hx / hn, hy / hn, hz / hn) if hn > 1e-6 else (0.0, 0.0, 1.0)
-                h = Nx * xx + Ny * xy + Nz * xz
-                s = np.exp(nn * np.log(h)) if h > 0.0 else 0.0
-            for c in range(C):
-                r = data_stack[p, k, c] - (kd[p, c] * d + ks[p, c] * s)
-                out[p, k, c] = 0.0 if (data_sat[p, k, c] and r <= 0.0) else r
+            s[k] = 0.0
+    else:
+        # half-vector lobe (code 1) or the light itself (``nl``)
+        Xx, Xy, Xz = (Hx, Hy, Hz) if code == 1 else (Lx, Ly, Lz)
+        for k in range(K):
+            h[k] = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
+        _powlog(h, max(np.float64(n[p]), 1e-3), s, lh, ib, mb, eb)
+    for k in range(K):
+        dk, sk = d[k], s[k]
+        for c in range(C):
+            r = stack[p, k, c] - (kd[p, c] * dk + ks[p, c] * sk)
+            out[p, k, c] = 0.0 if (sat[p, k, c] and r <= 0.0) else r
+
+
+@njit(cache=True, fastmath=_FM)
+def _residual_range(p0, p1, data, kd, ks, N, n, lobe_code, out):
+    """Pixels ``p0 .. p1`` of ``residuals``: the scratch of the range, its lights once when every
+    pixel shares them."""
+    K = data.stack.shape[1]
+    per_pixel = data.L.shape[0] > 1 or data.V.shape[0] > 1
+    buffers = [np.zeros(K) for _ in range(13)]
+    vec = (buffers[0], buffers[1], buffers[2], buffers[3], buffers[4], buffers[5], buffers[6], buffers[7],
+           buffers[8])
+    d, h, s, lh = buffers[9], buffers[10], buffers[11], buffers[12]
+    ib = np.zeros(K, dtype=np.int64)
+    mb = np.zeros(K)
+    eb = np.zeros(K)
+    if not per_pixel:
+        _load_lights(0, 0, data.L, data.V, True, vec)
+    for p in range(p0, p1):
+        if per_pixel:
+            _load_lights(p if data.L.shape[0] > 1 else 0, p if data.V.shape[0] > 1 else 0, data.L, data.V,
+                         True, vec)
+        _residual_pixel(p, data.stack, data.sat, kd, ks, N, n, lobe_code[p], vec, d, h, s, lh, ib, mb, eb,
+                        out)
 
 
 @njit(cache=True, parallel=True)
