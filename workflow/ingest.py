@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import mmap
 import os
 import secrets
 import shutil
@@ -255,8 +256,15 @@ class _MemoryImages:
     def __init__(self, shape: tuple[int, int, int, int], dtype: np.dtype):
         self.K, self.H, self.W, self.C = shape
         self.dtype = np.dtype(dtype)
-        # pages are taken as the images are written, not here
-        self.array = np.empty(shape, dtype=self.dtype)
+        # pages are taken as the images are written, not here. The memory is an anonymous map
+        # rather than np.empty: numpy asks for transparent huge pages on every array of 4 MB or
+        # more, and where the kernel compacts memory for such requests on the first touch (THP
+        # "defrag" set to madvise, the common default) that touch stalled. Measured on a 2-core VM:
+        # 4 MP ingest 1.8-3.2 s wall (0.5-2.4 s system) with 4 KB pages, 3.4-4.5 s (2.8-4.8 s) with
+        # huge pages; the 516 MB staging area alone 0.26 s against up to 3.4 s.
+        count = int(np.prod(shape))
+        self._memory = mmap.mmap(-1, max(1, count * self.dtype.itemsize))
+        self.array = np.frombuffer(self._memory, dtype=self.dtype, count=count).reshape(shape)
 
     def write(self, k: int, r0: int, band: np.ndarray) -> None:
         self.array[k, r0 : r0 + band.shape[0]] = band
@@ -270,7 +278,9 @@ class _MemoryImages:
         return self.array[:, r0:r1, c0:c1]
 
     def close(self) -> None:
+        # the map is unmapped when the last view of it goes (tiles may still be being written)
         self.array = None
+        self._memory = None
 
 
 class _StagedImages:

@@ -372,9 +372,12 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     kernel_seconds = time.perf_counter() - tk
     res = fit.residual
     if job.settings.residual_dtype == "float16":
-        # a wild prediction (a baseline model far outside its range) must not become inf in float16
-        np.clip(res, -65000.0, 65000.0, out=res)
-    res_stored = res.astype(job.settings.residual_dtype, copy=False)
+        # a wild prediction (a baseline model far outside its range) must not become inf in
+        # float16: clipped and rounded in one pass (the clip computes in float32, then casts)
+        res_stored = np.clip(res, -65000.0, 65000.0, out=np.empty(res.shape, np.float16),
+                             dtype=res.dtype, casting="same_kind")
+    else:
+        res_stored = res.astype(job.settings.residual_dtype, copy=False)
 
     work = zarr.open_group(store=job.work_zarr, mode="r+")
     rows, cols = tile.slices
