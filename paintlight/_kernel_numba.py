@@ -1349,10 +1349,12 @@ def _residual_range(p0, p1, data, kd, ks, N, n, lobe_code, out):
     pixel shares them."""
     K = data.stack.shape[1]
     per_pixel = data.L.shape[0] > 1 or data.V.shape[0] > 1
-    buffers = [np.zeros(K) for _ in range(13)]
-    vec = (buffers[0], buffers[1], buffers[2], buffers[3], buffers[4], buffers[5], buffers[6], buffers[7],
-           buffers[8])
-    d, h, s, lh = buffers[9], buffers[10], buffers[11], buffers[12]
+    # ``_load_lights`` fills entries 3-8 of a fit's pixel buffers (the lights, then the half
+    # vectors): the first three are not used here
+    unused = np.zeros(1)
+    vec = (unused, unused, unused, np.zeros(K), np.zeros(K), np.zeros(K), np.zeros(K), np.zeros(K),
+           np.zeros(K))
+    d, h, s, lh = np.zeros(K), np.zeros(K), np.zeros(K), np.zeros(K)
     ib = np.zeros(K, dtype=np.int64)
     mb = np.zeros(K)
     eb = np.zeros(K)

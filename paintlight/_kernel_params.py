@@ -18,7 +18,8 @@ N_SPLIT = 9.0
 SECOND_START = 2.0
 #: the second start is a race: it takes this many LM steps and continues to convergence only
 #: where it is then already below the first start's converged cost. Run to convergence
-#: everywhere, it cost 5 of a dome pixel's 11.5 LM iterations and most of them lost; the race
-#: keeps its answers (held-out PSNR within 0.02 dB on the synthetic dome stress captures, where
-#: dropping the second start loses up to 1.3 dB) at 7.2 iterations (``bench.kernel``)
+#: everywhere, it cost 5 of a dome pixel's 11.5 LM iterations (a tile of the end-to-end
+#: benchmark's capture) and most of them lost; the race keeps its answers at 7.2 iterations
+#: (held-out PSNR within 0.02 dB of it on synthetic dome captures, where dropping the second
+#: start lost up to 1.3 dB; ``make evaluate``'s held-out RMS within 0.2 %)
 SECOND_TRIAL = 1
