@@ -1498,6 +1498,22 @@ def fit_linear(stack, L, kind, M, ridge, order):
     return coef, rms
 
 
+# --------------------------------------------------------------------------------------------
+# decoding
+# --------------------------------------------------------------------------------------------
+
+@njit(cache=True)
+def decode_by_table(raw, table, level, values, saturated):
+    """``values = table[raw]`` and ``saturated = raw >= level`` in one pass over 1-D arrays.
+
+    numpy makes them two passes and a gather (a 256 x 256 tile of 43 RGB photographs: 29 ms in
+    numpy, 9 ms here, on one thread)."""
+    for i in range(raw.shape[0]):
+        v = raw[i]
+        values[i] = table[v]
+        saturated[i] = v >= level
+
+
 def chunk_order(P: int) -> np.ndarray:
     """Chunks of at least 64 pixels (at most 4096 chunks) in a scrambled order for ``prange``:
     chunk ``i`` visited at position ``i * 0.618... mod 1`` (a low-discrepancy permutation)."""

@@ -2,8 +2,9 @@
 
 The kernels are compiled with ``cache=True`` into the package's ``__pycache__``; a fit of a few
 pixels per call signature the pipeline uses (RGB and grey, shared and per-pixel light directions,
-distant and per-pixel view directions, every model, and the paper family's fused residual) fills
-that cache, so the first ``workflow run`` after installing does not wait for the compiler.
+distant and per-pixel view directions, every model, the paper family's fused residual, and
+the table decoding of 8- and 16-bit tiles) fills that cache, so the first ``workflow run``
+after installing does not wait for the compiler.
 Without numba this does nothing.
 """
 
@@ -39,6 +40,11 @@ def compile_kernels() -> int:
                 for name in ("ptm", "hsh2", "hsh3"):
                     get_model(name).fit(stack, L)
                     runs += 1
+    for dtype in (np.uint8, np.uint16):
+        raw = np.arange(16, dtype=dtype)
+        _kernel.NUMBA.decode_by_table(raw, np.zeros(np.iinfo(dtype).max + 1, np.float32), 255.0,
+                                      np.empty(16, np.float32), np.empty(16, bool))
+        runs += 1
     return runs
 
 

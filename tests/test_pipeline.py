@@ -566,3 +566,27 @@ def test_raw_to_display_values_are_the_division_and_exactly_one_at_the_clip_leve
     # without the mask, the same values
     again, none = decode_raw(levels, saturation, "linear", mask=False)
     assert none is None and np.array_equal(again, values)
+
+
+@pytest.mark.parametrize("dtype, saturation", [(np.uint8, 255), (np.uint8, 250.5), (np.uint16, 65535),
+                                               (np.uint16, 1000.3)])
+def test_srgb_tiles_decode_by_the_table_and_its_mask_whatever_engine(dtype, saturation, monkeypatch):
+    """The one-pass table decoding (numba) is the gather and the comparison of numpy, bit for bit."""
+    from paintlight import _kernel
+    from paintlight.color import decode
+    from workflow.stages import decode_raw
+
+    rng = np.random.default_rng(3)
+    raw = rng.integers(0, np.iinfo(dtype).max + 1, size=(64, 7, 3)).astype(dtype)
+    raw[0, 0] = np.iinfo(dtype).max
+    values, saturated = decode_raw(raw, saturation, "srgb")
+    want = decode(np.clip(raw.astype(np.float32) / np.float32(saturation), 0, 1), "srgb").astype(np.float32)
+    np.testing.assert_array_equal(saturated, raw >= saturation)
+    assert saturated.shape == values.shape == raw.shape and values.dtype == np.float32
+    np.testing.assert_allclose(values, want, rtol=0, atol=1e-6)
+    # a strided input (a view of a larger tile) is read as its values, not its memory
+    strided, strided_sat = decode_raw(raw[:, ::2], saturation, "srgb")
+    assert np.array_equal(strided, values[:, ::2]) and np.array_equal(strided_sat, saturated[:, ::2])
+    monkeypatch.setattr(_kernel, "NUMBA", None)
+    numpy_values, numpy_saturated = decode_raw(raw, saturation, "srgb")
+    assert np.array_equal(numpy_values, values) and np.array_equal(numpy_saturated, saturated)

@@ -20,13 +20,26 @@ from workflow.cmd_run import WORKER_PRELOAD, early_local_cluster, make_executor
 
 def env():
     got = {k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_",
-                                          "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+                                          "MALLOC_ARENA_MAX", "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     return {**got, "preloaded": all(m in sys.modules for m in WORKER_PRELOAD)}
+
+def refaults():
+    # page faults of five 80 MB temporaries in a task (the worker's own thread)
+    import resource
+    import numpy as np
+
+    faults = []
+    for _ in range(5):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        np.ones(10 << 20).sum()
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    return faults
 
 if __name__ == "__main__":
     # started in its thread, as `workflow run --workers N` does, then used
     with early_local_cluster(2) as early, make_executor(False, 2, None, early) as executor:
-        print(json.dumps({"workers": executor.n_workers, "envs": list(executor.client.run(env).values())}))
+        print(json.dumps({"workers": executor.n_workers, "envs": list(executor.client.run(env).values()),
+                          "faults": executor.client.submit(refaults, pure=False).result()}))
 """
 
 
@@ -41,11 +54,15 @@ def test_local_workers_start_with_the_allocator_settings_and_one_thread(tmp_path
     assert got["workers"] == 2 and len(got["envs"]) == 2
     for env in got["envs"]:
         # set before the worker process started (glibc reads them only then), not distributed's 65536
-        assert env["MALLOC_MMAP_THRESHOLD_"] == WORKER_MALLOC["MALLOC_MMAP_THRESHOLD_"] == str(32 << 20)
-        assert env["MALLOC_TRIM_THRESHOLD_"] == WORKER_MALLOC["MALLOC_TRIM_THRESHOLD_"] == str(128 << 20)
+        assert env["MALLOC_MMAP_THRESHOLD_"] == WORKER_MALLOC["MALLOC_MMAP_THRESHOLD_"] == str(1 << 30)
+        assert env["MALLOC_TRIM_THRESHOLD_"] == WORKER_MALLOC["MALLOC_TRIM_THRESHOLD_"] == str(1 << 30)
+        assert env["MALLOC_ARENA_MAX"] == WORKER_MALLOC["MALLOC_ARENA_MAX"] == "1"
         assert env["NUMBA_NUM_THREADS"] == "1" and env["OPENBLAS_NUM_THREADS"] == "1"
         # the pipeline's modules were imported as the worker started, not by its first tile
         assert env["preloaded"] is True
+    # a temporary larger than a thread arena's heap is reused by the next task's, not mapped
+    # afresh (as a mapping, each 80 MB faults in again: 40 huge pages or 20,480 small ones)
+    assert sum(got["faults"][1:]) < 20, got["faults"]
 
 
 @pytest.mark.slow

@@ -10,14 +10,22 @@ from __future__ import annotations
 #: glibc's allocator settings for the local workers. distributed starts workers with
 #: MALLOC_TRIM_THRESHOLD_=65536, which also fixes the mmap threshold at 128 kB: every tile-sized
 #: temporary is then a fresh mapping whose pages fault in again, tile after tile (time in the
-#: kernel, zeroing pages, for every array of every tile). Temporaries up to 32 MB (glibc's largest mmap
-#: threshold) come from the heap instead, which keeps up to 128 MB of freed memory for the next
-#: tile; the peak is that of one tile's work either way. A variable already set in this process's
-#: environment (by the user) takes precedence, as distributed's own ones do.
-WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(32 << 20), "MALLOC_TRIM_THRESHOLD_": str(128 << 20)}
+#: kernel, zeroing pages, for every array of every tile). Here temporaries below 1 GB come from
+#: the heap, which keeps up to 1 GB of freed memory for the next tile; the peak is that of one
+#: tile's work either way. One arena: a worker's tasks run in a thread of its own, and a thread
+#: arena's heaps are at most 64 MB, so its larger temporaries (the paper fit's float32 residual
+#: and stack, 34 MB each at 43 lights, more with more lights) were mappings again. A variable
+#: already set in this process's environment (by the user) takes precedence, as distributed's
+#: own ones do.
+WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(1 << 30), "MALLOC_TRIM_THRESHOLD_": str(1 << 30),
+                 "MALLOC_ARENA_MAX": "1"}
+
+#: the thresholds alone, for the command's own process: ``workflow ingest`` decodes images in
+#: several threads, each better in an arena of its own
+PROCESS_MALLOC = {k: v for k, v in WORKER_MALLOC.items() if k != "MALLOC_ARENA_MAX"}
 
 
-def tune_allocator(settings: dict[str, str] = WORKER_MALLOC) -> bool:
+def tune_allocator(settings: dict[str, str] = PROCESS_MALLOC) -> bool:
     """Give this process the workers' allocator thresholds (``mallopt``; glibc only, else a no-op).
 
     For the commands that hold tile-sized temporaries: ``workflow run`` merges, validates and
@@ -29,8 +37,8 @@ def tune_allocator(settings: dict[str, str] = WORKER_MALLOC) -> bool:
     import ctypes
     import os
 
-    # glibc's M_MMAP_THRESHOLD and M_TRIM_THRESHOLD
-    options = {"MALLOC_MMAP_THRESHOLD_": -3, "MALLOC_TRIM_THRESHOLD_": -1}
+    # glibc's M_MMAP_THRESHOLD, M_TRIM_THRESHOLD and M_ARENA_MAX
+    options = {"MALLOC_MMAP_THRESHOLD_": -3, "MALLOC_TRIM_THRESHOLD_": -1, "MALLOC_ARENA_MAX": -8}
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):

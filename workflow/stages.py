@@ -151,6 +151,17 @@ def decode_raw(raw: np.ndarray, saturation: float, colorspace: str, *,
     from paintlight.color import decode
 
     raw = np.asarray(raw)
+    numba_engine = None
+    if mask and raw.dtype in (np.uint8, np.uint16) and colorspace != "linear":
+        # imported here: the default run's client fits nothing and loads no numba
+        from paintlight._kernel import NUMBA as numba_engine
+    if numba_engine is not None:
+        # the paper fit's tiles: the table and the mask in one pass
+        table = _decode_lut(raw.dtype, saturation, colorspace)
+        values, saturated = np.empty(raw.shape, np.float32), np.empty(raw.shape, bool)
+        numba_engine.decode_by_table(np.ascontiguousarray(raw).reshape(-1), table, float(saturation),
+                              values.reshape(-1), saturated.reshape(-1))
+        return values, saturated
     saturated = raw >= saturation if mask else None
     if raw.dtype in (np.uint8, np.uint16):
         if colorspace == "linear":
