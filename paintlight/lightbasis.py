@@ -47,6 +47,8 @@ statistics restricted to the held-in lights.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from math import factorial, pi, sqrt
 
@@ -638,14 +640,12 @@ def validation_table(cands: list[Candidate], mean: np.ndarray, cov: np.ndarray, 
     L = np.asarray(L, dtype=np.float64)
     folds = inner_folds(L) if folds is None else folds
     sample = np.asarray(sample, dtype=np.float32)
-    rows = []
     fold_moments = [_sub_moments(mean, cov, tr, C) for tr, _ in folds]
     # the held-in and held-out columns of the sample, cut once for every candidate
     fold_samples = [(np.ascontiguousarray(sample[:, tr]), np.ascontiguousarray(sample[:, te]))
                     for tr, te in folds]
-    for cand in cands:
+    def row_of(cand: Candidate) -> dict | None:
         per_fold = []
-        ok = True
         for (tr, te), (mu, cv), (held_in, obs) in zip(folds, fold_moments, fold_samples, strict=True):
             try:
                 if cand.family == "lightpca":
@@ -658,26 +658,35 @@ def validation_table(cands: list[Candidate], mean: np.ndarray, cov: np.ndarray, 
                 else:
                     rep, enc = build(cand.family, mu, cv, L[tr], C)
             except (InputError, np.linalg.LinAlgError):
-                ok = False
-                break
+                return None
             q = enc.encode(held_in)
             if cand.family == "lightpca":
                 errs = _cumulative_errors(rep, q, obs, L[te])
             else:
                 errs = [_grey_sq(predict(rep, q, L[te]), obs)]
             per_fold.append(np.asarray(errs))  # (n_planes, n_te)
-        if not ok or not per_fold:
-            continue
+        if not per_fold:
+            return None
         n = min(len(e) for e in per_fold)
         mse = np.concatenate([e[:n] for e in per_fold], axis=1)  # (n, all held-out lights)
         planes = list(range(1, n + 1)) if cand.family == "lightpca" else [rep.n_planes]
-        rows.append({
+        return {
             "candidate": cand,
             "planes": planes,
             "mse": mse,
             "rms": [float(v) for v in np.sqrt(mse.mean(axis=1))],
             "typical": [float(v) for v in np.sqrt(np.exp(np.log(np.maximum(mse, 1e-12)).mean(axis=1)))],
-        })
+        }
+
+    # the candidates are independent and their arithmetic is numpy's, which lets go of the GIL:
+    # threads share them out (each row is computed as it would be alone; the order is the list's)
+    n_threads = max(1, min(len(cands), os.cpu_count() or 1))
+    if n_threads == 1:
+        rows = [row_of(c) for c in cands]
+    else:
+        with ThreadPoolExecutor(max_workers=n_threads, thread_name_prefix="validation") as pool:
+            rows = list(pool.map(row_of, cands))
+    rows = [r for r in rows if r is not None]
     return rows
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from paintlight import metrics
+from paintlight import _kernel, metrics
 from paintlight.errors import FitError, InputError
 from paintlight.models import MODEL_NAMES, get_model
 from paintlight.models.paper import LOBE_HALF, LOBE_NL
@@ -40,12 +40,15 @@ def test_output_dtypes_and_shapes():
     L = arc_lights()
     truth = random_truth(30, C=3, seed=1)
     stack, sat, _ = render_capture(truth, L)
-    for name in ("paper", "diffuse", "auto"):
-        model = get_model(name)
+    engines = ("numpy", "numba") if _kernel.NUMBA is not None else ("numpy",)
+    for name, engine in [(n, e) for n in ("paper", "diffuse", "auto") for e in engines]:
+        model = get_model(name, engine=engine)
         fit = model.fit(stack, L, saturated=sat)
-        shapes = model.param_shapes(3)
+        shapes, dtypes = model.param_shapes(3), model.param_dtypes()
+        assert set(fit.params) == set(shapes) == set(dtypes)
         for k, tail in shapes.items():
             assert fit.params[k].shape == (30,) + tail, k
+            assert fit.params[k].dtype == dtypes[k], k
         for k in ("kd", "ks", "normal", "shininess"):
             assert fit.params[k].dtype == np.float32
         assert fit.params["lobe"].dtype == np.uint8

@@ -577,7 +577,7 @@ def test_srgb_tiles_decode_by_the_table_and_its_mask_whatever_engine(dtype, satu
     from workflow.stages import decode_raw
 
     rng = np.random.default_rng(3)
-    raw = rng.integers(0, np.iinfo(dtype).max + 1, size=(64, 7, 3)).astype(dtype)
+    raw = rng.integers(0, np.iinfo(dtype).max + 1, size=(2048, 11, 3)).astype(dtype)  # numba's size
     raw[0, 0] = np.iinfo(dtype).max
     values, saturated = decode_raw(raw, saturation, "srgb")
     want = decode(np.clip(raw.astype(np.float32) / np.float32(saturation), 0, 1), "srgb").astype(np.float32)
@@ -585,8 +585,8 @@ def test_srgb_tiles_decode_by_the_table_and_its_mask_whatever_engine(dtype, satu
     assert saturated.shape == values.shape == raw.shape and values.dtype == np.float32
     np.testing.assert_allclose(values, want, rtol=0, atol=1e-6)
     # a strided input (a view of a larger tile) is read as its values, not its memory
-    strided, strided_sat = decode_raw(raw[:, ::2], saturation, "srgb")
-    assert np.array_equal(strided, values[:, ::2]) and np.array_equal(strided_sat, saturated[:, ::2])
+    strided, strided_sat = decode_raw(raw[:, :, ::-1], saturation, "srgb")
+    assert np.array_equal(strided, values[:, :, ::-1]) and np.array_equal(strided_sat, saturated[:, :, ::-1])
     monkeypatch.setattr(_kernel, "NUMBA", None)
     numpy_values, numpy_saturated = decode_raw(raw, saturation, "srgb")
     assert np.array_equal(numpy_values, values) and np.array_equal(numpy_saturated, saturated)

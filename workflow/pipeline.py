@@ -68,6 +68,7 @@ from workflow.stages import (
     fit_tile,
     merge_partials,
     merge_project,
+    paper_heldout_rms,
     project_tile,
 )
 from workflow.workarea import RunLock, clean_dead_runs, discard_stagings, read_run_json, write_run_json
@@ -189,9 +190,12 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
         total: TilePartial = executor.map_reduce(f"{cap.id}: fit", observe_tile if light else fit_tile,
                                                  (job,), list(plan.tiles), merge_partials, progress,
                                                  max_batch=TILE_BATCH if light else 1)
-        # 3: the representation (light family) or residual basis (paper family), plane mapping
+        # 3: the representation (light family) or residual basis (paper family), plane mapping;
+        # the paper family's held-out estimate is fitted by the executor meanwhile
         on_stage("finalize")
-        fin, staging = _finalize_and_stage(catalog, job, total, prep and prep.result())
+        heldout = None if light else pool.submit(paper_heldout_rms, total.sample, cap, job.settings,
+                                                 executor=executor, progress=progress)
+        fin, staging = _finalize_and_stage(catalog, job, total, prep and prep.result(), heldout)
     meta["stagings"].append(str(Path(staging).resolve()))
     write_run_json(work, meta)
     # 4: project (encode)
@@ -231,10 +235,11 @@ def _start_work(catalog, job, work: Path) -> dict:
     return meta
 
 
-def _finalize_and_stage(catalog, job, total: TilePartial, prep=None):
+def _finalize_and_stage(catalog, job, total: TilePartial, prep=None, heldout=None):
     """Stage 3 and the staging version it sizes: ``(finalized, staging path)``.
 
-    ``prep``: :func:`workflow.lightstages.prepare_light` of the capture (light family), if computed.
+    ``prep``: :func:`workflow.lightstages.prepare_light` of the capture (light family), if computed;
+    ``heldout``: a future of the paper family's :func:`workflow.stages.paper_heldout_rms`, if started.
     """
     cap = job.capture
     K, C = cap.n_lights, cap.channels
@@ -247,7 +252,7 @@ def _finalize_and_stage(catalog, job, total: TilePartial, prep=None):
             coeff_bits=job.settings.coeff_bits, tile=job.tile_size, param_dtypes={"planes": planes_dtype},
         )
     else:
-        fin = finalize(total, cap, job.settings)
+        fin = finalize(total, cap, job.settings, heldout)
         staging = catalog.create_staging(
             cap.id, shape=(cap.height, cap.width), model=job.settings.model,
             param_shapes=job.param_shapes, channels=C, n_lights=K, n_components=fin.k,

@@ -280,9 +280,14 @@ def sample_stride(n_pixels: int, sample_size: int) -> int:
 
 
 def _probe_params(capture: CaptureInfo, settings: Settings) -> tuple[dict, dict]:
-    """Parameter shapes and dtypes the model produces, from a fit of a 2 x 2 corner of the capture.
+    """Parameter shapes and dtypes the model produces, as the model declares them.
 
     The light-basis family has no per-pixel fit: its one map (``planes``) is sized at the choose stage.
+    A 2 x 2 corner of the capture is fitted first, so that a capture this model cannot fit (too
+    few lights, positions without a painting size) is one error before anything is written. The
+    fit is numpy's: the numba engine's compiled kernel would take 0.6-0.9 s to load into this
+    process while the workers wait (``test_models_paper`` checks that the engines return what
+    their model declares).
     """
     if settings.light_family:
         return {}, {}
@@ -290,9 +295,10 @@ def _probe_params(capture: CaptureInfo, settings: Settings) -> tuple[dict, dict]
     corner = Tile(0, 0, 0, 0, h, 0, w)
     stack, sat = read_tile(capture, corner)
     L, V = tile_geometry(capture, corner)
-    fit = get_model(settings.model, capture).fit(stack, L, V=V, saturated=sat)
-    shapes = {k: tuple(int(s) for s in np.shape(v)[1:]) for k, v in fit.params.items()}
-    dtypes = {k: np.asarray(v).dtype.str for k, v in fit.params.items()}
+    model = get_model(settings.model, capture, engine="numpy")
+    model.fit(stack, L, V=V, saturated=sat)
+    shapes = {k: tuple(int(s) for s in v) for k, v in model.param_shapes(capture.channels).items()}
+    dtypes = {k: np.dtype(v).str for k, v in model.param_dtypes().items()}
     return shapes, dtypes
 
 

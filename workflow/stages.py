@@ -152,7 +152,8 @@ def decode_raw(raw: np.ndarray, saturation: float, colorspace: str, *,
 
     raw = np.asarray(raw)
     numba_engine = None
-    if mask and raw.dtype in (np.uint8, np.uint16) and colorspace != "linear":
+    if mask and raw.dtype in (np.uint8, np.uint16) and colorspace != "linear" and raw.size >= 1 << 16:
+        # a tile's worth (a probe's corner is not worth numba's start in this process, 0.8 s);
         # imported here: the default run's client fits nothing and loads no numba
         from paintlight._kernel import NUMBA as numba_engine
     if numba_engine is not None:
@@ -229,8 +230,9 @@ def tile_geometry(capture: CaptureInfo, tile: Tile):
     return L, V
 
 
-def get_model(name: str, capture: CaptureInfo):
-    """The reflectance model for a capture (``paintlight.models.get_model``).
+def get_model(name: str, capture: CaptureInfo, engine: str = "auto"):
+    """The reflectance model for a capture (``paintlight.models.get_model``; ``engine`` for the
+    paper family).
 
     The paper family is told the capture's rig (arc or dome, from the nominal light directions):
     left to itself it would decide per tile, from that tile's mean per-pixel directions, and two
@@ -244,9 +246,9 @@ def get_model(name: str, capture: CaptureInfo):
 
     rig = rig_kind(capture.nominal_dirs())
     if name == "paper":
-        return _get("auto", rig=rig, peak_margin=PEAK_MARGIN)
+        return _get("auto", rig=rig, peak_margin=PEAK_MARGIN, engine=engine)
     if name == "diffuse":
-        return _get("diffuse", rig=rig)
+        return _get("diffuse", rig=rig, engine=engine)
     return _get(name)
 
 
@@ -470,7 +472,56 @@ class Finalized:
     heldout_rms: float | None = None
 
 
-def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels: int = 3000) -> float | None:
+@dataclass(frozen=True)
+class HeldoutLogs:
+    """Log mean squared grey error of each held-out light, in fold order (None: a fold was not fitted)."""
+
+    logs: np.ndarray | None
+
+
+def merge_heldout(a: HeldoutLogs, b: HeldoutLogs) -> HeldoutLogs:
+    if a.logs is None or b.logs is None:
+        return HeldoutLogs(None)
+    return HeldoutLogs(np.concatenate([a.logs, b.logs]))
+
+
+def _sample_geometry(capture: CaptureInfo, index: np.ndarray):
+    """Light and view directions at the sampled pixels (global indices), as ``tile_geometry`` gives them."""
+    from paintlight import geometry
+
+    rows, cols = index // capture.width, index % capture.width
+    xy = None
+    if capture.light_kind == "positions" or capture.camera_mm is not None:
+        xy = geometry.pixel_positions_mm(rows, cols, capture.height, capture.width,
+                                         capture.width_mm, capture.height_mm)
+    lights = np.asarray(capture.lights, dtype=np.float64)
+    per_pixel = xy if capture.light_kind == "positions" else None
+    Lall = geometry.light_directions(lights, capture.light_kind, per_pixel)
+    V = None if capture.camera_mm is None else geometry.view_directions(np.asarray(capture.camera_mm), xy)
+    return Lall, V
+
+
+def heldout_fold_logs(capture: CaptureInfo, settings: Settings, observed: np.ndarray, index: np.ndarray,
+                      fold: int) -> HeldoutLogs:
+    """One fold of :func:`paper_heldout_rms`: fitted on its held-in lights, scored at its held-out ones."""
+    from paintlight.color import encode
+    from paintlight.lightbasis import inner_folds
+
+    tr, te = list(inner_folds(capture.nominal_dirs()))[fold]
+    Lall, V = _sample_geometry(capture, index)
+    model = get_model(settings.model, capture)
+    try:
+        fit = model.fit(observed[:, tr], Lall[..., tr, :], V=V, saturated=observed[:, tr] >= 1.0)
+    except InputError:
+        return HeldoutLogs(None)
+    pred = model.evaluate(fit.params, Lall[..., te, :], V)
+    target = encode(observed[:, te], capture.colorspace)
+    d = 255.0 * (encode(np.clip(pred, 0.0, 1.0), capture.colorspace) - target)
+    return HeldoutLogs(np.log(np.maximum(np.mean(np.square(d, dtype=np.float64), axis=(0, 2)), 1e-12)))
+
+
+def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels: int = 3000, *,
+                      executor=None, progress=None) -> float | None:
     """Validation estimate of a paper-family asset's error at lights it was not fitted on (grey levels).
 
     The reflectance model is fitted to a prefix of the pixel sample (uniform) on the held-in lights of
@@ -478,41 +529,30 @@ def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels
     family is validated; the per-light errors are summarised the same way (the error of a typical
     held-out light). Only the model term is scored: the residual components are known at captured
     lights only and add little between them, so the estimate errs high.
+
+    The folds are tasks of ``executor`` (default: this process), merged in fold order: on a
+    cluster they run on the workers, whose fitting kernel is loaded already, while this process
+    works out the residual basis.
     """
-    from paintlight import geometry
-    from paintlight.color import encode
     from paintlight.lightbasis import inner_folds
+    from workflow.executors import SerialExecutor
 
     obs = np.asarray(sample.arrays["observed"], dtype=np.float32)[:n_pixels]
     if len(obs) == 0:
         return None
-    idx = np.asarray(sample.index[:n_pixels])
-    rows, cols = idx // capture.width, idx % capture.width
-    xy = None
-    if capture.light_kind == "positions" or capture.camera_mm is not None:
-        if capture.width_mm is None or capture.height_mm is None:
-            return None
-        xy = geometry.pixel_positions_mm(rows, cols, capture.height, capture.width,
-                                         capture.width_mm, capture.height_mm)
-    lights = np.asarray(capture.lights, dtype=np.float64)
-    per_pixel = xy if capture.light_kind == "positions" else None
-    Lall = geometry.light_directions(lights, capture.light_kind, per_pixel)
-    V = None if capture.camera_mm is None else geometry.view_directions(np.asarray(capture.camera_mm), xy)
-    model = get_model(settings.model, capture)
-    target = encode(obs, capture.colorspace)
-    logs = []
-    for tr, te in inner_folds(capture.nominal_dirs()):
-        Ltr = Lall[..., tr, :]
-        try:
-            fit = model.fit(obs[:, tr], Ltr, V=V, saturated=obs[:, tr] >= 1.0)
-        except InputError:
-            return None
-        pred = model.evaluate(fit.params, Lall[..., te, :], V)
-        d = 255.0 * (encode(np.clip(pred, 0.0, 1.0), capture.colorspace) - target[:, te])
-        logs.append(np.log(np.maximum(np.mean(np.square(d, dtype=np.float64), axis=(0, 2)), 1e-12)))
-    if not logs:
+    if (capture.light_kind == "positions" or capture.camera_mm is not None) and (
+            capture.width_mm is None or capture.height_mm is None):
         return None
-    return float(np.sqrt(np.exp(np.concatenate(logs).mean())))
+    idx = np.asarray(sample.index[:n_pixels])
+    folds = list(range(len(list(inner_folds(capture.nominal_dirs())))))
+    if not folds:
+        return None
+    executor = executor or SerialExecutor()
+    total = executor.map_reduce(f"{capture.id}: validate", heldout_fold_logs, (capture, settings, obs, idx),
+                                folds, merge_heldout, progress or (lambda *a: None))
+    if total.logs is None:
+        return None
+    return float(np.sqrt(np.exp(total.logs.mean())))
 
 
 def _grey_rms(pred: np.ndarray, obs: np.ndarray, colorspace: str) -> float:
@@ -524,8 +564,12 @@ def _grey_rms(pred: np.ndarray, obs: np.ndarray, colorspace: str) -> float:
     return float(np.sqrt(np.mean(np.square(d, dtype=np.float64))))
 
 
-def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings) -> Finalized:
-    """Stage 3: basis, component count, quantisation range, and the asset's RMS on the pixel sample."""
+def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings, heldout=None) -> Finalized:
+    """Stage 3: basis, component count, quantisation range, and the asset's RMS on the pixel sample.
+
+    ``heldout``: a future of :func:`paper_heldout_rms` of the same run, if one was started (else it
+    is computed here, in this process).
+    """
     from paintlight.quantize import quantize, scale_bias_from_bounds
     from paintlight.residual import choose_components, project, reconstruct, reconstruction_curve
 
@@ -563,5 +607,6 @@ def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings) -> Fi
         fit_rms=_grey_rms(pred, obs, capture.colorspace),
         model_rms=_grey_rms(model_pred, obs, capture.colorspace),
         curve=[float(v) for v in np.asarray(curve)],
-        heldout_rms=paper_heldout_rms(total.sample, capture, settings),
+        heldout_rms=(heldout.result() if heldout is not None
+                     else paper_heldout_rms(total.sample, capture, settings)),
     )

@@ -168,6 +168,11 @@ class PaperModel(Model):
     def param_shapes(self, channels: int) -> dict[str, tuple[int, ...]]:
         return {"kd": (channels,), "ks": (channels,), "normal": (3,), "shininess": (), "lobe": ()}
 
+    def param_dtypes(self) -> dict[str, np.dtype]:
+        """The dtype of each parameter map ``fit`` returns (the lobe is a code, the rest float32)."""
+        f32 = np.dtype(np.float32)
+        return {"kd": f32, "ks": f32, "normal": f32, "shininess": f32, "lobe": np.dtype(np.uint8)}
+
     def evaluate(self, params, L, V=None) -> np.ndarray:
         return render(params, L, V)
 
