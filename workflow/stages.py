@@ -161,7 +161,7 @@ def decode_raw(raw: np.ndarray, saturation: float, colorspace: str, *,
         table = _decode_lut(raw.dtype, saturation, colorspace)
         values, saturated = np.empty(raw.shape, np.float32), np.empty(raw.shape, bool)
         numba_engine.decode_by_table(np.ascontiguousarray(raw).reshape(-1), table, float(saturation),
-                              values.reshape(-1), saturated.reshape(-1))
+                                     values.reshape(-1), saturated.reshape(-1))
         return values, saturated
     saturated = raw >= saturation if mask else None
     if raw.dtype in (np.uint8, np.uint16):
