@@ -37,8 +37,8 @@ def tune_allocator(settings: dict[str, str] = PROCESS_MALLOC) -> bool:
     import ctypes
     import os
 
-    # glibc's M_MMAP_THRESHOLD, M_TRIM_THRESHOLD and M_ARENA_MAX
-    options = {"MALLOC_MMAP_THRESHOLD_": -3, "MALLOC_TRIM_THRESHOLD_": -1, "MALLOC_ARENA_MAX": -8}
+    # glibc's M_MMAP_THRESHOLD and M_TRIM_THRESHOLD
+    options = {"MALLOC_MMAP_THRESHOLD_": -3, "MALLOC_TRIM_THRESHOLD_": -1}
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):
