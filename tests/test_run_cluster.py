@@ -24,12 +24,12 @@ def env():
     return {**got, "preloaded": all(m in sys.modules for m in WORKER_PRELOAD)}
 
 def refaults():
-    # page faults of five 80 MB temporaries in a task (the worker's own thread)
+    # page faults of eight 80 MB temporaries in a task (the worker's own thread)
     import resource
     import numpy as np
 
     faults = []
-    for _ in range(5):
+    for _ in range(8):
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         np.ones(10 << 20).sum()
         faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
@@ -60,9 +60,13 @@ def test_local_workers_start_with_the_allocator_settings_and_one_thread(tmp_path
         assert env["NUMBA_NUM_THREADS"] == "1" and env["OPENBLAS_NUM_THREADS"] == "1"
         # the pipeline's modules were imported as the worker started, not by its first tile
         assert env["preloaded"] is True
-    # a temporary larger than a thread arena's heap is reused by the next task's, not mapped
-    # afresh (as a mapping, each 80 MB faults in again: 40 huge pages or 20,480 small ones)
-    assert sum(got["faults"][1:]) < 20, got["faults"]
+    # a temporary larger than a thread arena's heap is reused by the next one, not mapped afresh
+    # (as a mapping, each 80 MB faults in again: 40 huge pages or 20,480 small ones, and all seven
+    # re-allocations fault). The worker's other threads share the one arena: a buffer one of them
+    # takes and keeps where the freed block was moves the next temporary once (seen once in CI:
+    # 554 faults for the second, none after), so most, not all, of the re-allocations must reuse.
+    reused = [n < 20 for n in got["faults"][1:]]
+    assert sum(reused) >= 5, got["faults"]
 
 
 @pytest.mark.slow
