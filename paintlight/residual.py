@@ -395,9 +395,9 @@ def replace_shift(state: PCAState, shift: np.ndarray) -> PCAState:
 def project(X: np.ndarray, basis: ResidualBasis, k: int | None = None) -> np.ndarray:
     r"""Per-pixel coefficients :math:`c = (x - \mu) U_k^T` of rows ``X`` ``(N, F)``: ``(N, k)`` float32.
 
-    Float16 rows (the work store's residuals) are read as they are: each block of rows is
-    widened to float32 as it is centred, so no float32 copy of the whole ``X`` is made (one
-    such copy of a 256 x 256 tile is 34 MB of fresh memory).
+    Float16 rows are read as they are: each block of rows is widened to float32 as it is
+    centred, so no float32 copy of the whole ``X`` is made (one such copy of a 256 x 256 tile is
+    34 MB of fresh memory).
     """
     k = basis.n_components if k is None else _check_k(k, basis.n_components)
     X = _as_matrix(X, basis.n_features, keep_float16=True)

@@ -422,7 +422,43 @@ def test_a_finished_tile_is_read_back_not_fitted_again(tmp_path, dome, model):
         np.testing.assert_array_equal(again.pca.to_arrays()[name], v)
 
 
-# ------------------------------------------------------------------------------ progress and errors
+@pytest.mark.parametrize("model", ["paper", "diffuse"])
+@pytest.mark.parametrize("which", ["oil", "dome"])
+def test_the_project_stage_computes_the_fit_stages_residual_bit_for_bit(tmp_path, oil, dome, model, which):
+    """No residual is stored between the stages: ``tile_residual`` (the project stage) must give
+    exactly the residual the fit stage's PCA sums and pixel sample were taken over."""
+    import zarr
+
+    from paintlight.residual import PCAState
+    from workflow.pipeline import find_captures
+    from workflow.plan import make_plan, prepare_work
+    from workflow.stages import fit_tile, tile_residual, tile_unmasked
+
+    home = make_home(tmp_path / "home", oil if which == "oil" else dome)
+    settings = Settings(model=model, components=2, sample_size=10**6)
+    plan = make_plan(find_captures(home)[0], settings, home)
+    job = plan.job
+    assert job.sample_stride == 1  # every pixel of a tile is in its sample
+    prepare_work({"capture": job.capture, "settings": settings, "tile_size": job.tile_size,
+                  "param_shapes": job.param_shapes, "param_dtypes": job.param_dtypes}, Path(job.work_url))
+    work = zarr.open_group(store=job.work_zarr, mode="r")
+    assert "residual" not in work and set(work["params"].keys()) == set(job.param_shapes)
+    K, C = job.capture.n_lights, job.capture.channels
+    for tile in (plan.tiles[0], plan.tiles[-1]):  # a whole tile and the ragged corner
+        part = fit_tile(job, tile)
+        rows, cols = tile.slices
+        X = tile_residual(job, tile, {n: work[f"params/{n}"][rows, cols] for n in job.param_shapes})
+        assert X.dtype == np.float32 and X.shape == (tile.n_pixels, K * C)
+        assert np.abs(X).max() > 1e-3  # a residual, not zeros
+        keep = tile_unmasked(job.capture, tile)
+        want = PCAState.empty(K * C).update(X if keep is None else X[keep]).to_arrays()
+        for name, v in part.pca.to_arrays().items():
+            np.testing.assert_array_equal(v, want[name], err_msg=name)
+        # and the pixel sample holds the same rows (global index -> row of the tile)
+        W = job.capture.width
+        local = (part.sample.index // W - rows.start) * tile.shape[1] + part.sample.index % W - cols.start
+        assert len(local) == (tile.n_pixels if keep is None else int(keep.sum()))
+        np.testing.assert_array_equal(part.sample.arrays["residual"].reshape(-1, K * C), X[local])
 
 
 def test_plain_progress_lines_and_silent(oil, tmp_path):

@@ -193,8 +193,8 @@ def test_finalize_truncates_and_project_reconstruct_round_trip():
 
 
 def test_project_reads_float16_rows_as_their_float32_values_across_blocks():
-    # the work store keeps residuals in float16: projecting them as they are (widened block by
-    # block) must give exactly the coefficients of their float32 copy, past a block boundary
+    # float16 rows projected as they are (widened block by block) must give exactly the
+    # coefficients of their float32 copy, past a block boundary
     from paintlight.residual import _BLOCK_ROWS
 
     rng = np.random.default_rng(4)

@@ -25,7 +25,7 @@ from workflow.tiles import Tile, tile_grid
 from workflow.workarea import WORK_DIR
 
 #: bump when the work-area layout or the stage semantics change (part of the run key)
-PIPELINE_SCHEMA = 2
+PIPELINE_SCHEMA = 3
 #: ``--model`` names of the light-basis representations (``workflow.lightstages``)
 LIGHT_MODELS = ("auto", "lightpca", "rbf", "ptm", "hsh2", "hsh3")
 #: ``--model`` names of the paper's reflectance model plus residual PCA (``workflow.stages``)
@@ -62,9 +62,6 @@ class Settings:
         Cap for the target rule.
     coeff_bits : {8, 16}
         Coefficient plane precision.
-    residual_dtype : {"float16", "float32"}
-        Precision of the residual tiles kept in the work area between the two passes. The PCA sums
-        are taken over exactly these stored values, so both passes see the same residual.
     sample_size : int
         Pixels in the uniform sample used for the component choice, quantisation range and metrics.
     tile : int or None
@@ -78,7 +75,6 @@ class Settings:
     max_bytes_per_pixel: float = DEFAULT_MAX_BYTES
     max_components: int = 16
     coeff_bits: int = 8
-    residual_dtype: str = "float16"
     sample_size: int = 20000
     tile: int | None = None
 
@@ -95,8 +91,6 @@ class Settings:
             raise InputError(f"--max-bytes-per-pixel must be a number >= 1, got {self.max_bytes_per_pixel!r}")
         if self.coeff_bits not in (8, 16):
             raise InputError(f"coefficient bits must be 8 or 16, got {self.coeff_bits!r}")
-        if self.residual_dtype not in ("float16", "float32"):
-            raise InputError(f"residual dtype must be float16 or float32, got {self.residual_dtype!r}")
         if self.tile is not None and not (isinstance(self.tile, int) and 8 <= self.tile <= 8192):
             raise InputError(f"--tile must be a whole number of pixels in 8..8192, got {self.tile!r}")
         if not (isinstance(self.sample_size, int) and self.sample_size >= 1):
@@ -127,7 +121,6 @@ class Settings:
             "max_bytes_per_pixel": float(self.max_bytes_per_pixel),
             "max_components": self.max_components,
             "coeff_bits": self.coeff_bits,
-            "residual_dtype": self.residual_dtype,
             "sample_size": self.sample_size,
             "pipeline_schema": PIPELINE_SCHEMA,
         }
@@ -303,7 +296,11 @@ def _probe_params(capture: CaptureInfo, settings: Settings) -> tuple[dict, dict]
 
 
 def prepare_work(plan_args: dict, work: Path) -> None:
-    """Create the work zarr (parameter and residual arrays, chunk = tile) unless a resumed run has it."""
+    """Create the work zarr (the parameter arrays, chunk = tile) unless a resumed run has it.
+
+    No residual is stored: the project stage computes it again from the capture and the stored
+    parameters (``workflow.stages.tile_residual``).
+    """
     import zarr
 
     if (work / "work.zarr" / "zarr.json").exists() and (work / "run.json").exists():
@@ -315,7 +312,7 @@ def prepare_work(plan_args: dict, work: Path) -> None:
         (work / "tiles").mkdir(parents=True, exist_ok=True)
         zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
         return
-    H, W, K, C = cap.height, cap.width, cap.n_lights, cap.channels
+    H, W = cap.height, cap.width
     th, tw = min(T, H), min(T, W)
     # every tile is written whole: zarr's scan of each chunk for "all fill value" is wasted work
     every_chunk = {"write_empty_chunks": True}
@@ -328,16 +325,6 @@ def prepare_work(plan_args: dict, work: Path) -> None:
         dt = storage_dtype(name, plan_args["param_dtypes"][name])
         pg.create_array(name, shape=(H, W, *trailing), dtype=dt, chunks=(th, tw, *trailing), fill_value=0,
                         config=every_chunk)
-    g.create_array(
-        "residual",
-        shape=(H, W, K, C),
-        dtype=plan_args["settings"].residual_dtype,
-        chunks=(th, tw, K, C),
-        fill_value=0,
-        # residuals are noise-like floats: heavy compression buys little and costs CPU per tile
-        compressors=None,
-        config=every_chunk,
-    )
 
 
 def make_plan(capture: CaptureInfo, settings: Settings, home: Path) -> CapturePlan:

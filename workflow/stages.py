@@ -361,9 +361,12 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     Notes
     -----
     Residual: ``r = I - f(theta_stored)`` (``Model.fit_residual``: the fit's own residual pass at
-    the stored parameters, fused for the paper family; 0 where censored),
-    stored at ``job.settings.residual_dtype``; the PCA sums ``n, sum(x - a), sum (x - a)(x - a)^T``
-    are over the stored values, ``x = r.reshape(P, K * C)``.
+    the stored parameters, fused for the paper family; 0 where censored), float32; the PCA sums
+    ``n, sum(x - a), sum (x - a)(x - a)^T`` are over it, ``x = r.reshape(P, K * C)``. Only the
+    parameters are written: the residual is a pure function of the capture's tile and the stored
+    parameters, which :func:`project_tile` computes again (:func:`tile_residual`), bit for bit.
+    Storing it instead (float16, 258 bytes a pixel at 43 lights) cost more to write and read back
+    than computing it again: a 256 x 256 tile's 17 MB were 0.1 - 0.2 s of fresh page-cache pages.
     """
     import zarr
 
@@ -383,30 +386,12 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     tk = time.perf_counter()
     fit = model.fit_residual(stack, L, V=V, saturated=saturated, stored=read_back)
     kernel_seconds = time.perf_counter() - tk
-    res = fit.residual
-    if job.settings.residual_dtype == "float16":
-        # a wild prediction (a baseline model far outside its range) must not become inf in
-        # float16: clipped and rounded in one pass (the clip computes in float32, then casts)
-        res_stored = np.clip(res, -65000.0, 65000.0, out=np.empty(res.shape, np.float16),
-                             dtype=res.dtype, casting="same_kind")
-    else:
-        res_stored = res.astype(job.settings.residual_dtype, copy=False)
 
     work = zarr.open_group(store=job.work_zarr, mode="r+")
     rows, cols = tile.slices
     for name, v in stored.items():
         work[f"params/{name}"][rows, cols] = v.reshape(h, w, *v.shape[1:])
-    work["residual"][rows, cols] = res_stored.reshape(h, w, K, C)
-
-    # the statistics are of the stored values: rounded back into the float32 residual's own
-    # memory (a new 34 MB array per 256 x 256 tile is above glibc's largest mmap threshold, so
-    # its pages faulted in afresh on every tile: 0.2 s a tile in a profile of the paper run)
-    if res.dtype == np.float32:
-        if res_stored is not res:
-            np.copyto(res, res_stored)
-        X = res.reshape(h * w, K * C)
-    else:
-        X = res_stored.reshape(h * w, K * C).astype(np.float32)
+    X = fit.residual.reshape(h * w, K * C)
     pca, sample = tile_statistics(job, tile, X, observed=stack, residual=X.reshape(-1, K, C))
     d = fit.diagnostics
     return TilePartial(
@@ -421,11 +406,27 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     )
 
 
+def tile_residual(job: TileJob, tile: Tile, stored: dict[str, np.ndarray]) -> np.ndarray:
+    """The residual rows ``(P, K * C)`` float32 of a tile at its stored parameter maps.
+
+    ``stored`` holds the maps as the work zarr has them (storage dtypes, ``(h, w, ...)``). This is
+    :func:`fit_tile`'s residual exactly: the same decoded tile and geometry, and the model's own
+    ``residuals`` at ``as_loaded(stored)``, which is what ``Model.fit_residual`` evaluates there.
+    """
+    cap = job.capture
+    P = tile.n_pixels
+    stack, saturated = read_tile(cap, tile)
+    L, V = tile_geometry(cap, tile)
+    params = as_loaded({name: np.reshape(v, (P, *job.param_shapes[name])) for name, v in stored.items()})
+    return get_model(job.settings.model, cap).residuals(params, stack, L, V, saturated).reshape(P, -1)
+
+
 def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
     """Stage 4 for one tile: residual -> coefficient planes, and the parameters, into the staging version.
 
     Notes
     -----
+    ``x``: the tile's residual at its stored parameters (:func:`tile_residual`), then
     ``c = (x - mu) U_k^T`` (``paintlight.residual.project``), then ``q = clip(rint((c - bias) /
     scale), 0, 2^b - 1)`` (``paintlight.quantize.quantize``). Idempotent: re-running a tile
     rewrites the same chunks with the same bytes.
@@ -441,11 +442,11 @@ def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
     rows, cols = tile.slices
     work = zarr.open_group(store=job.work_zarr, mode="r")
     staging = open_staging(proj.staging_url)
-    for name in job.param_shapes:
-        write_param_tile(staging, name, rows, cols, work[f"params/{name}"][rows, cols])
+    stored = {name: work[f"params/{name}"][rows, cols] for name in job.param_shapes}
+    for name, v in stored.items():
+        write_param_tile(staging, name, rows, cols, v)
     if proj.k:
-        # the stored dtype as it is: ``project`` widens it block by block
-        X = work["residual"][rows, cols].reshape(h * w, -1)
+        X = tile_residual(job, tile, stored)
         coeffs = project(X, proj.basis, proj.k).reshape(h, w, proj.k)
         if proj.bits in (8, 16):
             q = quantize(coeffs, proj.bits, proj.scale, proj.bias).q
