@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from bench.pipeline import store_from_synth
 from catalog.api import Catalog
+from catalog.store import storage_dtype
 from paintlight import metrics
 from paintlight.render import relight
 from paintlight.synth import make_dome, make_oil
@@ -427,12 +428,10 @@ def test_a_finished_tile_is_read_back_not_fitted_again(tmp_path, dome, model):
 def test_the_project_stage_computes_the_fit_stages_residual_bit_for_bit(tmp_path, oil, dome, model, which):
     """No residual is stored between the stages: ``tile_residual`` (the project stage) must give
     exactly the residual the fit stage's PCA sums and pixel sample were taken over."""
-    import zarr
-
     from paintlight.residual import PCAState
     from workflow.pipeline import find_captures
     from workflow.plan import make_plan, prepare_work
-    from workflow.stages import fit_tile, tile_residual, tile_unmasked
+    from workflow.stages import fit_tile, load_tile_params, tile_residual, tile_unmasked
 
     home = make_home(tmp_path / "home", oil if which == "oil" else dome)
     settings = Settings(model=model, components=2, sample_size=10**6)
@@ -441,13 +440,15 @@ def test_the_project_stage_computes_the_fit_stages_residual_bit_for_bit(tmp_path
     assert job.sample_stride == 1  # every pixel of a tile is in its sample
     prepare_work({"capture": job.capture, "settings": settings, "tile_size": job.tile_size,
                   "param_shapes": job.param_shapes, "param_dtypes": job.param_dtypes}, Path(job.work_url))
-    work = zarr.open_group(store=job.work_zarr, mode="r")
-    assert "residual" not in work and set(work["params"].keys()) == set(job.param_shapes)
     K, C = job.capture.n_lights, job.capture.channels
     for tile in (plan.tiles[0], plan.tiles[-1]):  # a whole tile and the ragged corner
         part = fit_tile(job, tile)
         rows, cols = tile.slices
-        X = tile_residual(job, tile, {n: work[f"params/{n}"][rows, cols] for n in job.param_shapes})
+        stored = load_tile_params(job, tile)  # the maps as the asset stores them
+        assert {n: (v.shape, v.dtype) for n, v in stored.items()} == {
+            n: ((*tile.shape, *shape), storage_dtype(n, job.param_dtypes[n]))
+            for n, shape in job.param_shapes.items()}
+        X = tile_residual(job, tile, stored)
         assert X.dtype == np.float32 and X.shape == (tile.n_pixels, K * C)
         assert np.abs(X).max() > 1e-3  # a residual, not zeros
         keep = tile_unmasked(job.capture, tile)

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-from catalog.store import storage_dtype
 from paintlight.errors import InputError
 from workflow.stages import get_model, read_tile, tile_geometry
 from workflow.tiles import Tile, tile_grid
@@ -296,35 +295,21 @@ def _probe_params(capture: CaptureInfo, settings: Settings) -> tuple[dict, dict]
 
 
 def prepare_work(plan_args: dict, work: Path) -> None:
-    """Create the work zarr (the parameter arrays, chunk = tile) unless a resumed run has it.
+    """Start the work area of a run (its tile folder, an empty work zarr) unless a resumed run has it.
 
-    No residual is stored: the project stage computes it again from the capture and the stored
-    parameters (``workflow.stages.tile_residual``).
+    Nothing per pixel is kept in the zarr: a tile's markers, partial state and (paper family) its
+    stored parameter maps are files in ``tiles/`` (``workflow.stages.save_tile_params``), and the
+    project stage computes the residual again from the capture and those maps
+    (``workflow.stages.tile_residual``).
     """
     import zarr
 
     if (work / "work.zarr" / "zarr.json").exists() and (work / "run.json").exists():
         return
-    cap, T = plan_args["capture"], plan_args["tile_size"]
-    if plan_args["settings"].light_family:
-        # nothing per pixel survives the observe stage: only the tile markers and partial states
-        shutil.rmtree(work / "tiles", ignore_errors=True)
-        (work / "tiles").mkdir(parents=True, exist_ok=True)
-        zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
-        return
-    H, W = cap.height, cap.width
-    th, tw = min(T, H), min(T, W)
-    # every tile is written whole: zarr's scan of each chunk for "all fill value" is wasted work
-    every_chunk = {"write_empty_chunks": True}
-    # markers vouch for chunks of the work zarr: a new work zarr starts with none
+    # markers vouch for the files beside them: a new work area starts with none
     shutil.rmtree(work / "tiles", ignore_errors=True)
     (work / "tiles").mkdir(parents=True, exist_ok=True)
-    g = zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
-    pg = g.require_group("params")
-    for name, trailing in plan_args["param_shapes"].items():
-        dt = storage_dtype(name, plan_args["param_dtypes"][name])
-        pg.create_array(name, shape=(H, W, *trailing), dtype=dt, chunks=(th, tw, *trailing), fill_value=0,
-                        config=every_chunk)
+    zarr.create_group(store=str(work / "work.zarr"), overwrite=True)
 
 
 def make_plan(capture: CaptureInfo, settings: Settings, home: Path) -> CapturePlan:

@@ -257,6 +257,29 @@ def _marker_paths(job: TileJob, tile: Tile) -> tuple[str, str]:
     return base + ".npz", base + ".done"
 
 
+def _params_path(job: TileJob, tile: Tile) -> str:
+    return os.path.join(job.tiles_dir, tile.key + ".params.npz")
+
+
+def save_tile_params(job: TileJob, tile: Tile, stored: dict[str, np.ndarray]) -> None:
+    """A tile's stored parameter maps into the work area, for its project stage (one file).
+
+    One uncompressed ``.npz``, written whole or not at all (``atomic_write``) before the tile's
+    ``.done`` marker: five zarr arrays cost 17 ms to write and 12 ms to read back a 256 x 256
+    tile (per-call overhead; the maps are 1.4 MB), this file 4 ms both ways.
+    """
+    h, w = tile.shape
+    buf = io.BytesIO()
+    np.savez(buf, **{name: np.reshape(v, (h, w, *job.param_shapes[name])) for name, v in stored.items()})
+    atomic_write(_params_path(job, tile), buf.getvalue())
+
+
+def load_tile_params(job: TileJob, tile: Tile) -> dict[str, np.ndarray]:
+    """The maps :func:`save_tile_params` wrote, ``(h, w, ...)`` in their storage dtypes."""
+    with np.load(_params_path(job, tile), allow_pickle=False) as z:
+        return {name: z[name] for name in job.param_shapes}
+
+
 def _prefixed(prefix: str, arrays: dict) -> dict[str, np.ndarray]:
     return {prefix + k: v for k, v in arrays.items()}
 
@@ -363,13 +386,12 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     Residual: ``r = I - f(theta_stored)`` (``Model.fit_residual``: the fit's own residual pass at
     the stored parameters, fused for the paper family; 0 where censored), float32; the PCA sums
     ``n, sum(x - a), sum (x - a)(x - a)^T`` are over it, ``x = r.reshape(P, K * C)``. Only the
-    parameters are written: the residual is a pure function of the capture's tile and the stored
-    parameters, which :func:`project_tile` computes again (:func:`tile_residual`), bit for bit.
-    Storing it instead (float16, 258 bytes a pixel at 43 lights) cost more to write and read back
-    than computing it again: a 256 x 256 tile's 17 MB were 0.1 - 0.2 s of fresh page-cache pages.
+    parameters are written (:func:`save_tile_params`): the residual is a pure function of the
+    capture's tile and the stored parameters, which :func:`project_tile` computes again
+    (:func:`tile_residual`), bit for bit. Storing it instead (float16, 258 bytes a pixel at 43
+    lights) cost more to write and read back than computing it again: a 256 x 256 tile's 17 MB
+    were 0.1 - 0.2 s of fresh page-cache pages.
     """
-    import zarr
-
     cap = job.capture
     h, w = tile.shape
     K, C = cap.n_lights, cap.channels
@@ -387,10 +409,7 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     fit = model.fit_residual(stack, L, V=V, saturated=saturated, stored=read_back)
     kernel_seconds = time.perf_counter() - tk
 
-    work = zarr.open_group(store=job.work_zarr, mode="r+")
-    rows, cols = tile.slices
-    for name, v in stored.items():
-        work[f"params/{name}"][rows, cols] = v.reshape(h, w, *v.shape[1:])
+    save_tile_params(job, tile, stored)
     X = fit.residual.reshape(h * w, K * C)
     pca, sample = tile_statistics(job, tile, X, observed=stack, residual=X.reshape(-1, K, C))
     d = fit.diagnostics
@@ -409,7 +428,7 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
 def tile_residual(job: TileJob, tile: Tile, stored: dict[str, np.ndarray]) -> np.ndarray:
     """The residual rows ``(P, K * C)`` float32 of a tile at its stored parameter maps.
 
-    ``stored`` holds the maps as the work zarr has them (storage dtypes, ``(h, w, ...)``). This is
+    ``stored`` holds the maps as the work area has them (:func:`load_tile_params`). This is
     :func:`fit_tile`'s residual exactly: the same decoded tile and geometry, and the model's own
     ``residuals`` at ``as_loaded(stored)``, which is what ``Model.fit_residual`` evaluates there.
     """
@@ -431,8 +450,6 @@ def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
     scale), 0, 2^b - 1)`` (``paintlight.quantize.quantize``). Idempotent: re-running a tile
     rewrites the same chunks with the same bytes.
     """
-    import zarr
-
     from catalog.store import open_staging, write_param_tile
     from paintlight.quantize import quantize
     from paintlight.residual import project
@@ -440,9 +457,8 @@ def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
     t0 = time.perf_counter()
     h, w = tile.shape
     rows, cols = tile.slices
-    work = zarr.open_group(store=job.work_zarr, mode="r")
     staging = open_staging(proj.staging_url)
-    stored = {name: work[f"params/{name}"][rows, cols] for name in job.param_shapes}
+    stored = load_tile_params(job, tile)
     for name, v in stored.items():
         write_param_tile(staging, name, rows, cols, v)
     if proj.k:
