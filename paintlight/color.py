@@ -23,11 +23,26 @@ def srgb_to_linear(v: np.ndarray) -> np.ndarray:
 
 
 def linear_to_srgb(v: np.ndarray) -> np.ndarray:
-    """Encode linear light in [0, 1] (clipped) to sRGB values in [0, 1], float32."""
-    v = np.clip(np.asarray(v, dtype=np.float32), 0.0, 1.0)
-    return np.where(
-        v <= 0.0031308, v * 12.92, 1.055 * np.power(np.maximum(v, 0.0031308), 1 / 2.4) - 0.055
-    ).astype(np.float32)
+    """Encode linear light in [0, 1] (clipped) to sRGB values in [0, 1], float32.
+
+    Notes
+    -----
+    .. math:: v = 12.92 L \\; (L \\le 0.0031308), \\quad 1.055 L^{1/2.4} - 0.055 \\; \\text{otherwise}
+
+    Every operation is in float32, in place on two arrays of the input's size: the metrics encode
+    samples of tens of MB many times over (a component count's error curve, 17 encodings of a
+    20,000-pixel sample), and each further temporary was fresh memory on a first call.
+    """
+    v = np.asarray(v)
+    out = np.clip(v, 0.0, 1.0, out=np.empty(v.shape, np.float32), dtype=np.float32, casting="same_kind")
+    low = out <= 0.0031308
+    high = np.maximum(out, np.float32(0.0031308), out=np.empty_like(out))
+    np.power(high, np.float32(1 / 2.4), out=high)
+    high *= np.float32(1.055)
+    high -= np.float32(0.055)
+    out *= np.float32(12.92)
+    np.copyto(out, high, where=~low)
+    return out
 
 
 def encode(v: np.ndarray, colorspace: str) -> np.ndarray:

@@ -186,9 +186,13 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
         prep = pool.submit(prepare_light, cap, job.settings) if light else None
         # 1-2: fit (or observe) every tile, reduce the partial states on the cluster
         on_stage("fit")
-        # the default's tiles take tens of milliseconds (batched on a cluster), the paper fit's seconds
+        # the default's tiles take tens of milliseconds (batched on a cluster), the paper fit's
+        # seconds, one tile a task: those go largest first, so that the last tasks of the stage
+        # are the small edge tiles and no worker waits long for the last one (the merge tree
+        # follows the same order in every executor)
+        tiles = list(plan.tiles) if light else sorted(plan.tiles, key=lambda t: -t.n_pixels)
         total: TilePartial = executor.map_reduce(f"{cap.id}: fit", observe_tile if light else fit_tile,
-                                                 (job,), list(plan.tiles), merge_partials, progress,
+                                                 (job,), tiles, merge_partials, progress,
                                                  max_batch=TILE_BATCH if light else 1)
         # 3: the representation (light family) or residual basis (paper family), plane mapping;
         # the paper family's held-out estimate is fitted by the executor meanwhile
