@@ -253,9 +253,9 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
         repeats: int = 2) -> dict:
     """Time ingest + run at every size; ``models``: the default (``auto``) and/or ``paper``.
 
-    The default is timed ``repeats`` times per worker count (the fastest kept: the shared machine
-    only ever slows a command down: ingest's system time varied 30x at identical page faults); the
-    paper model once.
+    Each model is timed ``repeats`` times per worker count, the fastest kept (the shared machine
+    only ever slows a command down: ingest's system time varied 30x at identical page faults, and
+    within one record the same 4 MP ingest took 1.8 s and 4.0 s); every repetition is recorded.
 
     A run of one model replaces that model's rows of an existing ``throughput.json`` in ``out``
     and keeps the other's (so either can be measured again alone).
@@ -275,9 +275,9 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
             todo = [m for m in models if m == "auto" or (m == "paper" and mp in sizes[:2])]
             for model in todo:
                 tries = {1: [], 2: []}
-                # the default's repetitions alternate 1 and 2 workers, so both meet the same spells
-                # of the shared machine; the fastest repetition of each is kept, every one recorded
-                for _ in range(repeats if model == "auto" else 1):
+                # the repetitions alternate 1 and 2 workers, so both meet the same spells of the
+                # shared machine; the fastest repetition of each is kept, every one recorded
+                for _ in range(repeats):
                     for workers in (1, 2):
                         tries[workers].append(_measure(tmp, coll, mp, model, workers, env))
                 for workers in (1, 2):
@@ -345,7 +345,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--models", nargs="+", choices=["auto", "paper"], default=["auto", "paper"],
                         help="one model alone replaces its rows of an existing record")
-    parser.add_argument("--repeats", type=int, default=2, help="repetitions of the default (fastest kept)")
+    parser.add_argument("--repeats", type=int, default=2, help="repetitions of each row (fastest kept)")
     args = parser.parse_args(argv)
     run(Path(args.out), quick=args.quick, models=tuple(args.models), repeats=max(1, args.repeats))
     return 0
