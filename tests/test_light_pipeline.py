@@ -27,8 +27,7 @@ from workflow.stages import merge_partials
 def _observed(info, settings, tmp_path):
     """The merged observe-stage partial of every tile of a capture (the choose stage's input)."""
     plan = make_plan(info, settings, tmp_path / "home")
-    prepare_work({"capture": info, "settings": settings, "tile_size": plan.job.tile_size, "param_shapes": {},
-                  "param_dtypes": {}}, Path(plan.job.work_url))
+    prepare_work(Path(plan.job.work_url))
     return SerialExecutor().map_reduce("x: fit", observe_tile, (plan.job,), list(plan.tiles), merge_partials,
                                        lambda *_: None)
 

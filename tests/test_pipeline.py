@@ -409,8 +409,7 @@ def test_a_finished_tile_is_read_back_not_fitted_again(tmp_path, dome, model):
     settings = Settings(model=model, components=2)
     plan = make_plan(find_captures(home)[0], settings, home)
     job = plan.job
-    prepare_work({"capture": job.capture, "settings": settings, "tile_size": job.tile_size,
-                  "param_shapes": job.param_shapes, "param_dtypes": job.param_dtypes}, Path(job.work_url))
+    prepare_work(Path(job.work_url))
     stage = observe_tile if settings.light_family else fit_tile
     tile = plan.tiles[-1]  # the ragged corner: 6 x 13 pixels
     first = stage(job, tile)
@@ -438,8 +437,7 @@ def test_the_project_stage_computes_the_fit_stages_residual_bit_for_bit(tmp_path
     plan = make_plan(find_captures(home)[0], settings, home)
     job = plan.job
     assert job.sample_stride == 1  # every pixel of a tile is in its sample
-    prepare_work({"capture": job.capture, "settings": settings, "tile_size": job.tile_size,
-                  "param_shapes": job.param_shapes, "param_dtypes": job.param_dtypes}, Path(job.work_url))
+    prepare_work(Path(job.work_url))
     K, C = job.capture.n_lights, job.capture.channels
     for tile in (plan.tiles[0], plan.tiles[-1]):  # a whole tile and the ragged corner
         part = fit_tile(job, tile)

@@ -224,15 +224,11 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
 
 
 def _start_work(catalog, job, work: Path) -> dict:
-    """Discard a dead attempt's stagings, make the work zarr (unless resumed), write ``run.json``."""
+    """Discard a dead attempt's stagings, start the work area (unless resumed), write ``run.json``."""
     # staging folders of a dead attempt of this same run are never reused: the project stage
     # is cheap and rewriting it avoids trusting chunks a killed process may have half-written
     discard_stagings(catalog, read_run_json(work).get("stagings", []))
-    prepare_work(
-        {"capture": job.capture, "settings": job.settings, "tile_size": job.tile_size,
-         "param_shapes": job.param_shapes, "param_dtypes": job.param_dtypes},
-        work,
-    )
+    prepare_work(work)
     meta = {"capture": job.capture.id, "revision": job.capture.revision, "settings": job.settings.record(),
             "tile": job.tile_size, "stagings": []}
     write_run_json(work, meta)

@@ -3,7 +3,7 @@
 :class:`Settings` (the run's options, hashed into the catalog record) and :class:`CaptureInfo`
 (plain values read from an ingested capture store) describe a run; :func:`make_plan` turns them
 into a :class:`CapturePlan`: one picklable :class:`TileJob` (everything a tile stage needs, by
-value and by absolute path) and the tile grid. :func:`prepare_work` creates the run's work zarr.
+value and by absolute path) and the tile grid. :func:`prepare_work` starts the run's work area.
 Nothing here runs a stage (``workflow.stages``) or holds a lock (``workflow.workarea``).
 """
 
@@ -230,10 +230,6 @@ class TileJob:
     sample_stride: int
 
     @property
-    def work_zarr(self) -> str:
-        return os.path.join(self.work_url, "work.zarr")
-
-    @property
     def tiles_dir(self) -> str:
         return os.path.join(self.work_url, "tiles")
 
@@ -294,7 +290,7 @@ def _probe_params(capture: CaptureInfo, settings: Settings) -> tuple[dict, dict]
     return shapes, dtypes
 
 
-def prepare_work(plan_args: dict, work: Path) -> None:
+def prepare_work(work: Path) -> None:
     """Start the work area of a run (its tile folder, an empty work zarr) unless a resumed run has it.
 
     Nothing per pixel is kept in the zarr: a tile's markers, partial state and (paper family) its
