@@ -373,6 +373,14 @@ def tile_statistics(job: TileJob, tile: Tile, X: np.ndarray, scale: float = 1.0,
     return pca, sample
 
 
+def _paper_tile_inputs(job: TileJob, tile: Tile):
+    """``(model, stack, saturated, L, V)`` of a tile: what both paper-family stages evaluate on."""
+    cap = job.capture
+    stack, saturated = read_tile(cap, tile)
+    L, V = tile_geometry(cap, tile)
+    return get_model(job.settings.model, cap), stack, saturated, L, V
+
+
 @resumable
 def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     """Stage 1 for one tile (pure function of its inputs; idempotent; silent).
@@ -395,9 +403,7 @@ def fit_tile(job: TileJob, tile: Tile) -> TilePartial:
     cap = job.capture
     h, w = tile.shape
     K, C = cap.n_lights, cap.channels
-    stack, saturated = read_tile(cap, tile)
-    L, V = tile_geometry(cap, tile)
-    model = get_model(job.settings.model, cap)
+    model, stack, saturated, L, V = _paper_tile_inputs(job, tile)
     stored = {}
 
     def read_back(params):
@@ -429,15 +435,13 @@ def tile_residual(job: TileJob, tile: Tile, stored: dict[str, np.ndarray]) -> np
     """The residual rows ``(P, K * C)`` float32 of a tile at its stored parameter maps.
 
     ``stored`` holds the maps as the work area has them (:func:`load_tile_params`). This is
-    :func:`fit_tile`'s residual exactly: the same decoded tile and geometry, and the model's own
+    :func:`fit_tile`'s residual exactly: the same inputs (``_paper_tile_inputs``), and the model's own
     ``residuals`` at ``as_loaded(stored)``, which is what ``Model.fit_residual`` evaluates there.
     """
-    cap = job.capture
     P = tile.n_pixels
-    stack, saturated = read_tile(cap, tile)
-    L, V = tile_geometry(cap, tile)
+    model, stack, saturated, L, V = _paper_tile_inputs(job, tile)
     params = as_loaded({name: np.reshape(v, (P, *job.param_shapes[name])) for name, v in stored.items()})
-    return get_model(job.settings.model, cap).residuals(params, stack, L, V, saturated).reshape(P, -1)
+    return model.residuals(params, stack, L, V, saturated).reshape(P, -1)
 
 
 def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
