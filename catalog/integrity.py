@@ -52,12 +52,16 @@ def checksum_codec():
 
 
 def with_checksum(compressors=None) -> tuple:
-    """``compressors`` (default: zarr's default for numeric data) followed by the crc32c codec."""
+    """``compressors`` (default: zstd level 1) followed by the crc32c codec.
+
+    Level 1, not zstd's default level 3 (zarr's default): on a 256 x 256 tile of a paper-model
+    asset (float16 maps, 8-bit coefficient planes) it wrote 0.595 of the bytes in 3.1 ms where
+    level 3 wrote 0.606 in 10.0 ms, and 8-bit light-basis planes come out the same size either way.
+    """
     if compressors is None:
         from zarr.codecs import ZstdCodec
 
-        # zarr 3's own default for numeric arrays (level 0 = zstd's default level)
-        compressors = [ZstdCodec(level=0, checksum=False)]
+        compressors = [ZstdCodec(level=1, checksum=False)]
     return (*compressors, checksum_codec())
 
 

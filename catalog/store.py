@@ -313,13 +313,49 @@ def open_staging(path: str | Path):
     return group
 
 
+def _as_storage(name: str, dtype: np.dtype, values) -> np.ndarray:
+    """``values`` cast to an array's storage dtype, refusing float16 overflow."""
+    values = np.asarray(values)
+    if dtype == np.float16 and values.size and np.nanmax(np.abs(values)) > FLOAT16_MAX:
+        raise CatalogError(f"parameter {name!r} exceeds the float16 range ({FLOAT16_MAX:g})")
+    return values.astype(dtype)
+
+
 def write_param_tile(group, name: str, rows: slice, cols: slice, values: np.ndarray) -> None:
     """Write one tile of map ``name``, casting to its storage dtype (refusing float16 overflow)."""
     arr = group[f"params/{name}"]
-    values = np.asarray(values)
-    if arr.dtype == np.float16 and values.size and np.nanmax(np.abs(values)) > FLOAT16_MAX:
-        raise CatalogError(f"parameter {name!r} exceeds the float16 range ({FLOAT16_MAX:g})")
-    arr[rows, cols] = values.astype(arr.dtype)
+    arr[rows, cols] = _as_storage(name, arr.dtype, values)
+
+
+def write_tile(path: str | Path, rows: slice, cols: slice, maps: dict[str, np.ndarray]) -> None:
+    """Write one tile of several maps of a staging version at once.
+
+    ``maps`` is keyed by the array's path in the version: ``"params/<name>"`` or ``"coeffs"``.
+    Each map is cast as :func:`write_param_tile` casts it. The chunks are encoded and written
+    concurrently, in one call into zarr's event loop. Opening the group and its arrays, and
+    each write, is a round trip of a few milliseconds however small the chunk. One at a time,
+    a paper tile's six writes took 29 ms; together they take 18 ms.
+    """
+    import asyncio
+
+    import zarr.api.asynchronous as zasync
+    from zarr.core.sync import sync
+    from zarr.storage import LocalStore
+
+    path = Path(path)
+    if not (path / "zarr.json").is_file():
+        raise CatalogError("not an asset version folder (no zarr.json)", path=str(path))
+
+    async def write() -> None:
+        group = await zasync.open_group(store=LocalStore(str(path)), mode="r+", zarr_format=3)
+        if group.attrs.get("complete"):
+            raise CatalogError("this version is sealed; it can no longer be written", path=str(path))
+        arrays = await asyncio.gather(*(group.getitem(key) for key in maps))
+        values = [_as_storage(key.rpartition("/")[2], arr.dtype, v)
+                  for arr, (key, v) in zip(arrays, maps.items(), strict=True)]
+        await asyncio.gather(*(arr.setitem((rows, cols), v) for arr, v in zip(arrays, values, strict=True)))
+
+    sync(write())
 
 
 def _as_f32(value, name: str, shape: tuple | None = None) -> np.ndarray:
@@ -816,12 +852,23 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
+#: threads that fsync a version's files: a flush mostly waits for the disk, and concurrent ones
+#: share its journal commits (300 fresh 200 kB files: 0.10 s one at a time, 0.05 s in 8 threads)
+FSYNC_THREADS = 8
+
+
 def fsync_tree(path: str | Path) -> None:
-    """fsync every file and folder under ``path`` (files first, then folders bottom-up)."""
-    for root, _dirs, files in os.walk(path, topdown=False):
-        for f in files:
-            _fsync_file(Path(root) / f)
-        _fsync_dir(Path(root))
+    """fsync every file and folder under ``path`` (every file first, then the folders bottom-up)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    files, folders = [], []
+    for root, _dirs, names in os.walk(path, topdown=False):
+        files.extend(Path(root) / f for f in names)
+        folders.append(Path(root))
+    with ThreadPoolExecutor(max_workers=FSYNC_THREADS, thread_name_prefix="fsync") as pool:
+        list(pool.map(_fsync_file, files))  # list(): re-raises the first error here
+    for folder in folders:
+        _fsync_dir(folder)
 
 
 def discard(path: str | Path) -> None:

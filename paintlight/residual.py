@@ -551,6 +551,10 @@ class PixelSample:
 
 # ----------------------------------------------------------------------------- how many components
 
+#: values (rows x features) per block of ``reconstruction_curve``: a block's half-dozen temporaries
+#: of 256 kB each stay in a core's cache
+_CURVE_BLOCK_VALUES = 1 << 16
+
 
 def reconstruction_curve(
     basis: ResidualBasis,
@@ -598,18 +602,28 @@ def reconstruction_curve(
         raise InputError(f"sample has K * C = {K * C} features, basis has {basis.n_features}")
     kmax = basis.n_components if max_components is None else min(int(max_components), basis.n_components)
     R = residual.reshape(N, K * C)
-    target = encode(observed, colorspace).reshape(N, K * C)
-    model = observed.reshape(N, K * C) - R
+    obs = observed.reshape(N, K * C)
     coeffs = project(R, basis, kmax)
     U = basis.components[:kmax].astype(np.float32)
-    pred = model + basis.mean.astype(np.float32)
-    sq = np.empty(kmax + 1)
-    for k in range(kmax + 1):  # a loop over components, each step vectorised over the sample
-        if k > 0:
-            pred += coeffs[:, k - 1 : k] * U[k - 1]
-        err = 255.0 * (encode(pred, colorspace) - target)
-        sq[k] = float(np.mean(np.square(err, dtype=np.float64)))
-    return np.sqrt(sq)
+    mean = basis.mean.astype(np.float32)
+    sq = np.zeros(kmax + 1)
+    # blocks of rows whose temporaries stay in the cache and are reused block after block: on
+    # the whole sample (tens of MB) every pass over it was fresh memory in a first call (0.7 s
+    # in a run, 0.16 s standalone), and each of the 17 passes went through main memory
+    rows = max(1, _CURVE_BLOCK_VALUES // max(1, K * C))
+    for start in range(0, N, rows):
+        stop = min(N, start + rows)
+        target = encode(obs[start:stop], colorspace)
+        pred = obs[start:stop] - R[start:stop]
+        pred += mean
+        for k in range(kmax + 1):  # a loop over components, each step vectorised over the block
+            if k > 0:
+                pred += coeffs[start:stop, k - 1 : k] * U[k - 1]
+            err = encode(pred, colorspace)
+            err -= target
+            e64 = err.ravel().astype(np.float64)
+            sq[k] += float(e64 @ e64)
+    return 255.0 * np.sqrt(sq / max(1, N * K * C))
 
 
 def choose_components(

@@ -98,11 +98,16 @@ def test_tiles_written_by_workers_reassemble_exactly(tmp_path):
     assert g["params/kd"].chunks == (T, T, C) and g["coeffs"].chunks == (T, T, M)
     assert g["params/kd"].dtype == np.float16 and g["params/shininess"].dtype == np.float32
     order = [(r, c) for r in range(0, H, T) for c in range(0, W, T)]
-    for r, c in reversed(order):  # any order: tiles are independent chunks
+    for i, (r, c) in enumerate(reversed(order)):  # any order: tiles are independent chunks
         rs, cs = slice(r, min(r + T, H)), slice(c, min(c + T, W))
-        for name, value in full.params.items():
-            store.write_param_tile(g, name, rs, cs, value[rs, cs])
-        g["coeffs"][rs, cs] = full.coeffs.q[rs, cs]
+        if i % 2:  # a map at a time, or (as the pipeline's workers write) every map of the tile at once
+            for name, value in full.params.items():
+                store.write_param_tile(g, name, rs, cs, value[rs, cs])
+            g["coeffs"][rs, cs] = full.coeffs.q[rs, cs]
+        else:
+            store.write_tile(staging, rs, cs, {**{f"params/{name}": value[rs, cs]
+                                                  for name, value in full.params.items()},
+                                               "coeffs": full.coeffs.q[rs, cs]})
     v = cat.publish("tiled", staging, store.asset_meta(full), record())
     assert v == 1 and not staging.exists()
     assert (tmp_path / "assets" / "tiled" / "v1.zarr" / "zarr.json").is_file()
@@ -181,9 +186,55 @@ def test_staging_checks(tmp_path):
         store.write_param_tile(
             store.open_staging(staging), "kd", slice(0, 1), slice(0, 1), np.full((1, 1, 3), 1e6)
         )
+    # a tile's maps written together: one out of range, and none of them is written
+    before = np.asarray(store.open_staging(staging)["params/shininess"][0:2, 0:2])
+    with pytest.raises(CatalogError, match="'kd' exceeds the float16 range"):
+        store.write_tile(staging, slice(0, 2), slice(0, 2), {"params/shininess": before + 7.0,
+                                                             "params/kd": np.full((2, 2, 3), 1e6)})
+    np.testing.assert_array_equal(store.open_staging(staging)["params/shininess"][0:2, 0:2], before)
+    with pytest.raises(CatalogError, match="not an asset version folder"):
+        store.write_tile(tmp_path / "elsewhere.zarr", slice(0, 1), slice(0, 1),
+                         {"coeffs": np.zeros((1, 1, 3))})
     assert cat.publish("oil", staging, meta, record()) == 1
     # a sealed group refuses further writes, and data that is not the registered folder is refused
     with pytest.raises(CatalogError, match="sealed"):
         store.open_staging(tmp_path / "assets" / "oil" / "v1.zarr")
+    sealed = tmp_path / "assets" / "oil" / "v1.zarr"
+    with pytest.raises(CatalogError, match="sealed"):
+        store.write_tile(sealed, slice(0, 1), slice(0, 1), {"params/shininess": np.ones((1, 1))})
     with pytest.raises(CatalogError, match="uuid differs"):
         store.load_asset(tmp_path / "assets" / "oil" / "v1.zarr", expect_uuid="0" * 32)
+
+
+def test_fsync_tree_flushes_every_file_before_any_folder(tmp_path, monkeypatch):
+    """Files are flushed in threads; the folders after all of them; a failed flush is raised."""
+    import threading
+
+    for sub in ("a", "a/b", "c"):
+        (tmp_path / sub).mkdir(parents=True, exist_ok=True)
+    files = {tmp_path / f"{sub}/f{i}" for sub in ("a", "a/b", "c", ".") for i in range(12)}
+    for f in files:
+        f.write_bytes(b"x")
+    order, lock = [], threading.Lock()
+
+    def record_file(path):
+        with lock:
+            order.append(("file", path, threading.current_thread().name))
+
+    monkeypatch.setattr(store, "_fsync_file", record_file)
+    monkeypatch.setattr(store, "_fsync_dir", lambda path: order.append(("dir", path, "")))
+    store.fsync_tree(tmp_path)
+    assert {p for kind, p, _ in order if kind == "file"} == files and len(order) == len(files) + 4
+    kinds = [kind for kind, _, _ in order]
+    assert kinds == ["file"] * len(files) + ["dir"] * 4
+    assert all(name.startswith("fsync") for kind, _, name in order if kind == "file")
+    # bottom-up: a folder after the folders inside it
+    dirs = [p for kind, p, _ in order if kind == "dir"]
+    assert dirs.index(tmp_path / "a/b") < dirs.index(tmp_path / "a") < dirs.index(tmp_path)
+
+    def failing(path):
+        raise OSError(5, "Input/output error", str(path))
+
+    monkeypatch.setattr(store, "_fsync_file", failing)
+    with pytest.raises(OSError, match="Input/output error"):
+        store.fsync_tree(tmp_path)

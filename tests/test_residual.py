@@ -280,6 +280,22 @@ def test_reconstruction_curve_matches_the_metric_and_falls_to_zero():
     assert np.all(np.diff(curve[:3]) < 0)
 
 
+def test_reconstruction_curve_is_the_metric_at_every_count_across_blocks():
+    """The curve sums its errors block by block: each point is still the whole sample's metric."""
+    from paintlight import residual
+
+    rng = np.random.default_rng(11)
+    obs, resid = _sample_scene(rng, P=5003, noise=0.004)  # 180,108 values: two whole blocks and a ragged one
+    assert 2 < obs.size / residual._CURVE_BLOCK_VALUES < 3
+    basis = PCAState.empty(36).update(to_features(resid)).finalize()
+    curve = reconstruction_curve(basis, obs, resid, "srgb", max_components=6)
+    R = to_features(resid)
+    for k in range(7):
+        pred = (obs - resid).reshape(len(obs), -1) + reconstruct(project(R, basis, k), basis.truncate(k))
+        expect = metrics.rms_grey(pred.reshape(obs.shape), obs, "srgb")
+        np.testing.assert_allclose(curve[k], expect, rtol=1e-5)
+
+
 def test_choose_components_smallest_count_meeting_target():
     rng = np.random.default_rng(5)
     obs, resid = _sample_scene(rng, noise=0.002)

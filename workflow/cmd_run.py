@@ -61,9 +61,10 @@ def _local_cluster(workers: int):
 def early_local_cluster(workers: int | None):
     """Start the local cluster of ``workers`` now, in a thread; yields its future (None: no cluster).
 
-    Starting the worker processes (about 1.5 s: the interpreter, distributed and the pipeline's
-    modules in each) then overlaps with what the command does before it fits anything: finding
-    the captures and what of them is to fit. The cluster is closed on leaving, used or not.
+    The future's result is ``(cluster, client)``. Starting the worker processes (0.6-1.5 s: the
+    interpreter, distributed and the pipeline's modules in each) then overlaps with what the
+    command does before it fits anything: finding the captures, what of them is to fit, and the
+    first capture's plan. The cluster is closed on leaving, used or not.
     """
     if workers is None:
         yield None
@@ -85,12 +86,29 @@ def early_local_cluster(workers: int | None):
             cluster.close()
 
 
+def _client_future(early):
+    """A future of the client alone, from :func:`early_local_cluster`'s ``(cluster, client)`` future."""
+    from concurrent.futures import Future
+
+    client = Future()
+
+    def resolve(done) -> None:
+        try:
+            client.set_result(done.result()[1])
+        except BaseException as exc:  # the start's error, raised where the client is first used
+            client.set_exception(exc)
+
+    early.add_done_callback(resolve)
+    return client
+
+
 @contextlib.contextmanager
 def make_executor(serial: bool, workers: int, scheduler: str | None, early=None):
     """The executor for the run: serial, an existing cluster, or a local cluster.
 
     ``early`` is :func:`early_local_cluster`'s future, if the local cluster was started already
-    (it is closed there); otherwise one is made here and closed on leaving.
+    (it is closed there, and the executor waits for it on first use); otherwise one is made here
+    and closed on leaving.
     """
     from workflow.executors import DaskExecutor, SerialExecutor
 
@@ -116,7 +134,7 @@ def make_executor(serial: bool, workers: int, scheduler: str | None, early=None)
             client.close()
         return
     if early is not None:
-        yield DaskExecutor(early.result()[1])
+        yield DaskExecutor(_client_future(early))
         return
     cluster, client = _local_cluster(workers)
     try:
@@ -295,6 +313,9 @@ def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rm
             serial = True
             reporter.note(f"{pixels:,} pixels to fit: fitting in this process, without a Dask cluster "
                           f"(--workers N starts one anyway)")
+        if early is None and not (serial or scheduler):
+            # the local cluster starts now, while the first capture's plan is made
+            early = ctx.with_resource(early_local_cluster(workers))
         # one BLAS thread in this process, as in every Dask worker: its matrices are small
         # (statistics of one tile, a few hundred features) and a second thread that waits for a
         # busy core made the serial run several times slower on a loaded machine

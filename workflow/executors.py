@@ -80,10 +80,21 @@ class DaskExecutor:
     name = "dask"
 
     def __init__(self, client, retries: int = 2):
-        self.client = client
+        """``client``: a ``distributed.Client``, or a ``concurrent.futures.Future`` of one (a cluster
+        still starting, waited for on first use: the run plans its first capture meanwhile)."""
+        self._client = client
         self.retries = retries
         self._token = uuid.uuid4().hex[:8]
         self._calls = 0
+
+    @property
+    def client(self):
+        """The cluster's client (waits for a cluster that is still starting)."""
+        from concurrent.futures import Future
+
+        if isinstance(self._client, Future):
+            self._client = self._client.result()
+        return self._client
 
     @property
     def n_workers(self) -> int:

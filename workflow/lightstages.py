@@ -284,7 +284,7 @@ class LightProjection:
 
 def encode_tile(job, proj: LightProjection, tile):
     """Stage 3 of the light-basis family: a tile's planes into the staging version (idempotent)."""
-    from catalog.store import open_staging, write_param_tile
+    from catalog.store import write_tile
     from paintlight.quantize import quantize
     from workflow.stages import ProjectPartial
 
@@ -293,7 +293,7 @@ def encode_tile(job, proj: LightProjection, tile):
     rows, cols = tile.slices
     Y = read_display_tile(job.capture, tile)
     q = quantize(proj.encoder.encode(Y.samples, scale=Y.scale), proj.bits, proj.scale, proj.bias).q
-    write_param_tile(open_staging(proj.staging_url), "planes", rows, cols, q.reshape(h, w, -1))
+    write_tile(proj.staging_url, rows, cols, {"params/planes": q.reshape(h, w, -1)})
     return ProjectPartial(1, h * w, time.perf_counter() - t0)
 
 

@@ -454,25 +454,22 @@ def project_tile(job: TileJob, proj: Projection, tile: Tile) -> ProjectPartial:
     scale), 0, 2^b - 1)`` (``paintlight.quantize.quantize``). Idempotent: re-running a tile
     rewrites the same chunks with the same bytes.
     """
-    from catalog.store import open_staging, write_param_tile
+    from catalog.store import write_tile
     from paintlight.quantize import quantize
     from paintlight.residual import project
 
     t0 = time.perf_counter()
     h, w = tile.shape
     rows, cols = tile.slices
-    staging = open_staging(proj.staging_url)
     stored = load_tile_params(job, tile)
-    for name, v in stored.items():
-        write_param_tile(staging, name, rows, cols, v)
+    maps = {f"params/{name}": v for name, v in stored.items()}
     if proj.k:
         X = tile_residual(job, tile, stored)
         coeffs = project(X, proj.basis, proj.k).reshape(h, w, proj.k)
-        if proj.bits in (8, 16):
-            q = quantize(coeffs, proj.bits, proj.scale, proj.bias).q
-        else:
-            q = coeffs
-        staging["coeffs"][rows, cols] = q
+        quantized = proj.bits in (8, 16)
+        maps["coeffs"] = quantize(coeffs, proj.bits, proj.scale, proj.bias).q if quantized else coeffs
+    # one call writes every chunk of the tile, concurrently
+    write_tile(proj.staging_url, rows, cols, maps)
     return ProjectPartial(1, h * w, time.perf_counter() - t0)
 
 
