@@ -18,10 +18,12 @@ PROBE = """
 import json, os, sys
 from workflow.cmd_run import WORKER_PRELOAD, early_local_cluster, make_executor
 
-def env():
+def env(dask_worker):
     got = {k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_",
                                           "MALLOC_ARENA_MAX", "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
-    return {**got, "preloaded": all(m in sys.modules for m in WORKER_PRELOAD)}
+    return {**got, "preloaded": all(m in sys.modules for m in WORKER_PRELOAD),
+            "profiler": "profile" in dask_worker.periodic_callbacks, "tick": dask_worker._tick_interval}
+
 
 def refaults():
     # page faults of eight 80 MB temporaries in a task (the worker's own thread)
@@ -38,13 +40,16 @@ def refaults():
 if __name__ == "__main__":
     # started in its thread, as `workflow run --workers N` does, then used
     with early_local_cluster(2) as early, make_executor(False, 2, None, early) as executor:
+        cluster = early.result()[0]
+        polls = [w.memory_manager.memory_monitor_interval for w in cluster.workers.values()]
         print(json.dumps({"workers": executor.n_workers, "envs": list(executor.client.run(env).values()),
+                          "nanny_polls": polls, "scheduler_tick": cluster.scheduler._tick_interval,
                           "faults": executor.client.submit(refaults, pure=False).result()}))
 """
 
 
 @pytest.mark.slow
-def test_local_workers_start_with_the_allocator_settings_and_one_thread(tmp_path):
+def test_local_workers_start_with_the_allocator_settings_one_thread_and_relaxed_monitoring(tmp_path):
     script = tmp_path / "probe.py"
     script.write_text(PROBE)
     clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
@@ -60,6 +65,9 @@ def test_local_workers_start_with_the_allocator_settings_and_one_thread(tmp_path
         assert env["NUMBA_NUM_THREADS"] == "1" and env["OPENBLAS_NUM_THREADS"] == "1"
         # the pipeline's modules were imported as the worker started, not by its first tile
         assert env["preloaded"] is True
+        # distributed's monitoring relaxed (RELAXED_MONITORING): no 10 ms stack sampler, a 200 ms tick
+        assert env["profiler"] is False and env["tick"] == 0.2
+    assert got["nanny_polls"] == [1.0, 1.0] and got["scheduler_tick"] == 0.2
     # a temporary larger than a thread arena's heap is reused by the next one, not mapped afresh
     # (as a mapping, each 80 MB faults in again: 40 huge pages or 20,480 small ones, and all seven
     # re-allocations fault). The worker's other threads share the one arena: a buffer one of them

@@ -31,14 +31,44 @@ WORKER_PRELOAD = ("workflow.lightstages", "workflow.stages", "catalog.store", "p
                   "paintlight.quantize", "paintlight.residual")
 
 
-def _local_cluster(workers: int):
-    """A LocalCluster of ``workers`` one-thread processes and its client: ``(cluster, client)``."""
+#: distributed's monitoring of the local cluster, relaxed where it is left at distributed's default
+#: (``key: (default, ours)``): the dashboard's statistical profiler sampling each worker's task
+#: thread every 10 ms, the nannies' memory poll every 100 ms, the system monitor every 500 ms, the
+#: event-loop watchdog every 20 ms. On an idle 2-worker cluster they took 2.5 % of a core in this
+#: process and 4.3 % in the workers, relaxed 1.0 % and 1.0 %; four alternating pairs of 16 MP runs
+#: on 2 workers took 10.7 s against 11.6 s on average, every pair faster. A value the user set
+#: in their dask configuration is left alone.
+RELAXED_MONITORING = {
+    "distributed.worker.profile.enabled": (True, False),
+    "distributed.worker.memory.monitor-interval": ("100ms", "1s"),
+    "distributed.admin.system-monitor.interval": ("500ms", "2s"),
+    "distributed.admin.tick.interval": ("20ms", "200ms"),
+}
+
+
+def local_cluster_config() -> dict:
+    """The dask configuration :func:`_local_cluster` starts its cluster under."""
     import dask
-    from distributed import Client, LocalCluster
 
     # read by glibc when a worker process starts, so set before it is spawned (the nanny's
     # pre-spawn environment), not in `env` (set inside the worker once it runs)
-    with dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_MALLOC.items()}):
+    config = {f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_MALLOC.items()}
+    for key, (default, ours) in RELAXED_MONITORING.items():
+        if dask.config.get(key, default) == default:
+            config[key] = ours
+    return config
+
+
+def _local_cluster(workers: int):
+    """A LocalCluster of ``workers`` one-thread processes and its client: ``(cluster, client)``.
+
+    Started under :func:`local_cluster_config`: the nannies pass the configuration on to their
+    workers, and the scheduler and the nannies live in this process.
+    """
+    import dask
+    from distributed import Client, LocalCluster
+
+    with dask.config.set(local_cluster_config()):
         cluster = LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
@@ -50,11 +80,11 @@ def _local_cluster(workers: int):
             env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
             preload=list(WORKER_PRELOAD),
         )
-    try:
-        return cluster, Client(cluster)
-    except BaseException:
-        cluster.close()
-        raise
+        try:
+            return cluster, Client(cluster)
+        except BaseException:
+            cluster.close()
+            raise
 
 
 @contextlib.contextmanager
