@@ -47,7 +47,7 @@ import contextlib
 import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -183,7 +183,8 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="paintlight-prepare") as pool:
         # what the choose stage needs from the lights alone, worked out here while the executor
         # observes the tiles (this process only waits for them)
-        prep = pool.submit(prepare_light, cap, job.settings) if light else None
+        # (the paper family's validation folds, likewise)
+        prep = pool.submit(prepare_light, cap, job.settings) if light else pool.submit(validation_folds, cap)
         # 1-2: fit (or observe) every tile, reduce the partial states on the cluster
         on_stage("fit")
         # the default's tiles take tens of milliseconds (batched on a cluster), the paper fit's
@@ -195,18 +196,21 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
                                                  (job,), tiles, merge_partials, progress,
                                                  max_batch=TILE_BATCH if light else 1)
         # 3: the representation (light family) or residual basis (paper family), plane mapping;
-        # the paper family's held-out estimate is fitted by the executor meanwhile
+        # the paper family's held-out estimate is fitted by the executor meanwhile, and waited
+        # for only once the tiles are projected: nothing before publication needs it
         on_stage("finalize")
         heldout = None if light else pool.submit(paper_heldout_rms, total.sample, cap, job.settings,
-                                                 executor=executor, progress=progress)
-        fin, staging = _finalize_and_stage(catalog, job, total, prep and prep.result(), heldout)
-    meta["stagings"].append(str(Path(staging).resolve()))
-    write_run_json(work, meta)
-    # 4: project (encode)
-    on_stage("project")
-    fn, proj = _projection(job, fin, str(Path(staging).resolve()))
-    executor.map_reduce(f"{cap.id}: project", fn, (job, proj), list(plan.tiles), merge_project, progress,
-                        max_batch=TILE_BATCH)
+                                                 folds=prep.result(), executor=executor, progress=progress)
+        fin, staging = _finalize_and_stage(catalog, job, total, prep.result() if light else None)
+        meta["stagings"].append(str(Path(staging).resolve()))
+        write_run_json(work, meta)
+        # 4: project (encode)
+        on_stage("project")
+        fn, proj = _projection(job, fin, str(Path(staging).resolve()))
+        executor.map_reduce(f"{cap.id}: project", fn, (job, proj), list(plan.tiles), merge_project,
+                            progress, max_batch=TILE_BATCH)
+        if heldout is not None:
+            fin = replace(fin, heldout_rms=heldout.result())
     # 5: publish
     on_stage("publish")
     seconds = time.perf_counter() - t0
@@ -223,6 +227,13 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
     return catalog.publish(cap.id, staging, asset_meta, record), total, fin, metrics
 
 
+def validation_folds(capture: CaptureInfo) -> list:
+    """The paper family's held-out validation folds of ``capture``'s lights (``inner_folds``)."""
+    from paintlight.lightbasis import inner_folds
+
+    return list(inner_folds(capture.nominal_dirs()))
+
+
 def _start_work(catalog, job, work: Path) -> dict:
     """Discard a dead attempt's stagings, start the work area (unless resumed), write ``run.json``."""
     # staging folders of a dead attempt of this same run are never reused: the project stage
@@ -235,11 +246,10 @@ def _start_work(catalog, job, work: Path) -> dict:
     return meta
 
 
-def _finalize_and_stage(catalog, job, total: TilePartial, prep=None, heldout=None):
+def _finalize_and_stage(catalog, job, total: TilePartial, prep=None):
     """Stage 3 and the staging version it sizes: ``(finalized, staging path)``.
 
-    ``prep``: :func:`workflow.lightstages.prepare_light` of the capture (light family), if computed;
-    ``heldout``: a future of the paper family's :func:`workflow.stages.paper_heldout_rms`, if started.
+    ``prep``: :func:`workflow.lightstages.prepare_light` of the capture (light family), if computed.
     """
     cap = job.capture
     K, C = cap.n_lights, cap.channels
@@ -252,7 +262,7 @@ def _finalize_and_stage(catalog, job, total: TilePartial, prep=None, heldout=Non
             coeff_bits=job.settings.coeff_bits, tile=job.tile_size, param_dtypes={"planes": planes_dtype},
         )
     else:
-        fin = finalize(total, cap, job.settings, heldout)
+        fin = finalize(total, cap, job.settings)
         staging = catalog.create_staging(
             cap.id, shape=(cap.height, cap.width), model=job.settings.model,
             param_shapes=job.param_shapes, channels=C, n_lights=K, n_components=fin.k,

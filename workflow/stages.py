@@ -520,12 +520,12 @@ def _sample_geometry(capture: CaptureInfo, index: np.ndarray):
 
 
 def heldout_fold_logs(capture: CaptureInfo, settings: Settings, observed: np.ndarray, index: np.ndarray,
-                      fold: int) -> HeldoutLogs:
-    """One fold of :func:`paper_heldout_rms`: fitted on its held-in lights, scored at its held-out ones."""
+                      fold: tuple[np.ndarray, np.ndarray]) -> HeldoutLogs:
+    """One fold ``(held-in, held-out light indices)`` of :func:`paper_heldout_rms`: fitted on its
+    held-in lights, scored at its held-out ones."""
     from paintlight.color import encode
-    from paintlight.lightbasis import inner_folds
 
-    tr, te = list(inner_folds(capture.nominal_dirs()))[fold]
+    tr, te = fold
     Lall, V = _sample_geometry(capture, index)
     model = get_model(settings.model, capture)
     try:
@@ -539,7 +539,7 @@ def heldout_fold_logs(capture: CaptureInfo, settings: Settings, observed: np.nda
 
 
 def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels: int = 3000, *,
-                      executor=None, progress=None) -> float | None:
+                      folds=None, executor=None, progress=None) -> float | None:
     """Validation estimate of a paper-family asset's error at lights it was not fitted on (grey levels).
 
     The reflectance model is fitted to a prefix of the pixel sample (uniform) on the held-in lights of
@@ -550,7 +550,9 @@ def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels
 
     The folds are tasks of ``executor`` (default: this process), merged in fold order: on a
     cluster they run on the workers, whose fitting kernel is loaded already, while this process
-    works out the residual basis.
+    works out the residual basis. ``folds``: ``inner_folds`` of the capture's lights, if worked out
+    already (the pipeline does it while the tiles are fitted: its ``scipy.spatial`` import alone
+    took 0.2 s, which each worker paid again when a fold task computed them).
     """
     from paintlight.lightbasis import inner_folds
     from workflow.executors import SerialExecutor
@@ -562,7 +564,7 @@ def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels
             capture.width_mm is None or capture.height_mm is None):
         return None
     idx = np.asarray(sample.index[:n_pixels])
-    folds = list(range(len(list(inner_folds(capture.nominal_dirs())))))
+    folds = list(inner_folds(capture.nominal_dirs()) if folds is None else folds)
     if not folds:
         return None
     executor = executor or SerialExecutor()
@@ -573,23 +575,53 @@ def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels
     return float(np.sqrt(np.exp(total.logs.mean())))
 
 
-def _grey_rms(pred: np.ndarray, obs: np.ndarray, colorspace: str) -> float:
+#: sample values (rows x features) per block of :func:`_sample_rms`
+_RMS_BLOCK_VALUES = 1 << 16
+
+
+def _sample_rms(obs: np.ndarray, res: np.ndarray, coeffs: np.ndarray, basis, colorspace: str):
+    """RMS grey-level errors over the pixel sample ``(N, K, C)``: ``(asset, model alone)``.
+
+    The asset as stored predicts model + residual mean + the dequantised components ``coeffs``
+    ``(N, k)``; the model alone predicts ``obs - res``. Summed in blocks of rows whose temporaries
+    stay in the cache and are reused: over the whole sample, its first pass was fresh memory
+    (0.24 s in a run, of which 0.19 s in the kernel, for a pass that takes 0.02 s).
+    """
     from paintlight.color import encode
+    from paintlight.residual import reconstruct
 
-    if pred.size == 0:
-        return float("nan")
-    d = 255.0 * (encode(np.clip(pred, 0.0, 1.0), colorspace) - encode(np.clip(obs, 0.0, 1.0), colorspace))
-    return float(np.sqrt(np.mean(np.square(d, dtype=np.float64))))
+    N = len(obs)
+    if N == 0:
+        return float("nan"), float("nan")
+    F = obs[0].size
+    obs, res = obs.reshape(N, F), res.reshape(N, F)
+    rows = max(1, _RMS_BLOCK_VALUES // F)
+    sq = np.zeros(2)  # asset, model alone
+
+    def squares(pred: np.ndarray, target: np.ndarray) -> float:
+        d = encode(np.clip(pred, 0.0, 1.0), colorspace)
+        d -= target
+        d64 = d.ravel().astype(np.float64)
+        return float(d64 @ d64)
+
+    for start in range(0, N, rows):
+        stop = min(N, start + rows)
+        target = encode(np.clip(obs[start:stop], 0.0, 1.0), colorspace)
+        model = obs[start:stop] - res[start:stop]
+        sq[0] += squares(model + reconstruct(coeffs[start:stop], basis), target)
+        sq[1] += squares(model, target)
+    asset_rms, model_rms = 255.0 * np.sqrt(sq / (N * F))
+    return float(asset_rms), float(model_rms)
 
 
-def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings, heldout=None) -> Finalized:
+def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings) -> Finalized:
     """Stage 3: basis, component count, quantisation range, and the asset's RMS on the pixel sample.
 
-    ``heldout``: a future of :func:`paper_heldout_rms` of the same run, if one was started (else it
-    is computed here, in this process).
+    ``heldout_rms`` is left None: the pipeline fits :func:`paper_heldout_rms` on the executor
+    meanwhile and fills it in before publication.
     """
     from paintlight.quantize import quantize, scale_bias_from_bounds
-    from paintlight.residual import choose_components, project, reconstruct, reconstruction_curve
+    from paintlight.residual import choose_components, project, reconstruction_curve
 
     F = capture.n_lights * capture.channels
     cap = settings.components if settings.components is not None else settings.max_components
@@ -615,16 +647,13 @@ def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings, heldo
         scale, bias = scale_bias_from_bounds(basis.coeff_lo, basis.coeff_hi, settings.coeff_bits)
         coeffs = quantize(coeffs, settings.coeff_bits, scale, bias).dequantize()
     # the asset as stored: model + residual mean + k dequantised components
-    model_pred = obs - res
-    pred = model_pred + reconstruct(coeffs, basis).reshape(obs.shape)
+    fit_rms, model_rms = _sample_rms(obs, res, coeffs, basis, capture.colorspace)
     return Finalized(
         basis=basis,
         k=int(k),
         scale=scale,
         bias=bias,
-        fit_rms=_grey_rms(pred, obs, capture.colorspace),
-        model_rms=_grey_rms(model_pred, obs, capture.colorspace),
+        fit_rms=fit_rms,
+        model_rms=model_rms,
         curve=[float(v) for v in np.asarray(curve)],
-        heldout_rms=(heldout.result() if heldout is not None
-                     else paper_heldout_rms(total.sample, capture, settings)),
     )
