@@ -16,17 +16,21 @@ Stages, per capture
    level, linearise (``paintlight.color.decode``); flag saturated samples (raw >= saturation);
    per-pixel light (and view) directions from light positions (paper eq. 1); ``model.fit``; round
    the parameters to the catalog's storage dtypes and compute the residual against *those* (what the
-   renderer will see); write parameters and residual (``float16`` by default) into the run's work
-   zarr; persist the tile's partial state (PCA sums, pixel sample, counts) as ``.npz`` and then a
-   ``.done`` marker. Returns a :class:`workflow.stages.TilePartial`.
+   renderer will see); write the rounded parameters into the run's work area (one file a tile), and
+   keep no residual (the project stage computes it again, bit for bit); persist the tile's partial
+   state (PCA sums, pixel sample, counts) as ``.npz`` and then a ``.done`` marker. Returns a
+   :class:`workflow.stages.TilePartial`. (The light-basis family's first stage only observes:
+   statistics and a pixel sample of its display values, ``workflow.lightstages``.)
 2. **reduce**: merge the partials pairwise (:class:`paintlight.residual.PCAState` and
    :class:`paintlight.residual.PixelSample` merge exactly, in any order).
 3. **finalize** (client, small): residual basis; number of components (``--components K`` or the
    smallest count meeting ``--target-rms`` on the pixel sample); quantisation scale and bias from
    coefficient bounds that the PCA sums carry (``paintlight.quantize.scale_bias_from_bounds``), so
-   no extra pass over the painting is needed and no coefficient is clamped.
+   no extra pass over the painting is needed and no coefficient is clamped. The paper family's
+   held-out estimate is fitted on the executor meanwhile and waited for before publication.
 4. **project** (per tile): residual tile -> coefficients -> 8/16-bit planes, and the parameter tile,
-   written into the catalog's staging version (one tile = one zarr chunk: workers never share one).
+   written into the catalog's staging version in one call (``catalog.store.write_tile``; one tile =
+   one zarr chunk of each map: workers never share one).
 5. **publish**: ``Catalog.publish`` seals the version and makes it visible in one transaction.
 
 Incremental and resumable
