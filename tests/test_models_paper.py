@@ -162,6 +162,29 @@ def test_bad_options_and_inputs_are_input_errors():
         get_model("paper").fit(np.zeros((2, 40, 3), np.float32), L)
 
 
+def test_stack_check_finds_every_non_finite_sample_and_accepts_large_finite_ones():
+    """check_stack's quick test (a sum of squares) and its exact fallback, contiguous or not."""
+    from paintlight.models.common import check_stack
+
+    L = arc_lights()
+    K = len(L)
+    base = np.random.default_rng(3).uniform(0.0, 1.0, size=(50, K, 4)).astype(np.float32)
+    for contiguous in (True, False):
+        for bad in (np.nan, np.inf, -np.inf):
+            full = base.copy()
+            full[7, 2, 1] = bad
+            stack = np.ascontiguousarray(full[..., :3]) if contiguous else full[..., :3]
+            assert stack.flags.c_contiguous is contiguous
+            where = r"NaN or inf \(first at pixel, light, channel = \[7, 2, 1\]\)"
+            with pytest.raises(InputError, match=where):
+                check_stack(stack, L, None)
+    # a finite sample whose square overflows float32: the quick test fails, the exact one clears it
+    large = np.ascontiguousarray(base[..., :3])
+    large[0, 0, 0] = 1e30
+    stack, _, sat = check_stack(large, L, None)
+    assert stack[0, 0, 0] == np.float32(1e30) and sat[0, 0, 0]
+
+
 def test_light_directions_are_checked_and_normalised_per_pixel():
     from paintlight.models.common import check_lights
 

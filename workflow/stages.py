@@ -575,11 +575,11 @@ def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels
     return float(np.sqrt(np.exp(total.logs.mean())))
 
 
-#: sample values (rows x features) per block of :func:`_sample_rms`
+#: sample values (rows x features) per block of :func:`_asset_and_model_rms`
 _RMS_BLOCK_VALUES = 1 << 16
 
 
-def _sample_rms(obs: np.ndarray, res: np.ndarray, coeffs: np.ndarray, basis, colorspace: str):
+def _asset_and_model_rms(obs: np.ndarray, res: np.ndarray, coeffs: np.ndarray, basis, colorspace: str):
     """RMS grey-level errors over the pixel sample ``(N, K, C)``: ``(asset, model alone)``.
 
     The asset as stored predicts model + residual mean + the dequantised components ``coeffs``
@@ -647,7 +647,7 @@ def finalize(total: TilePartial, capture: CaptureInfo, settings: Settings) -> Fi
         scale, bias = scale_bias_from_bounds(basis.coeff_lo, basis.coeff_hi, settings.coeff_bits)
         coeffs = quantize(coeffs, settings.coeff_bits, scale, bias).dequantize()
     # the asset as stored: model + residual mean + k dequantised components
-    fit_rms, model_rms = _sample_rms(obs, res, coeffs, basis, capture.colorspace)
+    fit_rms, model_rms = _asset_and_model_rms(obs, res, coeffs, basis, capture.colorspace)
     return Finalized(
         basis=basis,
         k=int(k),

@@ -71,12 +71,13 @@ def check_stack(stack, L, saturated):
     if C < 1 or K < 1:
         raise InputError(f"stack has an empty axis: shape {stack.shape}")
     stack = stack.astype(np.float32, copy=False)
-    flat = stack.reshape(-1)
-    # one BLAS pass first (1.3 ms against 3.8 ms for a 256 x 256 tile of 43 lights, which every
-    # fit and residual checks): a NaN or infinity makes the sum of squares non-finite; so does
-    # a finite value beyond about 1e19, which the exact test then clears
+    # one BLAS pass over a contiguous stack first (1.3 ms against 3.8 ms for a 256 x 256 tile of
+    # 43 lights, which every fit and residual checks): a NaN or infinity makes the sum of squares
+    # non-finite; so does a finite value beyond about 1e19, which the exact test then clears
+    flat = stack.ravel() if stack.flags.c_contiguous else None
     with np.errstate(over="ignore", invalid="ignore"):
-        finite = bool(np.isfinite(np.dot(flat, flat))) or bool(np.all(np.isfinite(stack)))
+        quick = flat is not None and bool(np.isfinite(np.dot(flat, flat)))
+        finite = quick or bool(np.all(np.isfinite(stack)))
     if not finite:
         bad = np.argwhere(~np.isfinite(stack))[0].tolist()
         raise InputError(f"stack contains NaN or inf (first at pixel, light, channel = {bad})")
