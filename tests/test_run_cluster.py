@@ -21,8 +21,12 @@ from workflow.cmd_run import WORKER_PRELOAD, early_local_cluster, make_executor
 def env(dask_worker):
     got = {k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_",
                                           "MALLOC_ARENA_MAX", "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    import psutil
+
     return {**got, "preloaded": all(m in sys.modules for m in WORKER_PRELOAD),
-            "profiler": "profile" in dask_worker.periodic_callbacks, "tick": dask_worker._tick_interval}
+            "profiler": "profile" in dask_worker.periodic_callbacks, "tick": dask_worker._tick_interval,
+            "parent": " ".join(psutil.Process(os.getppid()).cmdline()),
+            "hash_seed": os.environ.get("PYTHONHASHSEED"), "zarr_loaded": "zarr" in sys.modules}
 
 
 def refaults():
@@ -63,8 +67,11 @@ def test_local_workers_start_with_the_allocator_settings_one_thread_and_relaxed_
         assert env["MALLOC_TRIM_THRESHOLD_"] == WORKER_MALLOC["MALLOC_TRIM_THRESHOLD_"] == str(1 << 30)
         assert env["MALLOC_ARENA_MAX"] == WORKER_MALLOC["MALLOC_ARENA_MAX"] == "1"
         assert env["NUMBA_NUM_THREADS"] == "1" and env["OPENBLAS_NUM_THREADS"] == "1"
-        # the pipeline's modules were imported as the worker started, not by its first tile
-        assert env["preloaded"] is True
+        # the pipeline's modules were imported as the worker started, not by its first tile, and
+        # once for both: the worker was forked from the fork server (workflow.workerstart), zarr loaded
+        assert env["preloaded"] is True and env["zarr_loaded"] is True
+        assert "multiprocessing.forkserver" in env["parent"], env["parent"]
+        assert env["hash_seed"] == "6640"  # as a nanny gives the workers it spawns
         # distributed's monitoring relaxed (RELAXED_MONITORING): no 10 ms stack sampler, a 200 ms tick
         assert env["profiler"] is False and env["tick"] == 0.2
     assert got["nanny_polls"] == [1.0, 1.0] and got["scheduler_tick"] == 0.2
@@ -94,3 +101,44 @@ def test_this_process_gets_the_workers_allocator_thresholds():
     from workflow.cmd_run import tune_allocator
 
     assert tune_allocator() is True
+
+
+# the fork server started, then this process's environment changed before the cluster starts: a
+# forked worker would not see the change, so the workers are spawned from this process
+CHANGED = """
+import json, os
+from workflow import workerstart
+from workflow.cmd_run import FORK_SERVER_PRELOAD, early_local_cluster, make_executor
+
+def seen():
+    return {"parent": os.getppid(), "added": os.environ.get("PAINTLIGHT_PROBE_ADDED")}
+
+if __name__ == "__main__":
+    workerstart.start(FORK_SERVER_PRELOAD)
+    os.environ["PAINTLIGHT_PROBE_ADDED"] = "after the server"
+    with early_local_cluster(1) as early, make_executor(False, 1, None, early) as executor:
+        print(json.dumps({"me": os.getpid(), "workers": list(executor.client.run(seen).values())}))
+"""
+
+
+@pytest.mark.slow
+def test_workers_are_spawned_when_the_environment_changed_after_the_fork_server_started(tmp_path):
+    script = tmp_path / "changed.py"
+    script.write_text(CHANGED)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                         check=True).stdout
+    got = json.loads(out.splitlines()[-1])
+    assert got["workers"] == [{"parent": got["me"], "added": "after the server"}]
+
+
+def test_only_the_fork_server_exits_at_once():
+    """The exit hook is the server's alone: another process importing the module keeps its exit status."""
+    import workflow.workerstart  # noqa: F401  (importing it here registers nothing in this process)
+
+    code = "import sys, workflow.workerstart; print('printed'); sys.exit(3)"
+    plain = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert (plain.returncode, plain.stdout) == (3, "printed\n")
+    env = {**os.environ, "PAINTLIGHT_WORKER_SERVER": "1"}
+    server = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
+    # as the server: it leaves at once through os._exit(0), its output flushed first
+    assert (server.returncode, server.stdout) == (0, "printed\n")

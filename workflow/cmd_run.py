@@ -30,6 +30,11 @@ SERIAL_BELOW_PIXELS = 2_000_000
 WORKER_PRELOAD = ("workflow.lightstages", "workflow.stages", "catalog.store", "paintlight.lightbasis",
                   "paintlight.quantize", "paintlight.residual")
 
+#: what the fork server the workers are forked from imports once for all of them
+#: (:mod:`workflow.workerstart`): distributed, zarr (0.24 s, which the first tile read imported) and
+#: the pipeline's modules
+FORK_SERVER_PRELOAD = ("distributed", "zarr", *WORKER_PRELOAD)
+
 
 #: distributed's monitoring of the local cluster, relaxed where it is left at distributed's default
 #: (``key: (default, ours)``): the dashboard's statistical profiler sampling each worker's task
@@ -63,12 +68,15 @@ def _local_cluster(workers: int):
     """A LocalCluster of ``workers`` one-thread processes and its client: ``(cluster, client)``.
 
     Started under :func:`local_cluster_config`: the nannies pass the configuration on to their
-    workers, and the scheduler and the nannies live in this process.
+    workers, and the scheduler and the nannies live in this process. The workers are forked from
+    :mod:`workflow.workerstart`'s server if :func:`early_local_cluster` started it and it is usable
+    (:func:`_start_method`), otherwise spawned. A worker the nanny restarts later (after a crash) is
+    spawned: the start method is read as each process starts, and only this start sets it.
     """
     import dask
     from distributed import Client, LocalCluster
 
-    with dask.config.set(local_cluster_config()):
+    with dask.config.set(local_cluster_config()), dask.config.set(_start_method()):
         cluster = LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
@@ -87,20 +95,42 @@ def _local_cluster(workers: int):
             raise
 
 
+def _start_method() -> dict:
+    """The workers' start method: forked from :mod:`workflow.workerstart`'s server where it is usable.
+
+    Only where the user's dask configuration leaves distributed's default ("spawn"), and while the
+    server's environment is the one a nanny would give a spawned worker now.
+    """
+    import dask
+
+    from workflow import workerstart
+
+    key = "distributed.worker.multiprocessing-method"
+    if dask.config.get(key) != "spawn":
+        return {}
+    pre_spawn = workerstart.pre_spawn_environment(dask.config.get("distributed.nanny.pre-spawn-environ"))
+    return {key: "forkserver"} if workerstart.usable(pre_spawn) else {}
+
+
 @contextlib.contextmanager
 def early_local_cluster(workers: int | None):
     """Start the local cluster of ``workers`` now, in a thread; yields its future (None: no cluster).
 
-    The future's result is ``(cluster, client)``. Starting the worker processes (0.6-1.5 s: the
-    interpreter, distributed and the pipeline's modules in each) then overlaps with what the
-    command does before it fits anything: finding the captures, what of them is to fit, and the
-    first capture's plan. The cluster is closed on leaving, used or not.
+    The future's result is ``(cluster, client)``. Starting the worker processes (0.5-1 s: the
+    scheduler, and a fork server that imports distributed, zarr and the pipeline's modules once for
+    every worker, :mod:`workflow.workerstart`) then overlaps with what the command does before it
+    fits anything: finding the captures, what of them is to fit, and the first capture's plan.
+    The cluster is closed on leaving, used or not.
     """
     if workers is None:
         yield None
         return
     from concurrent.futures import ThreadPoolExecutor
 
+    from workflow import workerstart
+
+    # the workers' fork server first: it imports their modules while this process imports its own
+    workerstart.start(FORK_SERVER_PRELOAD)
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="start-cluster")
     future = pool.submit(_local_cluster, workers)
     pool.shutdown(wait=False)
