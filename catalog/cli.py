@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from catalog.cliutil import LazyGroup
+from catalog.cliutil import LazyGroup, run_then_leave
 
 
 @click.group(
@@ -28,5 +28,10 @@ def main():
     """paintlight catalog: query, render and export published relightable assets."""
 
 
+def entry() -> None:
+    """The ``catalog`` console script: :func:`catalog.cliutil.run_then_leave` of :func:`main`."""
+    run_then_leave(main)
+
+
 if __name__ == "__main__":
-    main()
+    entry()

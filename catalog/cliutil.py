@@ -36,6 +36,38 @@ version_option = click.option(
 )
 
 
+def run_then_leave(group: click.Group) -> None:
+    """Run ``group``'s command line (the console script), then end the process without teardown.
+
+    Every exit handler still runs (logging's flush, distributed's closing of a cluster left open),
+    then the standard streams are flushed and the process ends with the command's exit status
+    through ``os._exit``: the interpreter's own teardown (clearing every loaded module's objects,
+    numpy, dask, distributed and zarr among them) took 0.26-0.32 s after a `workflow run` had
+    finished. Nothing is left to it: files are written and closed (or fsynced) before a command
+    returns, the catalog's connection is closed, and a process ended at any point is no worse off
+    than one killed there, which every command survives. Tests drive ``group`` itself.
+    """
+    import atexit
+
+    status = [1]  # an exception that escapes click ends the process with 1, as Python's own exit would
+
+    def leave() -> None:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(status[0])
+
+    atexit.register(leave)  # registered first, so it runs after every other exit handler
+    try:
+        group()  # click's standalone mode: ends with SystemExit, the command's status
+    except SystemExit as exc:
+        code = exc.code
+        status[0] = 0 if code is None else code if isinstance(code, int) else 1
+        raise
+
+
 class LazyGroup(click.Group):
     """A click group whose subcommands are imported only when invoked (``--help`` stays instant).
 

@@ -294,3 +294,33 @@ def test_cli_as_a_real_process(home):
         timeout=120,
     )
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "no asset 'ghost'" in bad.stderr
+
+
+LEAVER = """
+import atexit, sys, click
+from catalog.cliutil import run_then_leave
+
+@click.command()
+@click.argument("how")
+def cli(how):
+    atexit.register(lambda: print("exit handler ran", flush=True))
+    sys.stdout.write("output without a newline")  # left in the buffer: the leaving flushes it
+    if how == "fail":
+        raise RuntimeError("an internal failure")
+    if how == "status":
+        raise SystemExit(3)
+
+run_then_leave(cli)
+"""
+
+
+@pytest.mark.parametrize("how, status", [("ok", 0), ("status", 3), ("fail", 1)])
+def test_console_scripts_leave_with_the_commands_status_after_every_exit_handler(tmp_path, how, status):
+    """`workflow` and `catalog` end through run_then_leave: no interpreter teardown, nothing lost."""
+    script = tmp_path / "leaver.py"
+    script.write_text(LEAVER)
+    r = subprocess.run([sys.executable, str(script), how], capture_output=True, text=True, timeout=60)
+    assert r.returncode == status, r.stderr
+    # the exit handler registered during the command ran, and the unterminated output was flushed
+    assert r.stdout == "output without a newline" + "exit handler ran\n"
+    assert ("RuntimeError: an internal failure" in r.stderr) == (how == "fail")

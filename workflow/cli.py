@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from catalog.cliutil import LazyGroup
+from catalog.cliutil import LazyGroup, run_then_leave
 
 
 @click.group(
@@ -26,5 +26,10 @@ def main():
     """paintlight pipeline: make, ingest and fit multi-light captures of paintings."""
 
 
+def entry() -> None:
+    """The ``workflow`` console script: :func:`catalog.cliutil.run_then_leave` of :func:`main`."""
+    run_then_leave(main)
+
+
 if __name__ == "__main__":
-    main()
+    entry()
