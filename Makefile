@@ -28,6 +28,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test,fast]'
 	# compile the numba kernels now (cached on disk), not at the first `workflow run --model paper`
 	$(BIN)/python -m paintlight.warm
+	# and the package's bytecode: where PYTHONDONTWRITEBYTECODE is set (CI, many container images)
+	# every process otherwise compiles paintlight, workflow and catalog from source as it imports them
+	$(BIN)/python -m compileall -q paintlight workflow catalog
 	touch $(STAMP)
 
 install: $(STAMP)  ## create .venv from nothing and install paintlight with test extras

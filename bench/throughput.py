@@ -212,21 +212,25 @@ def _gram_loop(_=None) -> float:
         return time.perf_counter() - t0
 
 
-def parallel_ceiling() -> float:
+def parallel_ceiling(repeats: int = 3) -> float:
     """How much faster two processes get through two copies of a workload than one process (<= 2).
 
     The machine is shared: when other jobs hold a core, a second worker cannot give 2x, and the
     pipeline's worker ratio is only meaningful against this ceiling measured in the same run.
+    One process and two are timed in turn ``repeats`` times and the fastest of each kept: a single
+    pair of timings gave 2.2-2.8 ("one" slowed by a neighbour's burst), which no machine can.
     """
     import multiprocessing
 
-    one = _gram_loop()
+    ones, twos = [], []
     with multiprocessing.get_context("spawn").Pool(2) as pool:
-        pool.map(_gram_loop, [0, 1])  # started and warm: the timed map is the work alone
-        t0 = time.perf_counter()
-        pool.map(_gram_loop, [0, 1])
-        two = time.perf_counter() - t0
-    return 2 * one / two
+        pool.map(_gram_loop, [0, 1])  # started and warm: the timed maps are the work alone
+        for _ in range(repeats):
+            ones.append(_gram_loop())
+            t0 = time.perf_counter()
+            pool.map(_gram_loop, [0, 1])
+            twos.append(time.perf_counter() - t0)
+    return 2 * min(ones) / min(twos)
 
 
 def _measure(tmp: Path, coll: Path, mp: float, model: str, workers: int, env: dict) -> dict:
