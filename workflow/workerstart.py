@@ -5,9 +5,9 @@ which imports distributed, zarr and the pipeline's modules afresh: about 0.5 s o
 worker, on the run's critical path, and on a 2-core machine beside the other worker's imports and
 this process's own. multiprocessing's fork server imports them once, in a process of its own that
 :func:`start` launches as the command starts (while this process imports the same modules), and
-forks each worker from it with its modules loaded. A 16 MP run on 2 workers reached its first tile
-0.3 s sooner, and its first tiles were no longer slowed by imports (zarr's alone, 0.24 s, was paid
-by each worker's first tile).
+forks each worker from it with its modules loaded, zarr's among them (0.24 s, which each worker's
+first tile used to pay). Six alternating runs of a 1 MP capture, where the start is most of a run,
+took 2.99 s against 3.54 s on average on 2 workers, and 3.38 s against 4.12 s on one.
 
 A forked worker inherits the server's environment, which is fixed when the server starts, and
 glibc's allocator, OpenBLAS and numba read their variables only as a process starts (the reason
