@@ -142,3 +142,19 @@ def test_only_the_fork_server_exits_at_once():
     server = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
     # as the server: it leaves at once through os._exit(0), its output flushed first
     assert (server.returncode, server.stdout) == (0, "printed\n")
+
+
+def test_a_fork_server_that_cannot_start_leaves_workers_spawned_and_the_environment_as_it_was(monkeypatch):
+    import multiprocessing.forkserver
+
+    from workflow import workerstart
+
+    def refuse():
+        raise OSError("no sockets to spare")
+
+    monkeypatch.setattr(workerstart, "_server_env", None)  # as in a command that has started none
+    monkeypatch.setattr(multiprocessing.forkserver, "ensure_running", refuse)
+    before = dict(os.environ)
+    workerstart.start(("zarr",))
+    assert workerstart._server_env is None and not workerstart.usable({})
+    assert dict(os.environ) == before

@@ -58,7 +58,8 @@ def start(preload: tuple[str, ...]) -> None:
     """Start multiprocessing's fork server now (idempotent), importing ``preload`` once in it.
 
     Cheap in this process (one process started, no waiting); the server imports while this
-    process goes on. Called where a local cluster is about to be started.
+    process goes on. Called where a local cluster is about to be started. If the server cannot
+    be started (an ``OSError``), nothing is recorded and the cluster spawns its workers.
     """
     global _server_env
     import multiprocessing
@@ -75,6 +76,9 @@ def start(preload: tuple[str, ...]) -> None:
         # this module last: its exit hook then runs before distributed's (atexit runs in reverse)
         multiprocessing.get_context("forkserver").set_forkserver_preload([*preload, __name__])
         forkserver.ensure_running()
+    except OSError:
+        # no server (no Unix sockets or pipes to spare, say): the workers are spawned
+        return
     finally:
         for k, v in saved.items():
             if v is None:
