@@ -36,6 +36,16 @@ version_option = click.option(
 )
 
 
+def exit_now(status: int) -> None:
+    """Flush the standard streams and end the process with ``status`` (``os._exit``: no teardown)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or broken: nothing more can reach it
+            pass
+    os._exit(status)
+
+
 def run_then_leave(group: click.Group) -> None:
     """Run ``group``'s command line (the console script), then end the process without teardown.
 
@@ -50,16 +60,7 @@ def run_then_leave(group: click.Group) -> None:
     import atexit
 
     status = [1]  # an exception that escapes click ends the process with 1, as Python's own exit would
-
-    def leave() -> None:
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError):
-                pass
-        os._exit(status[0])
-
-    atexit.register(leave)  # registered first, so it runs after every other exit handler
+    atexit.register(lambda: exit_now(status[0]))  # registered first: runs after every other exit handler
     try:
         group()  # click's standalone mode: ends with SystemExit, the command's status
     except SystemExit as exc:

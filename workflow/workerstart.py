@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import atexit
 import os
-import sys
 
 from workflow.allocator import WORKER_MALLOC
 
@@ -115,12 +114,9 @@ def _exit_at_once() -> None:
     # the server has nothing to clean up, and its interpreter's finalisation (distributed, zarr,
     # numpy loaded) held the command's output pipes open 0.14 s after the command had exited
     if os.getpid() == _server_pid:
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError):
-                pass
-        os._exit(0)
+        from catalog.cliutil import exit_now  # a few milliseconds: click is loaded already
+
+        exit_now(0)
 
 
 _server_pid = None
