@@ -133,8 +133,6 @@ def test_workers_are_spawned_when_the_environment_changed_after_the_fork_server_
 
 def test_only_the_fork_server_exits_at_once():
     """The exit hook is the server's alone: another process importing the module keeps its exit status."""
-    import workflow.workerstart  # noqa: F401  (importing it here registers nothing in this process)
-
     code = "import sys, workflow.workerstart; print('printed'); sys.exit(3)"
     plain = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert (plain.returncode, plain.stdout) == (3, "printed\n")
