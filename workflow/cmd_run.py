@@ -76,6 +76,8 @@ def _local_cluster(workers: int):
     import dask
     from distributed import Client, LocalCluster
 
+    from workflow.workerstart import WORKER_THREADS
+
     with dask.config.set(local_cluster_config()), dask.config.set(_start_method()):
         cluster = LocalCluster(
             n_workers=workers,
@@ -84,8 +86,9 @@ def _local_cluster(workers: int):
             # any free port: None does not turn distributed's HTTP server off, it takes 8787, and on a
             # shared machine where another cluster holds 8787 that is a warning on every run
             dashboard_address=":0",
-            # one thread per worker for numba too (distributed pins the BLAS pools, not numba's)
-            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
+            # one thread per worker for numba too (distributed pins the BLAS pools, not numba's);
+            # the fork server starts with the same values (workerstart.WORKER_THREADS)
+            env={k: WORKER_THREADS[k] for k in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS")},
             preload=list(WORKER_PRELOAD),
         )
         try:
