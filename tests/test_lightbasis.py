@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -144,6 +147,53 @@ def test_interior_lights_of_a_dome_and_an_arc():
     arc = np.stack([np.sin(ang), np.zeros_like(ang), np.cos(ang)], axis=1)
     ins = lb.interior_lights(arc)
     assert not ins[0] and not ins[-1] and ins[1:-1].all()
+
+
+def _gnomonic(L):
+    return L[:, :2] / np.maximum(L[:, 2:3], 1e-6)
+
+
+def _qhull_vertices(g):
+    from scipy.spatial import ConvexHull
+
+    return np.sort(ConvexHull(g).vertices)
+
+
+def test_hull_vertices_are_qhulls_on_domes_and_on_random_lights_with_repeats_and_collinear_points():
+    sets = [dome_directions(n, spread, rings) for n in (12, 24, 43, 48, 81, 150)
+            for spread in (45.0, 75.0, 85.0) for rings in (1, 3, 4, 6)]
+    rng = np.random.default_rng(7)
+    for i in range(600):
+        v = rng.normal(size=(int(rng.integers(5, 150)), 3))
+        v[:, 2] = np.abs(v[:, 2]) + 0.2
+        if i % 2:
+            v = np.round(v, 1)  # lights on one another's edges (and repeats, dropped below)
+        sets.append(v / np.linalg.norm(v, axis=1, keepdims=True))
+    # a light at the horizon: its projection lies a million times farther out than the others'
+    sets.append(np.vstack([dome_directions(43, 75.0, 4), [[0.96, 0.27, 1e-7]]]))
+    for L in sets:
+        g = _gnomonic(L)
+        # of repeated points (to rounding: parallel vectors) Qhull keeps one as a vertex, which one
+        # depending on its order of work
+        g = g[np.sort(np.unique(np.round(g, 9), axis=0, return_index=True)[1])]
+        np.testing.assert_array_equal(lb.hull_vertices(g), _qhull_vertices(g))
+    # a repeated hull vertex: its first occurrence is the vertex
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [0.5, 0.5], [1.0, 0.0], [0.5, 0.0]])
+    assert lb.hull_vertices(square).tolist() == [0, 1, 2, 3]
+
+
+def test_hull_vertices_are_qhulls_on_the_real_captures_lights():
+    from workflow.capture import parse_lp_text
+
+    root = Path(os.environ.get("PAINTLIGHT_REALRTI")
+                or Path(__file__).resolve().parents[2] / "shared" / "data" / "realrti")
+    files = sorted(root.glob("*/*.lp"))
+    if not files:
+        pytest.skip(f"no real captures' light files under {root} (shared data absent)")
+    for lp in files:
+        L = np.array([e.xyz for e in parse_lp_text(lp.read_text(), str(lp))], dtype=np.float64)
+        g = _gnomonic(L)
+        np.testing.assert_array_equal(lb.hull_vertices(g), _qhull_vertices(g), err_msg=str(lp))
 
 
 def test_choose_takes_the_fewest_bytes_that_reach_the_target():

@@ -131,6 +131,48 @@ def test_workers_are_spawned_when_the_environment_changed_after_the_fork_server_
     assert got["workers"] == [{"parent": got["me"], "added": "after the server"}]
 
 
+# the whole command, in a process that has imported nothing else: it starts the fork server, then
+# imports what it runs with in its main thread while the cluster starts in another
+WHOLE_RUN = """
+import json, sys
+from workflow import cmd_run, workerstart
+from workflow.cli import main
+
+chosen = []
+start_method = cmd_run._start_method
+cmd_run._start_method = lambda: chosen.append(start_method()) or chosen[-1]
+
+if __name__ == "__main__":
+    main(["run", "--home", sys.argv[1], "--workers", "1", "--silent", "--json"], standalone_mode=False)
+    import dask
+    with dask.config.set(cmd_run.local_cluster_config()):
+        pre = workerstart.pre_spawn_environment(dask.config.get("distributed.nanny.pre-spawn-environ"))
+    print(json.dumps({"chosen": chosen, "usable_after": workerstart.usable(pre)}))
+"""
+
+
+@pytest.mark.slow
+def test_nothing_workflow_run_imports_changes_the_environment_its_workers_are_forked_with(tmp_path):
+    """Nothing the command does after starting the fork server changes the environment it compares.
+
+    threadpoolctl, imported by the run's main thread, set a variable: whether the workers were then
+    forked or spawned depended on whether that import came before the cluster thread's comparison.
+    ``usable_after`` is the comparison once the command is done, with everything it imports loaded.
+    """
+    from bench.pipeline import store_from_synth
+    from paintlight.synth import make_dome
+
+    home = tmp_path / "home"
+    store_from_synth(home, make_dome(45, 38, seed=4), 32)
+    script = tmp_path / "whole_run.py"
+    script.write_text(WHOLE_RUN)
+    out = subprocess.run([sys.executable, str(script), str(home)], capture_output=True, text=True,
+                         timeout=180, check=True).stdout
+    got = json.loads(out.splitlines()[-1])
+    forked = {"distributed.worker.multiprocessing-method": "forkserver"}
+    assert got == {"chosen": [forked], "usable_after": True}
+
+
 def test_only_the_fork_server_exits_at_once():
     """The exit hook is the server's alone: another process importing the module keeps its exit status."""
     code = "import sys, workflow.workerstart; print('printed'); sys.exit(3)"
@@ -152,6 +194,8 @@ def test_a_fork_server_that_cannot_start_leaves_workers_spawned_and_the_environm
 
     monkeypatch.setattr(workerstart, "_server_env", None)  # as in a command that has started none
     monkeypatch.setattr(multiprocessing.forkserver, "ensure_running", refuse)
+    import threadpoolctl  # noqa: F401  (its import, the first thing start does, sets a variable)
+
     before = dict(os.environ)
     workerstart.start(("zarr",))
     assert workerstart._server_env is None and not workerstart.usable({})

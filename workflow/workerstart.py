@@ -34,6 +34,10 @@ WORKER_THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_
 #: strings alike; distributed's ``Nanny.__init__``)
 NANNY_HASH_SEED = "6640"
 
+#: set by a nanny in this process, to this process's id, as it starts each worker: distributed's
+#: workers then give themselves a title in ``ps`` (``distributed.proctitle``, with setproctitle)
+PROCTITLE_PARENT = "__DASK_PARENT_PID"
+
 #: set in the server's environment only: the server's own import of this module registers
 #: :func:`_exit_at_once` and removes it, so the workers forked later do not inherit it
 _SERVER_FLAG = "PAINTLIGHT_WORKER_SERVER"
@@ -47,10 +51,11 @@ def worker_environment() -> dict[str, str]:
 
     Our allocator thresholds (:data:`workflow.allocator.WORKER_MALLOC`), :data:`WORKER_THREADS`
     and the nanny's hash seed. A variable already in this process's environment (the user's) is
-    kept, as distributed keeps it over its configuration.
+    kept, as distributed keeps it over its configuration. And :data:`PROCTITLE_PARENT`, which a
+    nanny sets to this process's id whatever was there.
     """
     env = {**WORKER_THREADS, **WORKER_MALLOC, "PYTHONHASHSEED": NANNY_HASH_SEED}
-    return {k: os.environ.get(k, v) for k, v in env.items()}
+    return {**{k: os.environ.get(k, v) for k, v in env.items()}, PROCTITLE_PARENT: str(os.getpid())}
 
 
 def start(preload: tuple[str, ...]) -> None:
@@ -66,6 +71,13 @@ def start(preload: tuple[str, ...]) -> None:
 
     if _server_env is not None:
         return
+    # threadpoolctl writes KMP_DUPLICATE_LIB_OK into the environment as it is imported, and the run
+    # imports it in its main thread while the cluster starts in another: imported after this point,
+    # the environments differed when the cluster compared them (`usable`), and whether the workers
+    # were forked or spawned depended on which thread got there first. Imported first, the server
+    # starts with the variable too. (The only module of the run that changes the environment.)
+    import threadpoolctl  # noqa: F401
+
     extra = {**worker_environment(), _SERVER_FLAG: "1"}
     saved = {k: os.environ.get(k) for k in extra}
     # the server takes this process's environment as it is started: set the workers' variables,
