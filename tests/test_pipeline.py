@@ -152,6 +152,39 @@ def test_batches_merged_in_their_tree_give_the_items_tree(n, size):
     assert acc.result() == whole
 
 
+@given(st.integers(1, 400), st.integers(1, 4), st.sampled_from([1, 2, 8]))
+def test_batches_shrink_at_the_end_and_merge_in_the_items_tree(n, workers, largest):
+    """Tasks of aligned blocks, merged by merge_schedule, give the serial oracle's exact tree."""
+    from workflow.executors import batch_size, batches, merge_schedule, run_batch
+
+    blocks = batches(n, workers, largest)
+    assert blocks[0][0] == 0 and blocks[-1][1] == n
+    assert all(a[1] == b[0] for a, b in zip(blocks, blocks[1:], strict=False))
+    lengths = [stop - start for start, stop in blocks]
+    # powers of two, each starting at a multiple of its length, never longer than the one before
+    assert all(start % length == 0 and length & (length - 1) == 0
+               for (start, _), length in zip(blocks, lengths, strict=True))
+    assert lengths == sorted(lengths, reverse=True) and lengths[0] == batch_size(n, workers, largest)
+    # a block longer than one item leaves at least two of its length a worker from its start
+    for (start, _), length in zip(blocks, lengths, strict=True):
+        assert length == 1 or n - start >= 2 * length * workers
+    items = list(range(n))
+    whole = SerialExecutor().map_reduce("x", _tagged, ("t",), items, _bracket, lambda *_: None)
+    slots = {start: run_batch(_tagged, ("t",), items[start:stop], _bracket) for start, stop in blocks}
+    for level in merge_schedule(n, blocks):
+        assert len({i for pair in level for i in pair}) == 2 * len(level)  # independent merges
+        for a, b in level:
+            slots[a] = _bracket(slots[a], slots.pop(b))
+    assert list(slots) == [0] and slots[0] == whole
+
+
+def test_a_stage_of_266_tiles_on_two_workers_ends_in_one_tile_tasks():
+    from workflow.executors import batches
+
+    lengths = [stop - start for start, stop in batches(266, 2)]
+    assert lengths == [8] * 30 + [4] * 3 + [2] * 4 + [1] * 6
+
+
 def test_batch_size_leaves_eight_tasks_a_worker():
     from workflow.executors import batch_size
 
@@ -176,7 +209,8 @@ def test_dask_batches_merge_in_the_serial_order():
         one_each = DaskExecutor(client).map_reduce("x", _tagged, ("t",), items, _bracket,
                                                    lambda stage, done, total: single.append(done))
     assert got == whole == one_each
-    assert seen[0] == 0 and seen[-1] == 77 and len(seen) == 1 + 10  # batches of 8: progress per batch
+    # progress per batch: 8 of 8 items, then 4, 4, 2, 1, 1, 1 (batches)
+    assert seen[0] == 0 and seen[-1] == 77 and len(seen) == 1 + 14
     assert single == list(range(78))  # max_batch 1 (the default): a task per item
 
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import uuid
 
+import numpy as np
+
 from workflow.tiles import TreeAccumulator, reduction_tree
 
 
@@ -52,13 +54,46 @@ def batch_size(n_items: int, n_workers: int, largest: int = 8) -> int:
     return size
 
 
+def batches(n_items: int, n_workers: int, largest: int = 8) -> list[tuple[int, int]]:
+    """The tasks' item ranges ``[start, stop)``: blocks of :func:`batch_size` items, shorter at the end.
+
+    Where fewer than two blocks a worker remain, the blocks halve, down to one item: the stage's
+    last tasks are short, so its workers finish it nearly together. (With eight-tile tasks to the
+    end, the two workers of a 16 MP run finished a stage 0.1-0.3 s apart, one of them idle.)
+    Every block is a power of two long and starts at a multiple of its length, so it is a subtree
+    of :func:`workflow.tiles.reduction_tree` (:func:`merge_schedule`).
+    """
+    size, start, out = batch_size(n_items, n_workers, largest), 0, []
+    while start < n_items:
+        # a block starts where the longer blocks before it ended: at a multiple of its own length
+        while size > 1 and n_items - start < 2 * size * max(1, n_workers):
+            size //= 2
+        out.append((start, start + size))
+        start += size
+    return out
+
+
+def merge_schedule(n_items: int, blocks: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
+    """The merges of :func:`workflow.tiles.reduction_tree` between ``blocks``, level by level.
+
+    ``blocks``: :func:`batches`. A block's own merges are its task's (:func:`run_batch`); each pair
+    ``(a, b)`` left here merges the results that start at items ``a`` and ``b``, as the tree of the
+    items does (``slot[a] = merge(slot[a], slot[b])``, each block's result in the slot of its first item).
+    """
+    owner = np.empty(n_items, dtype=np.int64)
+    for i, (start, stop) in enumerate(blocks):
+        owner[start:stop] = i
+    levels = [[(a, b) for a, b in level if owner[a] != owner[b]] for level in reduction_tree(n_items)]
+    return [level for level in levels if level]
+
+
 def run_batch(fn, const: tuple, items: list, merge):
     """``merge``-reduce ``fn(*const, item)`` over ``items`` in the fixed tree (one task of a batch).
 
-    A batch is an aligned block of the items (``[b * 2**k, (b + 1) * 2**k)``, the last one cut at
-    the end), and :func:`workflow.tiles.reduction_tree` restricted to such a block is the tree of
-    the block on its own: merging the batches' results in the tree of the batches adds the same
-    numbers in the same order as merging every item's (the serial oracle's order).
+    A batch is an aligned block of the items (``[b * 2**k, (b + 1) * 2**k)``, :func:`batches`), and
+    :func:`workflow.tiles.reduction_tree` restricted to such a block is the tree of the block on its
+    own: merging the batches' results as :func:`merge_schedule` does adds the same numbers in the
+    same order as merging every item's (the serial oracle's order).
     """
     acc = TreeAccumulator(merge)
     for item in items:
@@ -69,7 +104,7 @@ def run_batch(fn, const: tuple, items: list, merge):
 class DaskExecutor:
     """Runs the stages as ``distributed`` futures on a cluster (local or remote).
 
-    A task is a batch of tiles (:func:`batch_size`; the unit of retry): a task lost with its worker
+    A task is a batch of tiles (:func:`batches`; the unit of retry): a task lost with its worker
     is re-run by the scheduler, and the tile functions are idempotent (``.done`` markers), so a
     re-run costs a file read for each tile it had finished. ``retries`` re-runs a task that raised
     (e.g. a transient I/O error on shared storage). Merges run on the cluster in the same fixed
@@ -114,20 +149,19 @@ class DaskExecutor:
         prefix = f"{fn.__name__.replace('_', '-')}-{self._token}-{self._calls}"
         total = len(items)
         progress(stage, 0, total)
-        size = batch_size(total, self.n_workers, largest=max(1, int(max_batch)))
-        batches = [list(items[i : i + size]) for i in range(0, total, size)]
+        blocks = batches(total, self.n_workers, largest=max(1, int(max_batch)))
         futures = [
-            self.client.submit(run_batch, fn, const, batch, merge, key=f"{prefix}-{i}", retries=self.retries,
-                               pure=False)
-            for i, batch in enumerate(batches)
+            self.client.submit(run_batch, fn, const, list(items[start:stop]), merge, key=f"{prefix}-{start}",
+                               retries=self.retries, pure=False)
+            for start, stop in blocks
         ]
-        sizes = {f.key: len(b) for f, b in zip(futures, batches, strict=True)}
-        slots = list(futures)
-        for li, level in enumerate(reduction_tree(len(slots))):
+        sizes = {f.key: stop - start for f, (start, stop) in zip(futures, blocks, strict=True)}
+        slots = {start: f for f, (start, _) in zip(futures, blocks, strict=True)}
+        for li, level in enumerate(merge_schedule(total, blocks)):
             for a, b in level:
-                slots[a] = self.client.submit(merge, slots[a], slots[b], key=f"{prefix}-merge-{li}-{a}",
+                slots[a] = self.client.submit(merge, slots[a], slots.pop(b), key=f"{prefix}-merge-{li}-{a}",
                                               retries=self.retries, pure=False)
-        final = slots[0]
+        final = slots.pop(0)
         del slots
         done = 0
         for fut in as_completed(futures):
