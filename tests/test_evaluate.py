@@ -79,7 +79,8 @@ def test_default_equals_workflow_run_asset_rendered_by_catalog_render(tmp_path, 
 
 
 def test_methods_are_run_settings():
-    from workflow.plan import MODELS, Settings
+    from workflow.choices import MODELS
+    from workflow.plan import Settings
 
     ms = ev.parse_methods(None)
     assert [m.name for m in ms] == ["default", *MODELS]

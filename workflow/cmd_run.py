@@ -19,8 +19,8 @@ import click
 from catalog.cliutil import home_option, resolve_home
 from paintlight.errors import InputError
 from workflow.allocator import WORKER_MALLOC, tune_allocator
-from workflow.plan import DEFAULT_MAX_BYTES
-from workflow.plan import MODELS as MODEL_CHOICES
+from workflow.choices import DEFAULT_MAX_BYTES
+from workflow.choices import MODELS as MODEL_CHOICES
 
 #: below this many pixels to fit, and without --workers / --scheduler, the run stays in this process
 SERIAL_BELOW_PIXELS = 2_000_000

@@ -72,8 +72,8 @@ class Method:
 
 
 def models() -> tuple[str, ...]:
-    """The ``--model`` names of ``workflow run`` (``workflow.plan.MODELS``), in its order."""
-    from workflow.plan import MODELS
+    """The ``--model`` names of ``workflow run`` (``workflow.choices.MODELS``), in its order."""
+    from workflow.choices import MODELS
 
     return tuple(MODELS)
 

@@ -152,8 +152,7 @@ class LightPrep:
 def prepare_light(capture, settings) -> LightPrep:
     """The candidates to validate and the validation folds: no pixel is needed for either.
 
-    The pipeline computes this in a thread while the tiles are observed (the folds need
-    ``scipy.spatial``, whose import alone costs about as much as the whole validation).
+    The pipeline computes this in a thread while the tiles are observed.
     """
     from paintlight import lightbasis as lb
 

@@ -19,20 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from paintlight.errors import InputError
+from workflow.choices import DEFAULT_MAX_BYTES, LIGHT_MODELS, MODELS
 from workflow.stages import get_model, read_tile, tile_geometry
 from workflow.tiles import Tile, tile_grid
 from workflow.workarea import WORK_DIR
 
 #: bump when the work-area layout or the stage semantics change (part of the run key)
 PIPELINE_SCHEMA = 3
-#: ``--model`` names of the light-basis representations (``workflow.lightstages``)
-LIGHT_MODELS = ("auto", "lightpca", "rbf", "ptm", "hsh2", "hsh3")
-#: ``--model`` names of the paper's reflectance model plus residual PCA (``workflow.stages``)
-PAPER_MODELS = ("paper", "diffuse")
-#: every ``--model`` name of ``workflow run``, in the order the CLI and the evaluation list them
-MODELS = LIGHT_MODELS + PAPER_MODELS
-#: ``--max-bytes-per-pixel`` default: the budget ``auto`` chooses within
-DEFAULT_MAX_BYTES = 16.0
 
 
 # ------------------------------------------------------------------------------------------ settings

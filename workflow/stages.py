@@ -551,8 +551,7 @@ def paper_heldout_rms(sample, capture: CaptureInfo, settings: Settings, n_pixels
     The folds are tasks of ``executor`` (default: this process), merged in fold order: on a
     cluster they run on the workers, whose fitting kernel is loaded already, while this process
     works out the residual basis. ``folds``: ``inner_folds`` of the capture's lights, if worked out
-    already (the pipeline does it while the tiles are fitted: its ``scipy.spatial`` import alone
-    took 0.2 s, which each worker paid again when a fold task computed them).
+    already (the pipeline does it while the tiles are fitted).
     """
     from paintlight.lightbasis import inner_folds
     from workflow.executors import SerialExecutor
