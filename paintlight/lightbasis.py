@@ -664,6 +664,20 @@ def validation_table(cands: list[Candidate], mean: np.ndarray, cov: np.ndarray, 
     candidates by how they extrapolate into that hole rather than by how they predict lights between
     captured ones.
     """
+    rows = validation_rows(cands, mean, cov, sample, L, C, max_planes, folds=folds)
+    return [r for r in rows if r is not None]
+
+
+def validation_rows(cands: list[Candidate], mean: np.ndarray, cov: np.ndarray, sample: np.ndarray,
+                    L: np.ndarray, C: int, max_planes: int, *, folds=None,
+                    threads: int | None = None) -> list[dict | None]:
+    """:func:`validation_table`'s row of each candidate, in order, None where a candidate cannot be built.
+
+    A row depends on its candidate and the shared inputs alone, so the rows of a list split in
+    parts and computed apart (in other processes, say) are the rows of the whole list.
+    ``threads``: how many threads share the candidates out (default: one a CPU, at most one a
+    candidate).
+    """
     L = np.asarray(L, dtype=np.float64)
     folds = inner_folds(L) if folds is None else folds
     sample = np.asarray(sample, dtype=np.float32)
@@ -707,14 +721,11 @@ def validation_table(cands: list[Candidate], mean: np.ndarray, cov: np.ndarray, 
 
     # the candidates are independent and their arithmetic is numpy's, which lets go of the GIL:
     # threads share them out (each row is computed as it would be alone; the order is the list's)
-    n_threads = max(1, min(len(cands), os.cpu_count() or 1))
+    n_threads = max(1, min(len(cands), os.cpu_count() or 1) if threads is None else int(threads))
     if n_threads == 1:
-        rows = [row_of(c) for c in cands]
-    else:
-        with ThreadPoolExecutor(max_workers=n_threads, thread_name_prefix="validation") as pool:
-            rows = list(pool.map(row_of, cands))
-    rows = [r for r in rows if r is not None]
-    return rows
+        return [row_of(c) for c in cands]
+    with ThreadPoolExecutor(max_workers=n_threads, thread_name_prefix="validation") as pool:
+        return list(pool.map(row_of, cands))
 
 
 def choose(table: list[dict], max_planes: int, target_rms: float | None = None) -> dict:

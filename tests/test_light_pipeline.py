@@ -15,9 +15,10 @@ import pytest
 from bench.pipeline import store_from_synth
 from catalog.api import Catalog
 from paintlight import lightbasis as lb
-from paintlight.synth import make_dome
+from paintlight.residual import PCAState
+from paintlight.synth import dome_directions, make_dome
 from workflow.executors import DaskExecutor, SerialExecutor
-from workflow.lightstages import finalize_light, observe_tile, prepare_light
+from workflow.lightstages import finalize_light, observe_tile, prepare_light, validation_table
 from workflow.pipeline import run_home
 from workflow.plan import CaptureInfo, Settings, make_plan, prepare_work
 from workflow.progress import NullProgress
@@ -61,6 +62,38 @@ def test_choose_stage_with_the_prepared_folds_equals_the_one_that_makes_them(mod
     other = prepare_light(info, settings)
     other = type(other)(candidates=other.candidates, folds=other.folds[:2])
     assert finalize_light(total, info, settings, prep=other).heldout_rms != made.heldout_rms
+
+
+class _InProcessCluster:
+    """An executor named as the Dask one whose tasks run at once in this process."""
+
+    name = "dask"
+
+    def submit(self, fn, *args, **kwargs):
+        from concurrent.futures import Future
+
+        done = Future()
+        done.set_result(fn(*args, **kwargs))
+        return done
+
+
+def test_validation_shared_with_a_cluster_is_the_table_made_alone():
+    """Half the rows from the cluster's task, half from this process: the same table, in order."""
+
+    L = dome_directions(9, 75.0, 2)  # 9 lights: a fold holds 7 in, too few for HSH order 3's 9 terms
+    Y = np.random.default_rng(0).uniform(0, 1, (500, 9, 3)).astype(np.float32)
+    mean, cov = lb.moments(PCAState.empty(27).update(Y.reshape(500, -1)))
+    cands = [lb.Candidate("ptm"), lb.Candidate("hsh3"), lb.Candidate("hsh2"),
+             lb.Candidate("lightpca", lb.LightBasis("hsh", order=3), 1e-3), lb.Candidate("rbf")]
+    folds = lb.inner_folds(L)
+    alone = lb.validation_table(cands, mean, cov, Y, L, 3, 8, folds=folds)
+    shared = validation_table(cands, mean, cov, Y, L, 3, 8, folds, _InProcessCluster())
+    # hsh3 (the cluster's half) has no row
+    assert [r["candidate"] for r in shared] == [r["candidate"] for r in alone]
+    assert [r["candidate"] for r in alone] == [cands[i] for i in (0, 2, 3, 4)]
+    for a, b in zip(shared, alone, strict=True):
+        assert a["planes"] == b["planes"] and a["typical"] == b["typical"]
+        np.testing.assert_array_equal(a["mse"], b["mse"])
 
 
 @pytest.mark.parametrize("dtype, saturation", [("uint8", 250.0), ("uint8", 255.0), ("uint16", 60000.0),

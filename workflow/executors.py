@@ -174,6 +174,10 @@ class DaskExecutor:
         del futures, fut
         return final.result()
 
+    def submit(self, fn, *args, **kwargs):
+        """``fn(*args, **kwargs)`` as one task on the cluster (retried as a stage's are): its future."""
+        return self.client.submit(fn, *args, **kwargs, retries=self.retries, pure=False)
+
     def describe(self) -> dict:
         import dask
         import distributed

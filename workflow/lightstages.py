@@ -167,7 +167,7 @@ def prepare_light(capture, settings) -> LightPrep:
     return LightPrep(candidates=tuple(cands), folds=tuple(lb.inner_folds(L)))
 
 
-def finalize_light(total, capture, settings, *, prep: LightPrep | None = None) -> LightFinal:
+def finalize_light(total, capture, settings, *, prep: LightPrep | None = None, executor=None) -> LightFinal:
     """Stage 2: choose and build the representation; plane range and metrics from the pixel sample.
 
     Parameters
@@ -178,6 +178,9 @@ def finalize_light(total, capture, settings, *, prep: LightPrep | None = None) -
     settings : Settings
     prep : LightPrep, optional
         :func:`prepare_light` of this capture and these settings, if already computed.
+    executor : SerialExecutor or DaskExecutor, optional
+        The run's: on a cluster, half the validation is a task of its workers
+        (:func:`validation_table`). The result is the same without it.
     """
     from paintlight import lightbasis as lb
 
@@ -190,10 +193,32 @@ def finalize_light(total, capture, settings, *, prep: LightPrep | None = None) -
     # validation is hundreds of small (<= 200 x 200) eigenproblems: threaded BLAS only adds
     # synchronisation there, and on a loaded machine it is several times slower than one thread
     with threadpool_limits(limits=1, user_api="blas"):
-        return _finalize_light(total, capture, settings, mean, cov, L, K, C, prep)
+        return _finalize_light(total, capture, settings, mean, cov, L, K, C, prep, executor)
 
 
-def _finalize_light(total, capture, settings, mean, cov, L, K, C, prep) -> LightFinal:
+def validation_table(cands, mean, cov, sample, L, C, max_planes, folds, executor=None) -> list[dict]:
+    """:func:`paintlight.lightbasis.validation_table`, shared with the cluster's workers if there are any.
+
+    The workers have nothing to do while this process chooses the representation: on a Dask
+    executor every other candidate's row is one task there, and this process computes the rest in
+    one thread meanwhile (two processes: its own threads share the GIL, and two of them had done
+    the 24 candidates of a dome only 1.35 times as fast as one). A row depends on its candidate
+    alone (:func:`paintlight.lightbasis.validation_rows`), so the table is the one this process
+    makes alone, in the same order.
+    """
+    from paintlight import lightbasis as lb
+
+    if getattr(executor, "name", "serial") != "dask" or len(cands) < 2:
+        return lb.validation_table(cands, mean, cov, sample, L, C, max_planes, folds=folds)
+    there = executor.submit(lb.validation_rows, cands[1::2], mean, cov, sample, L, C, max_planes, folds=folds,
+                            threads=1)
+    rows = [None] * len(cands)
+    rows[0::2] = lb.validation_rows(cands[0::2], mean, cov, sample, L, C, max_planes, folds=folds, threads=1)
+    rows[1::2] = there.result()
+    return [r for r in rows if r is not None]
+
+
+def _finalize_light(total, capture, settings, mean, cov, L, K, C, prep, executor) -> LightFinal:
     from paintlight import lightbasis as lb
     from paintlight.quantize import quantize, scale_bias_from_sample
 
@@ -204,7 +229,7 @@ def _finalize_light(total, capture, settings, mean, cov, L, K, C, prep) -> Light
     target = settings.target_rms
 
     def table_of(cands, max_planes):
-        return lb.validation_table(list(cands), mean, cov, val, L, C, max_planes, folds=list(prep.folds))
+        return validation_table(list(cands), mean, cov, val, L, C, max_planes, list(prep.folds), executor)
 
     if family in ("auto", "lightpca"):
         max_planes = budget if settings.components is None else int(settings.components)

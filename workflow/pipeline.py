@@ -205,7 +205,7 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
         on_stage("finalize")
         heldout = None if light else pool.submit(paper_heldout_rms, total.sample, cap, job.settings,
                                                  folds=prep.result(), executor=executor, progress=progress)
-        fin, staging = _finalize_and_stage(catalog, job, total, prep.result() if light else None)
+        fin, staging = _finalize_and_stage(catalog, job, total, prep.result() if light else None, executor)
         meta["stagings"].append(str(Path(staging).resolve()))
         write_run_json(work, meta)
         # 4: project (encode)
@@ -250,15 +250,16 @@ def _start_work(catalog, job, work: Path) -> dict:
     return meta
 
 
-def _finalize_and_stage(catalog, job, total: TilePartial, prep=None):
+def _finalize_and_stage(catalog, job, total: TilePartial, prep=None, executor=None):
     """Stage 3 and the staging version it sizes: ``(finalized, staging path)``.
 
-    ``prep``: :func:`workflow.lightstages.prepare_light` of the capture (light family), if computed.
+    ``prep``: :func:`workflow.lightstages.prepare_light` of the capture (light family), if computed;
+    ``executor``: the run's (the light family's validation shares its workers).
     """
     cap = job.capture
     K, C = cap.n_lights, cap.channels
     if job.settings.light_family:
-        fin = finalize_light(total, cap, job.settings, prep=prep)
+        fin = finalize_light(total, cap, job.settings, prep=prep, executor=executor)
         planes_dtype = np.dtype(np.uint8 if job.settings.coeff_bits == 8 else np.uint16)
         staging = catalog.create_staging(
             cap.id, shape=(cap.height, cap.width), model=job.settings.model,
