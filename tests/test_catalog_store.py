@@ -120,6 +120,34 @@ def test_tiles_written_by_workers_reassemble_exactly(tmp_path):
     np.testing.assert_array_equal(back.coeffs.q, full.coeffs.q)
 
 
+def test_a_written_tile_flushes_early_exactly_the_chunk_files_it_wrote(tmp_path, monkeypatch):
+    """write_tile hands the files of the chunks it wrote to flush_early: no more, no fewer."""
+    H, W, T, C, M = 11, 13, 4, 3, 2
+    staging = Catalog(tmp_path).create_staging(
+        "tiled", shape=(H, W), model="paper", param_shapes={"kd": (C,), "shininess": ()}, channels=C,
+        n_lights=5, n_components=M, coeff_bits=8, tile=T)
+    flushed = []
+    monkeypatch.setattr(store, "flush_early", lambda files: flushed.extend(files))
+
+    def files():
+        return {p for p in staging.rglob("*") if p.is_file()}
+
+    for rs, cs in [(slice(8, 11), slice(12, 13)), (slice(0, 4), slice(4, 8))]:  # an edge tile, an inner one
+        before = files()
+        h, w = rs.stop - rs.start, cs.stop - cs.start
+        store.write_tile(staging, rs, cs, {"params/kd": np.full((h, w, C), 0.5),
+                                           "params/shininess": np.ones((h, w)), "coeffs": np.ones((h, w, M))})
+        assert sorted(flushed) == sorted(files() - before) and len(flushed) == 3
+        flushed.clear()
+
+
+def test_an_early_flush_leaves_a_file_removed_meanwhile_to_the_seal(tmp_path):
+    gone = tmp_path / "gone"
+    with pytest.raises(FileNotFoundError):
+        store._fsync_file(gone)  # what the seal's own pass raises
+    assert store._fsync_quietly(gone) is None  # what the background thread does
+
+
 def test_float16_storage_costs_under_one_grey_level():
     """The dtype decision, checked: Lambert + Blinn-Phong (n up to 200) from stored vs exact maps."""
     a = make_asset(H=64, W=64, M=0, seed=6)
