@@ -9,8 +9,9 @@ settings; ``--model paper`` at the two smallest sizes). A sampler polls ``/proc`
 the run's process tree and keeps each process's peak resident set (``VmHWM``), so the record
 gives the peak of the main process and of every Dask worker.
 
-Figures are rates (pixels per second) and ratios measured in the same run: 2 workers against 1,
-the paper model against the default. Writes ``DIR/throughput.json`` and ``DIR/throughput.png``.
+Figures are rates (pixels per second) and ratios measured in the same run: 2 workers against 1
+(the fastest run of each), the paper model against the default. Writes ``DIR/throughput.json`` and
+``DIR/throughput.png``.
 
 Usage: ``python -m bench.throughput -o DIR [--quick]`` (``make bench`` runs it through ``bench.run``).
 """
@@ -301,8 +302,11 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
     for mp in sizes:
         sel = {(r["model"], r["workers"]): r for r in rows if abs(r["megapixels"] - mp) / mp < 0.05}
         if ("auto", 1) in sel and ("auto", 2) in sel:
-            ratios[f"{mp:g}MP_two_workers_vs_one"] = (sel[("auto", 1)]["run_seconds"]
-                                                      / sel[("auto", 2)]["run_seconds"])
+            # the run times' ratio is of each worker count's fastest run, whichever repetition's
+            # ingest was fastest (the row's); the end-to-end ratio is of the rows
+            fastest = {w: min(rep[1] for rep in sel[("auto", w)].get("repetitions")
+                              or [[None, sel[("auto", w)]["run_seconds"]]]) for w in (1, 2)}
+            ratios[f"{mp:g}MP_two_workers_vs_one"] = fastest[1] / fastest[2]
             e2e = {w: sel[("auto", w)]["ingest_and_run_px_per_s"] for w in (1, 2)}
             ratios[f"{mp:g}MP_two_workers_vs_one_end_to_end"] = e2e[2] / e2e[1]
         if ("paper", 2) in sel and ("auto", 2) in sel:
