@@ -381,7 +381,8 @@ def flush_early(files) -> None:
     A version's files are fsynced once more as it is sealed (:func:`fsync_tree`, which alone
     makes them durable): a file already on disk costs that pass an open and an fsync with
     nothing to write, instead of its write-back while the run waits. A worker's tile chunks are
-    flushed as it goes on to its next tile: sealing a 16 MP version then took 0.05 s, not 0.17 s.
+    flushed as it goes on to its next tile: the seal's flush of a 16 MP version's 273 files then
+    took 0.02-0.08 s, not 0.12-0.15 s.
     A file that cannot be flushed here (removed since: a discarded staging) is left to that pass.
     """
     global _early_flush
