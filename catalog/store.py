@@ -394,11 +394,6 @@ def flush_early(files) -> None:
         _early_flush.submit(_fsync_quietly, Path(f))
 
 
-def _fsync_quietly(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        _fsync_file(path)
-
-
 def _as_f32(value, name: str, shape: tuple | None = None) -> np.ndarray:
     a = np.asarray(value, dtype=np.float32)
     if shape is not None and a.shape != shape:
@@ -883,14 +878,15 @@ def _fsync_file(path: Path) -> None:
         os.close(fd)
 
 
-def _fsync_dir(path: Path) -> None:
-    # directory fsync makes the entries (file names, renames) durable; not all platforms allow it
+def _fsync_quietly(path: Path) -> None:
+    """:func:`_fsync_file`, an OSError ignored: a folder not every platform lets one fsync, or a
+    file :func:`flush_early` was given that has gone since."""
     with contextlib.suppress(OSError):
-        fd = os.open(str(path), os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        _fsync_file(path)
+
+
+#: a folder's fsync makes its entries (file names, renames) durable, where the platform allows it
+_fsync_dir = _fsync_quietly
 
 
 #: threads that fsync a version's files: a flush mostly waits for the disk, and concurrent ones

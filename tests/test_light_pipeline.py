@@ -79,7 +79,6 @@ class _InProcessCluster:
 
 def test_validation_shared_with_a_cluster_is_the_table_made_alone():
     """Half the rows from the cluster's task, half from this process: the same table, in order."""
-
     L = dome_directions(9, 75.0, 2)  # 9 lights: a fold holds 7 in, too few for HSH order 3's 9 terms
     Y = np.random.default_rng(0).uniform(0, 1, (500, 9, 3)).astype(np.float32)
     mean, cov = lb.moments(PCAState.empty(27).update(Y.reshape(500, -1)))
