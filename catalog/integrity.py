@@ -344,6 +344,7 @@ class CheckedArray:
         enc = getattr(meta, "chunk_key_encoding", None)
         self._sep = getattr(enc, "separator", "/")
         self._chunks = tuple(int(c) for c in array.chunks)
+        self._layout = _local_layout(array) if chunks is not None else None
 
     shape = property(lambda self: tuple(self.array.shape))
     dtype = property(lambda self: self.array.dtype)
@@ -389,8 +390,63 @@ class CheckedArray:
                     Problem(self.name, key, "unexpected", "a chunk file that was not there when sealed"), path
                 )
 
+    def _chunk_view(self, selection) -> tuple[tuple[int, ...], tuple] | None:
+        """``(chunk index, selection within it)`` if ``selection`` reads one chunk with unit steps."""
+        if not isinstance(selection, tuple):
+            selection = (selection,)
+        if any(s is Ellipsis for s in selection) or len(selection) > self.ndim:
+            return None
+        selection = selection + (slice(None),) * (self.ndim - len(selection))
+        idx, local = [], []
+        for s, n, c in zip(selection, self.shape, self._chunks, strict=True):
+            if isinstance(s, slice):
+                start, stop, step = s.indices(n)
+                if step != 1 or stop <= start or start // c != (stop - 1) // c:
+                    return None
+                i = start // c
+                local.append(slice(start - i * c, stop - i * c))
+            elif isinstance(s, int | np.integer) and -n <= int(s) < n:
+                j = int(s) % n
+                i = j // c
+                local.append(j - i * c)
+            else:
+                return None
+            idx.append(i)
+        return tuple(idx), tuple(local)
+
+    def _read_chunk(self, idx: tuple[int, ...], local: tuple) -> np.ndarray:
+        """``local`` of one sealed chunk, read and checked here (:mod:`catalog.chunkfile`), not by zarr.
+
+        The file is read into one buffer and its crc32c checked against its trailer and the
+        sealed value before it is decoded: the same checks and the same values as zarr's read.
+        """
+        key = _chunk_key(idx, self._sep)
+        path = self.root / self.name / key
+        size, crc = self.sealed[key]
+        buf = np.empty(size, dtype=np.uint8)
+        with open(path, "rb", buffering=0) as fh:
+            got = fh.readinto(buf)
+        if got != size or size < 4:
+            self.label.raise_for(Problem(self.name, key, "truncated",
+                                         f"the chunk file is truncated ({got} of {size} bytes)"), path)
+        computed = crc32c(memoryview(buf)[:-4])
+        if computed != int.from_bytes(buf[-4:].tobytes(), "little") or computed != crc:
+            self.label.raise_for(Problem(self.name, key, "checksum",
+                                         f"checksum mismatch (crc32c {computed:08x}, sealed {crc:08x})"), path)
+        try:
+            chunk = self._layout.decode(buf)
+        except (ValueError, RuntimeError) as exc:  # a whole, checksummed file that does not decode
+            self.label.raise_for(Problem(self.name, key, "checksum", f"undecodable chunk ({exc})"), path)
+        out = chunk[local]
+        # a part of a chunk is copied, so the caller does not keep the whole chunk's buffer
+        return out if out.shape == chunk.shape else out.copy()
+
     def __getitem__(self, selection) -> np.ndarray:
         self.check(selection)
+        if self._layout is not None:
+            view = self._chunk_view(selection)
+            if view is not None and _chunk_key(view[0], self._sep) in self.sealed:
+                return self._read_chunk(*view)
         try:
             return self.array[selection]
         except ValueError as exc:
@@ -416,6 +472,19 @@ class CheckedArray:
             if bad is not None:
                 self.label.raise_for(Problem(self.name, key, *bad), path)
         self.label.raise_for(Problem(self.name, None, "checksum", f"checksum mismatch ({exc})"), self.root)
+
+
+def _local_layout(array):
+    """The :class:`catalog.chunkfile.ChunkLayout` of a zarr array on a local store, or ``None``."""
+    from catalog.chunkfile import ChunkLayout
+
+    if type(array.store).__name__ != "LocalStore":
+        return None
+    try:
+        meta = array.metadata.to_dict()
+    except (AttributeError, TypeError, ValueError):
+        return None
+    return ChunkLayout.from_metadata(meta)
 
 
 def checked(group, root: Path, name: str, label: StoreLabel) -> CheckedArray:

@@ -50,6 +50,8 @@ The paper model with 8-bit coefficients and M components: 2*(3+3+3) + 4 + 1 + M 
 from __future__ import annotations
 
 import contextlib
+import functools
+import json
 import os
 import re
 import shutil
@@ -59,6 +61,7 @@ from pathlib import Path
 import numpy as np
 
 from catalog import integrity
+from catalog.chunkfile import ChunkLayout, write_chunk_file
 from paintlight.asset import ASSET_SCHEMA_VERSION, Asset, QuantizedPlanes
 from paintlight.errors import CatalogError
 from paintlight.quantize import per_pixel_bytes
@@ -331,20 +334,65 @@ def write_tile(path: str | Path, rows: slice, cols: slice, maps: dict[str, np.nd
     """Write one tile of several maps of a staging version at once.
 
     ``maps`` is keyed by the array's path in the version: ``"params/<name>"`` or ``"coeffs"``.
-    Each map is cast as :func:`write_param_tile` casts it. The chunks are encoded and written
-    concurrently, in one call into zarr's event loop. Opening the group and its arrays, and
-    each write, is a round trip of a few milliseconds however small the chunk. One at a time,
-    a paper tile's six writes took 29 ms; together they take 18 ms.
+    Each map is cast as :func:`write_param_tile` casts it. A tile that is one whole chunk of
+    every map (the pipeline's tiles are) is encoded and written here, chunk file by chunk file
+    (:mod:`catalog.chunkfile`, the bytes zarr would write): through zarr, opening the group and
+    its arrays and each write was a round trip into its event loop of a few milliseconds however
+    small the chunk (11 ms for a tile of 16 8-bit planes, against 3 ms). Any other region is
+    written through zarr, all maps in one call into its loop.
     """
+    path = Path(path)
+    try:
+        attrs = json.loads((path / "zarr.json").read_bytes()).get("attributes", {})
+    except FileNotFoundError:
+        raise CatalogError("not an asset version folder (no zarr.json)", path=str(path)) from None
+    except ValueError:
+        raise CatalogError("unreadable version metadata (zarr.json)", path=str(path)) from None
+    if attrs.get("complete"):
+        raise CatalogError("this version is sealed; it can no longer be written", path=str(path))
+    layouts = {key: _array_layout(path / key) for key in maps}
+    chunks = {key: lay.chunk_of((rows, cols)) if lay is not None else None for key, lay in layouts.items()}
+    if any(idx is None for idx in chunks.values()):
+        flush_early(_write_tile_zarr(path, rows, cols, maps))
+        return
+    files = []
+    for key, values in maps.items():
+        lay, idx = layouts[key], chunks[key]
+        values = _as_storage(key.rpartition("/")[2], lay.dtype, values)
+        expected = (len(range(*rows.indices(lay.shape[0]))), len(range(*cols.indices(lay.shape[1]))),
+                    *lay.shape[2:])
+        if values.shape != expected:
+            raise CatalogError(f"a tile of {key!r} must have shape {expected}, got {values.shape}", path=str(path))
+        files.append(path / key / lay.key(idx))
+        write_chunk_file(files[-1], lay.encode(values))
+    flush_early(files)
+
+
+@functools.lru_cache(maxsize=64)
+def _layout_of(array_json: str, identity: tuple[int, int, int]):
+    try:
+        return ChunkLayout.from_metadata(json.loads(Path(array_json).read_bytes()))
+    except (OSError, ValueError):
+        return None
+
+
+def _array_layout(array_dir: Path):
+    """The chunk layout of the array in ``array_dir`` (``None``: zarr writes it), kept while its zarr.json is."""
+    meta = array_dir / "zarr.json"
+    try:
+        st = meta.stat()
+    except OSError:
+        return None
+    return _layout_of(str(meta), (st.st_ino, st.st_mtime_ns, st.st_size))
+
+
+def _write_tile_zarr(path: Path, rows: slice, cols: slice, maps: dict[str, np.ndarray]) -> list[Path]:
+    """:func:`write_tile` through zarr: all maps in one call into its event loop; the files written."""
     import asyncio
 
     import zarr.api.asynchronous as zasync
     from zarr.core.sync import sync
     from zarr.storage import LocalStore
-
-    path = Path(path)
-    if not (path / "zarr.json").is_file():
-        raise CatalogError("not an asset version folder (no zarr.json)", path=str(path))
 
     async def write() -> list[Path]:
         group = await zasync.open_group(store=LocalStore(str(path)), mode="r+", zarr_format=3)
@@ -357,7 +405,7 @@ def write_tile(path: str | Path, rows: slice, cols: slice, maps: dict[str, np.nd
         return [path / key / chunk for key, arr in zip(maps, arrays, strict=True)
                 for chunk in _chunk_keys(arr.metadata, rows, cols)]
 
-    flush_early(sync(write()))
+    return sync(write())
 
 
 def _chunk_keys(meta, rows: slice, cols: slice) -> list[str]:

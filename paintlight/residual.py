@@ -45,9 +45,12 @@ DEFAULT_TARGET_RMS = 2.0
 #: default cap on residual components (``choose_components``)
 DEFAULT_MAX_COMPONENTS = 16
 
-# Rows per BLAS call in ``update``: float32 products summed over at most this many rows keep the
-# relative error of each block near float32's epsilon before the float64 accumulation.
-_BLOCK_ROWS = 1 << 15
+# Rows per BLAS call in ``update`` and ``project``: float32 products summed over at most this many
+# rows keep the relative error of each block near float32's epsilon before the float64
+# accumulation, and a block (4096 x 130 float32, 2 MB) stays in the core's cache from its
+# centring to its product. Blocks of 32768 rows (17 MB each) went through memory, which two
+# workers share.
+_BLOCK_ROWS = 1 << 12
 
 
 def _gram(Y: np.ndarray) -> np.ndarray:
@@ -247,10 +250,10 @@ class PCAState:
     def update(self, X: np.ndarray, scale: float = 1.0) -> PCAState:
         r"""A new state with the rows of ``scale * X`` added (``X`` ``(N, F)``, or a stack ``(N, K, C)``).
 
-        Products are formed in float32 (in float64 if ``X`` is float64), in blocks of 32768 rows,
-        and summed in float64. Integer ``X`` (the stored samples of a photograph) is read as it is:
-        with ``scale`` (one over the clip level) the state holds the display values, and no float
-        copy of the samples is made.
+        Products are formed in float32 (in float64 if ``X`` is float64), in blocks of
+        :data:`_BLOCK_ROWS` rows, and summed in float64. Integer ``X`` (the stored samples of a
+        photograph) is read as it is: with ``scale`` (one over the clip level) the state holds the
+        display values, and no float copy of the samples is made.
 
         Notes
         -----
@@ -279,22 +282,25 @@ class PCAState:
         # the blocks are centred on s * a, the shift rounded to the blocks' precision; the sums
         # about the state's own shift follow exactly from d = s * a - shift (zero for float64 data)
         d = a.astype(np.float64) * s - shift
-        s1 = self.s1.copy()
-        s2 = self.s2.copy()
         block = np.empty((min(N, _BLOCK_ROWS), F + 1), dtype=dtype)
         block[:, F] = 1.0
+        G = np.zeros((F + 1, F + 1))
+        lo, hi = X[0].copy(), X[0].copy()
         for start in range(0, N, _BLOCK_ROWS):  # blocks of rows (not pixels one by one)
-            rows = min(_BLOCK_ROWS, N - start)
-            Y = block[:rows]
-            np.subtract(X[start : start + rows], a, out=Y[:, :F])
-            G = _gram(Y)
-            if not np.all(np.isfinite(np.diagonal(G))):
-                raise InputError("residuals contain NaN or infinity")
-            z1 = G[:F, F] * s  # sum of z = s X - s a over the block
-            s1 += z1 + rows * d
-            s2 += G[:F, :F] * (s * s) + np.outer(z1, d) + np.outer(d, z1) + rows * np.outer(d, d)
-        xmin = np.minimum(self.xmin, X.min(axis=0) * s)
-        xmax = np.maximum(self.xmax, X.max(axis=0) * s)
+            Xb = X[start : start + _BLOCK_ROWS]
+            Y = block[: len(Xb)]
+            np.subtract(Xb, a, out=Y[:, :F])
+            G += _gram(Y)
+            # the block's extremes while it is in cache (a pass over the whole X reads it from memory)
+            np.minimum(lo, Xb.min(axis=0), out=lo)
+            np.maximum(hi, Xb.max(axis=0), out=hi)
+        if not np.all(np.isfinite(np.diagonal(G))):
+            raise InputError("residuals contain NaN or infinity")
+        z1 = G[:F, F] * s  # sum of z = s X - s a over the rows
+        s1 = self.s1 + z1 + N * d
+        s2 = self.s2 + G[:F, :F] * (s * s) + np.outer(z1, d) + np.outer(d, z1) + N * np.outer(d, d)
+        xmin = np.minimum(self.xmin, lo * s)
+        xmax = np.maximum(self.xmax, hi * s)
         return PCAState(self.n + N, shift, _frozen(s1), _frozen(s2), _frozen(xmin), _frozen(xmax))
 
     def merge(self, other: PCAState) -> PCAState:

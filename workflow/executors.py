@@ -14,6 +14,27 @@ import numpy as np
 from workflow.tiles import TreeAccumulator, reduction_tree
 
 
+_controller = None
+
+
+def one_blas_thread():
+    """A context in which BLAS runs one thread in this process, as in every ``workflow run`` worker.
+
+    Every stage function runs in one (:meth:`SerialExecutor.map_reduce`, :func:`run_batch`): a
+    threaded product rounds differently (with OpenBLAS 0.3.31, a serial run with two BLAS
+    threads published a held-out RMS 1.5e-7 off a LocalCluster's, whose workers have one), so
+    without it a serial run in such a process, or a user's cluster whose workers have several
+    threads, would not give the numbers of the serial oracle. One :class:`threadpoolctl.ThreadpoolController` a process: a fresh
+    ``threadpool_limits`` inspects the loaded libraries again (1.4 ms; this 0.04 ms).
+    """
+    global _controller
+    if _controller is None:
+        from threadpoolctl import ThreadpoolController
+
+        _controller = ThreadpoolController()
+    return _controller.limit(limits=1, user_api="blas")
+
+
 class SerialExecutor:
     """Runs the stages in this process, tile after tile: the oracle the Dask run must match.
 
@@ -32,9 +53,10 @@ class SerialExecutor:
         acc = TreeAccumulator(merge)
         total = len(items)
         progress(stage, 0, total)
-        for i, item in enumerate(items):
-            acc.push(fn(*const, item))
-            progress(stage, i + 1, total)
+        with one_blas_thread():
+            for i, item in enumerate(items):
+                acc.push(fn(*const, item))
+                progress(stage, i + 1, total)
         return acc.result()
 
     def describe(self) -> dict:
@@ -96,8 +118,9 @@ def run_batch(fn, const: tuple, items: list, merge):
     same order as merging every item's (the serial oracle's order).
     """
     acc = TreeAccumulator(merge)
-    for item in items:
-        acc.push(fn(*const, item))
+    with one_blas_thread():
+        for item in items:
+            acc.push(fn(*const, item))
     return acc.result()
 
 
