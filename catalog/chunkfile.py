@@ -63,7 +63,8 @@ class ChunkLayout:
     def from_metadata(cls, meta: dict) -> ChunkLayout | None:
         """The layout of an array's ``zarr.json`` document, or ``None`` if zarr must handle it."""
         try:
-            if meta.get("zarr_format") != 3 or meta.get("node_type") != "array" or meta.get("storage_transformers"):
+            if (meta.get("zarr_format") != 3 or meta.get("node_type") != "array"
+                    or meta.get("storage_transformers")):
                 return None
             grid, keys = meta["chunk_grid"], meta["chunk_key_encoding"]
             if grid.get("name") != "regular" or keys.get("name") != "default":
@@ -133,8 +134,9 @@ class ChunkLayout:
         if self.zstd_level is not None:
             body = memoryview(_zstd(self.zstd_level).decode(body))
         values = np.frombuffer(body, dtype=self.dtype)
-        if values.size != int(np.prod(self.chunks)):
-            raise ValueError(f"a chunk file holds {values.size} values, the chunk {int(np.prod(self.chunks))}")
+        n = int(np.prod(self.chunks))
+        if values.size != n:
+            raise ValueError(f"a chunk file holds {values.size} values, the chunk {n}")
         return values.reshape(self.chunks)
 
 

@@ -431,8 +431,8 @@ class CheckedArray:
                                          f"the chunk file is truncated ({got} of {size} bytes)"), path)
         computed = crc32c(memoryview(buf)[:-4])
         if computed != int.from_bytes(buf[-4:].tobytes(), "little") or computed != crc:
-            self.label.raise_for(Problem(self.name, key, "checksum",
-                                         f"checksum mismatch (crc32c {computed:08x}, sealed {crc:08x})"), path)
+            detail = f"checksum mismatch (crc32c {computed:08x}, sealed {crc:08x})"
+            self.label.raise_for(Problem(self.name, key, "checksum", detail), path)
         try:
             chunk = self._layout.decode(buf)
         except (ValueError, RuntimeError) as exc:  # a whole, checksummed file that does not decode

@@ -362,7 +362,8 @@ def write_tile(path: str | Path, rows: slice, cols: slice, maps: dict[str, np.nd
         expected = (len(range(*rows.indices(lay.shape[0]))), len(range(*cols.indices(lay.shape[1]))),
                     *lay.shape[2:])
         if values.shape != expected:
-            raise CatalogError(f"a tile of {key!r} must have shape {expected}, got {values.shape}", path=str(path))
+            raise CatalogError(f"a tile of {key!r} must have shape {expected}, got {values.shape}",
+                               path=str(path))
         files.append(path / key / lay.key(idx))
         write_chunk_file(files[-1], lay.encode(values))
     flush_early(files)
@@ -377,7 +378,7 @@ def _layout_of(array_json: str, identity: tuple[int, int, int]):
 
 
 def _array_layout(array_dir: Path):
-    """The chunk layout of the array in ``array_dir`` (``None``: zarr writes it), kept while its zarr.json is."""
+    """The chunk layout of the array in ``array_dir`` (``None``: zarr writes it), cached per zarr.json."""
     meta = array_dir / "zarr.json"
     try:
         st = meta.stat()

@@ -13,7 +13,7 @@ import numpy as np
 
 from workflow.tiles import TreeAccumulator, reduction_tree
 
-
+#: the ThreadpoolController of this process (made on first use: one_blas_thread)
 _controller = None
 
 
@@ -24,8 +24,9 @@ def one_blas_thread():
     threaded product rounds differently (with OpenBLAS 0.3.31, a serial run with two BLAS
     threads published a held-out RMS 1.5e-7 off a LocalCluster's, whose workers have one), so
     without it a serial run in such a process, or a user's cluster whose workers have several
-    threads, would not give the numbers of the serial oracle. One :class:`threadpoolctl.ThreadpoolController` a process: a fresh
-    ``threadpool_limits`` inspects the loaded libraries again (1.4 ms; this 0.04 ms).
+    threads, would not give the numbers of the serial oracle. One
+    :class:`threadpoolctl.ThreadpoolController` a process: a fresh ``threadpool_limits``
+    inspects the loaded libraries again (1.4 ms; this 0.04 ms).
     """
     global _controller
     if _controller is None:

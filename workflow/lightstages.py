@@ -216,8 +216,8 @@ def validation_table(cands, mean, cov, sample, L, C, max_planes, folds, executor
 
     if getattr(executor, "name", "serial") != "dask" or len(cands) < 2:
         return lb.validation_table(cands, mean, cov, sample, L, C, max_planes, folds=folds)
-    there = executor.submit(_validation_rows_blas1, cands[1::2], mean, cov, sample, L, C, max_planes, folds=folds,
-                            threads=1)
+    there = executor.submit(_validation_rows_blas1, cands[1::2], mean, cov, sample, L, C, max_planes,
+                            folds=folds, threads=1)
     rows = [None] * len(cands)
     rows[0::2] = lb.validation_rows(cands[0::2], mean, cov, sample, L, C, max_planes, folds=folds, threads=1)
     rows[1::2] = there.result()
