@@ -86,11 +86,18 @@ def write_collection(root: Path, megapixels: float, seed: int = 0) -> Path:
 
 
 class TreeSampler:
-    """Peak ``VmHWM`` (bytes) of a process and all its descendants, polled from ``/proc``."""
+    """Peak ``VmHWM`` (bytes) of a process and all its descendants, polled from ``/proc``.
 
-    def __init__(self, pid: int, period: float = 0.1):
-        self.pid, self.period = pid, period
+    ``VmHWM`` is a process's own high-water mark, so a poll only has to come before the process
+    exits. The known processes are polled every ``period``; the search for new descendants, which
+    reads every process's ``stat`` (2-3 ms of a core for 70 processes), every ``scan_period``: at
+    every 0.1 s the sampler took 3 % of a core, which a run on two busy workers pays in its time.
+    """
+
+    def __init__(self, pid: int, period: float = 0.1, scan_period: float = 0.5):
+        self.pid, self.period, self.scan_period = pid, period, scan_period
         self.peaks: dict[int, tuple[str, int]] = {}
+        self._kinds: dict[int, str] = {pid: "main"}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
 
@@ -113,28 +120,34 @@ class TreeSampler:
                     pass
         return parent
 
+    def _discover(self) -> None:
+        """Add the descendants not yet known, with their kind (from their command line, read once)."""
+        parent = self._children()
+        grew = True
+        while grew:
+            grew = False
+            for p, pp in parent.items():
+                if pp in self._kinds and p not in self._kinds:
+                    try:
+                        with open(f"/proc/{p}/cmdline", "rb") as f:
+                            cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+                    except OSError:
+                        continue
+                    self._kinds[p] = "worker" if "spawn" in cmd or "multiprocessing" in cmd else "child"
+                    grew = True
+
     def _loop(self):
+        next_scan = 0.0
         while not self._stop.is_set():
-            parent = self._children()
-            tree = {self.pid}
-            grew = True
-            while grew:
-                grew = False
-                for p, pp in parent.items():
-                    if pp in tree and p not in tree:
-                        tree.add(p)
-                        grew = True
-            for p in tree:
+            if time.monotonic() >= next_scan:
+                self._discover()
+                next_scan = time.monotonic() + self.scan_period
+            for p, kind in list(self._kinds.items()):
                 try:
                     with open(f"/proc/{p}/status") as f:
-                        st = dict(line.split(":", 1) for line in f if ":" in line)
-                    with open(f"/proc/{p}/cmdline", "rb") as f:
-                        cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
-                    hwm = int(st.get("VmHWM", "0 kB").split()[0]) * 1024
+                        hwm = next((int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:")), 0)
                 except (OSError, ValueError):
                     continue
-                kind = "main" if p == self.pid else ("worker" if "spawn" in cmd or "multiprocessing" in cmd
-                                                     else "child")
                 old = self.peaks.get(p, (kind, 0))
                 self.peaks[p] = (kind, max(old[1], hwm))
             self._stop.wait(self.period)
