@@ -145,7 +145,8 @@ class TreeSampler:
             for p, kind in list(self._kinds.items()):
                 try:
                     with open(f"/proc/{p}/status") as f:
-                        hwm = next((int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:")), 0)
+                        hwm = next((int(line.split()[1]) * 1024 for line in f
+                                    if line.startswith("VmHWM:")), 0)
                 except (OSError, ValueError):
                     continue
                 old = self.peaks.get(p, (kind, 0))
