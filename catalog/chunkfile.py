@@ -129,15 +129,23 @@ class ChunkLayout:
         return body + crc32c(body).to_bytes(4, "little")
 
     def decode(self, data) -> np.ndarray:
-        """The chunk (full chunk shape) of a chunk file's bytes whose checksum was checked."""
+        """The chunk (full chunk shape, writable) of a chunk file's bytes whose checksum was checked.
+
+        ``data`` must be writable for an uncompressed chunk, whose values are a view of it.
+        """
         body = memoryview(data)[:-4]
-        if self.zstd_level is not None:
-            body = memoryview(_zstd(self.zstd_level).decode(body))
-        values = np.frombuffer(body, dtype=self.dtype)
         n = int(np.prod(self.chunks))
-        if values.size != n:
-            raise ValueError(f"a chunk file holds {values.size} values, the chunk {n}")
-        return values.reshape(self.chunks)
+        if self.zstd_level is not None:
+            try:
+                body = _zstd(self.zstd_level).decode(body)
+            except (RuntimeError, ValueError) as exc:
+                raise ValueError(f"not a zstd frame ({exc})") from None
+        values = np.frombuffer(body, dtype=self.dtype) if len(body) % self.dtype.itemsize == 0 else None
+        if values is None or values.size != n:
+            raise ValueError(f"a chunk file holds {len(body)} bytes of values, "
+                             f"the chunk {n * self.dtype.itemsize}")
+        # a decompressed frame is read-only bytes: copied, so the chunk is writable as zarr's are
+        return (values.copy() if self.zstd_level is not None else values).reshape(self.chunks)
 
 
 _ZSTD = {}

@@ -352,6 +352,7 @@ class CheckedArray:
     ndim = property(lambda self: len(self.array.shape))
 
     def _ranges(self, selection) -> list[range]:
+        """The chunk indices a selection touches, an axis at a time (``[]``: it selects nothing)."""
         if not isinstance(selection, tuple):
             selection = (selection,)
         if any(s is Ellipsis for s in selection):
@@ -375,9 +376,10 @@ class CheckedArray:
 
     def check(self, selection=...) -> None:
         """Raise if a chunk the selection touches is missing, resized, or unexpected."""
-        if self.sealed is None:
+        ranges = self._ranges(selection)
+        if self.sealed is None or not ranges:  # an empty selection reads no chunk
             return
-        for idx in itertools.product(*self._ranges(selection)):
+        for idx in itertools.product(*ranges):
             key = _chunk_key(idx, self._sep)
             path = self.root / self.name / key
             if key in self.sealed:
@@ -438,8 +440,9 @@ class CheckedArray:
         except (ValueError, RuntimeError) as exc:  # a whole, checksummed file that does not decode
             self.label.raise_for(Problem(self.name, key, "checksum", f"undecodable chunk ({exc})"), path)
         out = chunk[local]
-        # a part of a chunk is copied, so the caller does not keep the whole chunk's buffer
-        return out if out.shape == chunk.shape else out.copy()
+        # a part of a chunk is copied, so the caller does not keep the whole chunk's buffer (and a
+        # single value is a 0-d array, as zarr gives it)
+        return out if out.shape == chunk.shape else np.array(out)
 
     def __getitem__(self, selection) -> np.ndarray:
         self.check(selection)

@@ -355,17 +355,18 @@ def write_tile(path: str | Path, rows: slice, cols: slice, maps: dict[str, np.nd
     if any(idx is None for idx in chunks.values()):
         flush_early(_write_tile_zarr(path, rows, cols, maps))
         return
-    files = []
-    for key, values in maps.items():
-        lay, idx = layouts[key], chunks[key]
-        values = _as_storage(key.rpartition("/")[2], lay.dtype, values)
+    stored = {}
+    for key, values in maps.items():  # every map is checked before any is written
+        lay = layouts[key]
+        stored[key] = _as_storage(key.rpartition("/")[2], lay.dtype, values)
         expected = (len(range(*rows.indices(lay.shape[0]))), len(range(*cols.indices(lay.shape[1]))),
                     *lay.shape[2:])
-        if values.shape != expected:
-            raise CatalogError(f"a tile of {key!r} must have shape {expected}, got {values.shape}",
+        if stored[key].shape != expected:
+            raise CatalogError(f"a tile of {key!r} must have shape {expected}, got {stored[key].shape}",
                                path=str(path))
-        files.append(path / key / lay.key(idx))
-        write_chunk_file(files[-1], lay.encode(values))
+    files = [path / key / layouts[key].key(chunks[key]) for key in maps]
+    for key, file in zip(maps, files, strict=True):
+        write_chunk_file(file, layouts[key].encode(stored[key]))
     flush_early(files)
 
 

@@ -204,7 +204,10 @@ def quantize(
         raise InputError("scale must be finite and positive, bias finite")
     if not np.all(np.isfinite(x)):
         raise InputError("coefficients contain NaN or infinity")
-    q = np.rint((x - bias) / scale)
+    # in place after the first step: one float temporary of the tile's planes, not three
+    q = np.subtract(x, bias, dtype=np.float32)
+    q /= scale
+    np.rint(q, out=q)
     np.clip(q, 0, levels, out=q)
     return QuantizedPlanes(q.astype(_dtype(bits)), scale, bias)
 
