@@ -326,8 +326,12 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
         if ("paper", 2) in sel and ("auto", 2) in sel:
             ratios[f"{mp:g}MP_paper_vs_default_rate"] = (sel[("paper", 2)]["run_px_per_s"]
                                                         / sel[("auto", 2)]["run_px_per_s"])
+    from workflow.evaluate_report import machine_info
+
+    # the CPU and the library versions too: records of different stops were made on different
+    # hosts (an Intel Xeon, then an AMD EPYC, where the paper model's kernel ran 26 % slower)
     result = {"rows": rows, "ratios": ratios, "kernel": kernel_rates(),
-              "machine": {"cpus": os.cpu_count(), "load_average_before": load_before,
+              "machine": {**machine_info(), "load_average_before": load_before,
                           "load_average": os.getloadavg(),
                           "two_process_ceiling_before": ceiling_before,
                           "two_process_ceiling_after": parallel_ceiling()}}
