@@ -338,8 +338,8 @@ def write_tile(path: str | Path, rows: slice, cols: slice, maps: dict[str, np.nd
     every map (the pipeline's tiles are) is encoded and written here, chunk file by chunk file
     (:mod:`catalog.chunkfile`, the bytes zarr would write): through zarr, opening the group and
     its arrays and each write was a round trip into its event loop of a few milliseconds however
-    small the chunk (11 ms for a tile of 16 8-bit planes, against 3 ms). Any other region is
-    written through zarr, all maps in one call into its loop.
+    small the chunk (7.1 ms for a 256 x 256 tile of 16 8-bit planes, against 2.1 ms). Any other
+    region is written through zarr, all maps in one call into its loop.
     """
     path = Path(path)
     try:
