@@ -201,13 +201,16 @@ def check_chunk(path: Path, size: int, crc: int, *, read: bool = True) -> tuple[
     if not read:
         return None
     with open(path, "rb") as fh:
-        data = fh.read()
+        return checksum_problem(fh.read(), crc)
+
+
+def checksum_problem(data, crc: int) -> tuple[str, str] | None:
+    """``None`` if a chunk file's bytes end with their crc32c and that is the sealed ``crc``."""
     if len(data) < 4:
         return "truncated", "the chunk file is too short to hold a checksum"
-    body = memoryview(data)[:-4]
-    computed = crc32c(body)
-    stored = int.from_bytes(data[-4:], "little")
-    if computed != stored or computed != crc:
+    view = memoryview(data)
+    computed = crc32c(view[:-4])
+    if computed != int.from_bytes(view[-4:], "little") or computed != crc:
         return "checksum", f"checksum mismatch (crc32c {computed:08x}, sealed {crc:08x})"
     return None
 
@@ -428,13 +431,10 @@ class CheckedArray:
         buf = np.empty(size, dtype=np.uint8)
         with open(path, "rb", buffering=0) as fh:
             got = fh.readinto(buf)
-        if got != size or size < 4:
-            self.label.raise_for(Problem(self.name, key, "truncated",
-                                         f"the chunk file is truncated ({got} of {size} bytes)"), path)
-        computed = crc32c(memoryview(buf)[:-4])
-        if computed != int.from_bytes(buf[-4:].tobytes(), "little") or computed != crc:
-            detail = f"checksum mismatch (crc32c {computed:08x}, sealed {crc:08x})"
-            self.label.raise_for(Problem(self.name, key, "checksum", detail), path)
+        bad = ("truncated", f"the chunk file is truncated ({got} of {size} bytes)") if got != size \
+            else checksum_problem(buf, crc)
+        if bad is not None:
+            self.label.raise_for(Problem(self.name, key, *bad), path)
         try:
             chunk = self._layout.decode(buf)
         except (ValueError, RuntimeError) as exc:  # a whole, checksummed file that does not decode

@@ -195,11 +195,11 @@ def finalize_light(total, capture, settings, *, prep: LightPrep | None = None, e
     L = capture.nominal_dirs()
     mean, cov = lb.moments(total.pca)
     prep = prepare_light(capture, settings) if prep is None else prep
-    from threadpoolctl import threadpool_limits
+    from workflow.executors import one_blas_thread
 
     # validation is hundreds of small (<= 200 x 200) eigenproblems: threaded BLAS only adds
     # synchronisation there, and on a loaded machine it is several times slower than one thread
-    with threadpool_limits(limits=1, user_api="blas"):
+    with one_blas_thread():
         return _finalize_light(total, capture, settings, mean, cov, L, K, C, prep, executor)
 
 
