@@ -24,7 +24,11 @@ arithmetic, not by a different answer:
   nothing, and the atomic increments and decrements on every array it was passed had been
   30 % of the fit's time;
 - the step's products with the sparse parameter map ``T_c`` are sums of two scaled columns;
-- the coarse search takes a node's lobe moments and its square's (the next node) in one pass.
+- the coarse search takes a node's lobe moments and its square's (the next node) in one pass;
+- the LM step, the feature rows and the Gram matrix are compiled once for each rig and fit
+  (``_step_mom_2l``, ``_rows_2l``, ``_gram_7``, ...): with the parameter and row counts
+  constants their small loops unroll. A dome tile of the benchmark capture took 16-17 us a
+  pixel against 22 us with the counts as arguments (one thread, the same answers to rounding).
 
 Every function is compiled with ``cache=True`` (once per machine, not once per process).
 """
@@ -241,8 +245,8 @@ def _chain_lobe(code, nn, h, s):
             s[k] = np.exp(nn * np.log(h[k])) if h[k] > 0.0 else 0.0
 
 
-@njit(**_PIXEL)
-def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
+@njit(inline="always", **_PIXEL)
+def _rows_any(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
     """Basis rows and derivatives into ``Fb`` (nF, K), the layout of ``_kernel.features``:
     d, [s], dd_j (m), [ds_j (m), ds/dlog n]."""
     K = Lx.shape[0]
@@ -276,8 +280,45 @@ def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
                 Fb[nb + m + 1, k] = nsh[k] * (Xy[k] - hk * Ne1) * inv
             Fb[nb + 2 * m, k] = dln[k]
 
+
+# ``_rows_any`` for each rig and fit (``_rows``)
+
+
 @njit(**_PIXEL)
-def _gram(Fb, nF, wsh, wy, G, R, wrow):
+def _rows_1d(th, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
+    _rows_any(th, 1, ux, uy, False, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi)
+
+
+@njit(**_PIXEL)
+def _rows_1l(th, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
+    _rows_any(th, 1, ux, uy, True, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi)
+
+
+@njit(**_PIXEL)
+def _rows_2d(th, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
+    _rows_any(th, 2, ux, uy, False, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi)
+
+
+@njit(**_PIXEL)
+def _rows_2l(th, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
+    _rows_any(th, 2, ux, uy, True, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi)
+
+
+@njit(inline="always", **_PIXEL)
+def _rows(th, m, ux, uy, use_lobe, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi):
+    """``_rows_any`` in the copy compiled for the rig and fit."""
+    if m == 2:
+        if use_lobe:
+            _rows_2l(th, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi)
+        else:
+            _rows_2d(th, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi)
+    elif use_lobe:
+        _rows_1l(th, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi)
+    else:
+        _rows_1d(th, ux, uy, Lx, Ly, Lz, Xx, Xy, Xz, Fb, wb, wi)
+
+@njit(inline="always", **_PIXEL)
+def _gram_any(Fb, nF, wsh, wy, G, R, wrow):
     """``G = F diag(w) F^T`` (nF x nF) and ``R_c = F diag(w) y_c`` (C x nF); ``wrow`` is scratch
     of one row (each weighted row once: its products then cost one load and one multiply-add)."""
     C, K = wy.shape
@@ -298,6 +339,54 @@ def _gram(Fb, nF, wsh, wy, G, R, wrow):
             for k in range(K):
                 acc += yc[k] * Fi[k]
             R[c, i] = acc
+
+
+# ``_gram_any`` with its row count a constant: the loops over rows unroll (``_gram``). One
+# compiled copy a row count the fits use: 1, 2 (the censored stage's and re-scan's d, s rows;
+# the arc rig's diffuse fit), 3 (dome, diffuse), 5 (arc, lobe), 7 (dome, lobe).
+
+
+@njit(**_PIXEL)
+def _gram_1(Fb, wsh, wy, G, R, wrow):
+    _gram_any(Fb, 1, wsh, wy, G, R, wrow)
+
+
+@njit(**_PIXEL)
+def _gram_2(Fb, wsh, wy, G, R, wrow):
+    _gram_any(Fb, 2, wsh, wy, G, R, wrow)
+
+
+@njit(**_PIXEL)
+def _gram_3(Fb, wsh, wy, G, R, wrow):
+    _gram_any(Fb, 3, wsh, wy, G, R, wrow)
+
+
+@njit(**_PIXEL)
+def _gram_5(Fb, wsh, wy, G, R, wrow):
+    _gram_any(Fb, 5, wsh, wy, G, R, wrow)
+
+
+@njit(**_PIXEL)
+def _gram_7(Fb, wsh, wy, G, R, wrow):
+    _gram_any(Fb, 7, wsh, wy, G, R, wrow)
+
+
+@njit(inline="always", **_PIXEL)
+def _gram(Fb, nF, wsh, wy, G, R, wrow):
+    """``_gram_any`` in the copy compiled for ``nF`` rows (the constant row count unrolls its
+    loops over rows: 15 % of its time at 7 rows and 43 lights, measured alone)."""
+    if nF == 7:
+        _gram_7(Fb, wsh, wy, G, R, wrow)
+    elif nF == 3:
+        _gram_3(Fb, wsh, wy, G, R, wrow)
+    elif nF == 5:
+        _gram_5(Fb, wsh, wy, G, R, wrow)
+    elif nF == 2:
+        _gram_2(Fb, wsh, wy, G, R, wrow)
+    elif nF == 1:
+        _gram_1(Fb, wsh, wy, G, R, wrow)
+    else:
+        _gram_any(Fb, nF, wsh, wy, G, R, wrow)
 
 
 @njit(**_PIXEL)
@@ -370,8 +459,8 @@ def _colours_mom(G, R, Syy, Fb, y, sc, sk, nss, drop, dnew, censor_on, use_lobe,
             break
     return max(cost, 0.0)
 
-@njit(**_PIXEL)
-def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, GT, pix, buf, geo):
+@njit(inline="always", **_PIXEL)
+def _step_mom_any(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, GT, pix, buf, geo):
     """``_step`` from the moments: channel c's Gram matrix is the shared one downdated by
     the censored samples of c; the same Schur complement, damping and trust region.
 
@@ -499,6 +588,47 @@ def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, GT, pix, buf
         for l2 in range(M):
             pred -= out[j] * S0[j, l2] * out[l2]
     return pred
+
+
+# ``_step_mom_any`` for each rig (``m``: 1 arc, 2 dome) and fit (with or without the lobe), the
+# sizes constants: its loops over parameters and feature rows unroll (``_step_mom``)
+
+
+@njit(**_PIXEL)
+def _step_mom_1d(G, R, Fb, alpha, beta, lam, nss, out, S, GT, pix, buf, geo):
+    g1 = (1, geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], geo[8], geo[9])
+    return _step_mom_any(G, R, Fb, alpha, beta, 1, False, lam, nss, out, S, GT, pix, buf, g1)
+
+
+@njit(**_PIXEL)
+def _step_mom_1l(G, R, Fb, alpha, beta, lam, nss, out, S, GT, pix, buf, geo):
+    g1 = (1, geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], geo[8], geo[9])
+    return _step_mom_any(G, R, Fb, alpha, beta, 2, True, lam, nss, out, S, GT, pix, buf, g1)
+
+
+@njit(**_PIXEL)
+def _step_mom_2d(G, R, Fb, alpha, beta, lam, nss, out, S, GT, pix, buf, geo):
+    g2 = (2, geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], geo[8], geo[9])
+    return _step_mom_any(G, R, Fb, alpha, beta, 2, False, lam, nss, out, S, GT, pix, buf, g2)
+
+
+@njit(**_PIXEL)
+def _step_mom_2l(G, R, Fb, alpha, beta, lam, nss, out, S, GT, pix, buf, geo):
+    g2 = (2, geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], geo[8], geo[9])
+    return _step_mom_any(G, R, Fb, alpha, beta, 3, True, lam, nss, out, S, GT, pix, buf, g2)
+
+
+@njit(inline="always", **_PIXEL)
+def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, GT, pix, buf, geo):
+    """``_step_mom_any`` in the copy compiled for the rig and fit (``M = m + use_lobe``): with
+    the sizes constants it took 408 ns a step against 559 ns (dome, lobe; measured alone)."""
+    if geo[0] == 2:
+        if use_lobe:
+            return _step_mom_2l(G, R, Fb, alpha, beta, lam, nss, out, S, GT, pix, buf, geo)
+        return _step_mom_2d(G, R, Fb, alpha, beta, lam, nss, out, S, GT, pix, buf, geo)
+    if use_lobe:
+        return _step_mom_1l(G, R, Fb, alpha, beta, lam, nss, out, S, GT, pix, buf, geo)
+    return _step_mom_1d(G, R, Fb, alpha, beta, lam, nss, out, S, GT, pix, buf, geo)
 
 @njit(**_PIXEL)
 def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo):
