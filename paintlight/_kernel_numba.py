@@ -1151,12 +1151,14 @@ def _load_samples(p, stack, satm, pix, sb, satk):
     (channel, light): the only samples the censoring can take out."""
     y, sc, sk = pix[0], pix[9], pix[10]
     K, C = stack.shape[1], stack.shape[2]
+    # flat rows (``_residual_pixel``: indexed as (K, C), such loops stay scalar)
+    yp, sp = stack[p].reshape(-1), satm[p].reshape(-1)
     ns = 0
     for k in range(K):
         anys = False
         for c in range(C):
-            y[c, k] = stack[p, k, c]
-            sv = satm[p, k, c]
+            y[c, k] = yp[k * C + c]
+            sv = sp[k * C + c]
             sb[c, k] = sv
             anys = anys or sv
         satk[k] = anys
@@ -1466,11 +1468,30 @@ def _residual_pixel(p, stack, sat, kd, ks, N, n, code, vec, d, h, s, lh, ib, mb,
         for k in range(K):
             h[k] = Nx * Xx[k] + Ny * Xy[k] + Nz * Xz[k]
         _powlog(h, max(np.float64(n[p]), 1e-3), s, lh, ib, mb, eb)
+    # the pixel's samples as flat (K C) rows: indexed as (K, C) views, the loop below ran 3 to 4
+    # times slower (the compiler kept it scalar)
+    y, sp, o = stack[p].reshape(-1), sat[p].reshape(-1), out[p].reshape(-1)
+    if C == 3:
+        # the colours as scalars, loaded once (the compiler cannot tell that the float32 output
+        # does not overwrite them), the channels unrolled
+        kd0, kd1, kd2 = kd[p, 0], kd[p, 1], kd[p, 2]
+        ks0, ks1, ks2 = ks[p, 0], ks[p, 1], ks[p, 2]
+        for k in range(K):
+            dk, sk = d[k], s[k]
+            j = 3 * k
+            r0 = y[j] - (kd0 * dk + ks0 * sk)
+            r1 = y[j + 1] - (kd1 * dk + ks1 * sk)
+            r2 = y[j + 2] - (kd2 * dk + ks2 * sk)
+            o[j] = 0.0 if (sp[j] and r0 <= 0.0) else r0
+            o[j + 1] = 0.0 if (sp[j + 1] and r1 <= 0.0) else r1
+            o[j + 2] = 0.0 if (sp[j + 2] and r2 <= 0.0) else r2
+        return
     for k in range(K):
         dk, sk = d[k], s[k]
         for c in range(C):
-            r = stack[p, k, c] - (kd[p, c] * dk + ks[p, c] * sk)
-            out[p, k, c] = 0.0 if (sat[p, k, c] and r <= 0.0) else r
+            j = k * C + c
+            r = y[j] - (kd[p, c] * dk + ks[p, c] * sk)
+            o[j] = 0.0 if (sp[j] and r <= 0.0) else r
 
 
 @njit(cache=True, fastmath=_FM)
