@@ -31,6 +31,9 @@ Fitting, all vectorised over pixels (no Python loop over pixels):
    its cost is within 2x of the first result: a broad lobe traded against the diffuse term is a
    separate basin that a local method does not leave. The second start is a race: one LM step,
    then on to convergence only where it is already below the first result (``SECOND_TRIAL``).
+   That step is not even tried where the Gauss-Newton model of it predicts a cost at or above
+   the first result: on a dome tile of the benchmark capture that saved 1 us of a pixel's
+   17 us and changed the answer on 0.03 % of the pixels (their cost summed 0.0014 % higher).
 4. **Stage 2 (censored)**: where a sample is saturated the residual is ``max(0, I - pred)``: a
    prediction at or above the recorded clip value costs nothing. The pixels with saturated
    samples re-scan the ``n`` grid under this loss, then LM continues, and the better of the naive
@@ -585,8 +588,12 @@ def rescan_n(theta, blk, geo, censor, n_grid):
     return best
 
 
-def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_hi, tol=None):
-    """Vectorised LM on theta with variable projection. Returns (theta, Eval, converged)."""
+def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_hi, tol=None, goal=None):
+    """Vectorised LM on theta with variable projection. Returns (theta, Eval, converged).
+
+    ``goal`` (P,), optional: a pixel stops, not converged, before trying a step whose
+    predicted cost ``cost - pred`` is not below its goal (the second start's race).
+    """
     tol = LM_TOL if tol is None else tol
     P = theta.shape[0]
     m = geo.m
@@ -594,9 +601,10 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
     ev = evaluate_theta(theta, geo, blk, use_lobe, censor, deriv=True)
     lam = np.full(P, 1e-3)
     conv = np.zeros(P, dtype=bool)
+    halted = np.zeros(P, dtype=bool)
     alpha, beta, cost = ev.alpha, ev.beta, ev.cost
     for _ in range(iters):
-        act = np.flatnonzero(~conv)
+        act = np.flatnonzero(~conv & ~halted)
         if act.size == 0:
             break
         sub = blk.take(act)
@@ -604,6 +612,20 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
         evs.F, evs.W, evs.r = ev.F[act], ev.W[act], ev.r[act]
         evs.alpha, evs.beta = alpha[act], beta[act]
         step, pred = lm_step(evs, lam[act], M, m, use_lobe)
+        if goal is not None:
+            # after the convergence test (a pixel it stops is converged, not halted)
+            untested = ~((pred <= PRED_TOL * tol * cost[act] + 1e-14) & (not censor))
+            stop = untested & (cost[act] - pred >= goal[act])
+            if stop.any():
+                halted[act[stop]] = True
+                keep = ~stop
+                act, step, pred = act[keep], step[keep], pred[keep]
+                if act.size == 0:
+                    break
+                sub = blk.take(act)
+                evs = Eval()
+                evs.F, evs.W, evs.r = ev.F[act], ev.W[act], ev.r[act]
+                evs.alpha, evs.beta = alpha[act], beta[act]
         th_old = theta[act]
         th_new = _clip_theta(th_old + step, geo, use_lobe, logn_lo, logn_hi)
         ev_new = evaluate_theta(th_new, geo, sub, use_lobe, censor, W0=evs.W, deriv=True)
@@ -668,9 +690,11 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool
         if idx.size:
             sub = blk.take(idx)
             th2 = _clip_theta(theta_alt[idx], geo, use_lobe, logn_lo, logn_hi)
-            # a race: SECOND_TRIAL steps, then to convergence only where it is already ahead
+            # a race: SECOND_TRIAL steps, then to convergence only where it is already ahead; a
+            # step the Gauss-Newton model does not expect to get ahead is not tried
             trial = min(SECOND_TRIAL, iters_naive)
-            th2, ev2, cv2 = levenberg_marquardt(th2, sub, geo, use_lobe, False, trial, logn_lo, logn_hi)
+            th2, ev2, cv2 = levenberg_marquardt(th2, sub, geo, use_lobe, False, trial, logn_lo, logn_hi,
+                                                goal=ev.cost[idx] if trial < iters_naive else None)
             go = np.flatnonzero((ev2.cost < ev.cost[idx]) & ~cv2) if trial < iters_naive else []
             if len(go):
                 th3, ev3, cv3 = levenberg_marquardt(th2[go], sub.take(go), geo, use_lobe, False,

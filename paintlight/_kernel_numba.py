@@ -631,12 +631,14 @@ def _step_mom(G, R, Fb, alpha, beta, M, use_lobe, lam, nss, out, S, GT, pix, buf
     return _step_mom_1d(G, R, Fb, alpha, beta, lam, nss, out, S, GT, pix, buf, geo)
 
 @njit(**_PIXEL)
-def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo):
+def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo, goal):
     """``_lm`` on moments: per iteration one feature evaluation and one shadow-weighted Gram
     matrix (vectorised over lights); colours, cost and step are small algebra on it, the
     censored samples enter as downdates. The same iteration, acceptance and stopping rules.
     ``th``, ``alpha``, ``beta``, ``drop`` (the censored set) out; returns (cost, converged).
-    ``Fa`` holds the features of the returned point."""
+    ``Fa`` holds the features of the returned point. ``goal``: stop, not converged, before
+    trying a step whose predicted cost is not below it (``inf``: never; the race of
+    ``_naive_stage``)."""
     y, wsh, wy, Lx, Ly, Lz, Xx, Xy, Xz, sc, sk = px
     drop, dn, dtr, Fa, Fn, G, R, Gn, Rn, an, bn, thn_all, step_all, S_all, GT_all = buf[:15]
     rr, Gc, S0, g0, wb, wi, cnt = buf[15:]
@@ -660,6 +662,9 @@ def _lm_mom(th, alpha, beta, use_lobe, censor_on, iters, nss, Syy, px, buf, geo)
             # the model predicts a change below the tolerance: converged, trial skipped
             # (naive stage only: under censoring the active set can change, the model not)
             conv = True
+            break
+        if cost - pred >= goal:
+            # the Gauss-Newton model does not expect this step to reach the goal: not tried
             break
         moved = 0.0
         for j in range(M):
@@ -1245,13 +1250,16 @@ def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
     for j in range(M):
         thv[j] = thb[j]
     _clip(thv, m, use_lobe, max_slope, lo, hi)
-    cst, cv = _lm_mom(thv, a, b, use_lobe, False, iters, 0, Syy, pix, buf, geo)
+    cst, cv = _lm_mom(thv, a, b, use_lobe, False, iters, 0, Syy, pix, buf, geo, np.inf)
     if use_lobe and alt < second * cst:
         _clip(th2v, m, use_lobe, max_slope, lo, hi)
-        # a race: ``trial`` steps, then to convergence only where it is already ahead
-        c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, trial, 0, Syy, pix, buf, geo)
+        # a race: ``trial`` steps, then to convergence only where it is already ahead; a
+        # step the model does not expect to get ahead is not tried (a race only: with
+        # ``trial`` at the iteration limit the second start runs to convergence)
+        goal = cst if trial < iters else np.inf
+        c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, trial, 0, Syy, pix, buf, geo, goal)
         if trial < iters and c2 < cst and not cv2:
-            c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, iters - trial, 0, Syy, pix, buf, geo)
+            c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, iters - trial, 0, Syy, pix, buf, geo, np.inf)
         if c2 < cst:
             cst, cv = c2, cv2
             for j in range(M):
@@ -1284,7 +1292,7 @@ def _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid):
     c_naive = _colours_mom(G, R, Syy, Fa, y, sc, sk, nss, dropb, dn, True, use_lobe, ab, bbv)
     if use_lobe:
         thv[m] = _rescan_mom(thv, Syy, nss, a, b, pix, buf, geo, grid)
-    cs, cvs = _lm_mom(thv, a, b, use_lobe, True, iters, nss, Syy, pix, buf, geo)
+    cs, cvs = _lm_mom(thv, a, b, use_lobe, True, iters, nss, Syy, pix, buf, geo, np.inf)
     if cs <= c_naive:
         return cs, cvs
     for j in range(M):
