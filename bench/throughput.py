@@ -170,12 +170,42 @@ def timed(cmd: list[str], env: dict) -> dict:
     return {"seconds": seconds, "stdout": out, **sampler.summary()}
 
 
-def kernel_rates(repeats: int = 3) -> dict:
+def capture_tile(folder: Path, size: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A tile's worth of a :func:`write_collection` capture, as the paper fit gets it: ``(stack
+    (P, K, 3) float32 linear, saturated (P, K, 3), lights (K, 3))``, decoded from its JPEGs by the
+    pipeline's rule (``workflow.stages.decode_raw``, sRGB, clip at 255).
+
+    ``size`` rows spread over the image's height, ``size`` columns at its centre: the scene's
+    specular bands run across the image, and a tile of it fits 1.8x faster or slower than
+    another (a tile in the middle of a band, 9 us a pixel; one across bands, 16 us)."""
+    from PIL import Image
+
+    from workflow.stages import decode_raw
+
+    lines = (folder / "dome.lp").read_text().split("\n")[1:]
+    entries = [ln.split() for ln in lines if ln.strip()]
+    raws = []
+    for name, *_ in entries:
+        with Image.open(folder / name) as im:
+            W, H = im.size
+            c0 = (W - size) // 2
+            strip = np.asarray(im.crop((c0, 0, c0 + size, H)).convert("RGB"))
+            raws.append(strip[np.linspace(0, H - 1, size).astype(int)])
+    raw = np.ascontiguousarray(np.stack(raws, axis=2).reshape(size * size, len(raws), 3))
+    stack, saturated = decode_raw(raw, 255.0, "srgb")
+    lights = np.array([[float(v) for v in e[1:4]] for e in entries])
+    return stack, saturated, lights
+
+
+def kernel_rates(repeats: int = 3, tile=None) -> dict:
     """Single-thread rates (pixels/s) of the per-tile work, in this process, on one 256 x 256 tile.
 
     ``default``: the light-basis family's two passes over a pixel (its statistics, then its
     encoding); ``paper``: the paper model's fit of the same tile (``PAPER_FIT_PIXELS`` of it), the
-    nonlinear kernel. Ratios of the two are measured in the same run.
+    nonlinear kernel. Ratios of the two are measured in the same run. That tile is Lambertian
+    (a few LM steps a pixel), so ``paper_capture_px_per_s`` is the same fit on ``tile``
+    (:func:`capture_tile` of the end-to-end benchmark's capture, given): a lobe on part of it,
+    noise, 8-bit values, as the end-to-end runs fit.
     """
     from threadpoolctl import threadpool_limits
 
@@ -208,7 +238,21 @@ def kernel_rates(repeats: int = 3) -> dict:
         t0 = time.perf_counter()
         model.fit(sub, L)
         paper = len(sub) / (time.perf_counter() - t0)
-    return {"default_px_per_s": default, "paper_px_per_s": paper, "default_vs_paper": default / paper}
+        rates = {"default_px_per_s": default, "paper_px_per_s": paper, "default_vs_paper": default / paper}
+        if tile is not None:
+            stack, saturated, lights = tile
+            from workflow.stages import PEAK_MARGIN
+
+            # what ``workflow run --model paper`` fits (``workflow.stages.get_model``)
+            paper_model = get_model("auto", rig="dome", peak_margin=PEAK_MARGIN)
+            paper_model.fit(stack[:64], lights, saturated=saturated[:64])
+            best = np.inf
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                paper_model.fit(stack, lights, saturated=saturated)
+                best = min(best, time.perf_counter() - t0)
+            rates["paper_capture_px_per_s"] = len(stack) / best
+    return rates
 
 
 PAPER_FIT_PIXELS = 16384
@@ -286,11 +330,14 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
     ceiling_before = parallel_ceiling()
     env = {k: v for k, v in os.environ.items() if k != "PAINTLIGHT_HOME"}
     rows = []
+    tile = None
     with tempfile.TemporaryDirectory(prefix="paintlight-throughput-") as tmp:
         tmp = Path(tmp)
         for mp in sizes:
             coll = write_collection(tmp / f"coll{mp:g}", mp)
             (cid,) = [p.name for p in coll.iterdir()]
+            if tile is None:
+                tile = capture_tile(coll / cid)
             todo = [m for m in models if m == "auto" or (m == "paper" and mp in sizes[:2])]
             for model in todo:
                 tries = {1: [], 2: []}
@@ -330,7 +377,7 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
 
     # the CPU and the library versions too: records of different stops were made on different
     # hosts (an Intel Xeon, then an AMD EPYC, where the paper model's kernel ran 26 % slower)
-    result = {"rows": rows, "ratios": ratios, "kernel": kernel_rates(),
+    result = {"rows": rows, "ratios": ratios, "kernel": kernel_rates(tile=tile),
               "machine": {**machine_info(), "load_average_before": load_before,
                           "load_average": os.getloadavg(),
                           "two_process_ceiling_before": ceiling_before,
