@@ -32,8 +32,9 @@ Fitting, all vectorised over pixels (no Python loop over pixels):
    separate basin that a local method does not leave. The second start is a race: one LM step,
    then on to convergence only where it is already below the first result (``SECOND_TRIAL``).
    That step is not even tried where the Gauss-Newton model of it predicts a cost at or above
-   the first result: on a dome tile of the benchmark capture that saved 1 us of a pixel's
-   17 us and changed the answer on 0.03 % of the pixels (their cost summed 0.0014 % higher).
+   the first result: on a dome tile of the benchmark capture, in one process, that saved 1 us
+   of a pixel's 17 us and changed the answer on 0.03 % of the pixels (their cost summed
+   0.0014 % higher).
 4. **Stage 2 (censored)**: where a sample is saturated the residual is ``max(0, I - pred)``: a
    prediction at or above the recorded clip value costs nothing. The pixels with saturated
    samples re-scan the ``n`` grid under this loss, then LM continues, and the better of the naive
@@ -588,6 +589,14 @@ def rescan_n(theta, blk, geo, censor, n_grid):
     return best
 
 
+def _eval_rows(ev, rows, alpha, beta):
+    """The rows ``rows`` of an evaluation (features, weights, residuals) with those colours."""
+    out = Eval()
+    out.F, out.W, out.r = ev.F[rows], ev.W[rows], ev.r[rows]
+    out.alpha, out.beta = alpha[rows], beta[rows]
+    return out
+
+
 def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_hi, tol=None, goal=None):
     """Vectorised LM on theta with variable projection. Returns (theta, Eval, converged).
 
@@ -607,10 +616,7 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
         act = np.flatnonzero(~conv & ~halted)
         if act.size == 0:
             break
-        sub = blk.take(act)
-        evs = Eval()
-        evs.F, evs.W, evs.r = ev.F[act], ev.W[act], ev.r[act]
-        evs.alpha, evs.beta = alpha[act], beta[act]
+        sub, evs = blk.take(act), _eval_rows(ev, act, alpha, beta)
         step, pred = lm_step(evs, lam[act], M, m, use_lobe)
         if goal is not None:
             # after the convergence test (a pixel it stops is converged, not halted)
@@ -622,10 +628,7 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
                 act, step, pred = act[keep], step[keep], pred[keep]
                 if act.size == 0:
                     break
-                sub = blk.take(act)
-                evs = Eval()
-                evs.F, evs.W, evs.r = ev.F[act], ev.W[act], ev.r[act]
-                evs.alpha, evs.beta = alpha[act], beta[act]
+                sub, evs = blk.take(act), _eval_rows(ev, act, alpha, beta)
         th_old = theta[act]
         th_new = _clip_theta(th_old + step, geo, use_lobe, logn_lo, logn_hi)
         ev_new = evaluate_theta(th_new, geo, sub, use_lobe, censor, W0=evs.W, deriv=True)

@@ -27,8 +27,9 @@ arithmetic, not by a different answer:
 - the coarse search takes a node's lobe moments and its square's (the next node) in one pass;
 - the LM step, the feature rows and the Gram matrix are compiled once for each rig and fit
   (``_step_mom_2l``, ``_rows_2l``, ``_gram_7``, ...): with the parameter and row counts
-  constants their small loops unroll. A dome tile of the benchmark capture took 16-17 us a
-  pixel against 22 us with the counts as arguments (one thread, the same answers to rounding).
+  constants their small loops unroll. In one process, tiles of the benchmark capture took
+  14-16 us a pixel against 21-23 us with the counts as arguments (one thread, the same answers
+  to rounding); end-to-end runs did not show the difference (README, "What it costs").
 
 Every function is compiled with ``cache=True`` (once per machine, not once per process).
 """
