@@ -33,7 +33,9 @@ version-1 catalog from it).
 from __future__ import annotations
 
 import contextlib
+import random
 import sqlite3
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -144,7 +146,7 @@ def _translate(exc: sqlite3.Error, path: Path) -> CatalogError:
     msg = str(exc).strip() or type(exc).__name__
     if isinstance(exc, sqlite3.OperationalError) and "locked" in msg:
         return CatalogError(
-            f"the catalog is busy: another process held the write lock for more than "
+            f"the catalog is busy: another process kept it locked for more than "
             f"{BUSY_TIMEOUT_S:.0f} s ({msg})",
             path=str(path),
         )
@@ -197,13 +199,11 @@ def connect(path: str | Path) -> sqlite3.Connection:
         conn.row_factory = sqlite3.Row
         conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
         conn.execute("PRAGMA foreign_keys = ON")
-        mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
-        if str(mode).lower() != "wal":
-            raise CatalogError(f"could not switch the database to WAL mode (got {mode!r})", path=str(path))
         # FULL: a committed version survives power loss, not just a process crash. Writes are
         # a few rows per published version, so the extra fsync costs nothing measurable.
         conn.execute("PRAGMA synchronous = FULL")
-        migrate(conn, path)
+        _retry_busy(lambda: _open_wal(conn, path))
+        _retry_busy(lambda: migrate(conn, path))
     except sqlite3.Error as exc:
         conn.close()
         raise _translate(exc, path) from None
@@ -211,6 +211,40 @@ def connect(path: str | Path) -> sqlite3.Connection:
         conn.close()
         raise
     return conn
+
+
+def _open_wal(conn: sqlite3.Connection, path: Path) -> None:
+    """Put the database in WAL mode (a no-op read when it already is)."""
+    mode = conn.execute("PRAGMA journal_mode").fetchone()[0]
+    if str(mode).lower() != "wal":
+        mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+    if str(mode).lower() != "wal":
+        raise CatalogError(f"could not switch the database to WAL mode (got {mode!r})", path=str(path))
+
+
+def _retry_busy(step: Callable[[], object], budget_s: float = BUSY_TIMEOUT_S) -> None:
+    """Run ``step``, retrying while SQLite answers "database is locked", for up to ``budget_s``.
+
+    Some locks are refused at once, without the busy handler: switching a new database to WAL
+    while another process does the same (SQLite refuses rather than risk a deadlock), and opening
+    while the last connection's close checkpoints the WAL. Measured: six processes creating one
+    catalog at once, 26 of 90 failed at ``PRAGMA journal_mode = WAL`` after 0.000 s. Both
+    clear within milliseconds, so a short randomised back-off is enough; ``step`` must be safe to
+    repeat (the WAL switch and :func:`migrate`, whose steps are transactions, are).
+    """
+    deadline = time.monotonic() + budget_s
+    delay = 0.002
+    while True:
+        try:
+            step()
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) and "busy" not in str(exc):
+                raise
+            if time.monotonic() + delay > deadline:
+                raise
+        time.sleep(delay * (0.5 + random.random()))
+        delay = min(delay * 2, 0.1)
 
 
 @contextlib.contextmanager

@@ -127,6 +127,23 @@ def _reader(home: str, stop: str, out: str) -> None:
     Path(out).write_text(json.dumps({"iterations": n, "loads": loads}))
 
 
+def _open_at_once(home: str, ready: str, go: str) -> None:
+    """Say we are ready, wait for ``go``, then open (and so create) the catalog with the others.
+
+    ``go`` holds a start time a little in the future; every process spins until then, so the
+    opens start within microseconds of each other rather than a polling interval apart.
+    """
+    from catalog.api import Catalog
+
+    Path(ready).touch()
+    while not Path(go).exists():
+        time.sleep(0.001)
+    start = float(Path(go).read_text() or 0)
+    while time.time() < start:
+        pass
+    Catalog(home).close()
+
+
 def _crash_publish(home: str, seed: int) -> None:
     """Publish, but die (as kill -9 would) after the rename into place and before the COMMIT."""
     from catalog.api import Catalog
@@ -147,5 +164,7 @@ if __name__ == "__main__":
         _writer(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5])
     elif kind == "reader":
         _reader(sys.argv[2], sys.argv[3], sys.argv[4])
+    elif kind == "open":
+        _open_at_once(sys.argv[2], sys.argv[3], sys.argv[4])
     elif kind == "crash":
         _crash_publish(sys.argv[2], int(sys.argv[3]))

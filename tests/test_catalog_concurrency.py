@@ -69,3 +69,25 @@ def test_concurrent_publishers_and_readers(tmp_path):
     # the readers really ran while publishing went on (they fail the test on any error)
     print(f"{WRITERS * ROUNDS * 2} publishes in {elapsed:.1f} s; readers: {reads}")
     assert all(r["iterations"] >= 1 for r in reads) and sum(r["loads"] for r in reads) >= 1, (reads, elapsed)
+
+
+@pytest.mark.slow
+def test_processes_creating_one_catalog_at_once_all_open_it(tmp_path):
+    # Switching a new database to WAL is refused at once, without the busy handler, while another
+    # connection does the same: before the retry, about one process in four failed here.
+    for round_ in range(5):
+        home = tmp_path / f"home{round_}"
+        go = tmp_path / f"go{round_}"
+        ready = [tmp_path / f"ready{round_}-{i}" for i in range(6)]
+        procs = [_start("open", home, r, go) for r in ready]
+        deadline = time.time() + 60
+        while not all(r.exists() for r in ready) and time.time() < deadline:
+            time.sleep(0.01)
+        (tmp_path / "go.tmp").write_text(str(time.time() + 0.3))
+        (tmp_path / "go.tmp").rename(go)  # whole, never read half-written
+        for p in procs:
+            out, err = p.communicate(timeout=120)
+            assert p.returncode == 0, err
+        cat = Catalog(home)
+        assert cat.integrity_check() == "ok" and cat.list() == []
+        cat.close()
