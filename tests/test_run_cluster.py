@@ -173,6 +173,43 @@ def test_nothing_workflow_run_imports_changes_the_environment_its_workers_are_fo
     assert got == {"chosen": [forked], "usable_after": True}
 
 
+# the workers report where they imported paintlight from; run from a folder holding another one
+WHERE = """
+import json, sys
+import paintlight
+from workflow.cmd_run import early_local_cluster, make_executor
+
+def where():
+    import paintlight
+    return paintlight.__file__
+
+if __name__ == "__main__":
+    with early_local_cluster(1) as early, make_executor(False, 1, None, early) as executor:
+        print(json.dumps({"command": paintlight.__file__,
+                          "workers": list(executor.client.run(where).values())}))
+"""
+
+
+@pytest.mark.slow
+def test_workers_import_the_commands_code_not_the_working_directorys(tmp_path):
+    """Run from inside another checkout, the workers still import the command's ``paintlight``.
+
+    Python 3.11's fork server ignores the ``sys.path`` it is handed and puts the working directory
+    first: the workers imported the checkout the command was run from, the command its installed one.
+    """
+    other = tmp_path / "other-checkout"
+    (other / "paintlight").mkdir(parents=True)
+    (other / "paintlight" / "__init__.py").write_text("")
+    script = tmp_path / "where.py"
+    script.write_text(WHERE)
+    out = subprocess.run([sys.executable, str(script)], cwd=other, capture_output=True, text=True,
+                         timeout=120, check=True).stdout
+    got = json.loads(out.splitlines()[-1])
+    assert got["command"].endswith(os.path.join("paintlight", "__init__.py"))
+    assert not got["command"].startswith(str(other))
+    assert got["workers"] == [got["command"]]
+
+
 def test_only_the_fork_server_exits_at_once():
     """The exit hook is the server's alone: another process importing the module keeps its exit status."""
     code = "import sys, workflow.workerstart; print('printed'); sys.exit(3)"

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import atexit
 import os
+import sys
 
 from workflow.allocator import WORKER_MALLOC
 
@@ -58,6 +59,24 @@ def worker_environment() -> dict[str, str]:
     return {**{k: os.environ.get(k, v) for k, v in env.items()}, PROCTITLE_PARENT: str(os.getpid())}
 
 
+def import_path_environment() -> dict[str, str]:
+    """Variables that give the fork server (and so the workers) this process's ``sys.path``.
+
+    Python 3.11's fork server is handed the parent's ``sys.path`` and ignores it
+    (``multiprocessing.forkserver.main`` takes ``sys_path`` and never uses it): it starts as
+    ``python -c``, with the working directory first. Run from inside another checkout, the workers
+    imported that checkout's ``paintlight`` while the command ran its own (seen: a benchmark's
+    workers ran /work/main's kernel under ``PYTHONPATH=<another tree>``). ``PYTHONSAFEPATH`` keeps
+    the working directory out; ``PYTHONPATH`` lists this process's path in its order (the
+    interpreter's own entries, appended again after it, are dropped as duplicates by ``site``,
+    which still reads the ``.pth`` files of the site-packages folder, editable installs among them).
+    """
+    # '' is the working directory; other entries verbatim: the server starts in this one, and some
+    # are not folders (setuptools' editable installs add a ``__editable__...__path_hook__`` name)
+    entries = [p or os.getcwd() for p in sys.path if isinstance(p, str) and os.pathsep not in p]
+    return {"PYTHONSAFEPATH": "1", "PYTHONPATH": os.pathsep.join(entries)}
+
+
 def start(preload: tuple[str, ...]) -> None:
     """Start multiprocessing's fork server now (idempotent), importing ``preload`` once in it.
 
@@ -78,7 +97,7 @@ def start(preload: tuple[str, ...]) -> None:
     # starts with the variable too. (The only module of the run that changes the environment.)
     import threadpoolctl  # noqa: F401
 
-    extra = {**worker_environment(), _SERVER_FLAG: "1"}
+    extra = {**worker_environment(), **import_path_environment(), _SERVER_FLAG: "1"}
     saved = {k: os.environ.get(k) for k in extra}
     # the server takes this process's environment as it is started: set the workers' variables,
     # start it, put them back (as a nanny sets its pre-spawn variables around a spawn)
