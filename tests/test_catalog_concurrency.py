@@ -74,7 +74,8 @@ def test_concurrent_publishers_and_readers(tmp_path):
 @pytest.mark.slow
 def test_processes_creating_one_catalog_at_once_all_open_it(tmp_path):
     # Switching a new database to WAL is refused at once, without the busy handler, while another
-    # connection does the same: before the retry, about one process in four failed here.
+    # connection does the same: before the retry, 26 of 90 such opens failed in a stress run, and
+    # this test failed 2 of 3 times.
     for round_ in range(5):
         home = tmp_path / f"home{round_}"
         go = tmp_path / f"go{round_}"

@@ -65,9 +65,9 @@ def import_path_environment() -> dict[str, str]:
     Python 3.11's fork server is handed the parent's ``sys.path`` and ignores it
     (``multiprocessing.forkserver.main`` takes ``sys_path`` and never uses it): it starts as
     ``python -c``, with the working directory first. Run from inside another checkout, the workers
-    imported that checkout's ``paintlight`` while the command ran its own (seen: a benchmark's
-    workers ran /work/main's kernel under ``PYTHONPATH=<another tree>``). ``PYTHONSAFEPATH`` keeps
-    the working directory out; ``PYTHONPATH`` lists this process's path in its order (the
+    imported that checkout's ``paintlight`` while the command ran its own installed one (a
+    benchmark comparing two commits this way ran one kernel twice). ``PYTHONSAFEPATH`` keeps the
+    working directory out; ``PYTHONPATH`` lists this process's path in its order (the
     interpreter's own entries, appended again after it, are dropped as duplicates by ``site``,
     which still reads the ``.pth`` files of the site-packages folder, editable installs among them).
     """
