@@ -205,9 +205,32 @@ def kernel_rates(repeats: int = 3, tile=None) -> dict:
     nonlinear kernel. Ratios of the two are measured in the same run. That tile is Lambertian
     (a few LM steps a pixel), so ``paper_capture_px_per_s`` is the same fit on ``tile``
     (:func:`capture_tile` of the end-to-end benchmark's capture, given): a lobe on part of it,
-    noise, 8-bit values, as the end-to-end runs fit.
+    noise, 8-bit values, as the end-to-end runs fit. ``paper_capture_all_threads_px_per_s``:
+    that fit on numba's threads (``kernel_threads`` of them, the machine's cores by default).
+
+    Single-thread means numba's pool too: the paper kernel is a parallel loop, and the records
+    before this one took its "single-thread" rates on numba's two threads (84,600 px/s on the
+    capture tile where one thread gave 44,000, measured in turn).
     """
+    from contextlib import contextmanager
+
     from threadpoolctl import threadpool_limits
+
+    try:
+        import numba
+    except ImportError:  # the numpy engine: BLAS is its only pool
+        numba = None
+    threads = numba.get_num_threads() if numba is not None else 1
+
+    @contextmanager
+    def numba_threads(n: int):
+        if numba is not None:
+            numba.set_num_threads(n)
+        try:
+            yield
+        finally:
+            if numba is not None:
+                numba.set_num_threads(threads)
 
     from paintlight import lightbasis as lb
     from paintlight.models import get_model
@@ -221,7 +244,7 @@ def kernel_rates(repeats: int = 3, tile=None) -> dict:
     lin = (rng.uniform(0.1, 0.8, (65536, 1, 3)) * np.clip(N @ L.T, 0, None)[..., None]).astype(np.float32)
     disp = np.clip(lin, 0, 1) ** (1 / 2.2)
     X = disp.reshape(65536, -1).astype(np.float32)
-    with threadpool_limits(limits=1, user_api="blas"):
+    with threadpool_limits(limits=1, user_api="blas"), numba_threads(1):
         mean, cov = lb.moments(PCAState.empty(X.shape[1]).update(X))
         rep, enc = lb.build("lightpca", mean, cov, L, 3, basis=lb.LightBasis("hsh", order=6), ridge=1e-3,
                             n_planes=16)
@@ -246,12 +269,20 @@ def kernel_rates(repeats: int = 3, tile=None) -> dict:
             # what ``workflow run --model paper`` fits (``workflow.stages.get_model``)
             paper_model = get_model("auto", rig="dome", peak_margin=PEAK_MARGIN)
             paper_model.fit(stack[:64], lights, saturated=saturated[:64])
-            best = np.inf
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                paper_model.fit(stack, lights, saturated=saturated)
-                best = min(best, time.perf_counter() - t0)
-            rates["paper_capture_px_per_s"] = len(stack) / best
+
+            def capture_rate() -> float:
+                best = np.inf
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    paper_model.fit(stack, lights, saturated=saturated)
+                    best = min(best, time.perf_counter() - t0)
+                return len(stack) / best
+
+            rates["paper_capture_px_per_s"] = capture_rate()
+    if tile is not None:
+        with threadpool_limits(limits=1, user_api="blas"):
+            rates["paper_capture_all_threads_px_per_s"] = capture_rate()
+        rates["kernel_threads"] = threads
     return rates
 
 
@@ -271,13 +302,16 @@ def _gram_loop(_=None) -> float:
         return time.perf_counter() - t0
 
 
-def parallel_ceiling(repeats: int = 3) -> float:
-    """How much faster two processes get through two copies of a workload than one process (<= 2).
+def parallel_ceiling(repeats: int = 3) -> tuple[float, float]:
+    """How much faster two processes get through two copies of a workload than one process (<= 2),
+    and the one process's fastest time for it (seconds).
 
     The machine is shared: when other jobs hold a core, a second worker cannot give 2x, and the
     pipeline's worker ratio is only meaningful against this ceiling measured in the same run.
     One process and two are timed in turn ``repeats`` times and the fastest of each kept: a single
     pair of timings gave 2.2-2.8 ("one" slowed by a neighbour's burst), which no machine can.
+    The single-process time is the host's speed in that run, none of this project's code in it:
+    the same code's rates differed 2x between records made in different spells of the host.
     """
     import multiprocessing
 
@@ -289,7 +323,7 @@ def parallel_ceiling(repeats: int = 3) -> float:
             t0 = time.perf_counter()
             pool.map(_gram_loop, [0, 1])
             twos.append(time.perf_counter() - t0)
-    return 2 * min(ones) / min(twos)
+    return 2 * min(ones) / min(twos), min(ones)
 
 
 def _measure(tmp: Path, coll: Path, mp: float, model: str, workers: int, env: dict) -> dict:
@@ -327,7 +361,7 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
     out.mkdir(parents=True, exist_ok=True)
     sizes = QUICK_SIZES_MP if quick else SIZES_MP
     load_before = os.getloadavg()
-    ceiling_before = parallel_ceiling()
+    ceiling_before, reference_before = parallel_ceiling()
     env = {k: v for k, v in os.environ.items() if k != "PAINTLIGHT_HOME"}
     rows = []
     tile = None
@@ -377,11 +411,22 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
 
     # the CPU and the library versions too: records of different stops were made on different
     # hosts (an Intel Xeon, then an AMD EPYC, where the paper model's kernel ran 26 % slower)
-    result = {"rows": rows, "ratios": ratios, "kernel": kernel_rates(tile=tile),
+    kernel = kernel_rates(tile=tile)
+    for mp in sizes:
+        sel = {(r["model"], r["workers"]): r for r in rows if abs(r["megapixels"] - mp) / mp < 0.05}
+        if ("paper", 2) in sel and "paper_capture_px_per_s" in kernel:
+            # the pipeline on 2 workers against one thread of its kernel, both in this run: a
+            # figure of the pipeline that the host's speed in the run cancels from
+            ratios[f"{mp:g}MP_paper_end_to_end_vs_kernel_thread"] = (
+                sel[("paper", 2)]["ingest_and_run_px_per_s"] / kernel["paper_capture_px_per_s"])
+    ceiling_after, reference_after = parallel_ceiling()
+    result = {"rows": rows, "ratios": ratios, "kernel": kernel,
               "machine": {**machine_info(), "load_average_before": load_before,
                           "load_average": os.getloadavg(),
                           "two_process_ceiling_before": ceiling_before,
-                          "two_process_ceiling_after": parallel_ceiling()}}
+                          "two_process_ceiling_after": ceiling_after,
+                          "reference_seconds_before": reference_before,
+                          "reference_seconds_after": reference_after}}
     (out / "throughput.json").write_text(json.dumps(result, indent=2))
     _chart(rows, out / "throughput.png")
     return result
