@@ -310,8 +310,10 @@ def parallel_ceiling(repeats: int = 3) -> tuple[float, float]:
     pipeline's worker ratio is only meaningful against this ceiling measured in the same run.
     One process and two are timed in turn ``repeats`` times and the fastest of each kept: a single
     pair of timings gave 2.2-2.8 ("one" slowed by a neighbour's burst), which no machine can.
-    The single-process time is the host's speed in that run, none of this project's code in it:
-    the same code's rates differed 2x between records made in different spells of the host.
+    The single-process time is a measure of the host's speed in that run with none of this
+    project's code in it (the same code's rates differed 2x between records made in different
+    spells of the host). It measures BLAS arithmetic only: it moved 0.84-0.97 s while the
+    pipeline's rates moved 1.35x, so it does not follow every slowdown.
     """
     import multiprocessing
 
@@ -415,8 +417,9 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
     for mp in sizes:
         sel = {(r["model"], r["workers"]): r for r in rows if abs(r["megapixels"] - mp) / mp < 0.05}
         if ("paper", 2) in sel and "paper_capture_px_per_s" in kernel:
-            # the pipeline on 2 workers against one thread of its kernel, both in this run: a
-            # figure of the pipeline that the host's speed in the run cancels from
+            # the pipeline on 2 workers against one thread of its kernel, both in this run, so
+            # that the host's speed in the run cancels (the kernel's tile is of the first size's
+            # capture: against another size's, the pixels' cost differs too)
             ratios[f"{mp:g}MP_paper_end_to_end_vs_kernel_thread"] = (
                 sel[("paper", 2)]["ingest_and_run_px_per_s"] / kernel["paper_capture_px_per_s"])
     ceiling_after, reference_after = parallel_ceiling()
