@@ -29,7 +29,8 @@ arithmetic, not by a different answer:
   (``_step_mom_2l``, ``_rows_2l``, ``_gram_7``, ...): with the parameter and row counts
   constants their small loops unroll. In one process, tiles of the benchmark capture took
   14-16 us a pixel against 21-23 us with the counts as arguments (one thread, the same answers
-  to rounding); end-to-end runs did not show the difference (README, "What it costs").
+  to rounding); with the residual pass on flat rows and the race's screen, 4 MP end-to-end runs
+  took 40-49 s against 55-61 s (README, "What it costs").
 
 Every function is compiled with ``cache=True`` (once per machine, not once per process).
 """
