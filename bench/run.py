@@ -21,14 +21,14 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--out", default="bench-results", help="output folder")
     parser.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
     parser.add_argument("--only",
-                        choices=["kernel", "pipeline", "integrity", "calibrate", "scale", "throughput",
-                                 "chain"],
+                        choices=["kernel", "search", "pipeline", "integrity", "calibrate", "scale",
+                                 "throughput", "chain"],
                         help="run one benchmark")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    from bench import calibrate, chain, integrity, kernel, pipeline, scale, throughput
+    from bench import calibrate, chain, integrity, kernel, pipeline, scale, search, throughput
 
     summary = {
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
@@ -38,6 +38,9 @@ def main(argv=None) -> int:
     }
     if args.only in (None, "kernel"):
         summary["kernel"] = kernel.run(out, quick=args.quick)
+    if args.only in (None, "search"):
+        # the paper fit's fast (default) and thorough searches: held-out accuracy and rate
+        summary["search"] = search.run(out, quick=args.quick)["summary"]
     if args.only in (None, "pipeline"):
         summary["pipeline"] = pipeline.run(out, quick=args.quick)
     if args.only in (None, "integrity"):

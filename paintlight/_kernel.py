@@ -22,19 +22,19 @@ Fitting, all vectorised over pixels (no Python loop over pixels):
    ``n_shadowed``; if more than half the lights of a pixel would be flagged the flags are dropped
    (the pixel is simply dark, not shadowed).
 3. **Stage 1 (naive, as the paper)**: saturated samples are treated as ordinary data. A coarse
-   search over candidate normals (five points on the segment from ``N0`` to the normal that puts
-   the lobe's peak on the brightest sample: broad lobes pull photometric stereo past the true
-   normal, and the brightest sample sits short of the peak) times a grid of ``n`` (1.5 to 384 in
-   doubling steps plus an interleaved chain 2.25 to 18, so that ``s(2n) = s(n)^2`` costs no exp),
-   with closed-form colours at each node; then vectorised Levenberg-Marquardt on ``theta``. The
-   best node of the other shininess region (``n <= 9`` versus ``n > 9``) is a second start where
-   its cost is within 2x of the first result: a broad lobe traded against the diffuse term is a
-   separate basin that a local method does not leave. The second start is a race: one LM step,
-   then on to convergence only where it is already below the first result (``SECOND_TRIAL``).
-   That step is not even tried where the Gauss-Newton model of it predicts a cost at or above
-   the first result: on a dome tile of the benchmark capture, in one process, that saved 1 us
-   of a pixel's 17 us and changed the answer on 0.03 % of the pixels (their cost summed
-   0.0014 % higher).
+   search over candidate normals (points on the segment from ``N0`` to the normal that puts the
+   lobe's peak on the brightest sample: broad lobes pull photometric stereo past the true normal,
+   and the brightest sample sits short of the peak) times a grid of ``n`` (doubling chains, so
+   that ``s(2n) = s(n)^2`` costs no exp), with closed-form colours at each node; then vectorised
+   Levenberg-Marquardt on ``theta``. How hard is the :class:`Search`: the default ``"fast"`` one
+   takes 3 candidates x 9 nodes (1.5 to 384) and LM to 1e-3; ``"thorough"`` takes 5 x 13 (an
+   interleaved chain 2.25 to 18 where broad lobes and the diffuse term trade off), LM to 1e-4
+   and a second start: the best node of the other shininess region (``n <= 9`` versus
+   ``n > 9``), where its cost is within 2x of the first result (a broad lobe traded against the
+   diffuse term is a separate basin that a local method does not leave). The second start is a
+   race: one LM step, then on to convergence only where it is already below the first result
+   (``SECOND_TRIAL``); that step is not even tried where the Gauss-Newton model of it predicts
+   a cost at or above the first result.
 4. **Stage 2 (censored)**: where a sample is saturated the residual is ``max(0, I - pred)``: a
    prediction at or above the recorded clip value costs nothing. The pixels with saturated
    samples re-scan the ``n`` grid under this loss, then LM continues, and the better of the naive
@@ -44,8 +44,9 @@ Fitting, all vectorised over pixels (no Python loop over pixels):
 
 Guards: ``Cs <= KS_MAX`` (16 x the clip level; an unconstrained lobe whose peak no light reaches
 would otherwise grow without bound), non-finite steps are dropped, every division is guarded.
-``converged`` means the last accepted LM step changed the cost by less than 1e-4 relative (or the
-step vanished, or the damping saturated at a minimum) within the iteration budget.
+``converged`` means the last accepted LM step changed the cost by less than the search's
+``lm_tol`` relative (or the step vanished, or the damping saturated at a minimum) within the
+iteration budget.
 
 The LM step is the Gauss-Newton step of the joint problem with the colours eliminated by a Schur
 complement (per channel 2x2 blocks), i.e. Kaufman's variable-projection step; colours at a bound
@@ -62,14 +63,13 @@ import numpy as np
 
 from paintlight._kernel_params import (
     KS_MAX,
-    LM_TOL,
     MAX_LOGN_STEP,
     MAX_SLOPE_STEP,
     N_SPLIT,
     PRED_TOL,
-    SECOND_START,
     SECOND_TRIAL,
 )
+from paintlight.errors import InputError
 
 TINY = np.float32(1e-30)
 
@@ -89,6 +89,62 @@ def _numba_engine():
 NUMBA = _numba_engine()
 
 
+#: shininess nodes as doubling chains so that s(2n) = s(n)^2 (the numba grid needs no exp or log:
+#: its chain starts are products of square roots, h^1.5 = h sqrt(h), h^2.25 = h^2 sqrt(sqrt(h)))
+DOUBLING_GRID = tuple(1.5 * 2.0**i for i in range(9))  # 1.5 ... 384
+#: the interleaved chain 2.25 ... 18 where broad lobes and the diffuse term trade off
+INTERLEAVED_GRID = tuple(2.25 * 2.0**i for i in range(4))
+
+
+@dataclass(frozen=True)
+class Search:
+    """How hard the paper fit searches each pixel before and during LM (both engines).
+
+    Attributes
+    ----------
+    name : str
+    segment : tuple of float
+        Candidate normals of the coarse search: fractions of the way from the photometric-stereo
+        normal ``N0`` (0) to the lobe-peak normal (1).
+    n_grid : tuple of float
+        Shininess nodes of the coarse search (doubling chains, see :data:`DOUBLING_GRID`).
+    lm_tol : float
+        LM stops when an accepted step changes the cost by less than this fraction (or, naive
+        stage, before trying a step whose predicted change is below ``PRED_TOL`` x it).
+    second_start : float
+        The best node of the other shininess region is a second LM start where its cost is
+        below this multiple of the first result (0: no second start).
+    """
+
+    name: str
+    segment: tuple
+    n_grid: tuple
+    lm_tol: float
+    second_start: float
+
+
+#: ``"fast"`` is the default. ``"thorough"`` is the search before it: 5 x 13 coarse nodes instead
+#: of 3 x 9, a 10x tighter LM tolerance and a second start. On the held-out lights of
+#: ``bench.search`` (the real captures, synthetic ones no paintlight model renders) the fast
+#: search scored 0.00-0.04 dB below it, at 1.2-1.8x its single-thread rate
+#: (``docs/benchmarks/search.json``); on the small model-rendered dome captures of ``make
+#: evaluate``'s stress sweeps it lost up to 0.35 dB (a looser LM tolerance on noiseless data)
+SEARCHES = {
+    "fast": Search("fast", (0.0, 0.5, 1.0), DOUBLING_GRID, 1e-3, 0.0),
+    "thorough": Search("thorough", (0.0, 0.25, 0.5, 0.75, 1.0), DOUBLING_GRID + INTERLEAVED_GRID, 1e-4, 2.0),
+}
+DEFAULT_SEARCH = "fast"
+
+
+def search_preset(search) -> Search:
+    """A :class:`Search`, or the one :data:`SEARCHES` names."""
+    if isinstance(search, Search):
+        return search
+    if search not in SEARCHES:
+        raise InputError(f"unknown search {search!r}; choose one of {', '.join(SEARCHES)}")
+    return SEARCHES[search]
+
+
 @dataclass(frozen=True)
 class FitOptions:
     """Settings of one paper-family fit (both engines); see ``models.paper.PaperModel``."""
@@ -101,10 +157,11 @@ class FitOptions:
     shadow_floor: float
     iters_naive: int
     iters_censored: int
+    search: Search = SEARCHES[DEFAULT_SEARCH]
 
     def n_grid(self):
-        """The nodes of ``N_GRID`` within ``[n_min, n_max]`` (or one clipped node)."""
-        g = tuple(n for n in N_GRID if self.n_min <= n <= self.n_max)
+        """The search's nodes within ``[n_min, n_max]`` (or one clipped node)."""
+        g = tuple(n for n in self.search.n_grid if self.n_min <= n <= self.n_max)
         return g or (float(np.clip(6.0, self.n_min, self.n_max)),)
 
 
@@ -416,13 +473,6 @@ def lm_step(ev: Eval, lam, M: int, m: int, use_lobe: bool):
 # the fit of one block
 # --------------------------------------------------------------------------------------------
 
-#: coarse grid of the shininess, as doubling chains so that s(2n) = s(n)^2: 1.5 ... 384, then an
-#: interleaved chain 2.25 ... 18 where broad lobes and the diffuse term trade off. The chain
-#: starts make the lobe a product of square roots, h^1.5 = h sqrt(h) and h^2.25 = h^2 sqrt(sqrt(h)),
-#: so the numba engine's grid needs no exp or log at all
-N_GRID = tuple(1.5 * 2.0**i for i in range(9)) + tuple(2.25 * 2.0**i for i in range(4))
-#: candidate normals between the photometric-stereo normal N0 (0) and the lobe-peak normal (1)
-SEGMENT = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
 def _solve_small(Mx, b):
@@ -597,13 +647,12 @@ def _eval_rows(ev, rows, alpha, beta):
     return out
 
 
-def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_hi, tol=None, goal=None):
+def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_hi, tol, goal=None):
     """Vectorised LM on theta with variable projection. Returns (theta, Eval, converged).
 
     ``goal`` (P,), optional: a pixel stops, not converged, before trying a step whose
     predicted cost ``cost - pred`` is not below its goal (the second start's race).
     """
-    tol = LM_TOL if tol is None else tol
     P = theta.shape[0]
     m = geo.m
     M = theta.shape[1]
@@ -674,6 +723,7 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool
     blk = Block(Y, SAT, WSH, Lc, Xc)
     logn_lo, logn_hi = np.log(opts.n_min), np.log(opts.n_max)
     n_grid = opts.n_grid()
+    search, tol = opts.search, opts.search.lm_tol
     iters_naive, iters_censored = opts.iters_naive, opts.iters_censored
 
     cands = [N0]
@@ -681,27 +731,28 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool
         Np = peak_normals(blk, geo, opts.lobe)
         # the truth lies between: broad lobes pull photometric stereo past the normal, and the
         # brightest sample sits short of the lobe's peak because of the diffuse cosine
-        cands = [(1.0 - f) * N0 + f * Np for f in SEGMENT]
+        cands = [(1.0 - f) * N0 + f * Np for f in search.segment]
         cands = [c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-12) for c in cands]
     # stage 1: naive (saturated samples as data)
     theta, _, theta_alt, cost_alt = grid_search(blk, geo, cands, use_lobe, n_grid)
     theta = _clip_theta(theta, geo, use_lobe, logn_lo, logn_hi)
-    theta, ev, conv = levenberg_marquardt(theta, blk, geo, use_lobe, False, iters_naive, logn_lo, logn_hi)
-    if use_lobe:
+    theta, ev, conv = levenberg_marquardt(theta, blk, geo, use_lobe, False, iters_naive, logn_lo, logn_hi,
+                                          tol)
+    if use_lobe and search.second_start > 0:
         # second start: the best node of the other shininess region, where it is competitive
-        idx = np.flatnonzero(cost_alt < SECOND_START * ev.cost)
+        idx = np.flatnonzero(cost_alt < search.second_start * ev.cost)
         if idx.size:
             sub = blk.take(idx)
             th2 = _clip_theta(theta_alt[idx], geo, use_lobe, logn_lo, logn_hi)
             # a race: SECOND_TRIAL steps, then to convergence only where it is already ahead; a
             # step the Gauss-Newton model does not expect to get ahead is not tried
             trial = min(SECOND_TRIAL, iters_naive)
-            th2, ev2, cv2 = levenberg_marquardt(th2, sub, geo, use_lobe, False, trial, logn_lo, logn_hi,
+            th2, ev2, cv2 = levenberg_marquardt(th2, sub, geo, use_lobe, False, trial, logn_lo, logn_hi, tol,
                                                 goal=ev.cost[idx] if trial < iters_naive else None)
             go = np.flatnonzero((ev2.cost < ev.cost[idx]) & ~cv2) if trial < iters_naive else []
             if len(go):
                 th3, ev3, cv3 = levenberg_marquardt(th2[go], sub.take(go), geo, use_lobe, False,
-                                                    iters_naive - trial, logn_lo, logn_hi)
+                                                    iters_naive - trial, logn_lo, logn_hi, tol)
                 th2[go], cv2[go] = th3, cv3
                 ev2.alpha[go], ev2.beta[go], ev2.cost[go] = ev3.alpha, ev3.beta, ev3.cost
                 ev2.W[go] = ev3.W
@@ -719,7 +770,8 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool
             th = theta[idx]
             if use_lobe:
                 th = rescan_n(th, sub, geo, True, n_grid)
-            th, evs, cs = levenberg_marquardt(th, sub, geo, use_lobe, True, iters_censored, logn_lo, logn_hi)
+            th, evs, cs = levenberg_marquardt(th, sub, geo, use_lobe, True, iters_censored, logn_lo, logn_hi,
+                                              tol)
             # keep whichever is better under the censored loss (the naive one may already be)
             naive_ev = evaluate_theta(theta[idx], geo, sub, use_lobe, True, deriv=False)
             better = evs.cost <= naive_ev.cost
@@ -810,18 +862,18 @@ def fit_pixels_numba(stack, sat, L, V, geo: Geometry, opts: FitOptions, *, do_lo
         censor=bool(opts.censor),
         n_grid=np.asarray(n_grid, np.float64),
         chain=grid_chain(n_grid),
-        segment=np.asarray(SEGMENT, np.float64),
+        segment=np.asarray(opts.search.segment, np.float64),
         max_slope=geo.max_slope,
         lo=float(np.log(opts.n_min)),
         hi=float(np.log(opts.n_max)),
         iters_naive=int(opts.iters_naive),
         iters_censored=int(opts.iters_censored),
-        tol=LM_TOL,
+        tol=float(opts.search.lm_tol),
         ptol=PRED_TOL,
         mss=MAX_SLOPE_STEP,
         mls=MAX_LOGN_STEP,
         n_split=N_SPLIT,
-        second=SECOND_START,
+        second=float(opts.search.second_start),
         second_trial=int(SECOND_TRIAL),
         fraction=float(opts.shadow_fraction),
         floor=float(opts.shadow_floor),

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from paintlight import _kernel, basis
+from paintlight.errors import InputError
 from paintlight.fit import censored_cost
 from paintlight.geometry import arc_axis
 from paintlight.models import get_model
@@ -88,7 +89,10 @@ def test_the_fused_pass_takes_the_peaks_that_cap_the_lobe():
 
 @needs_numba
 def test_the_second_start_is_a_race_that_keeps_the_full_second_starts_answers(monkeypatch):
-    # a dome capture where the second start matters: without it the lobe cost is 0.8 % higher
+    # a dome capture where the thorough search's second start matters: without it the lobe
+    # cost is 0.8 % higher
+    import dataclasses
+
     from paintlight import synth
 
     cap = synth.make_dome(width=64, height=48, seed=1, metallic=0.0)
@@ -103,16 +107,61 @@ def test_the_second_start_is_a_race_that_keeps_the_full_second_starts_answers(mo
         return out
 
     monkeypatch.setattr(_kernel, "fit_pixels_numba", counted)
+    thorough = _kernel.SEARCHES["thorough"]
+    assert thorough.second_start > 0
     runs = {}
-    for name, trial, second in (("race", 1, 2.0), ("full", 25, 2.0), ("none", 1, 0.0)):
+    for name, trial, search in (
+        ("race", 1, thorough),
+        ("full", 25, thorough),
+        ("none", 1, dataclasses.replace(thorough, second_start=0.0)),
+    ):
         monkeypatch.setattr(_kernel, "SECOND_TRIAL", trial)
-        monkeypatch.setattr(_kernel, "SECOND_START", second)
-        get_model("paper", rig="dome", engine="numba").fit(stack, cap.lights)
+        get_model("paper", rig="dome", engine="numba", search=search).fit(stack, cap.lights)
         runs[name] = (seen["cost"].mean(), seen["iterations"])
     full_cost, full_iterations = runs["full"]
     assert runs["none"][0] > 1.003 * full_cost  # the second start finds better fits here
     assert abs(runs["race"][0] / full_cost - 1) < 1e-3  # the race keeps them (measured 1e-7)
     assert runs["race"][1] < 0.9 * full_iterations  # in fewer LM iterations (measured 0.79x)
+
+
+@needs_numba
+@pytest.mark.parametrize("search", ["fast", "thorough"])
+def test_the_searches_fit_truth_and_the_fast_one_in_fewer_iterations(search, monkeypatch):
+    # both presets recover a known truth (the fitted model rendered: this shows convergence,
+    # not which search predicts unseen lights better; bench.search measures that)
+    truth = random_truth(400, rig="dome", seed=31, ks_range=(0.2, 0.8))
+    L = dome_lights()
+    stack, sat, _ = render_capture(truth, L, noise=0.002, seed=32)
+    seen = {}
+    fit_pixels = _kernel.fit_pixels_numba
+
+    def counted(*args, **kwargs):
+        out = fit_pixels(*args, **kwargs)
+        seen.setdefault("iterations", []).append(int(out[3].sum()))
+        return out
+
+    monkeypatch.setattr(_kernel, "fit_pixels_numba", counted)
+    iterations = {}
+    for s in ("fast", "thorough"):
+        seen.clear()
+        fit = get_model("paper", rig="dome", engine="numba", search=s).fit(stack, L, saturated=sat)
+        iterations[s] = seen["iterations"][0]
+        if s == search:
+            cosang = np.clip(np.sum(fit.params["normal"] * truth["normal"], axis=1), -1, 1)
+            assert np.median(np.degrees(np.arccos(cosang))) < 1.0
+            assert np.median(np.abs(fit.params["kd"] - truth["kd"])) < 0.01
+    # fewer LM iterations too (measured 0.93x here), on top of 27 coarse nodes instead of 65
+    assert iterations["fast"] < 0.97 * iterations["thorough"]
+
+
+def test_an_unknown_search_is_refused_and_the_cli_names_the_kernels_searches():
+    from workflow.choices import SEARCHES
+
+    with pytest.raises(InputError, match="unknown search 'quick'"):
+        get_model("paper", search="quick")
+    # workflow.choices may not import the kernel (numpy, numba): its names are checked here
+    assert SEARCHES == tuple(_kernel.SEARCHES) and SEARCHES[0] == _kernel.DEFAULT_SEARCH
+    assert get_model("diffuse").search is _kernel.SEARCHES["fast"]
 
 
 @needs_numba

@@ -92,6 +92,13 @@ def test_methods_are_run_settings():
         ev.parse_methods("nope")
     with pytest.raises(InputError, match="bad method 'paper\\+x'"):
         ev.parse_methods("paper+x")
+    assert ev.parse_method("paper+thorough").settings == Settings(model="paper", search="thorough")
+    assert ev.parse_method("diffuse+k3+thorough").settings == Settings(
+        model="diffuse", components=3, search="thorough")
+    with pytest.raises(InputError, match="bad method 'paper\\+k3\\+k4'"):
+        ev.parse_methods("paper+k3+k4")
+    with pytest.raises(InputError, match="--search applies to the paper family"):
+        ev.parse_methods("hsh3+thorough")
 
 
 def test_protocol_rows_and_record_numbers(oil_result):

@@ -1,5 +1,7 @@
 """The fitting kernel: optimality against scipy, censoring, shadows, stability, engines agree."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -19,38 +21,43 @@ def _scene(P, rig="arc", seed=0, noise=0.005, **kw):
     return L, truth, stack, sat, clean
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("rig", ["arc", "dome"])
-def test_cost_no_worse_than_scipy_multistart_reference(rig):
+@functools.cache
+def _reference_scene(rig):
+    """The saturated scene of the reference test and the scipy multi-start costs of its pixels
+    (``_kernel_reference``; computed once for both searches)."""
     P = 200 if rig == "arc" else 100
     L, truth, stack, sat, _ = _scene(P, rig=rig, seed=30, ks_range=(0.0, 0.9))
+    geo = _kernel.Geometry(rig, np.array([1.0, 0.0]), get_model("paper").max_tilt)
+    X = lobe_vectors(L, np.float32([0, 0, 1]), "half").astype(np.float64)
+    keep = np.ones(len(L), bool)
+    slopes = (-0.35, 0.0, 0.35) if rig == "arc" else (-0.2, 0.2)
+    ref = np.array([
+        _kernel_reference.fit_pixel(stack[p], sat[p], keep, L.astype(np.float64), X, geo,
+                                    starts=_kernel_reference.default_starts(stack[p], geo, slopes=slopes))[1]
+        for p in range(P)
+    ])
+    return L, stack, sat, ref
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("search", "within"),
+    # the thorough search matches the reference on 99.5 % (arc) and 99 % (dome) of the pixels; the
+    # fast one (the default) on 98.5 % and 99 %: it trades a few pixels' basin (worst 1.20x the
+    # reference's cost here) for 1.2-1.8x the rate, within 0.04 dB held out (bench.search)
+    [("thorough", 0.99), ("fast", 0.98)],
+)
+@pytest.mark.parametrize("rig", ["arc", "dome"])
+def test_cost_no_worse_than_scipy_multistart_reference(rig, search, within):
+    L, stack, sat, ref = _reference_scene(rig)
     assert sat.any(axis=(1, 2)).mean() > 0.1  # censoring is exercised
-    model = get_model("paper")
+    model = get_model("paper", search=search)
     fit = model.fit(stack, L, saturated=sat)
     assert np.all(fit.diagnostics["n_shadowed"] == 0)
     ours = censored_cost(model, fit.params, stack, L, saturated=sat)
-    geo = _kernel.Geometry(rig, np.array([1.0, 0.0]), model.max_tilt)
-    X = lobe_vectors(L, np.float32([0, 0, 1]), "half").astype(np.float64)
-    keep = np.ones(len(L), bool)
-    slopes = (-0.35, 0.0, 0.35)
-    ref = np.array(
-        [
-            _kernel_reference.fit_pixel(
-                stack[p],
-                sat[p],
-                keep,
-                L.astype(np.float64),
-                X,
-                geo,
-                starts=_kernel_reference.default_starts(
-                    stack[p], geo, slopes=slopes if rig == "arc" else (-0.2, 0.2)
-                ),
-            )[1]
-            for p in range(P)
-        ]
-    )
     ratio = ours / np.maximum(ref, 1e-12)
-    assert np.mean(ratio <= 1.01) >= 0.99, np.sort(ratio)[-5:]
+    assert np.mean(ratio <= 1.01) >= within, np.sort(ratio)[-5:]
+    assert ratio.max() < 1.5
 
 
 def test_censoring_fits_the_unsaturated_samples_better():

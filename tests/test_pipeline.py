@@ -389,6 +389,27 @@ def test_rerun_does_nothing_and_new_settings_make_a_new_version(oil, tmp_path):
     assert not (home / "work" / "oil").exists()  # the work area is removed after publishing
 
 
+def test_the_paper_search_is_a_setting_of_the_paper_family_only(dome, tmp_path):
+    home = make_home(tmp_path / "home", dome)
+    fast = run_cli(home, "--model", "paper", "--components", "2")
+    thorough = run_cli(home, "--model", "paper", "--components", "2", "--search", "thorough")
+    assert fast["published"] == 1 and thorough["published"] == 1  # another setting: a new version
+    assert run_cli(home, "--model", "paper", "--components", "2", "--search", "fast")["matches_older"] == 1
+    light = run_cli(home, "--components", "2")
+    with Catalog(home) as cat:
+        assert cat.get("dome", 1).settings["search"] == "fast"
+        assert cat.get("dome", 2).settings["search"] == "thorough"
+        assert "search" not in cat.get("dome", light["captures"][0]["version"]).settings
+        a, b = cat.load_asset("dome", 1), cat.load_asset("dome", 2)
+    # the two searches fit the same pixels to nearly the same normals, not bit for bit
+    cos = np.sum(a.params["normal"] * b.params["normal"], axis=-1)
+    assert np.median(cos) > 0.9999 and not np.array_equal(a.params["normal"], b.params["normal"])
+    res = CliRunner().invoke(workflow_main, ["run", "--home", str(home), "--serial", "--search", "thorough"])
+    assert res.exit_code == 2 and "--search applies to the paper family" in res.output
+    with Catalog(home) as cat:
+        assert len(cat.versions("dome")) == 3  # the refused run changed nothing
+
+
 @pytest.mark.slow
 def test_kill_9_of_workflow_then_rerun_reuses_tiles_and_publishes_once(tmp_path):
     cap = make_oil(96, 84, seed=5)  # 6 x 6 = 36 tiles of 16 (ragged bottom row)

@@ -11,5 +11,8 @@ LIGHT_MODELS = ("auto", "lightpca", "rbf", "ptm", "hsh2", "hsh3")
 PAPER_MODELS = ("paper", "diffuse")
 #: every ``--model`` name of ``workflow run``, in the order the CLI and the evaluation list them
 MODELS = LIGHT_MODELS + PAPER_MODELS
+#: ``--search`` names of the paper family's per-pixel search (``paintlight._kernel.SEARCHES``), the
+#: default first
+SEARCHES = ("fast", "thorough")
 #: ``--max-bytes-per-pixel`` default: the budget ``auto`` chooses within
 DEFAULT_MAX_BYTES = 16.0

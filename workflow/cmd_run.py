@@ -19,7 +19,7 @@ import click
 from catalog.cliutil import home_option, resolve_home
 from paintlight.errors import InputError
 from workflow.allocator import WORKER_MALLOC, tune_allocator
-from workflow.choices import DEFAULT_MAX_BYTES
+from workflow.choices import DEFAULT_MAX_BYTES, SEARCHES
 from workflow.choices import MODELS as MODEL_CHOICES
 
 #: below this many pixels to fit, and without --workers / --scheduler, the run stays in this process
@@ -321,13 +321,16 @@ def set_aside_older_matches(catalog, captures, settings, note):
               help="tile edge in pixels (default: the capture's chunk size)")
 @click.option("--coeff-bits", type=click.Choice(["8", "16"]), default="8", show_default=True,
               help="precision of the residual coefficient planes")
+@click.option("--search", type=click.Choice(SEARCHES), default=SEARCHES[0], show_default=True,
+              help="paper, diffuse: how hard each pixel is searched; thorough is the slower search "
+                   "of earlier versions (README, 'Models')")
 @click.option("--silent", is_flag=True, help="no progress or notes (the summary still prints)")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON on stdout")
 @click.option("--refit", is_flag=True,
               help="fit again a capture whose older version has these settings, as a new latest version")
 @click.pass_context
 def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rms, max_bytes_per_pixel, tile,
-        coeff_bits, silent, as_json, refit):
+        coeff_bits, search, silent, as_json, refit):
     """Fit the ingested captures ID... (default: all) whose inputs or settings changed; publish each.
 
     A capture whose latest version has its capture revision and these settings is up to date and
@@ -348,7 +351,8 @@ def run(ctx, ids, home, workers, scheduler, serial, model, components, target_rm
 
     home = resolve_home(home).resolve()
     settings = Settings(model=model, components=components, target_rms=target_rms, tile=tile,
-                        coeff_bits=int(coeff_bits), max_bytes_per_pixel=float(max_bytes_per_pixel))
+                        coeff_bits=int(coeff_bits), max_bytes_per_pixel=float(max_bytes_per_pixel),
+                        search=search)
     captures = find_captures(home, ids)
     if not captures:
         raise InputError(

@@ -61,7 +61,8 @@ BUDGETS = (9.0, 16.0)
 
 @dataclass(frozen=True)
 class Method:
-    """A named ``workflow run`` configuration: ``default``, a ``--model`` name, or ``<model>+k<M>``."""
+    """A named ``workflow run`` configuration: ``default``, a ``--model`` name, with ``+k<M>`` and
+    (paper family) ``+<search>`` suffixes."""
 
     name: str
     settings: object  # workflow.plan.Settings
@@ -87,23 +88,32 @@ def parse_method(word: str) -> Method:
     """One ``--methods`` item as a :class:`Method`.
 
     ``default`` is exactly ``Settings()`` (the defaults of ``workflow run``); ``<model>`` is
-    ``Settings(model=<model>)``; ``<model>+k<M>`` adds ``components=M`` (``--components M``).
+    ``Settings(model=<model>)``; a suffix ``+k<M>`` adds ``components=M`` (``--components M``)
+    and ``+<search>`` (e.g. ``paper+thorough``) ``search=<search>`` (``--search``).
     """
+    from workflow.choices import SEARCHES
     from workflow.plan import Settings
 
     word = word.strip()
     if word == "default":
         return Method("default", Settings())
-    base, plus, suffix = word.partition("+")
+    base, *suffixes = word.split("+")
     if base not in models():
         raise InputError(
             f"unknown method {word!r}: use default or one of {', '.join(models())}, optionally +k<M>"
         )
-    if not plus:
-        return Method(word, Settings(model=base))
-    if suffix.startswith("k") and suffix[1:].isdigit():
-        return Method(word, Settings(model=base, components=int(suffix[1:])))
-    raise InputError(f"bad method {word!r}: use <model> or <model>+k<M> (e.g. paper+k8)")
+    options = {}
+    for suffix in suffixes:
+        if suffix.startswith("k") and suffix[1:].isdigit() and "components" not in options:
+            options["components"] = int(suffix[1:])
+        elif suffix in SEARCHES and "search" not in options:
+            options["search"] = suffix
+        else:
+            raise InputError(
+                f"bad method {word!r}: use <model>, <model>+k<M> (e.g. paper+k8) or "
+                f"<model>+<search> (e.g. paper+thorough)"
+            )
+    return Method(word, Settings(model=base, **options))
 
 
 def parse_methods(items: Iterable[str] | str | None = None) -> list[Method]:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from paintlight.errors import InputError
-from workflow.choices import DEFAULT_MAX_BYTES, LIGHT_MODELS, MODELS
+from workflow.choices import DEFAULT_MAX_BYTES, LIGHT_MODELS, MODELS, SEARCHES
 from workflow.stages import get_model, read_tile, tile_geometry
 from workflow.tiles import Tile, tile_grid
 from workflow.workarea import WORK_DIR
@@ -56,6 +56,10 @@ class Settings:
         Coefficient plane precision.
     sample_size : int
         Pixels in the uniform sample used for the component choice, quantisation range and metrics.
+    search : str
+        ``--search``: how hard the paper family searches each pixel (:data:`SEARCHES`, default
+        ``"fast"``; ``paintlight.models.paper.PaperModel``). In the settings hash of the paper
+        family only; a light-basis model has no such search and refuses another value.
     tile : int or None
         Tile edge in pixels; ``None`` uses the capture's own chunk size. Not in the settings hash:
         the asset does not depend on it (beyond float rounding in the PCA sums).
@@ -68,6 +72,7 @@ class Settings:
     max_components: int = 16
     coeff_bits: int = 8
     sample_size: int = 20000
+    search: str = SEARCHES[0]
     tile: int | None = None
 
     def __post_init__(self):
@@ -87,6 +92,11 @@ class Settings:
             raise InputError(f"--tile must be a whole number of pixels in 8..8192, got {self.tile!r}")
         if not (isinstance(self.sample_size, int) and self.sample_size >= 1):
             raise InputError(f"sample size must be >= 1, got {self.sample_size!r}")
+        if self.search not in SEARCHES:
+            raise InputError(f"unknown search {self.search!r}; choose one of {', '.join(SEARCHES)}")
+        if self.search != SEARCHES[0] and self.light_family:
+            raise InputError(
+                f"--search applies to the paper family (--model paper or diffuse), not {self.model}")
 
     @property
     def light_family(self) -> bool:
@@ -105,8 +115,9 @@ class Settings:
         return float(DEFAULT_TARGET_RMS)
 
     def record(self) -> dict:
-        """The settings as stored in the catalog record (and hashed)."""
-        return {
+        """The settings as stored in the catalog record (and hashed); ``search`` for the paper
+        family only (a light-basis record, and its hash, are as before the option existed)."""
+        record = {
             "model": self.model,
             "components": self.components,
             "target_rms": self.effective_target(),
@@ -116,6 +127,9 @@ class Settings:
             "sample_size": self.sample_size,
             "pipeline_schema": PIPELINE_SCHEMA,
         }
+        if not self.light_family:
+            record["search"] = self.search
+        return record
 
     def hash(self) -> str:
         from catalog.api import settings_hash
@@ -276,7 +290,7 @@ def _probe_params(capture: CaptureInfo, settings: Settings) -> tuple[dict, dict]
     corner = Tile(0, 0, 0, 0, h, 0, w)
     stack, sat = read_tile(capture, corner)
     L, V = tile_geometry(capture, corner)
-    model = get_model(settings.model, capture, engine="numpy")
+    model = get_model(settings.model, capture, engine="numpy", search=settings.search)
     model.fit(stack, L, V=V, saturated=sat)
     shapes = {k: tuple(int(s) for s in v) for k, v in model.param_shapes(capture.channels).items()}
     dtypes = {k: np.dtype(v).str for k, v in model.param_dtypes().items()}

@@ -230,9 +230,9 @@ def tile_geometry(capture: CaptureInfo, tile: Tile):
     return L, V
 
 
-def get_model(name: str, capture: CaptureInfo, engine: str = "auto"):
-    """The reflectance model for a capture (``paintlight.models.get_model``; ``engine`` for the
-    paper family).
+def get_model(name: str, capture: CaptureInfo, engine: str = "auto", search: str = "fast"):
+    """The reflectance model for a capture (``paintlight.models.get_model``; ``engine`` and
+    ``search``, ``Settings.search``, for the paper family).
 
     The paper family is told the capture's rig (arc or dome, from the nominal light directions):
     left to itself it would decide per tile, from that tile's mean per-pixel directions, and two
@@ -246,9 +246,9 @@ def get_model(name: str, capture: CaptureInfo, engine: str = "auto"):
 
     rig = rig_kind(capture.nominal_dirs())
     if name == "paper":
-        return _get("auto", rig=rig, peak_margin=PEAK_MARGIN, engine=engine)
+        return _get("auto", rig=rig, peak_margin=PEAK_MARGIN, engine=engine, search=search)
     if name == "diffuse":
-        return _get("diffuse", rig=rig, engine=engine)
+        return _get("diffuse", rig=rig, engine=engine, search=search)
     return _get(name)
 
 
@@ -378,7 +378,7 @@ def _paper_tile_inputs(job: TileJob, tile: Tile):
     cap = job.capture
     stack, saturated = read_tile(cap, tile)
     L, V = tile_geometry(cap, tile)
-    return get_model(job.settings.model, cap), stack, saturated, L, V
+    return get_model(job.settings.model, cap, search=job.settings.search), stack, saturated, L, V
 
 
 @resumable
@@ -527,7 +527,7 @@ def heldout_fold_logs(capture: CaptureInfo, settings: Settings, observed: np.nda
 
     tr, te = fold
     Lall, V = _sample_geometry(capture, index)
-    model = get_model(settings.model, capture)
+    model = get_model(settings.model, capture, search=settings.search)
     try:
         fit = model.fit(observed[:, tr], Lall[..., tr, :], V=V, saturated=observed[:, tr] >= 1.0)
     except InputError:

@@ -118,6 +118,12 @@ class PaperModel(Model):
     block : int
         Pixels per vectorised block of the numpy engine (memory / cache trade-off; default
         4096). The numba engine fits every pixel in one fused parallel pass.
+    search : {"fast", "thorough"} or ``_kernel.Search``
+        How hard each pixel is searched (``_kernel.SEARCHES``). ``"fast"`` (default): 3 candidate
+        normals x 9 shininess nodes, LM to 1e-3 relative, no second start; ``"thorough"``: 5 x 13
+        nodes, LM to 1e-4, a second start from the other shininess region. ``bench.search``
+        measures both: the fast one 0.00-0.04 dB below on the held-out lights of the real
+        captures and of synthetic ones no paintlight model renders, at 1.2-1.8x the rate.
     engine : {"auto", "numpy", "numba"}
         ``auto`` uses numba when it is installed (same algorithm and answers to rounding, several
         times faster per core; threads follow ``NUMBA_NUM_THREADS``), else numpy.
@@ -140,6 +146,7 @@ class PaperModel(Model):
         block: int = 4096,
         iters_naive: int = 25,
         iters_censored: int = 25,
+        search="fast",
         engine: str = "auto",
     ):
         if mode not in ("paper", "diffuse", "auto"):
@@ -163,6 +170,7 @@ class PaperModel(Model):
             raise InputError(f"peak_margin must be positive, got {peak_margin}")
         self.peak_margin = None if peak_margin is None else float(peak_margin)
         self.iters_naive, self.iters_censored = int(iters_naive), int(iters_censored)
+        self.search = _kernel.search_preset(search)
 
     # ---------------------------------------------------------------------------------------
     def param_shapes(self, channels: int) -> dict[str, tuple[int, ...]]:
@@ -214,6 +222,7 @@ class PaperModel(Model):
             shadow_floor=self.shadow_floor,
             iters_naive=self.iters_naive,
             iters_censored=self.iters_censored,
+            search=self.search,
         )
         n_lobe, n_diffuse = 2 * C + m + 1, C + m
         do_lobe, do_diffuse = self.mode in ("paper", "auto"), self.mode in ("diffuse", "auto")
