@@ -54,7 +54,8 @@ def _progress(quiet: bool):
     multiple=True,
     metavar="M[,M...]",
     help="Comma list of `default` (exactly the settings of `workflow run`), --model names, "
-    "and <model>+k<M> (--components M). Default: default and every --model name.",
+    "<model>+k<M> (--components M) and <model>+thorough (--search thorough). Default: default and "
+    "every --model name.",
 )
 @click.option(
     "--sample-pixels",
