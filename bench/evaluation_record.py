@@ -391,6 +391,24 @@ def _stress_section(stress: dict) -> list[str]:
     return lines
 
 
+def synthetic_sources(root: Path, size: tuple[int, int]) -> list:
+    """The synthetic set written under ``root``: ``synth.make_collection`` (rendered with the
+    Blinn-Phong lobe paintlight fits) and three reflectances no paintlight model fits (a
+    microfacet lobe, rough diffuse: ``dome-ggx``, ``oil-ggx``, ``watercolour-rough``)."""
+    from paintlight import synth
+    from workflow import evaluate as ev
+
+    root = Path(root)
+    return [ev.write_synthetic(c, root) for c in synth.make_collection(*size)] + [
+        ev.write_synthetic(synth.make_dome(*size, specular="ggx", diffuse_roughness=0.3), root,
+                           capture_id="dome-ggx"),
+        ev.write_synthetic(synth.make_oil(*size, specular="ggx", diffuse_roughness=0.3), root,
+                           capture_id="oil-ggx"),
+        ev.write_synthetic(synth.make_watercolour(*size, diffuse_roughness=0.5), root,
+                           capture_id="watercolour-rough"),
+    ]
+
+
 def real_sources(root: Path) -> list:
     """The real captures, read as ``workflow ingest --drop-below-horizon`` reads them.
 
@@ -451,7 +469,6 @@ def main(argv=None) -> int:
         print(f"evaluation: {out} rewritten from {fig}/results.json")
         return 0
 
-    from paintlight import synth
     from workflow import evaluate as ev
     from workflow import evaluate_report as rep
     from workflow import evaluate_stress as st
@@ -483,16 +500,7 @@ def main(argv=None) -> int:
         if args.no_synthetic:
             skipped.append("the synthetic set (--no-synthetic)")
         else:
-            sources += [ev.write_synthetic(c, Path(tmp)) for c in synth.make_collection(*size)]
-            # reflectances no paintlight model fits: a microfacet lobe, rough diffuse
-            sources += [
-                ev.write_synthetic(synth.make_dome(*size, specular="ggx", diffuse_roughness=0.3), Path(tmp),
-                                   capture_id="dome-ggx"),
-                ev.write_synthetic(synth.make_oil(*size, specular="ggx", diffuse_roughness=0.3), Path(tmp),
-                                   capture_id="oil-ggx"),
-                ev.write_synthetic(synth.make_watercolour(*size, diffuse_roughness=0.5), Path(tmp),
-                                   capture_id="watercolour-rough"),
-            ]
+            sources += synthetic_sources(Path(tmp), size)
         if args.no_real:
             skipped.append("the real captures (--no-real)")
         elif REALRTI.is_dir():

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.evaluation_record import REALRTI, real_sources
+from bench.evaluation_record import REALRTI, real_sources, synthetic_sources
 
 SEARCH_NAMES = ("fast", "thorough")
 #: alternating timing rounds of each search on every tile
@@ -80,38 +80,29 @@ def time_searches(tiles: dict, rounds: int = ROUNDS) -> dict:
     alternating rounds, one numba and one BLAS thread)."""
     from threadpoolctl import threadpool_limits
 
-    try:
-        import numba
-    except ImportError:
-        numba = None
-    threads = numba.get_num_threads() if numba is not None else 1
+    from bench.throughput import numba_threads
+
     out = {}
-    try:
-        if numba is not None:
-            numba.set_num_threads(1)
-        with threadpool_limits(limits=1, user_api="blas"):
-            for name, (stack, sat, lights) in tiles.items():
-                models = _models(lights)
-                for m in models.values():  # compiled (and warm) before timing
-                    m.fit_residual(stack[:64], lights, saturated=sat[:64])
-                us = {s: [] for s in SEARCH_NAMES}
-                for _ in range(rounds):
-                    for s, m in models.items():
-                        t0 = time.perf_counter()
-                        m.fit_residual(stack, lights, saturated=sat)
-                        us[s].append((time.perf_counter() - t0) * 1e6 / len(stack))
-                out[name] = {
-                    "pixels": len(stack),
-                    "lights": int(lights.shape[0]),
-                    "us_per_px_fastest": {s: min(v) for s, v in us.items()},
-                    "us_per_px_median": {s: float(np.median(v)) for s, v in us.items()},
-                    "rounds_us_per_px": us,
-                    "fast_speedup_fastest": min(us["thorough"]) / min(us["fast"]),
-                    "fast_speedup_median": float(np.median(us["thorough"]) / np.median(us["fast"])),
-                }
-    finally:
-        if numba is not None:
-            numba.set_num_threads(threads)
+    with threadpool_limits(limits=1, user_api="blas"), numba_threads(1):
+        for name, (stack, sat, lights) in tiles.items():
+            models = _models(lights)
+            for m in models.values():  # compiled (and warm) before timing
+                m.fit_residual(stack[:64], lights, saturated=sat[:64])
+            us = {s: [] for s in SEARCH_NAMES}
+            for _ in range(rounds):
+                for s, m in models.items():
+                    t0 = time.perf_counter()
+                    m.fit_residual(stack, lights, saturated=sat)
+                    us[s].append((time.perf_counter() - t0) * 1e6 / len(stack))
+            out[name] = {
+                "pixels": len(stack),
+                "lights": int(lights.shape[0]),
+                "us_per_px_fastest": {s: min(v) for s, v in us.items()},
+                "us_per_px_median": {s: float(np.median(v)) for s, v in us.items()},
+                "rounds_us_per_px": us,
+                "fast_speedup_fastest": min(us["thorough"]) / min(us["fast"]),
+                "fast_speedup_median": float(np.median(us["thorough"]) / np.median(us["fast"])),
+            }
     return out
 
 
@@ -183,9 +174,6 @@ def _chart(report: dict, path: Path) -> None:
 
 def run(out: Path, quick: bool = False) -> dict:
     """Measure, write ``out/search.json`` and ``out/search.png``; returns the record."""
-    from paintlight import synth
-    from workflow import evaluate as ev
-
     out.mkdir(parents=True, exist_ok=True)
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     t0 = time.perf_counter()
@@ -193,15 +181,7 @@ def run(out: Path, quick: bool = False) -> dict:
     skipped = []
     with tempfile.TemporaryDirectory(prefix="paintlight-search-") as tmp:
         tmp = Path(tmp)
-        sources = [ev.write_synthetic(c, tmp) for c in synth.make_collection(*size)]
-        sources += [
-            ev.write_synthetic(synth.make_dome(*size, specular="ggx", diffuse_roughness=0.3), tmp,
-                               capture_id="dome-ggx"),
-            ev.write_synthetic(synth.make_oil(*size, specular="ggx", diffuse_roughness=0.3), tmp,
-                               capture_id="oil-ggx"),
-            ev.write_synthetic(synth.make_watercolour(*size, diffuse_roughness=0.5), tmp,
-                               capture_id="watercolour-rough"),
-        ]
+        sources = synthetic_sources(tmp, size)
         from bench.throughput import capture_tile, write_collection
 
         coll = write_collection(tmp / "tile", 0.25 if quick else 1)

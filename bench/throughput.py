@@ -27,6 +27,7 @@ import sys
 import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -197,6 +198,23 @@ def capture_tile(folder: Path, size: int = 256) -> tuple[np.ndarray, np.ndarray,
     return stack, saturated, lights
 
 
+@contextmanager
+def numba_threads(n: int):
+    """numba's pool limited to ``n`` threads inside the block (nothing without numba: the numpy
+    engine's only pool is BLAS)."""
+    try:
+        import numba
+    except ImportError:
+        yield
+        return
+    threads = numba.get_num_threads()
+    numba.set_num_threads(n)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(threads)
+
+
 def kernel_rates(repeats: int = 3, tile=None) -> dict:
     """Single-thread rates (pixels/s) of the per-tile work, in this process, on one 256 x 256 tile.
 
@@ -212,8 +230,6 @@ def kernel_rates(repeats: int = 3, tile=None) -> dict:
     before this one took its "single-thread" rates on numba's two threads (84,600 px/s on the
     capture tile where one thread gave 44,000, measured in turn).
     """
-    from contextlib import contextmanager
-
     from threadpoolctl import threadpool_limits
 
     try:
@@ -221,16 +237,6 @@ def kernel_rates(repeats: int = 3, tile=None) -> dict:
     except ImportError:  # the numpy engine: BLAS is its only pool
         numba = None
     threads = numba.get_num_threads() if numba is not None else 1
-
-    @contextmanager
-    def numba_threads(n: int):
-        if numba is not None:
-            numba.set_num_threads(n)
-        try:
-            yield
-        finally:
-            if numba is not None:
-                numba.set_num_threads(threads)
 
     from paintlight import lightbasis as lb
     from paintlight.models import get_model
