@@ -15,8 +15,9 @@ Rate: both searches fit the same tiles in turn (``Model.fit_residual``, what a w
 tile, the model ``workflow run --model paper`` builds), on one numba thread and one BLAS thread,
 ``ROUNDS`` rounds alternating the two. The shared machine only ever slows a round down, so the
 fastest round of each is the rate, and its ratio is taken within the run; the median round is
-recorded too. Tiles: the end-to-end benchmark's capture (``bench.throughput.capture_tile``) and
-the centre of each real capture.
+recorded too. Tiles: the end-to-end benchmark's capture (``bench.throughput.capture_tile``), the
+matte ``watercolour-rough`` and the centre of each real capture. The fast search is also timed
+without its lobe goal (``NO_GOAL``): what the stop saves where a scene needs no lobe.
 
 Usage: ``python -m bench.search -o DIR [--quick]`` (writes ``DIR/search.json`` and ``search.png``).
 """
@@ -34,6 +35,9 @@ import numpy as np
 from bench.evaluation_record import REALRTI, real_sources, synthetic_sources
 
 SEARCH_NAMES = ("fast", "thorough")
+#: timed besides the two searches: the fast one without its lobe goal (``Search.lobe_goal``),
+#: which shows what that stop alone saves
+NO_GOAL = "fast, no lobe goal"
 #: alternating timing rounds of each search on every tile
 ROUNDS = 5
 #: synthetic captures whose truth paintlight's model does not render (they can rank the searches)
@@ -66,18 +70,25 @@ def real_tile(folder: Path, size: int = 256):
 
 
 def _models(lights):
-    """The ``workflow run --model paper`` model of each search, for a tile lit by ``lights``."""
+    """The ``workflow run --model paper`` model of each search (and of ``NO_GOAL``), for a tile
+    lit by ``lights``."""
+    from dataclasses import replace
+
+    from paintlight import _kernel
     from paintlight.geometry import rig_kind
     from paintlight.models import get_model
     from workflow.stages import PEAK_MARGIN
 
     rig = rig_kind(lights)
-    return {s: get_model("auto", rig=rig, peak_margin=PEAK_MARGIN, search=s) for s in SEARCH_NAMES}
+    searches = {s: s for s in SEARCH_NAMES}
+    searches[NO_GOAL] = replace(_kernel.SEARCHES["fast"], name=NO_GOAL, lobe_goal=False)
+    return {k: get_model("auto", rig=rig, peak_margin=PEAK_MARGIN, search=s) for k, s in searches.items()}
 
 
 def time_searches(tiles: dict, rounds: int = ROUNDS) -> dict:
-    """Microseconds a pixel of each search on each tile (fastest and median of ``rounds``
-    alternating rounds, one numba and one BLAS thread)."""
+    """Microseconds a pixel of each search (and of ``NO_GOAL``) on each tile (fastest and median
+    of ``rounds`` alternating rounds, one numba and one BLAS thread), and the share of pixels
+    whose lobe the fast search keeps."""
     from threadpoolctl import threadpool_limits
 
     from bench.throughput import numba_threads
@@ -88,12 +99,14 @@ def time_searches(tiles: dict, rounds: int = ROUNDS) -> dict:
             models = _models(lights)
             for m in models.values():  # compiled (and warm) before timing
                 m.fit_residual(stack[:64], lights, saturated=sat[:64])
-            us = {s: [] for s in SEARCH_NAMES}
+            us = {s: [] for s in models}
             for _ in range(rounds):
                 for s, m in models.items():
                     t0 = time.perf_counter()
-                    m.fit_residual(stack, lights, saturated=sat)
+                    fit = m.fit_residual(stack, lights, saturated=sat)
                     us[s].append((time.perf_counter() - t0) * 1e6 / len(stack))
+                    if s == "fast":
+                        lobe_frac = float(np.mean(fit.params["lobe"] > 0))
             out[name] = {
                 "pixels": len(stack),
                 "lights": int(lights.shape[0]),
@@ -102,6 +115,8 @@ def time_searches(tiles: dict, rounds: int = ROUNDS) -> dict:
                 "rounds_us_per_px": us,
                 "fast_speedup_fastest": min(us["thorough"]) / min(us["fast"]),
                 "fast_speedup_median": float(np.median(us["thorough"]) / np.median(us["fast"])),
+                "lobe_goal_speedup_fastest": min(us[NO_GOAL]) / min(us["fast"]),
+                "lobe_frac_fast": lobe_frac,
             }
     return out
 
@@ -130,12 +145,14 @@ def summarise(report: dict) -> dict:
              if all(k in v and v[k]["error"] is None for k in ("fast", "thorough"))}
     ranked = {c: d for c, d in diffs.items() if not by[c]["fast"]["model_rendered"]}
     speed = {t: v["fast_speedup_fastest"] for t, v in report["timing"].items()}
+    goal = {t: v["lobe_goal_speedup_fastest"] for t, v in report["timing"].items()}
     return {
         "psnr_fast_minus_thorough_db": diffs,
         "worst_db_on_data_no_model_rendered": min(ranked.values()) if ranked else None,
         "best_db_on_data_no_model_rendered": max(ranked.values()) if ranked else None,
         "fast_speedup_fastest_round": speed,
         "fast_speedup_range": [min(speed.values()), max(speed.values())] if speed else None,
+        "lobe_goal_speedup_fastest_round": goal,
     }
 
 
@@ -156,11 +173,14 @@ def _chart(report: dict, path: Path) -> None:
     a.tick_params(axis="x", labelsize=7)
     tiles = list(report["timing"])
     x = np.arange(len(tiles))
-    for i, s in enumerate(SEARCH_NAMES):
+    timed = [s for s in (*SEARCH_NAMES, NO_GOAL) if s in report["timing"][tiles[0]]["us_per_px_fastest"]]
+    w = 0.8 / len(timed)
+    for i, s in enumerate(timed):
         fastest = [report["timing"][t]["us_per_px_fastest"][s] for t in tiles]
         median = [report["timing"][t]["us_per_px_median"][s] for t in tiles]
-        b.bar(x + (i - 0.5) * 0.38, fastest, 0.38, label=f"{s} (fastest round; tick: median)")
-        b.plot(x + (i - 0.5) * 0.38, median, "k_", ms=12)
+        xs = x + (i - (len(timed) - 1) / 2) * w
+        b.bar(xs, fastest, w, label=f"{s} (fastest round; tick: median)")
+        b.plot(xs, median, "k_", ms=8)
     for xi, t in zip(x, tiles, strict=True):
         b.annotate(f"{report['timing'][t]['fast_speedup_fastest']:.2f}x", (xi, 0), xytext=(0, 3),
                    textcoords="offset points", ha="center", fontsize=7, color="w")
@@ -187,6 +207,10 @@ def run(out: Path, quick: bool = False) -> dict:
         coll = write_collection(tmp / "tile", 0.25 if quick else 1)
         (folder,) = [p for p in coll.iterdir() if p.is_dir()]
         tiles = {"benchmark capture": capture_tile(folder, 96 if quick else 256)}
+        # a matte scene, where the lobe goal stops LM on almost every pixel (its light positions
+        # as directions from the painting's centre: a timing tile)
+        (matte,) = [src for src in sources if Path(src.folder).name == "watercolour-rough"]
+        tiles["watercolour-rough"] = real_tile(Path(matte.folder), 96 if quick else 256)
         if REALRTI.is_dir():
             real = real_sources(REALRTI)
             sources += real

@@ -70,6 +70,7 @@ from paintlight._kernel_params import (
     SECOND_TRIAL,
 )
 from paintlight.errors import InputError
+from paintlight.select import keep_threshold
 
 TINY = np.float32(1e-30)
 
@@ -114,6 +115,12 @@ class Search:
     second_start : float
         The best node of the other shininess region is a second LM start where its cost is
         below this multiple of the first result (0: no second start).
+    lobe_goal : bool
+        Where the fit chooses per pixel (``auto``: both fits, the diffuse one first) and the
+        naive stage is final (no censored stage), the lobe's LM stops, not converged, before a
+        step whose Gauss-Newton predicted cost is not below the BIC's keep threshold
+        (:func:`paintlight.select.keep_threshold` of the diffuse cost): the lobe would be
+        dropped anyway, and LM's further steps only refine it.
     """
 
     name: str
@@ -121,6 +128,7 @@ class Search:
     n_grid: tuple
     lm_tol: float
     second_start: float
+    lobe_goal: bool = False
 
 
 #: ``"fast"`` is the default. ``"thorough"`` is the search before it: 5 x 13 coarse nodes instead
@@ -130,7 +138,7 @@ class Search:
 #: (``docs/benchmarks/search.json``); on the small model-rendered dome captures of ``make
 #: evaluate``'s stress sweeps it lost up to 0.35 dB (a looser LM tolerance on noiseless data)
 SEARCHES = {
-    "fast": Search("fast", (0.0, 0.5, 1.0), DOUBLING_GRID, 1e-3, 0.0),
+    "fast": Search("fast", (0.0, 0.5, 1.0), DOUBLING_GRID, 1e-3, 0.0, lobe_goal=True),
     "thorough": Search("thorough", (0.0, 0.25, 0.5, 0.75, 1.0), DOUBLING_GRID + INTERLEAVED_GRID, 1e-4, 2.0),
 }
 DEFAULT_SEARCH = "fast"
@@ -705,8 +713,13 @@ def levenberg_marquardt(theta, blk, geo, use_lobe, censor, iters, logn_lo, logn_
     return theta, ev, conv
 
 
-def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool, n_params: int):
+def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool, n_params: int,
+              keep=None):
     """Fit one block. Y (P, C, K) float32; SAT (P, C, K) bool or None; Lc/Xc 3-tuples (P|1, K).
+
+    ``keep`` (lobe fit of ``auto``): ``(rss_diffuse (P,), k_diffuse, noise_floor)``, the block's
+    diffuse fit and the BIC that chooses between them; with ``opts.search.lobe_goal`` the lobe's
+    naive LM aims at :func:`paintlight.select.keep_threshold` where no censored stage follows.
 
     Returns a dict with ``theta`` (P, M) float64, ``alpha``, ``beta`` (P, C) float64, ``cost``,
     ``converged``, ``shadow`` (P, K) bool, ``active`` (P,) number of uncensored samples.
@@ -733,11 +746,17 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool
         # brightest sample sits short of the lobe's peak because of the diffuse cosine
         cands = [(1.0 - f) * N0 + f * Np for f in search.segment]
         cands = [c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-12) for c in cands]
+    goal = None
+    if use_lobe and keep is not None and search.lobe_goal:
+        rss_diffuse, k_diffuse, noise_floor = keep
+        goal = keep_threshold(rss_diffuse, C * (K - sh.sum(axis=1)), k_diffuse, n_params, noise_floor)
+        if opts.censor and sat_any is not None:
+            goal[sat_any.any(axis=1)] = np.inf  # the censored stage's cost decides there
     # stage 1: naive (saturated samples as data)
     theta, _, theta_alt, cost_alt = grid_search(blk, geo, cands, use_lobe, n_grid)
     theta = _clip_theta(theta, geo, use_lobe, logn_lo, logn_hi)
     theta, ev, conv = levenberg_marquardt(theta, blk, geo, use_lobe, False, iters_naive, logn_lo, logn_hi,
-                                          tol)
+                                          tol, goal=goal)
     if use_lobe and search.second_start > 0:
         # second start: the best node of the other shininess region, where it is competitive
         idx = np.flatnonzero(cost_alt < search.second_start * ev.cost)
@@ -747,12 +766,17 @@ def fit_block(Y, SAT, Lc, Xc, geo: Geometry, opts: FitOptions, *, use_lobe: bool
             # a race: SECOND_TRIAL steps, then to convergence only where it is already ahead; a
             # step the Gauss-Newton model does not expect to get ahead is not tried
             trial = min(SECOND_TRIAL, iters_naive)
+            goal2 = None if goal is None else goal[idx]
+            race = goal2
+            if trial < iters_naive:
+                race = ev.cost[idx] if goal2 is None else np.minimum(ev.cost[idx], goal2)
             th2, ev2, cv2 = levenberg_marquardt(th2, sub, geo, use_lobe, False, trial, logn_lo, logn_hi, tol,
-                                                goal=ev.cost[idx] if trial < iters_naive else None)
+                                                goal=race)
             go = np.flatnonzero((ev2.cost < ev.cost[idx]) & ~cv2) if trial < iters_naive else []
             if len(go):
                 th3, ev3, cv3 = levenberg_marquardt(th2[go], sub.take(go), geo, use_lobe, False,
-                                                    iters_naive - trial, logn_lo, logn_hi, tol)
+                                                    iters_naive - trial, logn_lo, logn_hi, tol,
+                                                    goal=None if goal2 is None else goal2[go])
                 th2[go], cv2[go] = th3, cv3
                 ev2.alpha[go], ev2.beta[go], ev2.cost[go] = ev3.alpha, ev3.beta, ev3.cost
                 ev2.W[go] = ev3.W
@@ -836,15 +860,17 @@ def _numba_data(stack, sat, L, V):
     )
 
 
-def fit_pixels_numba(stack, sat, L, V, geo: Geometry, opts: FitOptions, *, do_lobe, do_diffuse, n_params):
+def fit_pixels_numba(stack, sat, L, V, geo: Geometry, opts: FitOptions, *, do_lobe, do_diffuse, n_params,
+                     noise_floor=None):
     """``fit_block`` for every pixel at once with the fused numba kernel (the same algorithm).
 
     ``stack`` (P, K, C) float32, ``sat`` (P, K, C) bool, ``L`` (K, 3) or (P, K, 3), ``V`` (3,) or
     (P, 3), all in the model's layout: nothing is transposed or copied per block. ``n_params``
-    is the (lobe, diffuse) parameter count. Returns ``(lobe_result, diffuse_result,
-    n_saturated, lm_iterations, peak)`` (``peak``: ``stack.max(axis=1)``); each result is a
-    dict like ``fit_block``'s (``n_shadow`` counts instead of the per-sample ``shadow`` flags),
-    or None.
+    is the (lobe, diffuse) parameter count. ``noise_floor``: that of the BIC which chooses
+    between the two fits (``auto``; ``fit_block``'s ``keep``, for ``opts.search.lobe_goal``).
+    Returns ``(lobe_result, diffuse_result, n_saturated, lm_iterations, peak)`` (``peak``:
+    ``stack.max(axis=1)``); each result is a dict like ``fit_block``'s (``n_shadow`` counts
+    instead of the per-sample ``shadow`` flags), or None.
     """
     nb = NUMBA
     P, K, C = stack.shape
@@ -881,6 +907,11 @@ def fit_pixels_numba(stack, sat, L, V, geo: Geometry, opts: FitOptions, *, do_lo
         max_flag_d=max_flags(K, n_params[1]),
         rank_lo=rank_lo,
         rank_hi=rank_hi,
+        # the lobe's LM aims at the BIC's keep threshold (``Search.lobe_goal``); -1: it does not
+        keep_floor2=float(noise_floor) ** 2
+        if noise_floor is not None and opts.search.lobe_goal and do_lobe and do_diffuse
+        else -1.0,
+        keep_dk=float(n_params[0] - n_params[1]),
     )
     cfg = tuple(settings[name] for name in nb.CONFIG_FIELDS)
     out = nb.fit_fused(data.stack, data.sat, data.L, data.V, cfg, nb.chunk_order(P))

@@ -56,6 +56,7 @@ CONFIG_FIELDS = (
     "half", "m", "ux", "uy", "do_lobe", "do_diffuse", "censor", "n_grid", "chain", "segment",
     "max_slope", "lo", "hi", "iters_naive", "iters_censored", "tol", "ptol", "mss", "mls", "n_split",
     "second", "fraction", "floor", "max_flag_l", "max_flag_d", "rank_lo", "rank_hi", "second_trial",
+    "keep_floor2", "keep_dk",
 )
 
 # fast-math without the no-NaN / no-inf assumptions (the finiteness guards must stay)
@@ -1236,11 +1237,12 @@ def _lobe_candidates(K, N0, segment, pix, cands):
 
 
 @njit(inline="always", **_PIXEL)
-def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
+def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid, goal):
     """Stage 1 of one fit: coarse search, LM, and the second start from the best node of the
     other shininess region where that node is competitive (a race: ``second_trial`` steps, then
-    on only where it is ahead). ``th``, ``a``, ``b`` out (the start vectors of ``fit``); returns
-    (cost, converged)."""
+    on only where it is ahead). ``goal``: LM stops before a step not predicted to reach it
+    (``lobe_goal``; ``inf``: never). ``th``, ``a``, ``b`` out (the start vectors of ``fit``);
+    returns (cost, converged)."""
     m, max_slope, lo, hi = cfg[1], cfg[10], cfg[11], cfg[12]
     iters, second, trial = cfg[13], cfg[20], min(cfg[27], cfg[13])
     th, thb, th2, t0, t1, a, b = fit[8:15]
@@ -1252,16 +1254,16 @@ def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
     for j in range(M):
         thv[j] = thb[j]
     _clip(thv, m, use_lobe, max_slope, lo, hi)
-    cst, cv = _lm_mom(thv, a, b, use_lobe, False, iters, 0, Syy, pix, buf, geo, np.inf)
+    cst, cv = _lm_mom(thv, a, b, use_lobe, False, iters, 0, Syy, pix, buf, geo, goal)
     if use_lobe and alt < second * cst:
         _clip(th2v, m, use_lobe, max_slope, lo, hi)
         # a race: ``trial`` steps, then to convergence only where it is already ahead; a
         # step the model does not expect to get ahead is not tried (a race only: with
         # ``trial`` at the iteration limit the second start runs to convergence)
-        goal = cst if trial < iters else np.inf
-        c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, trial, 0, Syy, pix, buf, geo, goal)
+        race = min(cst, goal) if trial < iters else goal
+        c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, trial, 0, Syy, pix, buf, geo, race)
         if trial < iters and c2 < cst and not cv2:
-            c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, iters - trial, 0, Syy, pix, buf, geo, np.inf)
+            c2, cv2 = _lm_mom(th2v, a2, b2, use_lobe, False, iters - trial, 0, Syy, pix, buf, geo, goal)
         if c2 < cst:
             cst, cv = c2, cv2
             for j in range(M):
@@ -1270,6 +1272,13 @@ def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid):
                 a[c] = a2[c]
                 b[c] = b2[c]
     return cst, cv
+
+
+@njit(inline="always", **_PIXEL)
+def _keep_threshold(rss_diffuse, n, floor2, dk):
+    """``select.keep_threshold`` of one pixel: the lobe cost below which the BIC keeps it."""
+    nf = n * floor2
+    return (max(rss_diffuse, 0.0) + nf) * np.exp(-dk * np.log(n) / n) - nf
 
 
 @njit(inline="always", **_PIXEL)
@@ -1354,6 +1363,8 @@ def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lg
     half, m, ux, uy, do_lobe, do_diffuse, censor, n_grid, chain, segment, max_slope, lo, hi = cfg[:13]
     tol, ptol, mss, mls, n_split = cfg[15:20]
     fraction, floor, max_flag_l, max_flag_d, rank_lo, rank_hi = cfg[21:27]
+    keep_floor2, keep_dk = cfg[28], cfg[29]
+    cost_d = outs[8]
     nsat, n_iter, peak = outs[13], outs[14], outs[15]
     P, K, C, Ml, per_L, per_V, nseg, Kp = dims
     y, Lx, Ly, Lz, drop, cnt = pix[0], pix[3], pix[4], pix[5], buf[0], buf[21]
@@ -1377,18 +1388,23 @@ def _fused_pixels(p0, p1, stack, satm, Lall, Vall, cfg, outs, dims, pix, buf, lg
             y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floor, g, gs, use, sh, N0
         )
         cnt[0] = 0
-        for use_lobe in (True, False):
+        # the diffuse fit first: with ``keep_floor2 >= 0`` (``lobe_goal``) the lobe's LM aims at
+        # the cost the BIC would keep it at, which the diffuse cost sets
+        for use_lobe in (False, True):
             if not (do_lobe if use_lobe else do_diffuse):
                 continue
             nfl, Syy = _shadow_weights(K, sh, n_flag <= (max_flag_l if use_lobe else max_flag_d), pix)
+            goal = np.inf
             if use_lobe:
                 ncand = _lobe_candidates(K, N0, segment, pix, cands)
+                if keep_floor2 >= 0.0 and do_diffuse and not (censor and ns > 0):
+                    goal = _keep_threshold(cost_d[p], float(max(C * (K - nfl), 1)), keep_floor2, keep_dk)
             else:
                 cands[0, 0] = N0[0]
                 cands[0, 1] = N0[1]
                 cands[0, 2] = N0[2]
                 ncand = 1
-            cst, cv = _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid)
+            cst, cv = _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid, goal)
             act = C * (K - nfl)
             if censor and ns > 0:
                 cst, cv = _censored_stage(use_lobe, nss, Syy, cst, cv, cfg, fit, pix, buf, geo, grid)

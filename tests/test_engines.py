@@ -1,6 +1,7 @@
 """The numba and numpy engines agree: every mode, lobe and light / view geometry, and the linear
 models; and the kernel tests pass on the numpy engine alone (``PAINTLIGHT_NUMBA=0``)."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -152,6 +153,63 @@ def test_the_searches_fit_truth_and_the_fast_one_in_fewer_iterations(search, mon
             assert np.median(np.abs(fit.params["kd"] - truth["kd"])) < 0.01
     # fewer LM iterations too (measured 0.93x here), on top of 27 coarse nodes instead of 65
     assert iterations["fast"] < 0.97 * iterations["thorough"]
+
+
+@pytest.mark.parametrize("engine", ["numpy", "numba"])
+def test_the_lobe_goal_drops_only_lobes_the_bic_would_drop_and_saves_iterations(engine, monkeypatch):
+    if engine == "numba" and _kernel.NUMBA is None:
+        pytest.skip("numba is not installed")
+    # a matte half and a glossy half: where no lobe pays, the lobe's LM stops early
+    truth = random_truth(400, rig="dome", seed=41, ks_range=(0.2, 0.8), n_range=(15.0, 150.0))
+    truth["ks"][:200] = 0.0
+    L = dome_lights()
+    stack, sat, _ = render_capture(truth, L, noise=0.004, seed=42)
+    fast = _kernel.SEARCHES["fast"]
+    assert fast.lobe_goal and not _kernel.SEARCHES["thorough"].lobe_goal
+    seen = []
+    fit_pixels = _kernel.fit_pixels_numba
+
+    def counted(*args, **kwargs):
+        out = fit_pixels(*args, **kwargs)
+        seen.append(out[3].copy())
+        return out
+
+    monkeypatch.setattr(_kernel, "fit_pixels_numba", counted)
+    fits = {}
+    for goal in (True, False):
+        search = dataclasses.replace(fast, lobe_goal=goal)
+        model = get_model("auto", rig="dome", engine=engine, search=search)
+        fits[goal] = model.fit(stack, L, saturated=sat).params
+    kept = {g: p["lobe"] > 0 for g, p in fits.items()}
+    assert kept[False][200:].mean() > 0.9 and kept[False][:200].mean() < 0.1
+    # it never keeps a lobe the full LM drops, and drops at most a marginal few it keeps
+    assert not (kept[True] & ~kept[False]).any()
+    assert (kept[False] & ~kept[True]).mean() <= 0.01
+    # elsewhere the answer is the full LM's, exactly: a kept lobe was never stopped, and the
+    # diffuse fit does not aim at anything
+    same = kept[True] == kept[False]
+    for name in ("kd", "ks", "normal", "shininess"):
+        np.testing.assert_array_equal(fits[True][name][same], fits[False][name][same])
+    if engine == "numba":
+        # LM iterations a pixel (both fits) on the matte half: measured 2.9 against 4.6; on the
+        # glossy half the same (6.0)
+        goal_iterations, plain_iterations = (n[:200].mean() for n in seen)
+        assert goal_iterations < 0.75 * plain_iterations
+        np.testing.assert_array_equal(seen[0][200:][kept[True][200:]], seen[1][200:][kept[True][200:]])
+
+
+def test_keep_threshold_is_where_the_bic_changes_its_choice():
+    from paintlight.select import choose_lobe, keep_threshold
+
+    rng = np.random.default_rng(5)
+    rss_d = rng.uniform(0.0, 0.05, 200)
+    n = rng.integers(20, 200, 200)
+    t = keep_threshold(rss_d, n, 5, 9)
+    assert (t < rss_d).all() and (t < 0).any()  # a lobe must buy its parameters; some never can
+    ok = t > 0
+    eps = 1e-9 * np.maximum(np.abs(t), 1e-6)
+    assert choose_lobe(rss_d[ok], t[ok] - eps[ok], n[ok], 5, 9).all()
+    assert not choose_lobe(rss_d, np.maximum(t, 0) + eps, n, 5, 9).any()
 
 
 def test_an_unknown_search_is_refused_and_the_cli_names_the_kernels_searches():

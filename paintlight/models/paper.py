@@ -120,10 +120,13 @@ class PaperModel(Model):
         4096). The numba engine fits every pixel in one fused parallel pass.
     search : {"fast", "thorough"} or ``_kernel.Search``
         How hard each pixel is searched (``_kernel.SEARCHES``). ``"fast"`` (default): 3 candidate
-        normals x 9 shininess nodes, LM to 1e-3 relative, no second start; ``"thorough"``: 5 x 13
-        nodes, LM to 1e-4, a second start from the other shininess region. ``bench.search``
-        measures both: the fast one 0.00-0.04 dB below on the held-out lights of the real
-        captures and of synthetic ones no paintlight model renders, at 1.2-1.8x the rate.
+        normals x 9 shininess nodes, LM to 1e-3 relative, no second start, and in ``auto`` the
+        lobe's LM stops where it cannot reach the cost the BIC would keep it at
+        (``Search.lobe_goal``: a matte scene fits about twice as fast, a glossy one as before);
+        ``"thorough"``: 5 x 13 nodes, LM to 1e-4, a second start from the other shininess region,
+        every lobe to convergence. ``bench.search`` measures both: the fast one 0.00-0.04 dB below
+        on the held-out lights of the real captures and of synthetic ones no paintlight model
+        renders, at 1.2-1.8x the rate.
     engine : {"auto", "numpy", "numba"}
         ``auto`` uses numba when it is installed (same algorithm and answers to rounding, several
         times faster per core; threads follow ``NUMBA_NUM_THREADS``), else numpy.
@@ -235,7 +238,7 @@ class PaperModel(Model):
                 # one fused parallel pass over every pixel: no per-block copies
                 rl, rd, nsat, _, peak = _kernel.fit_pixels_numba(
                     stack, sat, L, V, geo, opts, do_lobe=do_lobe, do_diffuse=do_diffuse,
-                    n_params=(n_lobe, n_diffuse),
+                    n_params=(n_lobe, n_diffuse), noise_floor=self.noise_floor,
                 )
                 counted["n_sat"] = nsat
                 counted["peak"] = peak
@@ -248,10 +251,11 @@ class PaperModel(Model):
                 S = np.ascontiguousarray(sat[sl].transpose(0, 2, 1)) if sat[sl].any() else None
                 Lc, Xc = _components(L, sl, K), _components(X, sl, K)
                 rl = rd = None
-                if do_lobe:
-                    rl = _kernel.fit_block(Y, S, Lc, Xc, geo, opts, use_lobe=True, n_params=n_lobe)
                 if do_diffuse:
                     rd = _kernel.fit_block(Y, S, Lc, Xc, geo, opts, use_lobe=False, n_params=n_diffuse)
+                if do_lobe:
+                    keep = None if rd is None else (rd["cost"], n_diffuse, self.noise_floor)
+                    rl = _kernel.fit_block(Y, S, Lc, Xc, geo, opts, use_lobe=True, n_params=n_lobe, keep=keep)
                 yield sl, rl, rd
 
         for sl, rl, rd in blocks():
