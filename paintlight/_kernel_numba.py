@@ -781,6 +781,18 @@ def _lobe_moments(n_ng, n_grid, chain, h, s, wd, wsh, wy, mom):
             gi += 1
 
 
+@njit(inline="always", **_PIXEL)
+def _theta_of_normal(Nx, Ny, Nz, m, ux, uy, max_slope, th):
+    """The orientation parameters ``th[:m]`` of a normal (its slopes, clipped)."""
+    sa = min(max(Nx / Nz, -max_slope), max_slope) if Nz > 1e-6 else 0.0
+    sb = min(max(Ny / Nz, -max_slope), max_slope) if Nz > 1e-6 else 0.0
+    if m == 1:
+        th[0] = min(max(sa * ux + sb * uy, -max_slope), max_slope)
+    else:
+        th[0] = sa
+        th[1] = sb
+
+
 @njit(**_PIXEL)
 def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid):
     """The coarse search of ``_grid`` without transcendental functions where the n grid allows.
@@ -798,14 +810,7 @@ def _grid_fast(cands, ncand, use_lobe, Syy, th, t0, t1, thb, tha, pix, geo, grid
     bc1 = 1e300
     n_ng = n_grid.shape[0] if use_lobe else 1
     for ci in range(ncand):
-        Nx0, Ny0, Nz0 = cands[ci, 0], cands[ci, 1], cands[ci, 2]
-        sa = min(max(Nx0 / Nz0, -max_slope), max_slope) if Nz0 > 1e-6 else 0.0
-        sb = min(max(Ny0 / Nz0, -max_slope), max_slope) if Nz0 > 1e-6 else 0.0
-        if m == 1:
-            th[0] = min(max(sa * ux + sb * uy, -max_slope), max_slope)
-        else:
-            th[0] = sa
-            th[1] = sb
+        _theta_of_normal(cands[ci, 0], cands[ci, 1], cands[ci, 2], m, ux, uy, max_slope, th)
         th1 = th[1] if m == 2 else 0.0
         Nx, Ny, Nz, inv = _normal(th[0], th1, m, ux, uy)
         Sdd = 0.0
@@ -912,17 +917,21 @@ def _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, gs, 
         for c in range(C):
             acc += y[c, k]
         g[k] = acc / C
-        gs[k] = g[k]
-    # the rank_lo-th and rank_hi-th order statistics (insertion sort: K is a few dozen)
-    for i in range(1, K):
-        v = gs[i]
-        j = i - 1
-        while j >= 0 and gs[j] > v:
-            gs[j + 1] = gs[j]
-            j -= 1
-        gs[j + 1] = v
-    glo = gs[rank_lo]
-    ghi = gs[rank_hi]
+    # the rank_lo-th and rank_hi-th order statistics (from 0): with a value's rank the number of
+    # values below it, the q-th is the largest value of rank <= q (ties included). The count is
+    # a branch-free loop the compiler vectorises; an insertion sort's data-dependent branches
+    # cost more at a few dozen lights
+    glo = -np.inf
+    ghi = -np.inf
+    for k in range(K):
+        gk = g[k]
+        r = 0
+        for j in range(K):
+            r += 1 if g[j] < gk else 0
+        if r <= rank_lo and gk > glo:
+            glo = gk
+        if r <= rank_hi and gk > ghi:
+            ghi = gk
     # unclamped Lambert by least squares on the middle ranks, unsaturated
     M00 = 0.0
     M01 = 0.0
@@ -1250,9 +1259,14 @@ def _naive_stage(use_lobe, ncand, Syy, cands, cfg, fit, pix, buf, geo, grid, goa
     M = m + 1 if use_lobe else m
     thv = th[:M]
     th2v = th2[:M]
-    best, alt = _grid_fast(cands, ncand, use_lobe, Syy, thv, t0[:M], t1[:M], thb[:M], th2v, pix, geo, grid)
-    for j in range(M):
-        thv[j] = thb[j]
+    if use_lobe:
+        _, alt = _grid_fast(cands, ncand, use_lobe, Syy, thv, t0[:M], t1[:M], thb[:M], th2v, pix, geo, grid)
+        for j in range(M):
+            thv[j] = thb[j]
+    else:
+        # one candidate normal and no n: the coarse search's only node, without its cost
+        _theta_of_normal(cands[0, 0], cands[0, 1], cands[0, 2], m, geo[1], geo[2], max_slope, thv)
+        alt = np.inf
     _clip(thv, m, use_lobe, max_slope, lo, hi)
     cst, cv = _lm_mom(thv, a, b, use_lobe, False, iters, 0, Syy, pix, buf, geo, goal)
     if use_lobe and alt < second * cst:
