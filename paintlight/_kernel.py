@@ -132,11 +132,12 @@ class Search:
 
 
 #: ``"fast"`` is the default. ``"thorough"`` is the search before it: 5 x 13 coarse nodes instead
-#: of 3 x 9, a 10x tighter LM tolerance and a second start. On the held-out lights of
-#: ``bench.search`` (the real captures, synthetic ones no paintlight model renders) the fast
-#: search scored 0.00-0.04 dB below it, at 1.2-1.8x its single-thread rate
-#: (``docs/benchmarks/search.json``); on the small model-rendered dome captures of ``make
-#: evaluate``'s stress sweeps it lost up to 0.35 dB (a looser LM tolerance on noiseless data)
+#: of 3 x 9, a 10x tighter LM tolerance, a second start and no lobe goal. On the held-out lights
+#: of ``bench.search`` (the real captures, synthetic ones no paintlight model renders) the fast
+#: search scored 0.00-0.04 dB below it, at 1.2-2.8x its single-thread rate (the most on a matte
+#: scene, from the lobe goal: ``docs/benchmarks/search.json``); on the small model-rendered dome
+#: captures of ``make evaluate``'s stress sweeps it lost up to 0.21 dB (a looser LM tolerance on
+#: noiseless data)
 SEARCHES = {
     "fast": Search("fast", (0.0, 0.5, 1.0), DOUBLING_GRID, 1e-3, 0.0, lobe_goal=True),
     "thorough": Search("thorough", (0.0, 0.25, 0.5, 0.75, 1.0), DOUBLING_GRID + INTERLEAVED_GRID, 1e-4, 2.0),

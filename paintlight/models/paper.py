@@ -126,7 +126,7 @@ class PaperModel(Model):
         ``"thorough"``: 5 x 13 nodes, LM to 1e-4, a second start from the other shininess region,
         every lobe to convergence. ``bench.search`` measures both: the fast one 0.00-0.04 dB below
         on the held-out lights of the real captures and of synthetic ones no paintlight model
-        renders, at 1.2-1.8x the rate.
+        renders, at 1.2-2.8x the rate (the most on matte scenes).
     engine : {"auto", "numpy", "numba"}
         ``auto`` uses numba when it is installed (same algorithm and answers to rounding, several
         times faster per core; threads follow ``NUMBA_NUM_THREADS``), else numpy.
