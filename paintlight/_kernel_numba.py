@@ -903,12 +903,12 @@ def _prepare(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, fraction, floo
     on its first ``K`` lights (the buffers may be padded).
 
     Returns the number of flagged samples; ``sh`` holds the flags, ``N0`` the normal."""
-    _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, gs, use, N0)
+    _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, use, N0)
     return _cast_shadows(K, satk, Lx, Ly, Lz, fraction, floor, g, gs, use, sh, N0)
 
 
 @njit(inline="always", **_PIXEL)
-def _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, gs, use, N0):
+def _initial_normal(y, K, satk, Lx, Ly, Lz, m, ux, uy, rank_lo, rank_hi, g, use, N0):
     """``N0`` by unclamped Lambert least squares on the grey values ``g`` of the middle ranks
     (``rank_lo`` to ``rank_hi``), unsaturated; ``use`` flags the samples it used."""
     C = y.shape[0]
@@ -1098,9 +1098,9 @@ def _scratch(K, Kp, C, m, nseg):
     Rdc = np.zeros(C)
     Rsc = np.zeros(C)
     grid = (d, s, h, wd, Rdc, Rsc)
-    # one fit: saturation flags, grey values and their sort, PS and shadow flags, N0, candidate
-    # normals; theta (result, best node, other region's node, region bests); colours (result,
-    # naive answer, second start); the naive answer's censored set
+    # one fit: saturation flags, grey values and their diffuse prediction (``_cast_shadows``), PS
+    # and shadow flags, N0, candidate normals; theta (result, best node, other region's node,
+    # region bests); colours (result, naive answer, second start); the naive answer's censored set
     sb = np.zeros((C, K), dtype=np.bool_)
     satk = np.zeros(K, dtype=np.bool_)
     g = np.zeros(K)
