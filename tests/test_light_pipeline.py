@@ -69,16 +69,23 @@ class _InProcessCluster:
 
     name = "dask"
 
+    def __init__(self, n_workers: int = 1):
+        self.n_workers = n_workers
+        self.tasks = 0
+
     def submit(self, fn, *args, **kwargs):
         from concurrent.futures import Future
 
+        self.tasks += 1
         done = Future()
         done.set_result(fn(*args, **kwargs))
         return done
 
 
-def test_validation_shared_with_a_cluster_is_the_table_made_alone():
-    """Half the rows from the cluster's task, half from this process: the same table, in order."""
+@pytest.mark.parametrize("workers, tasks", [(1, 1), (2, 2), (3, 3), (8, 5)])
+def test_validation_shared_with_a_cluster_is_the_table_made_alone(workers, tasks):
+    """Rows from the cluster's tasks (one worker: half of them, the rest here; more: one task a
+    worker, at most one a candidate): the same table, in order."""
     L = dome_directions(9, 75.0, 2)  # 9 lights: a fold holds 7 in, too few for HSH order 3's 9 terms
     Y = np.random.default_rng(0).uniform(0, 1, (500, 9, 3)).astype(np.float32)
     mean, cov = lb.moments(PCAState.empty(27).update(Y.reshape(500, -1)))
@@ -86,8 +93,10 @@ def test_validation_shared_with_a_cluster_is_the_table_made_alone():
              lb.Candidate("lightpca", lb.LightBasis("hsh", order=3), 1e-3), lb.Candidate("rbf")]
     folds = lb.inner_folds(L)
     alone = lb.validation_table(cands, mean, cov, Y, L, 3, 8, folds=folds)
-    shared = validation_table(cands, mean, cov, Y, L, 3, 8, folds, _InProcessCluster())
-    # hsh3 (the cluster's half) has no row
+    cluster = _InProcessCluster(workers)
+    shared = validation_table(cands, mean, cov, Y, L, 3, 8, folds, cluster)
+    assert cluster.tasks == tasks
+    # hsh3 has no row
     assert [r["candidate"] for r in shared] == [r["candidate"] for r in alone]
     assert [r["candidate"] for r in alone] == [cands[i] for i in (0, 2, 3, 4)]
     for a, b in zip(shared, alone, strict=True):

@@ -292,6 +292,113 @@ def test_worker_killed_mid_run_still_gives_the_clean_asset(serial_reference, oil
         assert cat.versions("oil") == [1]
 
 
+def _slow_item(seconds, item):
+    time.sleep(seconds)
+    return [item]
+
+
+def _concat(a, b):
+    return a + b
+
+
+@pytest.mark.slow
+def test_cancel_stops_a_running_stage_at_once_and_leaves_the_executor_usable():
+    from concurrent.futures import CancelledError, ThreadPoolExecutor
+
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        ex = DaskExecutor(client).prioritized(-1)
+        started = []
+
+        def progress(stage, done, total):
+            started.append(done)
+
+        with ThreadPoolExecutor(1) as pool:
+            # 16 items of 0.5 s on one worker: 8 s if nothing stops it
+            running = pool.submit(ex.map_reduce, "slow", _slow_item, (0.5,), list(range(16)), _concat,
+                                  progress)
+            while not started or started[-1] < 1:
+                time.sleep(0.02)
+            t0 = time.perf_counter()
+            ex.cancel()
+            with pytest.raises(CancelledError):
+                running.result(timeout=30)
+            assert time.perf_counter() - t0 < 2.0
+        assert started[-1] < 16
+        # the executor (and the cluster) still run the next stage, whole and in order
+        assert ex.map_reduce("quick", _slow_item, (0.0,), list(range(5)), _concat, progress) == list(range(5))
+
+
+@pytest.mark.slow
+def test_on_a_cluster_the_next_captures_fit_stage_runs_before_this_one_is_published(serial_reference, oil,
+                                                                                      dome, tmp_path):
+    """``run_home`` begins the next capture before it finishes this one: its fit tiles fill the gaps."""
+    from distributed import Client, LocalCluster
+
+    home = make_home(tmp_path / "home", oil, dome)
+    events = []
+
+    def progress(stage, done, total):
+        events.append((time.perf_counter(), stage, done))
+
+    def note(text):
+        events.append((time.perf_counter(), text, None))
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        t0 = time.perf_counter()
+        results = run_home(home, SETTINGS, DaskExecutor(client), progress, note=note)
+        wall = time.perf_counter() - t0
+    published = {text.split(":")[0]: t for t, text, done in events if done is None and "published" in text}
+    assert list(published) == ["dome", "oil"]  # in the captures' order
+    oil_tiles = [t for t, stage, done in events if stage == "oil: fit" and done]
+    # oil's fit stage had finished tiles before dome (the first capture) was published
+    assert oil_tiles and oil_tiles[0] < published["dome"]
+    # the captures' seconds do not count the overlap twice: they add up to at most the run's time
+    assert sum(r.seconds for r in results) <= wall
+    assert all(r.seconds > 0 for r in results)
+    for cid in ("oil", "dome"):  # and the assets are the serial oracle's
+        assert_same_asset(load(home, cid)[0], load(serial_reference[0], cid)[0])
+
+
+@pytest.mark.slow
+def test_a_failure_finishing_one_capture_cancels_the_next_one_and_a_rerun_publishes_both(
+        serial_reference, oil, dome, tmp_path):
+    """The next capture's fit stage, begun early, is cancelled (not waited for) when this one fails."""
+    from distributed import Client, LocalCluster
+
+    from workflow.pipeline import find_captures
+    from workflow.plan import make_plan
+    from workflow.workarea import RunLock
+
+    home = make_home(tmp_path / "home", oil, dome)
+    stages = []
+
+    def on_stage(name):
+        stages.append(name)
+        if name == "publish":
+            raise RuntimeError("disk gone while publishing")
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        with pytest.raises(RuntimeError, match="disk gone"):
+            run_home(home, SETTINGS, DaskExecutor(client), NullProgress(), on_stage=on_stage)
+        # both fit stages had begun (the second before the first was finished); nothing was published
+        assert stages[:2] == ["fit", "fit"] and stages.count("publish") == 1
+    with Catalog(home) as cat:
+        assert cat.versions("dome") == [] and cat.versions("oil") == []
+    for cap in find_captures(home):  # no lock is left held
+        lock = RunLock(Path(make_plan(cap, SETTINGS, home).job.work_url) / "lock")
+        assert lock.acquire()
+        lock.release()
+    results = run_home(home, SETTINGS, SerialExecutor(), NullProgress())
+    assert [r.status for r in results] == ["published", "published"]
+    for cid in ("oil", "dome"):
+        assert_same_asset(load(home, cid)[0], load(serial_reference[0], cid)[0])
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -7,7 +7,9 @@ so the two agree to float rounding of the BLAS calls (bit for bit in practice).
 
 from __future__ import annotations
 
+import threading
 import uuid
+from concurrent.futures import Future
 
 import numpy as np
 
@@ -45,6 +47,13 @@ class SerialExecutor:
 
     name = "serial"
     n_workers = 1
+
+    def prioritized(self, priority: int) -> SerialExecutor:
+        """This executor: in one process the stages run in the order they are called."""
+        return self
+
+    def cancel(self) -> None:
+        """Nothing to cancel: a serial stage has finished (or raised) before its caller goes on."""
 
     def map_reduce(self, stage: str, fn, const: tuple, items: list, merge, progress, max_batch: int = 1):
         """``merge``-reduce ``fn(*const, item)`` over ``items`` (fixed tree), reporting each item.
@@ -138,19 +147,41 @@ class DaskExecutor:
 
     name = "dask"
 
-    def __init__(self, client, retries: int = 2):
+    def __init__(self, client, retries: int = 2, priority: int = 0):
         """``client``: a ``distributed.Client``, or a ``concurrent.futures.Future`` of one (a cluster
-        still starting, waited for on first use: the run plans its first capture meanwhile)."""
+        still starting, waited for on first use: the run plans its first capture meanwhile).
+        ``priority``: of every task this executor submits (:meth:`prioritized`)."""
         self._client = client
         self.retries = retries
+        self.priority = int(priority)
         self._token = uuid.uuid4().hex[:8]
         self._calls = 0
+        # the futures of the stages running now (by call), which :meth:`cancel` cancels
+        self._running: dict[int, list] = {}
+        self._lock = threading.Lock()
+
+    def prioritized(self, priority: int) -> DaskExecutor:
+        """An executor on the same cluster whose tasks have ``priority`` (higher runs first).
+
+        ``workflow run`` gives each capture its own (earlier captures higher): the next capture's
+        fit stage, started while this one is finalized, projected and published, then only fills
+        the gaps this one leaves its workers (its validation, its publication).
+        """
+        return DaskExecutor(self._client, retries=self.retries, priority=priority)
+
+    def cancel(self) -> None:
+        """Cancel this executor's running stages: their :meth:`map_reduce` calls raise ``CancelledError``.
+
+        Tiles already finished keep their files and ``.done`` markers (a re-run reuses them).
+        """
+        with self._lock:
+            running = [f for futures in self._running.values() for f in futures]
+        if running:
+            self.client.cancel(running, force=True)
 
     @property
     def client(self):
         """The cluster's client (waits for a cluster that is still starting)."""
-        from concurrent.futures import Future
-
         if isinstance(self._client, Future):
             self._client = self._client.result()
         return self._client
@@ -168,15 +199,17 @@ class DaskExecutor:
         """
         from distributed import as_completed
 
-        self._calls += 1
+        with self._lock:  # one executor may run two stages at once (a capture's held-out fit)
+            self._calls += 1
+            call = self._calls
         # unique keys per call: a key that already exists on the scheduler would return the old task
-        prefix = f"{fn.__name__.replace('_', '-')}-{self._token}-{self._calls}"
+        prefix = f"{fn.__name__.replace('_', '-')}-{self._token}-{call}"
         total = len(items)
         progress(stage, 0, total)
         blocks = batches(total, self.n_workers, largest=max(1, int(max_batch)))
         futures = [
             self.client.submit(run_batch, fn, const, list(items[start:stop]), merge, key=f"{prefix}-{start}",
-                               retries=self.retries, pure=False)
+                               retries=self.retries, pure=False, priority=self.priority)
             for start, stop in blocks
         ]
         sizes = {f.key: stop - start for f, (start, stop) in zip(futures, blocks, strict=True)}
@@ -184,23 +217,32 @@ class DaskExecutor:
         for li, level in enumerate(merge_schedule(total, blocks)):
             for a, b in level:
                 slots[a] = self.client.submit(merge, slots[a], slots.pop(b), key=f"{prefix}-merge-{li}-{a}",
-                                              retries=self.retries, pure=False)
+                                              retries=self.retries, pure=False, priority=self.priority)
         final = slots.pop(0)
         del slots
-        done = 0
-        for fut in as_completed(futures):
-            if fut.status == "error":
-                fut.result()  # raises the task's exception here
-            done += sizes[fut.key]
-            progress(stage, done, total)
-        # the client lets go of the tile results; the scheduler keeps (or recomputes) what the
-        # pending merges still need
-        del futures, fut
-        return final.result()
+        with self._lock:
+            self._running[call] = [*futures, final]
+        try:
+            done = 0
+            for fut in as_completed(futures):
+                if fut.status in ("error", "cancelled"):
+                    fut.result()  # raises the task's exception (or CancelledError) here
+                done += sizes[fut.key]
+                progress(stage, done, total)
+            # the client lets go of the tile results; the scheduler keeps (or recomputes) what
+            # the pending merges still need
+            with self._lock:
+                self._running[call] = [final]
+            del futures, fut
+            return final.result()
+        finally:
+            with self._lock:
+                self._running.pop(call, None)
 
     def submit(self, fn, *args, **kwargs):
         """``fn(*args, **kwargs)`` as one task on the cluster (retried as a stage's are): its future."""
-        return self.client.submit(fn, *args, **kwargs, retries=self.retries, pure=False)
+        return self.client.submit(fn, *args, **kwargs, retries=self.retries, pure=False,
+                                  priority=self.priority)
 
     def describe(self) -> dict:
         import dask

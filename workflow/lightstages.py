@@ -206,22 +206,35 @@ def finalize_light(total, capture, settings, *, prep: LightPrep | None = None, e
 def validation_table(cands, mean, cov, sample, L, C, max_planes, folds, executor=None) -> list[dict]:
     """:func:`paintlight.lightbasis.validation_table`, shared with the cluster's workers if there are any.
 
-    The workers have nothing to do while this process chooses the representation: on a Dask
-    executor every other candidate's row is one task there, and this process computes the rest in
-    one thread meanwhile (two processes: its own threads share the GIL, and two of them had done
-    the 24 candidates of a dome only 1.35 times as fast as one). A row depends on its candidate
-    alone (:func:`paintlight.lightbasis.validation_rows`), so the table is the one this process
-    makes alone, in the same order.
+    On a Dask executor the rows are computed by processes side by side (this process's own
+    threads share the GIL: two of them had done the 24 candidates of a dome only 1.35 times as
+    fast as one). With one worker, every other candidate's row is one task there and this
+    process computes the rest meanwhile. With more, the rows are shared out as one task a
+    worker, and this process only waits: on a collection the next capture's fit stage keeps the
+    workers busy meanwhile (``workflow.pipeline.run_home``), and these tasks, of a higher
+    priority, go first, where rows computed here would compete with them for the cores (on two
+    cores, a collection of 1 MP captures then spent 0.8 s a capture on this process's half
+    rather than 0.35 s). A row depends on its candidate alone
+    (:func:`paintlight.lightbasis.validation_rows`), so the table is the one this process makes
+    alone, in the same order.
     """
     from paintlight import lightbasis as lb
 
     if getattr(executor, "name", "serial") != "dask" or len(cands) < 2:
         return lb.validation_table(cands, mean, cov, sample, L, C, max_planes, folds=folds)
-    there = executor.submit(_validation_rows_blas1, cands[1::2], mean, cov, sample, L, C, max_planes,
-                            folds=folds, threads=1)
     rows = [None] * len(cands)
-    rows[0::2] = lb.validation_rows(cands[0::2], mean, cov, sample, L, C, max_planes, folds=folds, threads=1)
-    rows[1::2] = there.result()
+    n = min(len(cands), executor.n_workers)
+    if n >= 2:
+        parts = [executor.submit(_validation_rows_blas1, cands[j::n], mean, cov, sample, L, C, max_planes,
+                                 folds=folds, threads=1) for j in range(n)]
+        for j, part in enumerate(parts):
+            rows[j::n] = part.result()
+    else:
+        there = executor.submit(_validation_rows_blas1, cands[1::2], mean, cov, sample, L, C, max_planes,
+                                folds=folds, threads=1)
+        rows[0::2] = lb.validation_rows(cands[0::2], mean, cov, sample, L, C, max_planes, folds=folds,
+                                        threads=1)
+        rows[1::2] = there.result()
     return [r for r in rows if r is not None]
 
 

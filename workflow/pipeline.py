@@ -33,6 +33,17 @@ Stages, per capture
    one zarr chunk of each map: workers never share one).
 5. **publish**: ``Catalog.publish`` seals the version and makes it visible in one transaction.
 
+Captures overlap on a cluster
+-----------------------------
+:func:`run_home` begins a capture (:func:`begin_capture`: its lock, its work area, its fit stage
+submitted from a thread) before it finishes the one before (:meth:`CaptureRun.finish`: stages
+3-5). Each capture's tasks have their own priority (``executor.prioritized``, earlier captures
+higher), so the next capture's fit tiles only fill the time this capture leaves a worker idle:
+its representation's choice or residual basis, the end of a stage, its publication. At most two
+captures are in flight; a failure finishing one cancels the other's fit stage
+(:meth:`CaptureRun.abandon`; its finished tiles stay for a re-run). The serial executor runs the
+captures one after the other, as before.
+
 Incremental and resumable
 -------------------------
 A capture is skipped when the catalog already has a version with its (capture revision, settings
@@ -50,7 +61,7 @@ from __future__ import annotations
 import contextlib
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -92,7 +103,7 @@ class CaptureResult:
     status: str  # "published" | "up to date" | "busy"
     version: int | None = None
     pixels: int = 0
-    seconds: float = 0.0
+    seconds: float = 0.0  # from the capture's start, or the previous capture's publication if later
     fit_rms: float | None = None
     model_rms: float | None = None
     bytes_per_pixel: float | None = None
@@ -150,64 +161,132 @@ def run_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None
     on_stage : callable ``(name)``, optional
         Called as each stage starts (tests use it to interrupt a run at a known point).
     """
+    started = begin_capture(plan, executor, catalog, progress, on_stage=on_stage)
+    return started if isinstance(started, CaptureResult) else started.finish()
+
+
+def begin_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=None, background: bool = False):
+    """Take a capture's lock and start its fit stage: a :class:`CaptureRun`, or the result if there is none.
+
+    The result (a :class:`CaptureResult`) says "up to date" (the catalog has the version already)
+    or "busy" (another run holds the capture's work area). With ``background`` the fit stage runs
+    in a thread of the :class:`CaptureRun`, and this returns at once; otherwise it has finished.
+    Arguments as :func:`run_capture`.
+    """
     cap = plan.capture
     t0 = time.perf_counter()
     existing = up_to_date(catalog, cap, plan.settings_hash)
     if existing is not None:
         return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels,
                              run_key=plan.run_key)
-    work = Path(plan.job.work_url)
-    lock = RunLock(work / "lock")
+    lock = RunLock(Path(plan.job.work_url) / "lock")
     if not lock.acquire():
         return CaptureResult(cap.id, "busy", pixels=cap.n_pixels, run_key=plan.run_key)
     try:
         # again under the lock: a run that held it may have just published this very version
         existing = up_to_date(catalog, cap, plan.settings_hash)
         if existing is not None:
+            lock.release()
             return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels,
                                  run_key=plan.run_key)
-        version, total, fin, metrics = _fit_and_publish(plan, executor, catalog, progress,
-                                                        on_stage or (lambda name: None), t0)
+        run = CaptureRun(plan, executor, catalog, progress, on_stage or (lambda name: None), lock, t0)
+        run.start(background)
+        return run
+    except BaseException:
         lock.release()
-        shutil.rmtree(work, ignore_errors=True)
-        with contextlib.suppress(OSError):
-            work.parent.rmdir()
-        return _published_result(plan, catalog, version, total, fin, metrics)
-    finally:
-        lock.release()
+        raise
 
 
-def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t0: float):
-    """Stages 1-5 of one capture under its lock: ``(version, merged partial, finalized, metrics)``."""
-    cap, job = plan.capture, plan.job
-    work = Path(job.work_url)
-    clean_dead_runs(Path(catalog.home), cap.id, plan.run_key, catalog)
-    meta = _start_work(catalog, job, work)
-    light = job.settings.light_family
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="paintlight-prepare") as pool:
-        # what the choose stage needs from the lights alone, worked out here while the executor
-        # observes the tiles (this process only waits for them)
-        # (the paper family's validation folds, likewise)
-        prep = pool.submit(prepare_light, cap, job.settings) if light else pool.submit(validation_folds, cap)
-        # 1-2: fit (or observe) every tile, reduce the partial states on the cluster
-        on_stage("fit")
+class CaptureRun:
+    """One capture's run under its lock: its fit stage started, the stages after it still to come.
+
+    :func:`begin_capture` makes it; :meth:`finish` waits for the fit stage, then finalizes,
+    projects, publishes and cleans up; :meth:`abandon` cancels it instead. On a cluster
+    :func:`run_home` begins the next capture before it finishes this one, so that the next fit
+    stage's tiles fill the time this capture leaves its workers idle (its validation and
+    publication, the ends of its stages).
+    """
+
+    def __init__(self, plan: CapturePlan, executor, catalog, progress, on_stage, lock: RunLock, t0: float):
+        self.plan, self.executor, self.catalog, self.progress = plan, executor, catalog, progress
+        self.on_stage, self.lock, self.t0 = on_stage, lock, t0
+        # the lights' preparation, the fit stage (in the background), the held-out estimate
+        self.pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="paintlight-capture")
+        self.meta: dict = {}
+        self.prep = self.fit = None
+
+    def start(self, background: bool) -> None:
+        """Stage 1-2 of the capture (in this thread, or started in the pool with ``background``)."""
+        cap, job = self.plan.capture, self.plan.job
+        clean_dead_runs(Path(self.catalog.home), cap.id, self.plan.run_key, self.catalog)
+        self.meta = _start_work(self.catalog, job, Path(job.work_url))
+        light = job.settings.light_family
+        # what the choose stage needs from the lights alone, worked out while the executor
+        # observes the tiles (this process only waits for them); the paper family's
+        # validation folds, likewise
+        self.prep = self.pool.submit(prepare_light if light else validation_folds, cap,
+                                     *((job.settings,) if light else ()))
+        self.on_stage("fit")
         # the default's tiles take tens of milliseconds (batched on a cluster), the paper fit's
         # seconds, one tile a task: those go largest first, so that the last tasks of the stage
         # are the small edge tiles and no worker waits long for the last one (the merge tree
         # follows the same order in every executor)
-        tiles = list(plan.tiles) if light else sorted(plan.tiles, key=lambda t: -t.n_pixels)
-        total: TilePartial = executor.map_reduce(f"{cap.id}: fit", observe_tile if light else fit_tile,
-                                                 (job,), tiles, merge_partials, progress,
-                                                 max_batch=TILE_BATCH if light else 1)
+        tiles = list(self.plan.tiles) if light else sorted(self.plan.tiles, key=lambda t: -t.n_pixels)
+        args = (f"{cap.id}: fit", observe_tile if light else fit_tile, (job,), tiles, merge_partials,
+                self.progress)
+        batch = TILE_BATCH if light else 1
+        if background:
+            self.fit = self.pool.submit(self.executor.map_reduce, *args, max_batch=batch)
+        else:
+            self.fit = Future()
+            self.fit.set_result(self.executor.map_reduce(*args, max_batch=batch))
+
+    def finish(self, since: float | None = None) -> CaptureResult:
+        """Stages 3-5 once the fit stage is done; the capture's summary row.
+
+        ``since``: where the capture's seconds start (default: when it began). :func:`run_home`
+        gives the previous capture's publication, so that overlapping captures' seconds add up
+        to the run's wall time rather than count the overlap twice.
+        """
+        work = Path(self.plan.job.work_url)
+        try:
+            version, total, fin, metrics = self._finalize_and_publish(self.t0 if since is None else since)
+            self.lock.release()
+            shutil.rmtree(work, ignore_errors=True)
+            with contextlib.suppress(OSError):
+                work.parent.rmdir()
+            return _published_result(self.plan, self.catalog, version, total, fin, metrics)
+        finally:
+            self.executor.cancel()  # nothing, unless a stage failed while the held-out fit ran
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.lock.release()
+
+    def abandon(self) -> None:
+        """Cancel the fit stage (its finished tiles stay for a re-run) and let go of the lock."""
+        try:
+            self.executor.cancel()
+            self.pool.shutdown(wait=True, cancel_futures=True)
+        finally:
+            self.lock.release()
+
+    def _finalize_and_publish(self, t0: float):
+        """Stages 3-5: ``(version, merged partial, finalized, metrics)``."""
+        plan, executor, catalog, progress, on_stage = (self.plan, self.executor, self.catalog, self.progress,
+                                                       self.on_stage)
+        cap, job = plan.capture, plan.job
+        work = Path(job.work_url)
+        light = job.settings.light_family
+        total: TilePartial = self.fit.result()
+        prep = self.prep.result()
         # 3: the representation (light family) or residual basis (paper family), plane mapping;
         # the paper family's held-out estimate is fitted by the executor meanwhile, and waited
         # for only once the tiles are projected: nothing before publication needs it
         on_stage("finalize")
-        heldout = None if light else pool.submit(paper_heldout_rms, total.sample, cap, job.settings,
-                                                 folds=prep.result(), executor=executor, progress=progress)
-        fin, staging = _finalize_and_stage(catalog, job, total, prep.result() if light else None, executor)
-        meta["stagings"].append(str(Path(staging).resolve()))
-        write_run_json(work, meta)
+        heldout = None if light else self.pool.submit(paper_heldout_rms, total.sample, cap, job.settings,
+                                                      folds=prep, executor=executor, progress=progress)
+        fin, staging = _finalize_and_stage(catalog, job, total, prep if light else None, executor)
+        self.meta["stagings"].append(str(Path(staging).resolve()))
+        write_run_json(work, self.meta)
         # 4: project (encode)
         on_stage("project")
         fn, proj = _projection(job, fin, str(Path(staging).resolve()))
@@ -215,20 +294,20 @@ def _fit_and_publish(plan: CapturePlan, executor, catalog, progress, on_stage, t
                             progress, max_batch=TILE_BATCH)
         if heldout is not None:
             fin = replace(fin, heldout_rms=heldout.result())
-    # 5: publish
-    on_stage("publish")
-    seconds = time.perf_counter() - t0
-    asset_meta, metrics = _asset_meta(cap, job, fin), _metrics(cap, job, total, fin, seconds)
-    record = {
-        "settings": job.settings.record(),
-        "settings_hash": plan.settings_hash,
-        "capture_revision": cap.revision,
-        "inputs": dict(cap.inputs),
-        "metadata": cap.metadata,
-        "metrics": metrics,
-        "provenance": _provenance(cap, plan, executor),
-    }
-    return catalog.publish(cap.id, staging, asset_meta, record), total, fin, metrics
+        # 5: publish
+        on_stage("publish")
+        seconds = time.perf_counter() - t0
+        asset_meta, metrics = _asset_meta(cap, job, fin), _metrics(cap, job, total, fin, seconds)
+        record = {
+            "settings": job.settings.record(),
+            "settings_hash": plan.settings_hash,
+            "capture_revision": cap.revision,
+            "inputs": dict(cap.inputs),
+            "metadata": cap.metadata,
+            "metrics": metrics,
+            "provenance": _provenance(cap, plan, executor),
+        }
+        return catalog.publish(cap.id, staging, asset_meta, record), total, fin, metrics
 
 
 def validation_folds(capture: CaptureInfo) -> list:
@@ -442,27 +521,49 @@ def run_home(home, settings: Settings, executor, progress, *, captures=None, not
             clean_dead_runs(home, cap.id, "", catalog)
             note(f"{cap.id}: up to date (version {v} has this capture revision and these settings)")
             results.append(CaptureResult(cap.id, "up to date", version=v, pixels=cap.n_pixels))
-        for cap in todo:
-            plan = make_plan(cap, settings, home)
-            r = run_capture(plan, executor, catalog, progress, on_stage=on_stage)
+
+        def report(r: CaptureResult, plan: CapturePlan) -> None:
             if r.status == "busy":
-                note(f"{cap.id}: skipped, another run holds {Path(plan.job.work_url) / 'lock'}")
+                note(f"{r.id}: skipped, another run holds {Path(plan.job.work_url) / 'lock'}")
             elif r.status == "published":
                 extra = ""
                 if r.tiles_reused:
                     extra = f", {r.tiles_reused} of {r.tiles} tiles reused from an interrupted run"
                 if r.heldout_rms is not None:
-                    note(f"{cap.id}: published version {r.version} ({r.representation}, "
+                    note(f"{r.id}: published version {r.version} ({r.representation}, "
                          f"{r.components} planes, "
                          f"{r.bytes_per_pixel:g} B/px, held-out RMS {r.heldout_rms:.2f} grey levels "
                          f"(validation){extra})")
                 else:
-                    note(f"{cap.id}: published version {r.version} ({r.components} components, "
+                    note(f"{r.id}: published version {r.version} ({r.components} components, "
                          f"fit RMS {r.fit_rms:.2f} grey levels{extra})")
                 if r.target_reached is False:
-                    note(f"{cap.id}: the target RMS {settings.target_rms:g} was not reached within "
+                    note(f"{r.id}: the target RMS {settings.target_rms:g} was not reached within "
                          f"{settings.max_bytes_per_pixel:g} bytes per pixel; kept the most accurate "
                          f"representation found (held-out RMS {r.heldout_rms:.2f})")
             results.append(r)
+
+        # on a cluster, the next capture's fit stage starts before this one is finished: its
+        # tasks (a lower priority) run where this capture's leave a worker idle
+        background = getattr(executor, "name", "serial") == "dask"
+        in_flight: list[CaptureRun] = []
+        last = time.perf_counter()
+        try:
+            for i, cap in enumerate(todo):
+                plan = make_plan(cap, settings, home)
+                started = begin_capture(plan, executor.prioritized(-i), catalog, progress, on_stage=on_stage,
+                                        background=background)
+                if isinstance(started, CaptureResult):
+                    report(started, plan)
+                else:
+                    in_flight.append(started)
+                while len(in_flight) > (1 if background and i + 1 < len(todo) else 0):
+                    run = in_flight.pop(0)
+                    report(run.finish(since=max(run.t0, last)), run.plan)
+                    last = time.perf_counter()
+        except BaseException:
+            for run in in_flight:
+                run.abandon()
+            raise
     order = {c.id: i for i, c in enumerate(sorted(todo + [c for c, _ in done], key=lambda c: c.id))}
     return sorted(results, key=lambda r: order.get(r.id, 0))
