@@ -3,11 +3,13 @@
 For each size (1, 4 and 16 megapixels; ``--quick``: 0.25 and 1), a dome capture of 43 JPEG
 photographs is written (a painted surface with a canvas-like relief texture and colour grain,
 lit by Lambert + Blinn-Phong, with a little sensor noise, rendered one light at a time so the
-bench itself stays small), then timed as two commands in subprocesses, exactly
-as on the command line: ``workflow ingest`` and ``workflow run --workers N`` (N = 1 and 2, default
-settings; ``--model paper`` at the two smallest sizes). A sampler polls ``/proc`` every 0.1 s for
-the run's process tree and keeps each process's peak resident set (``VmHWM``), so the record
-gives the peak of the main process and of every Dask worker.
+bench itself stays small), then timed as two commands in subprocesses, exactly as on the
+command line: ``workflow ingest`` and ``workflow run --workers N`` (N = 1 and 2, default settings;
+``--model paper`` at the two smallest sizes). Then a collection of ``COLLECTION_CAPTURES`` copies
+of the first size's capture (3 with ``--quick``) is ingested and fitted the same way, one command
+each for all of them: a museum's many captures, which a cluster overlaps. A sampler polls
+``/proc`` every 0.1 s for the run's process tree and keeps each process's peak resident set
+(``VmHWM``), so the record gives the peak of the main process and of every Dask worker.
 
 Figures are rates (pixels per second) and ratios measured in the same run: 2 workers against 1
 (the fastest run of each), the paper model against the default. Writes ``DIR/throughput.json`` and
@@ -35,6 +37,9 @@ import numpy as np
 N_LIGHTS = 43
 SIZES_MP = (1, 4, 16)
 QUICK_SIZES_MP = (0.25, 1)
+#: the collection row: this many captures of the first size, fitted by one command
+COLLECTION_CAPTURES = 8
+QUICK_COLLECTION_CAPTURES = 3
 
 
 def _bin(name: str) -> str:
@@ -334,17 +339,31 @@ def parallel_ceiling(repeats: int = 3) -> tuple[float, float]:
     return 2 * min(ones) / min(twos), min(ones)
 
 
+def collection_of(coll: Path, copies: int, root: Path) -> Path:
+    """A collection of ``copies`` captures, each a copy of ``coll``'s one capture under its own id."""
+    (src,) = list(coll.iterdir())
+    for i in range(copies):
+        shutil.copytree(src, root / f"{src.name}-{i + 1}")
+    return root
+
+
 def _measure(tmp: Path, coll: Path, mp: float, model: str, workers: int, env: dict) -> dict:
-    """One ``workflow ingest`` + ``workflow run --workers N`` of a fresh home: the record's row."""
+    """One ``workflow ingest`` + ``workflow run --workers N`` of a fresh home: the record's row.
+
+    ``coll`` may hold several captures (the collection row): the row then counts all their
+    pixels, ``megapixels`` is that total and ``captures`` their number.
+    """
     home = tmp / f"home-{mp:g}-{model}-{workers}"
     ing = timed([_bin("workflow"), "ingest", str(coll), "--home", str(home)], env)
     res = timed([_bin("workflow"), "run", "--home", str(home), "--workers", str(workers), "--json",
                  "--model", model], env)
-    rec = json.loads(res["stdout"])["captures"][0]
-    pixels = rec["pixels"]
+    caps = json.loads(res["stdout"])["captures"]
+    rec = caps[0]
+    pixels = sum(c["pixels"] for c in caps)
     shutil.rmtree(home, ignore_errors=True)
     return {
         "megapixels": pixels / 1e6, "model": model, "workers": workers, "lights": N_LIGHTS,
+        "captures": len(caps),
         "ingest_seconds": ing["seconds"], "run_seconds": res["seconds"],
         "ingest_and_run_px_per_s": pixels / (ing["seconds"] + res["seconds"]),
         "run_px_per_s": pixels / res["seconds"],
@@ -352,6 +371,27 @@ def _measure(tmp: Path, coll: Path, mp: float, model: str, workers: int, env: di
         "ingest_peak_mb": ing["main_peak_mb"],
         "heldout_rms": rec.get("heldout_rms"), "bytes_per_pixel": rec.get("bytes_per_pixel"),
     }
+
+
+def _fastest_rows(tmp: Path, coll: Path, mp: float, model: str, env: dict, repeats: int) -> list[dict]:
+    """The 1- and 2-worker rows of ``coll`` with ``model``: the fastest of ``repeats`` each."""
+    tries = {1: [], 2: []}
+    # the repetitions alternate 1 and 2 workers, so both meet the same spells of the shared
+    # machine; the fastest repetition of each is kept, every one recorded
+    for _ in range(repeats):
+        for workers in (1, 2):
+            tries[workers].append(_measure(tmp, coll, mp, model, workers, env))
+    rows = []
+    for workers in (1, 2):
+        row = min(tries[workers], key=lambda r: r["ingest_seconds"] + r["run_seconds"])
+        row["repetitions"] = [[r["ingest_seconds"], r["run_seconds"]] for r in tries[workers]]
+        rows.append(row)
+        rate = row["ingest_and_run_px_per_s"]
+        what = f"{row['captures']} x {mp / row['captures']:g} MP" if row["captures"] > 1 else f"{mp:g} MP"
+        print(f"throughput: {what} {model} x{workers}: ingest {row['ingest_seconds']:.1f} s, "
+              f"run {row['run_seconds']:.1f} s, {rate:,.0f} px/s end to end "
+              f"(fastest of {len(tries[workers])})", file=sys.stderr, flush=True)
+    return rows
 
 
 def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "paper"),
@@ -382,28 +422,34 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
                 tile = capture_tile(coll / cid)
             todo = [m for m in models if m == "auto" or (m == "paper" and mp in sizes[:2])]
             for model in todo:
-                tries = {1: [], 2: []}
-                # the repetitions alternate 1 and 2 workers, so both meet the same spells of the
-                # shared machine; the fastest repetition of each is kept, every one recorded
-                for _ in range(repeats):
-                    for workers in (1, 2):
-                        tries[workers].append(_measure(tmp, coll, mp, model, workers, env))
-                for workers in (1, 2):
-                    row = min(tries[workers], key=lambda r: r["ingest_seconds"] + r["run_seconds"])
-                    row["repetitions"] = [[r["ingest_seconds"], r["run_seconds"]] for r in tries[workers]]
-                    rows.append(row)
-                    rate = row["ingest_and_run_px_per_s"]
-                    print(f"throughput: {mp:g} MP {model} x{workers}: ingest {row['ingest_seconds']:.1f} s, "
-                          f"run {row['run_seconds']:.1f} s, {rate:,.0f} px/s end to end "
-                          f"(fastest of {len(tries[workers])})", file=sys.stderr, flush=True)
+                rows += _fastest_rows(tmp, coll, mp, model, env, repeats)
+            if mp == sizes[0] and "auto" in models:
+                # a collection of captures of this size: one command fits them all, and on a
+                # cluster it overlaps them (the next capture's fit while this one is finished)
+                n = QUICK_COLLECTION_CAPTURES if quick else COLLECTION_CAPTURES
+                many = collection_of(coll, n, tmp / f"collection{mp:g}")
+                rows += _fastest_rows(tmp, many, mp * n, "auto", env, repeats)
+                shutil.rmtree(many)
     kept = []
     if set(models) != {"auto", "paper"} and (out / "throughput.json").exists():
         previous = json.loads((out / "throughput.json").read_text())["rows"]
         kept = [r for r in previous if r["model"] not in models]
     rows = kept + rows
     ratios = {}
+    single = [r for r in rows if r.get("captures", 1) == 1]
+    many = {r["workers"]: r for r in rows if r.get("captures", 1) > 1}
+    if set(many) == {1, 2}:
+        fastest = {w: min(rep[1] for rep in many[w]["repetitions"]) for w in (1, 2)}
+        ratios["collection_two_workers_vs_one"] = fastest[1] / fastest[2]
+        ratios["collection_two_workers_vs_one_end_to_end"] = (many[2]["ingest_and_run_px_per_s"]
+                                                              / many[1]["ingest_and_run_px_per_s"])
+        # the collection's run rate on 2 workers against one capture's of the same size
+        one = {r["workers"]: r for r in single if abs(r["megapixels"] - sizes[0]) / sizes[0] < 0.05}
+        if 2 in one:
+            ratios["collection_vs_one_capture_run_rate_two_workers"] = (many[2]["run_px_per_s"]
+                                                                       / one[2]["run_px_per_s"])
     for mp in sizes:
-        sel = {(r["model"], r["workers"]): r for r in rows if abs(r["megapixels"] - mp) / mp < 0.05}
+        sel = {(r["model"], r["workers"]): r for r in single if abs(r["megapixels"] - mp) / mp < 0.05}
         if ("auto", 1) in sel and ("auto", 2) in sel:
             # the run times' ratio is of each worker count's fastest run, whichever repetition's
             # ingest was fastest (the row's); the end-to-end ratio is of the rows
@@ -421,7 +467,7 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
     # hosts (an Intel Xeon, then an AMD EPYC, where the paper model's kernel ran 26 % slower)
     kernel = kernel_rates(tile=tile)
     for mp in sizes:
-        sel = {(r["model"], r["workers"]): r for r in rows if abs(r["megapixels"] - mp) / mp < 0.05}
+        sel = {(r["model"], r["workers"]): r for r in single if abs(r["megapixels"] - mp) / mp < 0.05}
         if ("paper", 2) in sel and "paper_capture_px_per_s" in kernel:
             # the pipeline on 2 workers against one thread of its kernel, both in this run, so
             # that the host's speed in the run cancels (the kernel's tile is of the first size's
@@ -447,8 +493,8 @@ def _chart(rows, path: Path) -> None:
     fig, (a, b) = two_panels((10, 3.8))
     for model in dict.fromkeys(r["model"] for r in rows):
         for workers in (1, 2):
-            rs = sorted((r for r in rows if r["model"] == model and r["workers"] == workers),
-                        key=lambda r: r["megapixels"])
+            rs = sorted((r for r in rows if r["model"] == model and r["workers"] == workers
+                         and r.get("captures", 1) == 1), key=lambda r: r["megapixels"])
             if not rs:
                 continue
             x = [r["megapixels"] for r in rs]
@@ -456,8 +502,12 @@ def _chart(rows, path: Path) -> None:
             label = f"{'default' if model == 'auto' else model}, {workers} worker{'s' * (workers > 1)}"
             a.plot(x, [r["ingest_and_run_px_per_s"] / 1e3 for r in rs], style, label=label)
             b.plot(x, [max(r["worker_peaks_mb"] or [r["main_peak_mb"]]) for r in rs], style, label=label)
-    a.set(xscale="log", xlabel="megapixels (43 lights)", ylabel="ingest + run, thousand px/s",
-          title="throughput")
+    for r in (r for r in rows if r.get("captures", 1) > 1):
+        a.plot([r["megapixels"]], [r["ingest_and_run_px_per_s"] / 1e3], "*" if r["workers"] == 2 else "x",
+               markersize=10, label=f"{r['captures']} captures of {r['megapixels'] / r['captures']:g} MP, "
+                                    f"{r['workers']} worker{'s' * (r['workers'] > 1)}")
+    a.set(xscale="log", xlabel="megapixels (43 lights; a collection: all its captures')",
+          ylabel="ingest + run, thousand px/s", title="throughput")
     b.set(xscale="log", xlabel="megapixels (43 lights)", ylabel="peak RSS of the largest worker (MB)",
           title="memory")
     for ax in (a, b):

@@ -77,6 +77,22 @@ def test_lightpca_with_every_plane_is_the_ridge_fit():
     np.testing.assert_allclose(lb.predict(rep, enc.encode(Y), Lnew), ref, atol=2e-4)
 
 
+@pytest.mark.parametrize("m", [1, 16, 108])
+def test_eigenvectors_from_the_lights_side_are_those_of_the_whole_product(m):
+    """With more basis functions than lights (HSH order 8 on 36), the top eigenvectors of
+    (M (x) I) cov (M (x) I)^T come from a 108 x 108 problem: the same vectors, signs included."""
+    rng = np.random.default_rng(5)
+    M = rng.normal(size=(64, 36))
+    X = rng.normal(size=(400, 108)) * np.linspace(2.0, 0.1, 108)  # distinct variances
+    cov = X.T @ X / 400
+    P = np.kron(M, np.eye(3))
+    np.testing.assert_array_equal(lb._kron_channels(M, 3), P)
+    ref = lb._top_eigvecs(P @ cov @ P.T, m)
+    got = lb._top_eigvecs_of_product(M, cov, 3, m)
+    assert got.shape == (192, m)
+    np.testing.assert_allclose(got, ref, atol=1e-7)
+
+
 def test_fewer_planes_keep_the_most_variance_in_the_fit_norm():
     # data that is exactly rank 2 over the lights: two planes reproduce the ridge fit exactly
     rng = np.random.default_rng(2)
