@@ -444,7 +444,8 @@ def run(out: Path, quick: bool = False, models: tuple[str, ...] = ("auto", "pape
         ratios["collection_two_workers_vs_one_end_to_end"] = (many[2]["ingest_and_run_px_per_s"]
                                                               / many[1]["ingest_and_run_px_per_s"])
         # the collection's run rate on 2 workers against one capture's of the same size
-        one = {r["workers"]: r for r in single if abs(r["megapixels"] - sizes[0]) / sizes[0] < 0.05}
+        one = {r["workers"]: r for r in single
+               if r["model"] == "auto" and abs(r["megapixels"] - sizes[0]) / sizes[0] < 0.05}
         if 2 in one:
             ratios["collection_vs_one_capture_run_rate_two_workers"] = (many[2]["run_px_per_s"]
                                                                        / one[2]["run_px_per_s"])
@@ -504,7 +505,7 @@ def _chart(rows, path: Path) -> None:
             b.plot(x, [max(r["worker_peaks_mb"] or [r["main_peak_mb"]]) for r in rs], style, label=label)
     for r in (r for r in rows if r.get("captures", 1) > 1):
         a.plot([r["megapixels"]], [r["ingest_and_run_px_per_s"] / 1e3], "*" if r["workers"] == 2 else "x",
-               markersize=10, label=f"{r['captures']} captures of {r['megapixels'] / r['captures']:g} MP, "
+               markersize=10, label=f"{r['captures']} captures of {r['megapixels'] / r['captures']:.2g} MP, "
                                     f"{r['workers']} worker{'s' * (r['workers'] > 1)}")
     a.set(xscale="log", xlabel="megapixels (43 lights; a collection: all its captures')",
           ylabel="ingest + run, thousand px/s", title="throughput")

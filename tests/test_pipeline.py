@@ -399,6 +399,34 @@ def test_a_failure_finishing_one_capture_cancels_the_next_one_and_a_rerun_publis
         assert_same_asset(load(home, cid)[0], load(serial_reference[0], cid)[0])
 
 
+@pytest.mark.slow
+def test_an_error_beginning_a_capture_still_publishes_the_one_begun_before(serial_reference, oil, dome,
+                                                                           tmp_path, monkeypatch):
+    """On a cluster the next capture is begun before this one is finished; if beginning it fails,
+    this one is published first, as a run of one capture at a time would have published it."""
+    from distributed import Client, LocalCluster
+
+    import workflow.pipeline as pipeline
+    from paintlight.errors import InputError
+
+    real = pipeline.make_plan
+
+    def make_plan(cap, *args, **kwargs):
+        if cap.id == "oil":
+            raise InputError("oil cannot be planned", path=cap.url)
+        return real(cap, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "make_plan", make_plan)
+    home = make_home(tmp_path / "home", oil, dome)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as client:
+        with pytest.raises(InputError, match="oil cannot be planned"):
+            run_home(home, SETTINGS, DaskExecutor(client), NullProgress())
+    with Catalog(home) as cat:
+        assert cat.versions("dome") == [1] and cat.versions("oil") == []
+    assert_same_asset(load(home, "dome")[0], load(serial_reference[0], "dome")[0])
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

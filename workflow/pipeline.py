@@ -190,11 +190,15 @@ def begin_capture(plan: CapturePlan, executor, catalog, progress, *, on_stage=No
             return CaptureResult(cap.id, "up to date", version=existing, pixels=cap.n_pixels,
                                  run_key=plan.run_key)
         run = CaptureRun(plan, executor, catalog, progress, on_stage or (lambda name: None), lock, t0)
-        run.start(background)
-        return run
     except BaseException:
         lock.release()
         raise
+    try:
+        run.start(background)
+    except BaseException:
+        run.abandon()
+        raise
+    return run
 
 
 class CaptureRun:
@@ -548,19 +552,31 @@ def run_home(home, settings: Settings, executor, progress, *, captures=None, not
         background = getattr(executor, "name", "serial") == "dask"
         in_flight: list[CaptureRun] = []
         last = time.perf_counter()
+
+        def finish_oldest() -> None:
+            nonlocal last
+            run = in_flight.pop(0)
+            report(run.finish(since=max(run.t0, last)), run.plan)
+            last = time.perf_counter()
+
         try:
             for i, cap in enumerate(todo):
-                plan = make_plan(cap, settings, home)
-                started = begin_capture(plan, executor.prioritized(-i), catalog, progress, on_stage=on_stage,
-                                        background=background)
+                try:
+                    plan = make_plan(cap, settings, home)
+                    started = begin_capture(plan, executor.prioritized(-i), catalog, progress,
+                                            on_stage=on_stage, background=background)
+                except Exception:
+                    # the captures begun before this one are published first, as a run of one
+                    # capture at a time would have published them before it came to this one
+                    while in_flight:
+                        finish_oldest()
+                    raise
                 if isinstance(started, CaptureResult):
                     report(started, plan)
                 else:
                     in_flight.append(started)
                 while len(in_flight) > (1 if background and i + 1 < len(todo) else 0):
-                    run = in_flight.pop(0)
-                    report(run.finish(since=max(run.t0, last)), run.plan)
-                    last = time.perf_counter()
+                    finish_oldest()
         except BaseException:
             for run in in_flight:
                 run.abandon()
