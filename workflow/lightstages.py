@@ -213,8 +213,8 @@ def validation_table(cands, mean, cov, sample, L, C, max_planes, folds, executor
     worker, and this process only waits: on a collection the next capture's fit stage keeps the
     workers busy meanwhile (``workflow.pipeline.run_home``), and these tasks, of a higher
     priority, go first, where rows computed here would compete with them for the cores (on two
-    cores, a collection of 1 MP captures then spent 0.8 s a capture on this process's half
-    rather than 0.35 s). A row depends on its candidate alone
+    cores, in a collection of 1 MP captures, this process's half had taken 0.8 s a capture
+    where alone it takes 0.35 s). A row depends on its candidate alone
     (:func:`paintlight.lightbasis.validation_rows`), so the table is the one this process makes
     alone, in the same order.
     """
