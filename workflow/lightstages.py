@@ -223,18 +223,16 @@ def validation_table(cands, mean, cov, sample, L, C, max_planes, folds, executor
     if getattr(executor, "name", "serial") != "dask" or len(cands) < 2:
         return lb.validation_table(cands, mean, cov, sample, L, C, max_planes, folds=folds)
     rows = [None] * len(cands)
-    n = min(len(cands), executor.n_workers)
-    if n >= 2:
-        parts = [executor.submit(_validation_rows_blas1, cands[j::n], mean, cov, sample, L, C, max_planes,
-                                 folds=folds, threads=1) for j in range(n)]
-        for j, part in enumerate(parts):
-            rows[j::n] = part.result()
-    else:
-        there = executor.submit(_validation_rows_blas1, cands[1::2], mean, cov, sample, L, C, max_planes,
-                                folds=folds, threads=1)
-        rows[0::2] = lb.validation_rows(cands[0::2], mean, cov, sample, L, C, max_planes, folds=folds,
+    workers = executor.n_workers
+    n = max(2, min(len(cands), workers))  # every n-th candidate from j is part j
+    here = workers < 2  # one worker: part 0 is computed in this process meanwhile
+    parts = {j: executor.submit(_validation_rows_blas1, cands[j::n], mean, cov, sample, L, C, max_planes,
+                                folds=folds, threads=1) for j in range(int(here), n)}
+    if here:
+        rows[0::n] = lb.validation_rows(cands[0::n], mean, cov, sample, L, C, max_planes, folds=folds,
                                         threads=1)
-        rows[1::2] = there.result()
+    for j, part in parts.items():
+        rows[j::n] = part.result()
     return [r for r in rows if r is not None]
 
 
